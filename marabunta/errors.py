@@ -1,0 +1,82 @@
+"""The one exception tree of marabunta.
+
+Every error marabunta raises on purpose derives from :class:`MarabuntaError`.
+Library errors (``OSError``, ``serial.SerialException``, ``yaml.YAMLError``, …)
+are converted at the boundary with ``raise ... from err`` so callers only ever
+need to catch these::
+
+    MarabuntaError
+    ├── UserError                  a mistake the user can fix; the CLI exits 2, no traceback
+    │   ├── ConfigError            a robot/swarm config file is wrong (names file and key path)
+    │   ├── UsageError             a command-line argument is wrong
+    │   └── DependencyError        an optional dependency needed by a chosen backend is missing
+    ├── CommsError                 a comms backend failed to open, send or receive
+    ├── CodecError                 base of wire-format problems
+    │   └── DecodeError            one received frame was rejected (carries ``reason``)
+    ├── BodyError                  the robot body (simulated or real driver) failed
+    ├── LogFormatError             a run log cannot be read by the analysis tools
+    └── AnalysisError              a theory or analysis computation cannot be done as asked
+
+``DecodeError`` never escapes a receive loop: decoders count the reason and drop
+the frame.  ``UserError`` subclasses carry a one-line message fit for the CLI.
+"""
+
+from __future__ import annotations
+
+
+class MarabuntaError(Exception):
+    """Root of every error marabunta raises on purpose."""
+
+
+class UserError(MarabuntaError):
+    """A mistake the user can fix; the CLI prints the message and exits with status 2."""
+
+
+class ConfigError(UserError):
+    """A configuration file is invalid.
+
+    The message has the form ``<file>: <key.path>: <what was expected>, got <value>``.
+    """
+
+    def __init__(self, file: str, key: str, message: str) -> None:
+        self.file = file
+        self.key = key
+        self.detail = message
+        where = f"{file}: {key}: " if key else f"{file}: "
+        super().__init__(where + message)
+
+
+class UsageError(UserError):
+    """A command-line argument is invalid."""
+
+
+class DependencyError(UserError):
+    """An optional dependency required by the selected backend is not installed."""
+
+
+class CommsError(MarabuntaError):
+    """A comms backend failed (socket, radio or serial trouble)."""
+
+
+class CodecError(MarabuntaError):
+    """Base class of wire-format errors."""
+
+
+class DecodeError(CodecError):
+    """A received frame was rejected; ``reason`` is one of the decoder's counter names."""
+
+    def __init__(self, reason: str, message: str = "") -> None:
+        self.reason = reason
+        super().__init__(message or reason)
+
+
+class BodyError(MarabuntaError):
+    """The robot body (simulator or hardware driver) failed."""
+
+
+class LogFormatError(MarabuntaError):
+    """A run log is malformed beyond what the readers tolerate."""
+
+
+class AnalysisError(MarabuntaError):
+    """A theory/analysis request cannot be computed (bad model parameters, etc.)."""
