@@ -1,0 +1,1 @@
+"""Analysis: the experimental collective response from run logs, and the linear theory."""
