@@ -1,0 +1,74 @@
+"""Linear theory of leader-follower consensus: the collective frequency response.
+
+Public API (see ``docs/theory.md``)::
+
+    from marabunta.analysis.theory import ring, h2, h2_ring, h2_ring_sweep, k_star
+
+Conventions: N counts the followers, the network has N + 1 agents, the leader is
+agent 0 (or ``leader=``), ``W = ω0 (D⁻¹A − I)``, ``H(ω) = (iω − W_F)⁻¹ W_L``,
+``H² = Σ|h_i|²``; ω and ω0 in the same units (ω0 = 1 by default).
+"""
+
+from __future__ import annotations
+
+from marabunta.analysis.theory.graphs import (
+    MODELS,
+    all_to_all,
+    as_adjacency,
+    caveman,
+    from_networkx,
+    mesh,
+    mesh_eigenvalues,
+    mesh_side,
+    model_adjacency,
+    model_ks,
+    random_regular,
+    ring,
+    ring_eigenvalues,
+    validate_model_k,
+)
+from marabunta.analysis.theory.response import (
+    METHODS,
+    consensus_matrix,
+    h2,
+    h2_circulant,
+    h2_dense,
+    h2_eig,
+    h2_mesh_sweep,
+    h2_model,
+    h2_model_sweep,
+    h2_ring,
+    h2_ring_sweep,
+    h2_spectral,
+    response_dense,
+)
+
+__all__ = [
+    "METHODS",
+    "MODELS",
+    "all_to_all",
+    "as_adjacency",
+    "caveman",
+    "consensus_matrix",
+    "from_networkx",
+    "h2",
+    "h2_circulant",
+    "h2_dense",
+    "h2_eig",
+    "h2_mesh_sweep",
+    "h2_model",
+    "h2_model_sweep",
+    "h2_ring",
+    "h2_ring_sweep",
+    "h2_spectral",
+    "mesh",
+    "mesh_eigenvalues",
+    "mesh_side",
+    "model_adjacency",
+    "model_ks",
+    "random_regular",
+    "response_dense",
+    "ring",
+    "ring_eigenvalues",
+    "validate_model_k",
+]

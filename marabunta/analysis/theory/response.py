@@ -1,0 +1,491 @@
+"""Collective frequency response of leader-follower linear consensus.
+
+Model (paper, Methods, Eqs. local-consensus … gain), ``N + 1`` agents, leader ``ℓ``::
+
+    W   = ω0 (D⁻¹A − I)                    w_ij = ω0 (a_ij / k_i − δ_ij)
+    H(ω) = (iω I − W_F)⁻¹ W_L              W_F = W without row/column ℓ, W_L = W[F, ℓ]
+    H²(ω) = Σ_i |h_i(ω)|²
+
+An agent without neighbours keeps ``w_ii = −ω0`` (its degree is taken as 1).  Since
+``W`` is linear in ω0, ``H(ω; ω0) = H(ω/ω0; 1)``: every path works in units of ω0.
+
+Paths
+-----
+dense (:func:`response_dense`, :func:`h2_dense`)
+    The reference: one complex LU solve per ω, O(N³) per ω, any graph (directed,
+    weighted).  Batched over ω in chunks of bounded memory.
+spectral / eigen (:func:`h2_eig`, :func:`h2_spectral`)
+    Schur complement of the full resolvent ``G = (iω − W)⁻¹``: forcing row ℓ gives
+    ``h_i = G_iℓ / G_ℓℓ``, so ``H² = (G†G)_ℓℓ / |G_ℓℓ|² − 1``.  When ``W`` is symmetric
+    (regular graphs), ``W = V diag(μ) Vᵀ`` and with ``p_m = V_ℓm²`` (Σ p_m = 1),
+    ``g_m = 1/(iω − μ_m)``::
+
+        G_ℓℓ = Σ p_m g_m,   (G†G)_ℓℓ = Σ p_m |g_m|²,   H² = Var_p(g) / |E_p(g)|²
+
+    evaluated in a cancellation-free form (see :func:`h2_spectral`): O(N) per ω after
+    one eigendecomposition.  For non-regular undirected graphs ``W`` is only similar to
+    the symmetric ``S = D^{-1/2} A D^{-1/2} − I``; then ``G_W = D^{-1/2} G_S D^{1/2}`` and
+    ``(G_W†G_W)_ℓℓ = d_ℓ Σ_i |(G_S)_iℓ|²/d_i`` is not diagonal in the eigenbasis, so each
+    ω needs the column ``u = V (V_ℓ ∘ z)``: O(N²) per ω (a GEMM over a block of ω),
+    still much cheaper than the O(N³) dense solve.
+ring (:func:`h2_ring`, :func:`h2_ring_sweep`)
+    The ring is circulant: ``p_m = 1/M``, μ_m in closed form for every k
+    (:func:`~marabunta.analysis.theory.graphs.ring_eigenvalues`), folded by
+    ``μ_m = μ_{M−m}``; O(N) per (k, ω) in real arithmetic, blocked over k.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from marabunta.analysis.theory import graphs
+from marabunta.errors import AnalysisError
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+ComplexArray = NDArray[np.complex128]
+Progress = Callable[[float, str], None]
+
+#: eigenvalues with |μ| below this (units of ω0) are taken as exact zero modes
+ZERO_MODE_TOL = 1e-12
+#: memory budget (bytes) of one batched block in the dense / eigen paths
+BLOCK_BYTES = 32 * 2**20
+
+METHODS = ("auto", "dense", "eig")
+
+__all__ = [
+    "METHODS",
+    "consensus_matrix",
+    "h2",
+    "h2_circulant",
+    "h2_dense",
+    "h2_eig",
+    "h2_mesh_sweep",
+    "h2_model",
+    "h2_model_sweep",
+    "h2_ring",
+    "h2_ring_sweep",
+    "h2_spectral",
+    "response_dense",
+]
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _omega(omega: ArrayLike, omega0: float = 1.0) -> tuple[FloatArray, tuple[int, ...]]:
+    """Flattened ω/ω0 and the original shape; ω must be finite and >= 0, ω0 > 0."""
+    w0 = float(omega0)
+    if not np.isfinite(w0) or w0 <= 0:
+        raise AnalysisError(f"omega0 must be a positive finite number, got {omega0!r}")
+    try:
+        arr = np.asarray(omega, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise AnalysisError(f"omega must be numeric, got {omega!r}") from err
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise AnalysisError("omega must be finite and >= 0")
+    return arr.ravel() / w0, arr.shape
+
+
+def _leader(leader: int, n_agents: int) -> int:
+    if isinstance(leader, bool) or not isinstance(leader, (int, np.integer)):
+        raise AnalysisError(f"leader must be an integer index, got {leader!r}")
+    if not 0 <= int(leader) < n_agents:
+        raise AnalysisError(f"leader must be in [0, {n_agents - 1}], got {leader}")
+    return int(leader)
+
+
+def _degrees(a: FloatArray) -> FloatArray:
+    k = a.sum(axis=1)
+    return np.where(k > 0, k, 1.0)
+
+
+def consensus_matrix(adjacency: Any, omega0: float = 1.0) -> FloatArray:
+    """``W = ω0 (D⁻¹A − I)`` (isolated agents keep ``w_ii = −ω0``)."""
+    a = graphs.as_adjacency(adjacency)
+    return float(omega0) * (a / _degrees(a)[:, None] - np.eye(a.shape[0]))
+
+
+def _split(w: FloatArray, leader: int) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
+    followers = np.delete(np.arange(w.shape[0]), leader)
+    return w[np.ix_(followers, followers)], w[followers, leader], followers
+
+
+def _reaches_leader(a: FloatArray, leader: int) -> NDArray[np.bool_]:
+    """Agents with a directed path ``i → … → ℓ`` along ``a_ij > 0`` (ℓ included)."""
+    linked = a > 0
+    seen = np.zeros(a.shape[0], dtype=bool)
+    seen[leader] = True
+    frontier = seen.copy()
+    while frontier.any():
+        new = linked[:, frontier].any(axis=1) & ~seen
+        seen |= new
+        frontier = new
+    return seen
+
+
+# --------------------------------------------------------------------------- dense
+
+
+def response_dense(
+    adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 1.0
+) -> ComplexArray:
+    """Reference ``H(ω) = (iω − W_F)⁻¹ W_L``: complex, shape ``omega.shape + (N,)``.
+
+    Followers are in agent order with the leader removed.  ω = 0 is the limit
+    ω → 0⁺: ``h_i = 1`` on agents that reach the leader (hitting probability for
+    directed/weighted graphs), 0 on agents the leader cannot influence.
+    """
+    a = graphs.as_adjacency(adjacency)
+    x, shape = _omega(omega, omega0)
+    ell = _leader(leader, a.shape[0])
+    w_f, w_l, followers = _split(consensus_matrix(a), ell)
+    n = w_f.shape[0]
+    out = np.empty((x.size, n), dtype=complex)
+    positive = np.flatnonzero(x > 0)
+    chunk = max(1, BLOCK_BYTES // (16 * n * n))
+    eye = np.eye(n)
+    for start in range(0, positive.size, chunk):
+        idx = positive[start : start + chunk]
+        lhs = 1j * x[idx, None, None] * eye - w_f
+        rhs = np.broadcast_to(w_l.astype(complex), (idx.size, n))[..., None]
+        out[idx] = np.linalg.solve(lhs, rhs)[..., 0]
+    if positive.size < x.size:
+        h0 = np.zeros(n, dtype=complex)
+        reach = _reaches_leader(a, ell)[followers]
+        if reach.any():
+            sub = np.ix_(reach, reach)
+            h0[reach] = np.linalg.solve(-w_f[sub], w_l[reach])
+        out[x == 0] = h0
+    return out.reshape(*shape, n)
+
+
+def h2_dense(adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 1.0) -> FloatArray:
+    """``H²(ω) = Σ|h_i|²`` by the dense reference path; shape of ``omega``."""
+    h = response_dense(adjacency, omega, leader=leader, omega0=omega0)
+    return np.asarray((h.real**2 + h.imag**2).sum(axis=-1))
+
+
+# --------------------------------------------------------------------------- spectral kernel
+
+
+def h2_spectral(
+    mu: ArrayLike,
+    weights: ArrayLike,
+    omega: ArrayLike,
+    *,
+    zero_weight: ArrayLike = 0.0,
+    shift: float = -1.0,
+) -> FloatArray:
+    """H² from the leader's spectral measure of a normal ``W`` (units of ω0 = 1).
+
+    ``mu`` (..., K) are the non-zero eigenvalues, ``weights`` (..., K) their weights
+    ``p_m = V_ℓm²`` (times any multiplicity), ``zero_weight`` (...) the total weight of
+    the μ = 0 modes, ``shift`` = ``w_ℓℓ`` (−1 without self-loop).  Returns (..., n_ω).
+
+    With ``z_m = iω g_m = iω/(iω − μ_m) = a_m − i b_m``, ``a = ω²q``, ``b = ωμq``,
+    ``q = 1/(ω² + μ²)`` (bounded, and the zero modes are ``z = 1`` even at ω = 0), and
+    the variance shifted by ``c = 1/(iω − s)``, ``ν = μ − s`` (exact: Σp = 1)::
+
+        H² = [Σ p ν² a − |Σ p ν z|²] / [(ω² + s²) |Σ p z|²]
+
+    All five sums are one GEMM ``q @ [p, pμ, pν, pνμ, pν²]``.  Near ω → ∞ the mean of
+    ``ν z`` vanishes, so the subtraction keeps full relative accuracy where H² → 0.
+    """
+    x = np.asarray(omega, dtype=float)
+    mu = np.asarray(mu, dtype=float)
+    p = np.broadcast_to(np.asarray(weights, dtype=float), mu.shape)
+    p0 = np.asarray(zero_weight, dtype=float)[..., None]
+    s = float(shift)
+    nu = mu - s
+    feats = np.stack([p, p * mu, p * nu, p * nu * mu, p * nu * nu], axis=-1)  # (..., K, 5)
+    x2 = x * x
+    q = x2[:, None] + (mu * mu)[..., None, :]  # (..., n_ω, K)
+    np.reciprocal(q, out=q)
+    r = q @ feats  # (..., n_ω, 5)
+    a0 = p0 + x2 * r[..., 0]
+    b0 = x * r[..., 1]
+    a1 = p0 * (-s) + x2 * r[..., 2]
+    b1 = x * r[..., 3]
+    a2 = p0 * s * s + x2 * r[..., 4]
+    num = a2 - a1 * a1 - b1 * b1
+    den = (x2 + s * s) * (a0 * a0 + b0 * b0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.maximum(num, 0.0) / den
+    return out
+
+
+def _split_zero_modes(mu: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    zero = np.abs(mu) <= ZERO_MODE_TOL
+    return mu[~zero], p[~zero], float(p[zero].sum())
+
+
+# --------------------------------------------------------------------------- eigen path
+
+
+def _is_symmetric(m: FloatArray) -> bool:
+    scale = float(np.max(np.abs(m))) or 1.0
+    return bool(np.allclose(m, m.T, rtol=0.0, atol=1e-13 * scale))
+
+
+def h2_eig(adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 1.0) -> FloatArray:
+    """H² from one symmetric eigendecomposition (undirected graphs only).
+
+    O(N) per ω when ``W`` is symmetric (every component regular), else O(N²) per ω
+    through ``S = D^{-1/2} A D^{-1/2} − I``; O(N³) once for the decomposition.
+    """
+    a = graphs.as_adjacency(adjacency)
+    x, shape = _omega(omega, omega0)
+    ell = _leader(leader, a.shape[0])
+    if not _is_symmetric(a):
+        raise AnalysisError("the eigen path needs an undirected (symmetric) adjacency")
+    a = 0.5 * (a + a.T)
+    w = consensus_matrix(a)
+    if _is_symmetric(w):
+        mu, v = scipy.linalg.eigh(0.5 * (w + w.T), driver="evd")
+        mu_nz, p_nz, p0 = _split_zero_modes(mu, v[ell] ** 2)
+        out = h2_spectral(mu_nz, p_nz, x, zero_weight=p0, shift=w[ell, ell])
+        return out.reshape(shape)
+    d = _degrees(a)
+    r = 1.0 / np.sqrt(d)
+    s_mat = r[:, None] * a * r[None, :] - np.eye(a.shape[0])
+    mu, v = scipy.linalg.eigh(0.5 * (s_mat + s_mat.T), driver="evd")
+    mu = np.where(np.abs(mu) <= ZERO_MODE_TOL, 0.0, mu)
+    vl = v[ell]
+    ratio = d[ell] / d  # h_i = sqrt(d_ℓ/d_i) (G_S)_iℓ / (G_S)_ℓℓ
+    ratio[ell] = 0.0
+    out = np.empty(x.size)
+    m = a.shape[0]
+    chunk = max(1, BLOCK_BYTES // (32 * m))
+    for start in range(0, x.size, chunk):
+        xs = x[start : start + chunk]
+        # z_m = iω/(iω − μ_m) = (ω² − iωμ)/(ω² + μ²); z = 1 for zero modes (also at ω = 0)
+        den = xs[None, :] ** 2 + mu[:, None] ** 2
+        zero = den == 0
+        den[zero] = 1.0
+        zr = np.where(zero, 1.0, xs[None, :] ** 2 / den) * vl[:, None]
+        zi = np.where(zero, 0.0, -xs[None, :] * mu[:, None] / den) * vl[:, None]
+        ur = v @ zr  # column ℓ of G_S, scaled by iω: shape (M, n)
+        ui = v @ zi
+        u2 = ur * ur + ui * ui
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[start : start + chunk] = (ratio @ u2) / u2[ell]
+    return out.reshape(shape)
+
+
+def h2(
+    adjacency: Any,
+    omega: ArrayLike,
+    leader: int = 0,
+    omega0: float = 1.0,
+    method: str = "auto",
+) -> FloatArray:
+    """H²(ω) for any graph, by the fastest valid path (``method`` in :data:`METHODS`).
+
+    ``auto``: the eigen path for undirected graphs with at least 4 frequencies and
+    more than 32 agents (one eigendecomposition costs about three dense solves),
+    otherwise the dense reference.
+    """
+    if method not in METHODS:
+        raise AnalysisError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    a = graphs.as_adjacency(adjacency)
+    if method == "auto":
+        n_omega = np.size(omega)
+        method = "eig" if n_omega >= 4 and a.shape[0] > 32 and _is_symmetric(a) else "dense"
+    if method == "eig":
+        return h2_eig(a, omega, leader=leader, omega0=omega0)
+    return h2_dense(a, omega, leader=leader, omega0=omega0)
+
+
+# --------------------------------------------------------------------------- circulant
+
+
+def h2_circulant(first_row: ArrayLike, omega: ArrayLike, omega0: float = 1.0) -> FloatArray:
+    """H² of a circulant (weighted ring) graph from the first row of its adjacency.
+
+    ``c_j`` is the weight between agents 0 and j (``c_j = c_{M−j}``, ``c_0`` a
+    self-weight, usually 0).  ``μ_m = Σ_j (c_j/Σc) cos(2πjm/M) − 1`` via the FFT,
+    ``p_m = 1/M``; the leader can be any agent.
+    """
+    c = np.asarray(first_row, dtype=float)
+    if c.ndim != 1 or c.size < 2:
+        raise AnalysisError("first_row must be a 1-D array of at least 2 weights")
+    if np.any(c < 0) or not np.all(np.isfinite(c)):
+        raise AnalysisError("circulant weights must be finite and non-negative")
+    if not np.allclose(c[1:], c[1:][::-1], rtol=0, atol=1e-14 * max(1.0, float(c.max()))):
+        raise AnalysisError("circulant weights must be symmetric, c_j = c_{M-j}")
+    x, shape = _omega(omega, omega0)
+    total = c.sum()
+    if total <= 0:
+        return np.zeros(shape)
+    chat = c / total
+    mu = np.fft.rfft(chat).real - 1.0  # modes 0 … ⌊M/2⌋
+    m = c.size
+    mult = np.full(mu.size, 2.0)
+    mult[0] = 1.0
+    if m % 2 == 0:
+        mult[-1] = 1.0
+    mu_nz, p_nz, p0 = _split_zero_modes(mu, mult / m)
+    out = h2_spectral(mu_nz, p_nz, x, zero_weight=p0, shift=chat[0] - 1.0)
+    return out.reshape(shape)
+
+
+# --------------------------------------------------------------------------- ring
+
+
+def h2_ring(n_followers: int, k: int, omega: ArrayLike, omega0: float = 1.0) -> FloatArray:
+    """Closed-form H² of the ring of N followers and degree k (O(N) per ω)."""
+    x, shape = _omega(omega, omega0)
+    mu, mult = graphs.ring_eigenvalues(n_followers, k)
+    m = int(n_followers) + 1
+    return h2_spectral(mu, mult / m, x, zero_weight=1.0 / m).reshape(shape)
+
+
+def _ring_mu_blocks(
+    n: int, ks: NDArray[np.int64], block: int
+) -> Any:  # yields (indices, mu (b, H))
+    """Ring eigenvalues for sorted ``ks``, block by block, from one running sin² sum."""
+    m = n + 1
+    theta = np.pi * np.arange(1, m // 2 + 1) / m  # θ_m / 2
+    carry = np.zeros(theta.size)
+    j_done = 0
+    order = np.argsort(ks, kind="stable")
+    for start in range(0, ks.size, block):
+        idx = order[start : start + block]
+        kb = ks[idx]
+        mu = np.empty((idx.size, theta.size))
+        proper = ~((kb == n) & (n % 2 == 1))
+        mu[~proper] = -(1.0 + 1.0 / n)
+        if proper.any():
+            j_hi = int(kb[proper].max()) // 2
+            if j_hi > j_done:
+                s = np.sin(np.outer(np.arange(j_done + 1, j_hi + 1), theta))
+                cum = np.cumsum(s * s, axis=0)
+                cum += carry
+            else:
+                cum = carry[None, :]
+            for row in np.flatnonzero(proper):
+                j = int(kb[row]) // 2
+                src = carry if j == j_done else cum[j - j_done - 1]
+                mu[row] = -(4.0 / kb[row]) * src
+            if j_hi > j_done:
+                carry = cum[-1].copy()
+                j_done = j_hi
+        yield idx, mu
+
+
+def h2_ring_sweep(
+    n_followers: int,
+    ks: ArrayLike,
+    omega: ArrayLike,
+    omega0: float = 1.0,
+    *,
+    block: int = 16,
+    progress: Progress | None = None,
+) -> FloatArray:
+    """H² of the ring for every k in ``ks`` and ω in ``omega``: shape (len(ks), len(ω)).
+
+    Blocked over k (``block`` degrees at a time keep q = 1/(ω² + μ²) in cache).
+    """
+    x, _ = _omega(omega, omega0)
+    ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
+    n = int(n_followers)
+    for k in np.unique(ks_arr):
+        graphs.validate_model_k("ring", n, int(k))
+    m = n + 1
+    half = np.arange(1, m // 2 + 1)
+    p = np.where(2 * half == m, 1.0, 2.0) / m
+    out = np.empty((ks_arr.size, x.size))
+    # chunk ω so one (block, ω-chunk, H) buffer stays around BLOCK_BYTES / 16
+    w_chunk = max(1, (BLOCK_BYTES // 16) // (8 * block * max(1, half.size)))
+    done = 0
+    for idx, mu in _ring_mu_blocks(n, ks_arr, block):
+        for ws in range(0, x.size, w_chunk):
+            sl = slice(ws, ws + w_chunk)
+            out[idx, sl] = h2_spectral(mu, p, x[sl], zero_weight=1.0 / m)
+        done += idx.size
+        if progress is not None:
+            progress(done / ks_arr.size, f"ring N={n}: {done}/{ks_arr.size} degrees")
+    return out
+
+
+# --------------------------------------------------------------------------- models
+
+
+def h2_mesh_sweep(
+    n_followers: int, ks: ArrayLike, omega: ArrayLike, omega0: float = 1.0
+) -> FloatArray:
+    """H² of the 2D torus (N + 1 = L²) for every k: shape (len(ks), len(ω))."""
+    x, _ = _omega(omega, omega0)
+    m = int(n_followers) + 1
+    mu = graphs.mesh_eigenvalues(m, ks)[:, 1:]  # drop the μ = 0 mode (0, 0)
+    return h2_spectral(mu, 1.0 / m, x, zero_weight=1.0 / m)
+
+
+DEFAULT_SAMPLES = 10
+
+
+def h2_model(
+    model: str,
+    n: int,
+    k: int,
+    omega: ArrayLike,
+    seed: int = 0,
+    samples: int = DEFAULT_SAMPLES,
+    omega0: float = 1.0,
+) -> FloatArray:
+    """H²(ω) of a paper model with N = ``n`` followers (``n + 1`` agents), leader 0.
+
+    ``model`` in ``ring, mesh, caveman, random``; ``random`` averages H² over
+    ``samples`` graphs seeded ``seed, seed + 1, …``.
+    """
+    out = h2_model_sweep(model, n, [k], omega, seed=seed, samples=samples, omega0=omega0)
+    return out[0].reshape(np.shape(omega))
+
+
+def h2_model_sweep(
+    model: str,
+    n: int,
+    ks: Sequence[int] | ArrayLike,
+    omega: ArrayLike,
+    seed: int = 0,
+    samples: int = DEFAULT_SAMPLES,
+    omega0: float = 1.0,
+    progress: Progress | None = None,
+) -> FloatArray:
+    """H² of ``model`` for every k in ``ks``: shape (len(ks), len(ω))."""
+    if model not in graphs.MODELS:
+        raise AnalysisError(f"model must be one of {', '.join(graphs.MODELS)}, got {model!r}")
+    x, _ = _omega(omega, omega0)
+    ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
+    for k in np.unique(ks_arr):
+        graphs.validate_model_k(model, n, int(k))
+    if model == "ring":
+        return h2_ring_sweep(n, ks_arr, x, progress=progress)
+    if model == "mesh":
+        out = h2_mesh_sweep(n, ks_arr, x)
+        if progress is not None:
+            progress(1.0, f"mesh N={n}: {ks_arr.size} degrees")
+        return out
+    if model == "random" and (isinstance(samples, bool) or int(samples) < 1):
+        raise AnalysisError(f"samples must be a positive integer, got {samples!r}")
+    out = np.empty((ks_arr.size, x.size))
+    for i, k in enumerate(ks_arr):
+        if model == "caveman":
+            out[i] = h2_eig(graphs.caveman(n + 1, int(k)), x)
+        else:
+            acc = np.zeros(x.size)
+            for j in range(int(samples)):
+                a = graphs.random_regular(n + 1, int(k), seed=int(seed) + j)
+                acc += h2_eig(a, x)
+            out[i] = acc / int(samples)
+        if progress is not None:
+            progress((i + 1) / ks_arr.size, f"{model} N={n}: k={k} ({i + 1}/{ks_arr.size})")
+    return out
