@@ -127,7 +127,7 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
 
 
 def build(cls: type[T], data: Any, path: str = "") -> T:
-    """Build dataclass ``cls`` from mapping ``data``; raise :class:`Invalid` with a full key path."""
+    """Build dataclass ``cls`` from mapping ``data``; :class:`Invalid` names the full key path."""
     if data is None:
         data = {}
     if not isinstance(data, Mapping):

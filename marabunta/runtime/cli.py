@@ -1,9 +1,164 @@
-"""``marabunta run`` and ``marabunta swarm``."""
+"""``marabunta run``, ``marabunta swarm`` and ``marabunta keygen``."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+
+from marabunta.errors import UsageError
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    return None
+    p = sub.add_parser(
+        "run",
+        help="run one robot (the process each robot's computer runs)",
+        description="Run one robot from its YAML config until SIGINT/SIGTERM or --duration.",
+    )
+    p.add_argument("--config", required=True, metavar="FILE", help="the robot's YAML config")
+    p.add_argument("--run-id", help="run id (default: UTC start time)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (clock time)")
+    p.add_argument(
+        "--speedup", type=float, default=1.0, help="time acceleration (mock robots only)"
+    )
+    p.add_argument(
+        "--start-at", type=float, metavar="WALL", help="common clock origin, unix time (swarm use)"
+    )
+    p.add_argument("--log", type=Path, metavar="FILE", help="log file (default under log.dir)")
+    p.set_defaults(handler=cmd_run)
+
+    s = sub.add_parser(
+        "swarm",
+        help="run a mock swarm of robot processes over loopback UDP",
+        description="Start N robot processes (robot 0 leads), then print the collective response.",
+    )
+    s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
+    s.add_argument("--k", type=int, default=10, help="ring neighbours (k = N-1: all-to-all)")
+    s.add_argument("--frequency", type=float, default=0.04, metavar="HZ", help="leader frequency")
+    s.add_argument(
+        "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
+    )
+    s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
+    s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
+    s.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    s.set_defaults(handler=cmd_swarm)
+
+    g = sub.add_parser("keygen", help="write a new random swarm key file")
+    g.add_argument("path", type=Path)
+    g.add_argument("--force", action="store_true", help="overwrite an existing key")
+    g.set_defaults(handler=cmd_keygen)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from marabunta import config
+    from marabunta.runtime.clock import Clock
+    from marabunta.runtime.robot import open_runtime
+
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration must be positive, got {args.duration}")
+    if not 0 < args.speedup <= 1000:
+        raise UsageError(f"--speedup must be in (0, 1000], got {args.speedup}")
+    cfg = config.load(args.config)
+    clock = Clock(args.speedup, origin=args.start_at)
+    runtime = open_runtime(cfg, clock=clock, run_id=args.run_id, log_path=args.log)
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        runtime.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    if args.start_at is not None:
+        while not runtime._stop and time.time() < args.start_at:
+            time.sleep(min(0.05, args.start_at - time.time()))
+    start = clock.origin_mono if args.start_at is not None else None
+    summary = runtime.run(args.duration, start=start)
+    late = summary.lateness_stats(clock.speedup)
+    print(
+        f"robot {cfg.robot.id}: {summary.ticks} ticks, {summary.overruns} overruns, "
+        f"p99 lateness {late['p99'] * 1e3:.2f} ms, {summary.stop_reason}; log {summary.log_path}"
+    )
+    return 0
+
+
+def _progress_printer() -> object:
+    tty = sys.stderr.isatty()
+    state = {"last": -1.0}
+
+    def show(frac: float, running: int) -> None:
+        step = math.floor(frac * 20)
+        if tty:
+            bar = "#" * step + "-" * (20 - step)
+            print(
+                f"\r[{bar}] {frac * 100:5.1f}%  {running} robots running", end="", file=sys.stderr
+            )
+            if frac >= 1.0:
+                print(file=sys.stderr)
+        elif step > state["last"]:
+            state["last"] = step
+            print(f"swarm: {frac * 100:5.1f}%  {running} robots running", file=sys.stderr)
+
+    return show
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from marabunta.analysis.plots import plot_headings
+    from marabunta.runtime.swarm import SwarmSpec, run_swarm
+
+    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
+    spec = SwarmSpec(
+        out=out,
+        robots=args.robots,
+        k=args.k,
+        frequency=args.frequency,
+        periods=args.periods,
+        settle=args.settle,
+        speedup=args.speedup,
+        seed=args.seed,
+    )
+    spec.check()
+    if not args.json:
+        print(
+            f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
+            f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
+            f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
+            file=sys.stderr,
+        )
+    swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+    png = plot_headings(run, resp, out / "headings.png")
+    result = {
+        "run_id": swarm.run_id,
+        "robots": spec.robots,
+        "k": spec.k,
+        "frequency_hz": spec.frequency,
+        "periods": spec.periods,
+        "speedup": spec.speedup,
+        **resp.to_json(),
+        "logs": str(swarm.log_dir),
+        "plot": str(png),
+    }
+    (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"run {swarm.run_id}: logs in {swarm.log_dir}")
+    print("follower   H_i")
+    for rid, h in sorted(resp.H_i.items()):
+        print(f"{rid:>8}   {h:+.3f}")
+    print(f"H^2 = {resp.H2:.3f}   H^2/N = {resp.H2_over_N:.3f}   (N = {len(resp.H_i)} followers)")
+    print(f"plot: {png}")
+    return 0
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from marabunta.comms import keys
+
+    keys.generate_key(args.path, overwrite=args.force)
+    print(f"wrote a new swarm key to {args.path}")
+    return 0

@@ -1,0 +1,214 @@
+"""The experimental collective response from run logs (paper Eqs. experimental_performance/gain).
+
+H_i = (1/T) ∫ cos(θ_i − θ_L) dt over the analysis window, H² = Σ_i H_i², and
+H²/N with N the number of followers.  Robots are aligned on the logs' wall
+clock (``t_wall``); the leader's unwrapped heading is interpolated at each
+follower's tick times and the integral is the trapezoid rule over those ticks.
+
+The default window is the longest stretch that every robot covers, cut to a
+whole number of leader periods and ending at the end of that stretch (so the
+start-up transient is what gets dropped).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marabunta.errors import LogFormatError
+from marabunta.runtime.logs import read_records
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RobotTrack:
+    """One robot's logged ticks: wall time (s) and heading (rad, unwrapped)."""
+
+    robot_id: int
+    role: str
+    t: np.ndarray
+    heading: np.ndarray
+    header: dict[str, Any]
+    footer: dict[str, Any] | None = None
+    rx_count: int = 0
+    path: Path | None = None
+
+    @property
+    def span(self) -> tuple[float, float]:
+        return (float(self.t[0]), float(self.t[-1])) if len(self.t) else (math.nan, math.nan)
+
+
+@dataclass
+class RunData:
+    """Every robot's track of one run, with the leader's parameters from its header."""
+
+    tracks: dict[int, RobotTrack]
+    leader_id: int
+    frequency: float
+    run_id: str
+    k: int | None = None
+    network: str = ""
+
+    @property
+    def followers(self) -> list[int]:
+        return sorted(i for i in self.tracks if i != self.leader_id)
+
+    @property
+    def n_followers(self) -> int:
+        return len(self.followers)
+
+
+@dataclass
+class Response:
+    """H_i per follower, H² and H²/N over a window [t_start, t_end] (wall seconds)."""
+
+    H_i: dict[int, float]
+    H2: float
+    H2_over_N: float
+    t_start: float
+    t_end: float
+    periods: float
+    coverage: dict[int, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "H2": self.H2,
+            "H2_over_N": self.H2_over_N,
+            "H_i": {str(k): v for k, v in sorted(self.H_i.items())},
+            "N": len(self.H_i),
+            "window": {"t_start": self.t_start, "t_end": self.t_end, "periods": self.periods},
+            "coverage": {str(k): v for k, v in sorted(self.coverage.items())},
+        }
+
+
+def load_track(path: str | Path) -> RobotTrack:
+    """Read one robot's JSON-Lines log."""
+    p = Path(path)
+    header: dict[str, Any] | None = None
+    footer = None
+    t: list[float] = []
+    h: list[float] = []
+    rx = 0
+    for rec in read_records(p):
+        kind = rec["type"]
+        if kind == "tick":
+            t.append(rec["t_wall"])
+            h.append(rec["heading"])
+        elif kind == "rx":
+            rx += 1
+        elif kind == "header":
+            header = rec
+        elif kind == "footer":
+            footer = rec
+    if header is None:
+        raise LogFormatError(f"{p}: no header record")
+    if not t:
+        raise LogFormatError(f"{p}: no tick records")
+    ta = np.asarray(t, dtype=float)
+    order = np.argsort(ta, kind="stable")
+    return RobotTrack(
+        robot_id=int(header["robot_id"]),
+        role=str(header["role"]),
+        t=ta[order],
+        heading=np.unwrap(np.asarray(h, dtype=float)[order]),
+        header=header,
+        footer=footer,
+        rx_count=rx,
+        path=p,
+    )
+
+
+def log_files(paths: Iterable[str | Path]) -> list[Path]:
+    """Expand run directories to their ``*.jsonl`` files."""
+    out: list[Path] = []
+    for item in paths:
+        p = Path(item)
+        if p.is_dir():
+            out.extend(sorted(p.rglob("*.jsonl")))
+        elif p.exists():
+            out.append(p)
+        else:
+            raise LogFormatError(f"{p}: no such log file or directory")
+    if not out:
+        raise LogFormatError("no *.jsonl logs found in " + ", ".join(str(p) for p in paths))
+    return out
+
+
+def load_run(paths: Sequence[str | Path] | str | Path) -> RunData:
+    """Load the logs of one run (a directory, or the robots' files)."""
+    items = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    tracks: dict[int, RobotTrack] = {}
+    for f in log_files(items):
+        tr = load_track(f)
+        if tr.robot_id in tracks:
+            raise LogFormatError(f"{f}: robot {tr.robot_id} appears twice in this run")
+        tracks[tr.robot_id] = tr
+    leaders = [i for i, tr in tracks.items() if tr.role == "leader"]
+    if len(leaders) != 1:
+        raise LogFormatError(f"a run needs exactly one leader log, found {len(leaders)}")
+    lead = tracks[leaders[0]]
+    cfg = lead.header.get("config", {})
+    freq = float((cfg.get("leader") or {}).get("frequency", math.nan))
+    follower_hdr = next((tr.header for i, tr in tracks.items() if i != leaders[0]), lead.header)
+    net = (follower_hdr.get("config") or {}).get("network", {})
+    return RunData(
+        tracks=tracks,
+        leader_id=leaders[0],
+        frequency=freq,
+        run_id=str(lead.header.get("run_id", "")),
+        k=follower_hdr.get("k"),
+        network=str(net.get("kind", "")),
+    )
+
+
+def default_window(run: RunData, transient: float = 0.0) -> tuple[float, float]:
+    """The common span of all tracks after ``transient`` s, cut to whole leader periods."""
+    starts, ends = zip(*(tr.span for tr in run.tracks.values()), strict=True)
+    t0, t1 = max(starts) + transient, min(ends)
+    if not t1 > t0:
+        raise LogFormatError("the robots' logs share no common time span to analyse")
+    if run.frequency > 0:
+        period = 1.0 / run.frequency
+        whole = math.floor((t1 - t0) / period + 1e-9)
+        if whole >= 1:
+            t0 = t1 - whole * period
+    return t0, t1
+
+
+def response(
+    run: RunData, t_start: float | None = None, t_end: float | None = None, transient: float = 0.0
+) -> Response:
+    """H_i, H² and H²/N of a run over [t_start, t_end] (default: :func:`default_window`)."""
+    if t_start is None or t_end is None:
+        w0, w1 = default_window(run, transient)
+        t_start = w0 if t_start is None else t_start
+        t_end = w1 if t_end is None else t_end
+    if not t_end > t_start:
+        raise LogFormatError(f"empty analysis window [{t_start}, {t_end}]")
+    lead = run.tracks[run.leader_id]
+    H_i: dict[int, float] = {}
+    coverage: dict[int, float] = {}
+    for rid in run.followers:
+        tr = run.tracks[rid]
+        sel = (tr.t >= t_start) & (tr.t <= t_end)
+        t = tr.t[sel]
+        if len(t) < 2:
+            H_i[rid] = 0.0
+            coverage[rid] = 0.0
+            continue
+        theta_l = np.interp(t, lead.t, lead.heading)
+        c = np.cos(tr.heading[sel] - theta_l)
+        span = float(t[-1] - t[0])
+        H_i[rid] = float(np.trapezoid(c, t) / span)
+        coverage[rid] = span / (t_end - t_start)
+    h2 = float(sum(v * v for v in H_i.values()))
+    n = len(H_i)
+    periods = (t_end - t_start) * run.frequency if run.frequency > 0 else math.nan
+    return Response(H_i, h2, h2 / n if n else math.nan, t_start, t_end, periods, coverage)

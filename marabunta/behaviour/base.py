@@ -1,0 +1,34 @@
+"""The behaviour interface: one pure step from (time, own pose, neighbours) to a command."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from marabunta.geometry import Pose
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """What the body should do: steer to ``heading`` (rad) at forward ``speed`` (m/s)."""
+
+    heading: float
+    speed: float
+
+
+class Behaviour(ABC):
+    """A cooperative control rule.
+
+    ``step`` gets the time since the run started (s, monotonic), the robot's own
+    pose estimate and the *fresh* states of its configured neighbours, keyed by
+    robot id.  It must be cheap and side-effect free apart from its own state,
+    so it can be tested with explicit times.
+    """
+
+    #: Robot ids this behaviour listens to (empty = nobody, e.g. the leader).
+    neighbours: frozenset[int] = frozenset()
+
+    @abstractmethod
+    def step(self, t: float, own: Pose, neighbours: Mapping[int, Pose]) -> Command:
+        """Return the command for this tick."""

@@ -1,0 +1,297 @@
+"""One robot's YAML configuration, loaded into typed objects and validated in one place.
+
+Example (``marabunta/examples/follower.yaml`` ships a commented one)::
+
+    robot:   {id: 3, role: follower}          # role: follower | leader
+    swarm:   {size: 11, key_file: swarm.key}  # robot ids 0..size-1 (or swarm.ids)
+    leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
+    control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
+    network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
+    comms:   {backend: udp, settings: {}}
+    body:    {backend: sim, settings: {}}
+    log:     {dir: logs}
+
+Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
+key path and what was expected, e.g.
+``robot3.yaml: network.k: must be an even integer from 2 to 10, got 3``.
+Unknown keys are errors.  Relative paths are relative to the config file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from marabunta import schema
+from marabunta.errors import ConfigError, UserError
+from marabunta.schema import Invalid
+
+
+@dataclass(frozen=True)
+class RobotSection:
+    id: int
+    role: Literal["follower", "leader"] = "follower"
+
+    def check(self) -> None:
+        if not 0 <= self.id <= 0xFFFF:
+            raise Invalid("id", f"must be an integer from 0 to 65535, got {self.id}")
+
+
+@dataclass(frozen=True)
+class SwarmSection:
+    size: int = 11
+    ids: list[int] | None = None  # default: 0 .. size-1
+    key_file: str = "swarm.key"
+
+    def check(self) -> None:
+        if self.ids is None:
+            if not 2 <= self.size <= 0xFFFF:
+                raise Invalid("size", f"must be an integer from 2 to 65535, got {self.size}")
+            return
+        if len(set(self.ids)) != len(self.ids):
+            raise Invalid("ids", "must not repeat a robot id")
+        if len(self.ids) < 2:
+            raise Invalid("ids", f"must list at least 2 robots, got {len(self.ids)}")
+        for i, rid in enumerate(self.ids):
+            if not 0 <= rid <= 0xFFFF:
+                raise Invalid(f"ids[{i}]", f"must be an integer from 0 to 65535, got {rid}")
+
+    @property
+    def robot_ids(self) -> list[int]:
+        return sorted(self.ids) if self.ids is not None else list(range(self.size))
+
+
+@dataclass(frozen=True)
+class LeaderSection:
+    frequency: float  # Hz
+    initial_heading: float = 0.0  # degrees
+
+    def check(self) -> None:
+        if not (math.isfinite(self.frequency) and 0 <= self.frequency <= 10):
+            raise Invalid("frequency", f"must be a number of Hz from 0 to 10, got {self.frequency}")
+
+
+@dataclass(frozen=True)
+class ControlSection:
+    period: float = 0.1  # ΔT (s)
+    cruise_speed: float = 0.05  # m/s
+
+    def check(self) -> None:
+        if not 0.001 <= self.period <= 10:
+            raise Invalid(
+                "period", f"must be a number of seconds from 0.001 to 10, got {self.period}"
+            )
+        if not 0 <= self.cruise_speed <= 5:
+            raise Invalid(
+                "cruise_speed", f"must be a speed from 0 to 5 m/s, got {self.cruise_speed}"
+            )
+
+
+@dataclass(frozen=True)
+class NetworkSection:
+    kind: Literal["ring", "all", "explicit"] = "ring"
+    k: int | Literal["auto"] = 2
+    neighbours: list[int] | None = None
+    ttl: float = 1.5  # s without news before a neighbour leaves the consensus
+    omega0: float | None = None  # effective agent frequency (rad/s), for k: auto
+
+    def check(self) -> None:
+        if not 0 < self.ttl <= 3600:
+            raise Invalid("ttl", f"must be a positive number of seconds, got {self.ttl}")
+        if self.omega0 is not None and not self.omega0 > 0:
+            raise Invalid("omega0", f"must be a positive number (rad/s), got {self.omega0}")
+
+
+@dataclass(frozen=True)
+class BackendSection:
+    backend: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def _comms_default() -> BackendSection:
+    return BackendSection("udp")
+
+
+def _body_default() -> BackendSection:
+    return BackendSection("sim")
+
+
+@dataclass(frozen=True)
+class LogSection:
+    dir: str = "logs"
+    fsync_interval: float = 1.0  # s between fsyncs (0 = never); flushes happen every tick
+
+    def check(self) -> None:
+        if self.fsync_interval < 0:
+            raise Invalid("fsync_interval", f"must be >= 0, got {self.fsync_interval}")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """A robot's whole configuration, validated; derived fields are filled by :func:`load`."""
+
+    robot: RobotSection
+    swarm: SwarmSection = field(default_factory=SwarmSection)
+    leader: LeaderSection | None = None
+    control: ControlSection = field(default_factory=ControlSection)
+    network: NetworkSection = field(default_factory=NetworkSection)
+    comms: BackendSection = field(default_factory=_comms_default)
+    body: BackendSection = field(default_factory=_body_default)
+    log: LogSection = field(default_factory=LogSection)
+    # derived by load(), not read from the file
+    source: str = field(default="<memory>", init=False, compare=False)
+    base_dir: Path = field(default=Path("."), init=False, compare=False)
+    comms_options: Any = field(default=None, init=False, compare=False)
+    body_options: Any = field(default=None, init=False, compare=False)
+    neighbours: frozenset[int] = field(default=frozenset(), init=False, compare=False)
+    k_resolved: int | None = field(default=None, init=False, compare=False)
+    k_auto: dict[str, Any] | None = field(default=None, init=False, compare=False)
+
+    @property
+    def ids(self) -> list[int]:
+        return self.swarm.robot_ids
+
+    @property
+    def is_leader(self) -> bool:
+        return self.robot.role == "leader"
+
+    def path(self, value: str) -> Path:
+        """Resolve a path from the file relative to the config file's folder."""
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else self.base_dir / p
+
+    @property
+    def key_path(self) -> Path:
+        return self.path(self.swarm.key_file)
+
+    @property
+    def log_dir(self) -> Path:
+        return self.path(self.log.dir)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The file-level config as plain data (what the log header records)."""
+        names = [f.name for f in dataclasses.fields(self) if f.init]
+        return {n: schema.to_plain(getattr(self, n)) for n in names}
+
+
+def _set(cfg: RobotConfig, name: str, value: Any) -> None:
+    object.__setattr__(cfg, name, value)
+
+
+def _check_network(cfg: RobotConfig) -> frozenset[int]:
+    from marabunta.behaviour.network import neighbour_set
+
+    net, ids = cfg.network, cfg.ids
+    if cfg.robot.id not in ids:
+        raise Invalid("robot.id", f"must be one of the swarm's robot ids {ids}, got {cfg.robot.id}")
+    if net.kind == "ring":
+        k = net.k
+        if k == "auto":
+            k = _auto_k(cfg)
+        n = len(ids)
+        if not (isinstance(k, int) and k % 2 == 0 and 2 <= k <= n - 1):
+            raise Invalid("network.k", f"must be an even integer from 2 to {n - 1}, got {k}")
+        _set(cfg, "k_resolved", k)
+        return neighbour_set("ring", ids, cfg.robot.id, k)
+    if net.kind == "explicit":
+        if not net.neighbours:
+            raise Invalid("network.neighbours", "must list the neighbour ids for kind: explicit")
+        for i, rid in enumerate(net.neighbours):
+            if rid not in ids or rid == cfg.robot.id:
+                raise Invalid(
+                    f"network.neighbours[{i}]",
+                    f"must be another robot id of the swarm {ids}, got {rid}",
+                )
+        return neighbour_set("explicit", ids, cfg.robot.id, explicit=net.neighbours)
+    if net.neighbours is not None:
+        raise Invalid("network.neighbours", f"is only allowed with kind: explicit, not {net.kind}")
+    return neighbour_set("all", ids, cfg.robot.id)
+
+
+def _auto_k(cfg: RobotConfig) -> int:
+    """k*(ω) for the configured leader frequency, swarm size and ω0 (paper's conclusion)."""
+    if cfg.leader is None:
+        raise Invalid("leader.frequency", "is required when network.k is auto")
+    from marabunta.analysis.choose import choose_ring_k
+
+    choice = choose_ring_k(
+        n_followers=len(cfg.ids) - 1,
+        frequency_hz=cfg.leader.frequency,
+        omega0=cfg.network.omega0,
+    )
+    _set(cfg, "k_auto", choice)
+    return int(choice["k"])
+
+
+def _resolve_backends(cfg: RobotConfig) -> None:
+    from marabunta.body import registry as body_registry
+    from marabunta.comms import registry as comms_registry
+
+    for section, reg, attr in (
+        ("comms", comms_registry, "comms_options"),
+        ("body", body_registry, "body_options"),
+    ):
+        sec: BackendSection = getattr(cfg, section)
+        if sec.backend not in reg.names():
+            known = ", ".join(reg.names())
+            raise Invalid(f"{section}.backend", f"must be one of {known}, got {sec.backend!r}")
+        try:
+            opts_cls = (
+                reg.options_class(sec.backend)
+                if section == "comms"
+                else (reg.get_body(sec.backend).Options)
+            )
+        except UserError as err:
+            raise Invalid(f"{section}.backend", str(err)) from err
+        _set(cfg, attr, schema.build(opts_cls, sec.settings, f"{section}.settings"))
+
+
+def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = None) -> RobotConfig:
+    """Validate plain data (parsed YAML) into a :class:`RobotConfig`."""
+    try:
+        if not isinstance(data, dict):
+            raise Invalid("", f"must be a mapping of sections, got {schema.describe(data)}")
+        cfg = schema.build(RobotConfig, data)
+        _set(cfg, "source", source)
+        _set(cfg, "base_dir", base_dir or Path("."))
+        if cfg.is_leader and cfg.leader is None:
+            raise Invalid("leader", "is required for robot.role: leader (frequency in Hz)")
+        if cfg.control.period >= cfg.network.ttl:
+            raise Invalid(
+                "network.ttl",
+                f"must be longer than control.period ({cfg.control.period} s), "
+                f"got {cfg.network.ttl}",
+            )
+        _set(cfg, "neighbours", _check_network(cfg))
+        _resolve_backends(cfg)
+    except Invalid as err:
+        raise ConfigError(source, err.key, err.message) from None
+    return cfg
+
+
+def load(path: str | Path) -> RobotConfig:
+    """Read and validate one robot's YAML file."""
+    p = Path(path)
+    name = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(name, "", f"cannot read the file ({err.strerror or err})") from err
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or "invalid YAML"
+        raise ConfigError(name, "", f"{problem}{where}") from err
+    return from_mapping(data, source=name, base_dir=p.resolve().parent)
+
+
+def dump(data: dict[str, Any], path: str | Path) -> None:
+    """Write a config mapping as YAML (used by the swarm launcher)."""
+    Path(path).write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")

@@ -1,0 +1,29 @@
+# One robot's marabunta config: a follower of the paper's experiment
+# (11 robots, ring network).  Install as /etc/marabunta/robot.yaml on the robot.
+robot:
+  id: 3                  # unique in the swarm; robots sit on the ring in id order
+  role: follower         # follower | leader
+swarm:
+  size: 11               # robot ids are 0 .. size-1 (or list them: ids: [0, 2, 5, ...])
+  key_file: swarm.key    # 32-byte hex key shared by the swarm (marabunta keygen swarm.key)
+leader:                  # the experiment's leader; required for the leader and for k: auto
+  frequency: 0.04        # Hz
+  initial_heading: 0.0   # degrees
+control:
+  period: 0.1            # ΔT, seconds between ticks
+  cruise_speed: 0.05     # m/s
+network:
+  kind: ring             # ring | all | explicit
+  k: 2                   # ring: even, 2 .. size-1 (size-1 = all-to-all), or auto
+  ttl: 1.5               # s of silence before a neighbour leaves the consensus
+comms:
+  backend: udp           # udp | virtual
+  settings:
+    mode: multicast      # multicast | broadcast | unicast
+    interface: 127.0.0.1 # the LAN address of this robot to span machines
+body:
+  backend: sim           # the simulated differential drive
+  settings:
+    time_constant: 0.15  # s, heading response; agent frequency ω0 = 1/τ
+log:
+  dir: logs              # JSON Lines, one file per robot and run

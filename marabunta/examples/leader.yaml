@@ -1,0 +1,22 @@
+# The leader of the paper's experiment: rotates at a fixed frequency, ignores everyone.
+robot:
+  id: 0
+  role: leader
+swarm:
+  size: 11
+  key_file: swarm.key
+leader:
+  frequency: 0.04        # Hz
+  initial_heading: 0.0   # degrees
+control:
+  period: 0.1
+  cruise_speed: 0.05
+network:
+  kind: ring
+  k: 2
+comms:
+  backend: udp
+body:
+  backend: sim
+log:
+  dir: logs

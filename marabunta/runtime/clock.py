@@ -1,0 +1,74 @@
+"""Clocks: monotonic for control, wall for logs, optionally accelerated.
+
+A real robot uses :class:`Clock` (speedup 1).  The mock swarm runs every robot
+process on a :class:`Clock` with ``speedup`` S and a shared ``origin`` (a wall
+time on this machine): both time bases then run S times faster than real time
+from the origin on, identically in every process, so logs, wire timestamps and
+TTLs stay consistent across robots.  :class:`ManualClock` is for tests.
+"""
+
+from __future__ import annotations
+
+import time
+
+
+class Clock:
+    """Monotonic and wall time, both accelerated by ``speedup`` from ``origin``."""
+
+    def __init__(self, speedup: float = 1.0, origin: float | None = None) -> None:
+        if not speedup > 0:
+            raise ValueError(f"speedup must be positive, got {speedup}")
+        self.speedup = float(speedup)
+        wall, mono = time.time(), time.monotonic()
+        self.origin_wall = wall if origin is None else float(origin)
+        # the monotonic instant that corresponds to origin_wall on this machine
+        self.origin_mono = mono - (wall - self.origin_wall)
+
+    def monotonic(self) -> float:
+        """Control time (s): never jumps; S× real time since the origin."""
+        return self.origin_mono + self.speedup * (time.monotonic() - self.origin_mono)
+
+    def wall(self) -> float:
+        """Log time (s since the epoch): S× real time since the origin."""
+        return self.origin_wall + self.speedup * (time.time() - self.origin_wall)
+
+    def real_seconds(self, dt: float) -> float:
+        """Real seconds that ``dt`` of clock time take."""
+        return dt / self.speedup
+
+    def sleep(self, dt: float) -> None:
+        if dt > 0:
+            time.sleep(dt / self.speedup)
+
+    def waited(self, dt: float) -> None:
+        """Called after a blocking wait of ``dt`` clock seconds timed out (real time passed)."""
+
+
+class ManualClock(Clock):
+    """A clock that moves only when told (tests, offline simulation)."""
+
+    def __init__(self, start: float = 0.0, wall_start: float = 1.7e9) -> None:
+        self.speedup = 1.0
+        self.t = float(start)
+        self.wall_offset = float(wall_start) - float(start)
+        self.origin_mono = float(start)
+        self.origin_wall = float(wall_start)
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def wall(self) -> float:
+        return self.t + self.wall_offset
+
+    def sleep(self, dt: float) -> None:
+        if dt > 0:
+            self.t += dt
+
+    def real_seconds(self, dt: float) -> float:
+        return 0.0  # never block: time only moves through waited()/advance()
+
+    def waited(self, dt: float) -> None:
+        self.t += max(0.0, dt)
+
+    def advance(self, dt: float) -> None:
+        self.t += dt

@@ -1,0 +1,344 @@
+"""The robot process: a fixed-rate loop from network and sensors to actuators and logs.
+
+Each tick (period ΔT on the monotonic clock, deadlines ``t0 + n·ΔT`` so the loop
+never drifts; a tick that is more than one period late skips the missed
+deadlines instead of bursting):
+
+1. read the body's pose estimate and broadcast our own state;
+2. take the fresh neighbour states (received between ticks, see below);
+3. the behaviour computes the target; the body is commanded;
+4. one ``tick`` record is logged and the tick's records are written.
+
+Between ticks the loop waits on the bus until the next deadline, so every
+frame is timestamped when it arrives (``rx`` records, for clock-offset
+estimation later).  Malformed frames are counted by the decoder and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marabunta import __version__
+from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
+from marabunta.body import Body, open_body
+from marabunta.comms import keys, registry
+from marabunta.comms.base import Bus
+from marabunta.comms.codec import Decoder, StateSender
+from marabunta.comms.neighbours import NeighbourTable
+from marabunta.config import RobotConfig
+from marabunta.errors import MarabuntaError
+from marabunta.geometry import Pose
+from marabunta.runtime.clock import Clock
+from marabunta.runtime.logs import JsonlWriter
+
+log = logging.getLogger(__name__)
+
+#: Frames handled per wait before the loop checks its deadline again.
+MAX_FRAMES_PER_WAIT = 256
+LOG_FORMAT = 1
+
+
+def make_behaviour(cfg: RobotConfig) -> Behaviour:
+    """The behaviour a config asks for: leader rotation or heading consensus."""
+    if cfg.is_leader:
+        assert cfg.leader is not None  # guaranteed by config validation
+        return LeaderRotation(
+            cfg.leader.frequency, math.radians(cfg.leader.initial_heading), cfg.control.cruise_speed
+        )
+    return HeadingConsensus(cfg.neighbours, cfg.control.cruise_speed)
+
+
+def default_run_id(clock: Clock) -> str:
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.wall()))
+
+
+@dataclass
+class RunSummary:
+    """What a finished run reports (also written as the log's footer)."""
+
+    ticks: int = 0
+    overruns: int = 0
+    cpu_s: float = 0.0
+    lateness: list[float] = field(default_factory=list)
+    stop_reason: str = ""
+    log_path: Path | None = None
+
+    def lateness_stats(self, speedup: float) -> dict[str, float]:
+        """Tick lateness in *real* seconds: p50, p99, max."""
+        if not self.lateness:
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        late = np.asarray(self.lateness) / speedup
+        return {
+            "p50": float(np.percentile(late, 50)),
+            "p99": float(np.percentile(late, 99)),
+            "max": float(late.max()),
+        }
+
+
+class RobotRuntime:
+    """One robot: its bus, body, behaviour, neighbour table and log, driven by :meth:`run`."""
+
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        *,
+        clock: Clock,
+        bus: Bus,
+        body: Body,
+        key: bytes,
+        run_id: str,
+        log_path: Path | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.bus = bus
+        self.body = body
+        self.run_id = run_id
+        self.behaviour = make_behaviour(cfg)
+        self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
+        self.sender = StateSender(key, cfg.robot.id, epoch=int(clock.wall()))
+        self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
+        self.period = cfg.control.period
+        path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
+        self.writer = JsonlWriter(path, fsync_interval=cfg.log.fsync_interval)
+        self.summary = RunSummary(log_path=path)
+        self._stop = False
+        self._stop_reason = ""
+        self._t0 = 0.0
+        self._known: set[int] = set()
+
+    # -- control ---------------------------------------------------------------
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Ask the loop to finish after the current wait (signal-handler safe)."""
+        self._stop = True
+        self._stop_reason = reason
+
+    def _header(self) -> dict[str, Any]:
+        c = self.clock
+        return {
+            "type": "header",
+            "format": LOG_FORMAT,
+            "run_id": self.run_id,
+            "robot_id": self.cfg.robot.id,
+            "role": self.cfg.robot.role,
+            "version": __version__,
+            "config": self.cfg.to_dict(),
+            "config_file": self.cfg.source,
+            "neighbours": sorted(self.cfg.neighbours),
+            "k": self.cfg.k_resolved,
+            "k_auto": self.cfg.k_auto,
+            "period": self.period,
+            "t_mono": c.monotonic(),
+            "t_wall": c.wall(),
+            "speedup": c.speedup,
+            "clock_origin_wall": c.origin_wall,
+            "real_t_wall": time.time(),
+            "real_t_mono": time.monotonic(),
+            "host": platform.node(),
+            "pid": os.getpid(),
+            "python": platform.python_version(),
+        }
+
+    def _on_frame(self, data: bytes) -> None:
+        msg = self.decoder.decode(data)
+        if msg is None:
+            return
+        t_mono = self.clock.monotonic()
+        self.table.update(msg, t_rx=t_mono)
+        if msg.sender not in self._known:
+            self._known.add(msg.sender)
+            self._event("neighbour_joined", t_mono, robot=msg.sender)
+        self.writer.write(
+            {
+                "type": "rx",
+                "from": msg.sender,
+                "seq": msg.seq,
+                "epoch": msg.epoch,
+                "t_sent": msg.t_wall_ns * 1e-9,
+                "t_wall": self.clock.wall(),
+                "t_mono": t_mono,
+                "heading": msg.heading,
+            }
+        )
+
+    def _event(self, name: str, t_mono: float, **fields: Any) -> None:
+        self.writer.write(
+            {
+                "type": "event",
+                "event": name,
+                "t_mono": t_mono,
+                "t_wall": self.clock.wall(),
+                **fields,
+            }
+        )
+
+    def poll(self) -> int:
+        """Handle the frames already queued on the bus (bounded); return how many."""
+        for n in range(MAX_FRAMES_PER_WAIT):
+            data = self.bus.recv(0.0)
+            if data is None:
+                return n
+            self._on_frame(data)
+        return MAX_FRAMES_PER_WAIT
+
+    def _wait_until(self, deadline: float) -> None:
+        """Receive frames until the clock reaches ``deadline``, then drain what is queued."""
+        clock = self.clock
+        while not self._stop:
+            remaining = deadline - clock.monotonic()
+            if remaining <= 0:
+                self.poll()
+                return
+            data = self.bus.recv(clock.real_seconds(remaining))
+            if data is None:
+                clock.waited(remaining)
+            else:
+                self._on_frame(data)
+
+    def tick(self, now: float, lateness: float) -> None:
+        """One control step at monotonic time ``now``."""
+        t = now - self._t0
+        pose = self.body.pose()
+        t_wall = self.clock.wall()
+        self.bus.send(self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9)))
+        for lost in self.table.expire(now):
+            self._known.discard(lost)
+            self._event("neighbour_lost", now, robot=lost)
+        fresh: dict[int, Pose] = {
+            rid: Pose(e.state.x, e.state.y, e.state.heading)
+            for rid, e in self.table.fresh(now).items()
+        }
+        used = sorted(i for i in fresh if i in self.behaviour.neighbours)
+        cmd = self.behaviour.step(t, pose, fresh)
+        self.body.command(cmd.heading, cmd.speed)
+        self.writer.write(
+            {
+                "type": "tick",
+                "n": self.summary.ticks,
+                "t_wall": t_wall,
+                "t_mono": now,
+                "t": t,
+                "heading": pose.heading,
+                "x": pose.x,
+                "y": pose.y,
+                "target": cmd.heading,
+                "speed": cmd.speed,
+                "nbrs": used,
+                "late": lateness,
+            }
+        )
+        self.writer.flush()
+        self.summary.ticks += 1
+        self.summary.lateness.append(lateness)
+
+    def run(
+        self,
+        duration: float | None = None,
+        *,
+        start: float | None = None,
+        on_tick: Callable[[int], None] | None = None,
+    ) -> RunSummary:
+        """Run until ``duration`` clock seconds after ``start`` or :meth:`request_stop`.
+
+        ``start`` (monotonic clock time, default now) is the run's time origin:
+        the leader's rotation and every tick deadline count from it, so robots
+        that share it share their schedule even if some started late.
+        """
+        cpu0 = time.process_time()
+        self.writer.write(self._header())
+        self.writer.flush()
+        period = self.period
+        now = self.clock.monotonic()
+        self._t0 = t0 = now if start is None else start
+        n = max(0, math.ceil((now - t0) / period))  # a late starter joins the schedule
+        try:
+            while not self._stop:
+                deadline = t0 + n * period
+                self._wait_until(deadline)
+                if self._stop:
+                    break
+                now = self.clock.monotonic()
+                lateness = now - deadline
+                if lateness > period:  # skip missed deadlines rather than bursting
+                    missed = int(lateness // period)
+                    self.summary.overruns += missed
+                    n += missed
+                    lateness -= missed * period
+                self.tick(now, lateness)
+                if on_tick is not None:
+                    on_tick(self.summary.ticks)
+                n += 1
+                if duration is not None and now - t0 >= duration - 1e-9:
+                    self._stop_reason = self._stop_reason or "duration reached"
+                    break
+        finally:
+            self.summary.cpu_s = time.process_time() - cpu0
+            self.summary.stop_reason = self._stop_reason or "error"
+            self._shutdown()
+        return self.summary
+
+    def _shutdown(self) -> None:
+        try:
+            self.body.stop()
+        except MarabuntaError as err:
+            log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
+        s = self.summary
+        self.writer.write(
+            {
+                "type": "footer",
+                "t_mono": self.clock.monotonic(),
+                "t_wall": self.clock.wall(),
+                "ticks": s.ticks,
+                "overruns": s.overruns,
+                "cpu_s": s.cpu_s,
+                "lateness_real_s": s.lateness_stats(self.clock.speedup),
+                "stop_reason": s.stop_reason,
+                "decoder": dict(self.decoder.stats),
+                "bus": dict(self.bus.stats),
+                "body": dict(self.body.stats),
+            }
+        )
+        self.writer.close()
+        self.body.close()
+        self.bus.close()
+
+
+def open_runtime(
+    cfg: RobotConfig,
+    *,
+    clock: Clock,
+    run_id: str | None = None,
+    log_path: Path | None = None,
+) -> RobotRuntime:
+    """Open the key, the bus and the body a config names, and build the runtime."""
+    key = keys.load_key(cfg.key_path)
+    bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
+    try:
+        body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)
+    except BaseException:
+        bus.close()
+        raise
+    try:
+        return RobotRuntime(
+            cfg,
+            clock=clock,
+            bus=bus,
+            body=body,
+            key=key,
+            run_id=run_id or default_run_id(clock),
+            log_path=log_path,
+        )
+    except BaseException:
+        body.close()
+        bus.close()
+        raise
