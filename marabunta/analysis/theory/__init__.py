@@ -28,8 +28,10 @@ from marabunta.analysis.theory.graphs import (
     validate_model_k,
 )
 from marabunta.analysis.theory.response import (
+    DEFAULT_SAMPLES,
     METHODS,
     consensus_matrix,
+    eig_spectrum,
     h2,
     h2_circulant,
     h2_dense,
@@ -40,16 +42,19 @@ from marabunta.analysis.theory.response import (
     h2_ring,
     h2_ring_sweep,
     h2_spectral,
+    model_spectrum,
     response_dense,
 )
 
 __all__ = [
+    "DEFAULT_SAMPLES",
     "METHODS",
     "MODELS",
     "all_to_all",
     "as_adjacency",
     "caveman",
     "consensus_matrix",
+    "eig_spectrum",
     "from_networkx",
     "h2",
     "h2_circulant",
@@ -66,6 +71,7 @@ __all__ = [
     "mesh_side",
     "model_adjacency",
     "model_ks",
+    "model_spectrum",
     "random_regular",
     "response_dense",
     "ring",

@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -61,8 +63,13 @@ BLOCK_BYTES = 32 * 2**20
 METHODS = ("auto", "dense", "eig")
 
 __all__ = [
+    "DEFAULT_SAMPLES",
     "METHODS",
+    "NormalSpectrum",
+    "SampleAverage",
+    "SymmetrisedSpectrum",
     "consensus_matrix",
+    "eig_spectrum",
     "h2",
     "h2_circulant",
     "h2_dense",
@@ -73,6 +80,7 @@ __all__ = [
     "h2_ring",
     "h2_ring_sweep",
     "h2_spectral",
+    "model_spectrum",
     "response_dense",
 ]
 
@@ -235,14 +243,53 @@ def _is_symmetric(m: FloatArray) -> bool:
     return bool(np.allclose(m, m.T, rtol=0.0, atol=1e-13 * scale))
 
 
-def h2_eig(adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 1.0) -> FloatArray:
-    """H² from one symmetric eigendecomposition (undirected graphs only).
+@dataclass(frozen=True)
+class NormalSpectrum:
+    """Leader's spectral measure of a normal ``W`` (units of ω0): O(N) per ω."""
 
-    O(N) per ω when ``W`` is symmetric (every component regular), else O(N²) per ω
-    through ``S = D^{-1/2} A D^{-1/2} − I``; O(N³) once for the decomposition.
-    """
+    mu: FloatArray  # non-zero eigenvalues
+    p: FloatArray  # their weights V_ℓm²
+    p0: float  # weight of the μ = 0 modes
+    shift: float  # w_ℓℓ
+
+    def h2(self, x: FloatArray) -> FloatArray:
+        return h2_spectral(self.mu, self.p, x, zero_weight=self.p0, shift=self.shift)
+
+
+@dataclass(frozen=True)
+class SymmetrisedSpectrum:
+    """Eigen-data of ``S = D^{-1/2} A D^{-1/2} − I`` for a non-regular graph: O(N²) per ω."""
+
+    mu: FloatArray
+    v: FloatArray
+    ratio: FloatArray  # d_ℓ / d_i, 0 at the leader
+    leader: int
+
+    def h2(self, x: FloatArray) -> FloatArray:
+        mu, v, ell = self.mu, self.v, self.leader
+        vl = v[ell]
+        out = np.empty(x.size)
+        chunk = max(1, BLOCK_BYTES // (32 * mu.size))
+        for start in range(0, x.size, chunk):
+            xs = x[start : start + chunk]
+            # z_m = iω/(iω − μ_m) = (ω² − iωμ)/(ω² + μ²); z = 1 on zero modes, also at ω = 0
+            den = xs[None, :] ** 2 + mu[:, None] ** 2
+            zero = den == 0
+            den[zero] = 1.0
+            zr = np.where(zero, 1.0, xs[None, :] ** 2 / den) * vl[:, None]
+            zi = np.where(zero, 0.0, -xs[None, :] * mu[:, None] / den) * vl[:, None]
+            ur = v @ zr  # iω·(G_S)_{:,ℓ}, one column per ω
+            ui = v @ zi
+            u2 = ur * ur + ui * ui
+            with np.errstate(invalid="ignore", divide="ignore"):
+                # h_i = sqrt(d_ℓ/d_i) (G_S)_iℓ / (G_S)_ℓℓ
+                out[start : start + chunk] = (self.ratio @ u2) / u2[ell]
+        return out
+
+
+def eig_spectrum(adjacency: Any, leader: int = 0) -> NormalSpectrum | SymmetrisedSpectrum:
+    """One symmetric eigendecomposition of an undirected graph, ready for many ω."""
     a = graphs.as_adjacency(adjacency)
-    x, shape = _omega(omega, omega0)
     ell = _leader(leader, a.shape[0])
     if not _is_symmetric(a):
         raise AnalysisError("the eigen path needs an undirected (symmetric) adjacency")
@@ -251,33 +298,25 @@ def h2_eig(adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 1.
     if _is_symmetric(w):
         mu, v = scipy.linalg.eigh(0.5 * (w + w.T), driver="evd")
         mu_nz, p_nz, p0 = _split_zero_modes(mu, v[ell] ** 2)
-        out = h2_spectral(mu_nz, p_nz, x, zero_weight=p0, shift=w[ell, ell])
-        return out.reshape(shape)
+        return NormalSpectrum(mu_nz, p_nz, p0, float(w[ell, ell]))
     d = _degrees(a)
     r = 1.0 / np.sqrt(d)
     s_mat = r[:, None] * a * r[None, :] - np.eye(a.shape[0])
     mu, v = scipy.linalg.eigh(0.5 * (s_mat + s_mat.T), driver="evd")
     mu = np.where(np.abs(mu) <= ZERO_MODE_TOL, 0.0, mu)
-    vl = v[ell]
-    ratio = d[ell] / d  # h_i = sqrt(d_ℓ/d_i) (G_S)_iℓ / (G_S)_ℓℓ
+    ratio = d[ell] / d
     ratio[ell] = 0.0
-    out = np.empty(x.size)
-    m = a.shape[0]
-    chunk = max(1, BLOCK_BYTES // (32 * m))
-    for start in range(0, x.size, chunk):
-        xs = x[start : start + chunk]
-        # z_m = iω/(iω − μ_m) = (ω² − iωμ)/(ω² + μ²); z = 1 for zero modes (also at ω = 0)
-        den = xs[None, :] ** 2 + mu[:, None] ** 2
-        zero = den == 0
-        den[zero] = 1.0
-        zr = np.where(zero, 1.0, xs[None, :] ** 2 / den) * vl[:, None]
-        zi = np.where(zero, 0.0, -xs[None, :] * mu[:, None] / den) * vl[:, None]
-        ur = v @ zr  # column ℓ of G_S, scaled by iω: shape (M, n)
-        ui = v @ zi
-        u2 = ur * ur + ui * ui
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[start : start + chunk] = (ratio @ u2) / u2[ell]
-    return out.reshape(shape)
+    return SymmetrisedSpectrum(mu, np.ascontiguousarray(v), ratio, ell)
+
+
+def h2_eig(adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 1.0) -> FloatArray:
+    """H² from one symmetric eigendecomposition (undirected graphs only).
+
+    O(N) per ω when ``W`` is symmetric (every component regular), else O(N²) per ω
+    through ``S = D^{-1/2} A D^{-1/2} − I``; O(N³) once for the decomposition.
+    """
+    x, shape = _omega(omega, omega0)
+    return eig_spectrum(adjacency, leader).h2(x).reshape(shape)
 
 
 def h2(
@@ -432,6 +471,46 @@ def h2_mesh_sweep(
 DEFAULT_SAMPLES = 10
 
 
+@dataclass(frozen=True)
+class SampleAverage:
+    """H² averaged over several graphs (the random regular model)."""
+
+    members: tuple[NormalSpectrum | SymmetrisedSpectrum, ...]
+
+    def h2(self, x: FloatArray) -> FloatArray:
+        return np.mean([m.h2(x) for m in self.members], axis=0)
+
+
+ModelSpectrum = NormalSpectrum | SymmetrisedSpectrum | SampleAverage
+
+
+@lru_cache(maxsize=16)
+def model_spectrum(
+    model: str, n: int, k: int, seed: int = 0, samples: int = DEFAULT_SAMPLES
+) -> ModelSpectrum:
+    """Spectral data of a paper model (N = ``n`` followers, leader 0), cached.
+
+    ``.h2(x)`` evaluates H² at ``x = ω/ω0`` (1-D array): O(N) per ω for ring, mesh and
+    random regular graphs, O(N²) per ω for the caveman graph.
+    """
+    graphs.validate_model_k(model, n, k)
+    m = int(n) + 1
+    if model == "ring":
+        mu, mult = graphs.ring_eigenvalues(n, k)
+        return NormalSpectrum(mu, mult / m, 1.0 / m, -1.0)
+    if model == "mesh":
+        mu = graphs.mesh_eigenvalues(m, [k])[0, 1:]
+        return NormalSpectrum(mu, np.full(mu.size, 1.0 / m), 1.0 / m, -1.0)
+    if model == "caveman":
+        return eig_spectrum(graphs.caveman(m, k))
+    if isinstance(samples, bool) or int(samples) < 1:
+        raise AnalysisError(f"samples must be a positive integer, got {samples!r}")
+    members = tuple(
+        eig_spectrum(graphs.random_regular(m, k, seed=int(seed) + j)) for j in range(int(samples))
+    )
+    return SampleAverage(members)
+
+
 def h2_model(
     model: str,
     n: int,
@@ -444,10 +523,13 @@ def h2_model(
     """H²(ω) of a paper model with N = ``n`` followers (``n + 1`` agents), leader 0.
 
     ``model`` in ``ring, mesh, caveman, random``; ``random`` averages H² over
-    ``samples`` graphs seeded ``seed, seed + 1, …``.
+    ``samples`` graphs seeded ``seed, seed + 1, …``.  Sizes: the mesh needs
+    ``n + 1 = L²``, the caveman ``(k + 1) | (n + 1)``, random ``(n + 1)·k`` even.
     """
-    out = h2_model_sweep(model, n, [k], omega, seed=seed, samples=samples, omega0=omega0)
-    return out[0].reshape(np.shape(omega))
+    if model not in graphs.MODELS:
+        raise AnalysisError(f"model must be one of {', '.join(graphs.MODELS)}, got {model!r}")
+    x, shape = _omega(omega, omega0)
+    return model_spectrum(model, int(n), int(k), int(seed), int(samples)).h2(x).reshape(shape)
 
 
 def h2_model_sweep(
@@ -474,18 +556,9 @@ def h2_model_sweep(
         if progress is not None:
             progress(1.0, f"mesh N={n}: {ks_arr.size} degrees")
         return out
-    if model == "random" and (isinstance(samples, bool) or int(samples) < 1):
-        raise AnalysisError(f"samples must be a positive integer, got {samples!r}")
     out = np.empty((ks_arr.size, x.size))
     for i, k in enumerate(ks_arr):
-        if model == "caveman":
-            out[i] = h2_eig(graphs.caveman(n + 1, int(k)), x)
-        else:
-            acc = np.zeros(x.size)
-            for j in range(int(samples)):
-                a = graphs.random_regular(n + 1, int(k), seed=int(seed) + j)
-                acc += h2_eig(a, x)
-            out[i] = acc / int(samples)
+        out[i] = model_spectrum(model, int(n), int(k), int(seed), int(samples)).h2(x)
         if progress is not None:
             progress((i + 1) / ks_arr.size, f"{model} N={n}: k={k} ({i + 1}/{ks_arr.size})")
     return out
