@@ -76,7 +76,8 @@ class SimBody(Body):
         )
         self.target_heading = self.theta
         self.target_speed = 0.0
-        self.t = clock()
+        self.t0 = clock()
+        self.steps = 0  # sub-steps integrated since t0 (integer: no drift from summing dt)
         self.stats = {"substeps": 0, "saturated": 0}
         self._noise = np.empty((0, 2))
 
@@ -93,7 +94,8 @@ class SimBody(Body):
         o = self.options
         half_l = 0.5 * o.wheel_base
         r_max = o.max_wheel_speed / half_l
-        while now - self.t >= o.substep:
+        due = math.floor((now - self.t0) / o.substep + 1e-9)
+        while self.steps < due:
             r = wrap(self.target_heading - self.theta) / o.time_constant
             if abs(r) > r_max:
                 r = math.copysign(r_max, r)
@@ -108,7 +110,7 @@ class SimBody(Body):
             v_fwd = 0.5 * (v_r + v_l)
             self.x += v_fwd * math.cos(self.theta) * dt
             self.y += v_fwd * math.sin(self.theta) * dt
-            self.t += dt
+            self.steps += 1
             self.stats["substeps"] += 1
 
     # -- Body interface --------------------------------------------------------

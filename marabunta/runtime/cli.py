@@ -29,6 +29,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--start-at", type=float, metavar="WALL", help="common clock origin, unix time (swarm use)"
     )
+    p.add_argument(
+        "--start-from-stdin",
+        action="store_true",
+        help="print 'ready', then read the clock origin (unix time) from stdin (swarm use)",
+    )
     p.add_argument("--log", type=Path, metavar="FILE", help="log file (default under log.dir)")
     p.set_defaults(handler=cmd_run)
 
@@ -66,7 +71,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not 0 < args.speedup <= 1000:
         raise UsageError(f"--speedup must be in (0, 1000], got {args.speedup}")
     cfg = config.load(args.config)
-    clock = Clock(args.speedup, origin=args.start_at)
+    start_at = args.start_at
+    if args.start_from_stdin:
+        print("ready", flush=True)
+        line = sys.stdin.readline()
+        try:
+            start_at = float(line)
+        except ValueError:
+            raise UsageError(f"expected a unix time on stdin, got {line.strip()!r}") from None
+    clock = Clock(args.speedup, origin=start_at)
     runtime = open_runtime(cfg, clock=clock, run_id=args.run_id, log_path=args.log)
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -74,10 +87,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    if args.start_at is not None:
-        while not runtime._stop and time.time() < args.start_at:
-            time.sleep(min(0.05, args.start_at - time.time()))
-    start = clock.origin_mono if args.start_at is not None else None
+    if start_at is not None:
+        while not runtime.stopping and time.time() < start_at:
+            time.sleep(min(0.05, start_at - time.time()))
+    start = clock.origin_mono if start_at is not None else None
     summary = runtime.run(args.duration, start=start)
     late = summary.lateness_stats(clock.speedup)
     print(

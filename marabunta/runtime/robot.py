@@ -123,6 +123,10 @@ class RobotRuntime:
         self._stop = True
         self._stop_reason = reason
 
+    @property
+    def stopping(self) -> bool:
+        return self._stop
+
     def _header(self) -> dict[str, Any]:
         c = self.clock
         return {

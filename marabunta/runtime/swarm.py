@@ -18,11 +18,12 @@ import logging
 import math
 import os
 import random
+import select
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -126,13 +127,16 @@ class Swarm:
             config_mod.load(path)  # fail here, with the file named, not in 11 processes
             self.config_paths[rid] = path
 
-    def start(self) -> None:
-        """Start every robot process with a common clock origin a moment from now."""
+    def start(self, ready_timeout: float = 120.0) -> None:
+        """Start every robot process, wait until all are ready, then give them one clock origin.
+
+        Each robot prints ``ready`` once it has imported everything and read its
+        config, then reads the origin (unix time) from stdin; so a slow start of
+        some processes (a loaded machine) never shortens anyone's run.
+        """
         spec = self.spec
         if not self.config_paths:
             self.prepare()
-        # every process needs to be up (imports, sockets) before the origin
-        self.start_at = time.time() + 1.0 + 0.25 * spec.robots
         for rid, path in self.config_paths.items():
             cmd = [
                 sys.executable,
@@ -147,14 +151,32 @@ class Swarm:
                 repr(spec.duration),
                 "--speedup",
                 repr(spec.speedup),
-                "--start-at",
-                repr(self.start_at),
+                "--start-from-stdin",
             ]
             with open(self.log_dir / f"robot-{rid}.stderr", "wb") as err:
                 self.procs[rid] = subprocess.Popen(
-                    cmd, stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL
+                    cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.PIPE
                 )
+        end = time.time() + ready_timeout
+        for rid, proc in self.procs.items():
+            assert proc.stdout is not None
+            ready, _, _ = select.select([proc.stdout], [], [], max(0.0, end - time.time()))
+            line = proc.stdout.readline() if ready else b""
+            if line.strip() != b"ready":
+                self.terminate()
+                raise MarabuntaError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
+        # a moment for every robot to open its bus and body before the origin
+        self.start_at = time.time() + 0.5
+        for proc in self.procs.values():
+            assert proc.stdin is not None
+            proc.stdin.write(f"{self.start_at!r}\n".encode())
+            proc.stdin.close()
         log.info("started %d robots, run %s, origin %.3f", spec.robots, self.run_id, self.start_at)
+
+    def _stderr_tail(self, rid: int) -> str:
+        path = self.log_dir / f"robot-{rid}.stderr"
+        text = path.read_text(errors="replace") if path.exists() else ""
+        return text.strip()[-600:] or "(no output)"
 
     def elapsed(self) -> float:
         """Clock seconds since the common origin (negative before it)."""
@@ -164,9 +186,15 @@ class Swarm:
         return sum(p.poll() is None for p in self.procs.values())
 
     def wait(
-        self, progress: Callable[[float, int], None] | None = None, poll: float = 0.25
+        self,
+        progress: Callable[[float, int], None] | None = None,
+        poll: float = 0.25,
+        expect_dead: Collection[int] = (),
     ) -> None:
-        """Wait for every robot to finish; ``progress(fraction, running)`` is called meanwhile."""
+        """Wait for every robot to finish; ``progress(fraction, running)`` is called meanwhile.
+
+        A robot that exits non-zero is an error unless its id is in ``expect_dead``.
+        """
         deadline = (
             time.time() + self.spec.duration / self.spec.speedup + 30.0 + 0.5 * len(self.procs)
         )
@@ -179,12 +207,15 @@ class Swarm:
             time.sleep(poll)
         if progress is not None:
             progress(1.0, 0)
-        failed = {rid: p.returncode for rid, p in self.procs.items() if p.returncode != 0}
+        failed = {
+            rid: p.returncode
+            for rid, p in self.procs.items()
+            if p.returncode != 0 and rid not in expect_dead
+        }
         if failed:
             rid, code = next(iter(failed.items()))
-            tail = (self.log_dir / f"robot-{rid}.stderr").read_text(errors="replace")[-600:]
             raise MarabuntaError(
-                f"{len(failed)} robot(s) failed (robot {rid} exit {code}): {tail.strip()}"
+                f"{len(failed)} robot(s) failed (robot {rid} exit {code}): {self._stderr_tail(rid)}"
             )
 
     def terminate(self, grace: float = 5.0) -> None:

@@ -1,0 +1,126 @@
+"""Config loading: typed objects, strict validation, one-line errors that name file and key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from conftest import base_config, run_cli
+
+from marabunta import config
+from marabunta.errors import ConfigError
+
+EXAMPLES = Path(config.__file__).parent / "examples"
+
+
+@pytest.mark.parametrize("name", ["follower.yaml", "leader.yaml"])
+def test_shipped_examples_load(name: str) -> None:
+    cfg = config.load(EXAMPLES / name)
+    assert cfg.ids == list(range(11))
+    assert cfg.control.period == 0.1
+    assert cfg.comms_options.mode == "multicast"
+    if name == "leader.yaml":
+        assert cfg.is_leader and cfg.leader is not None and cfg.leader.frequency == 0.04
+    else:
+        assert cfg.neighbours == frozenset({2, 4})
+        assert cfg.body_options.time_constant == 0.15
+
+
+def test_typed_objects_and_relative_paths(write_config) -> None:
+    path = write_config(base_config(3, network={"kind": "ring", "k": 4}))
+    cfg = config.load(path)
+    assert cfg.robot.id == 3 and cfg.robot.role == "follower"
+    assert cfg.neighbours == frozenset({1, 2, 4, 5})
+    assert cfg.k_resolved == 4
+    assert cfg.key_path == path.parent / "swarm.key"
+    assert cfg.log_dir == path.parent / "logs"
+    assert cfg.comms_options.channel == "test"
+    assert cfg.to_dict()["network"]["k"] == 4
+
+
+def test_paper_example_message(write_config) -> None:
+    path = write_config(base_config(3, network={"kind": "ring", "k": 3}))
+    with pytest.raises(ConfigError) as info:
+        config.load(path)
+    assert str(info.value) == f"{path}: network.k: must be an even integer from 2 to 10, got 3"
+
+
+@pytest.mark.parametrize(
+    ("mutate", "key", "fragment"),
+    [
+        (lambda c: c["network"].update(colour="red"), "network.colour", "unknown key"),
+        (lambda c: c.update(extra={}), "extra", "unknown key"),
+        (lambda c: c["robot"].update(role="boss"), "robot.role", "'follower', 'leader'"),
+        (lambda c: c["robot"].update(id=42), "robot.id", "one of the swarm's robot ids"),
+        (lambda c: c["robot"].update(id="three"), "robot.id", "must be an integer"),
+        (lambda c: c["control"].update(period=-1), "control.period", "from 0.001 to 10"),
+        (lambda c: c["network"].update(k=12), "network.k", "from 2 to 10, got 12"),
+        (lambda c: c["network"].update(ttl=0.05), "network.ttl", "longer than control.period"),
+        (lambda c: c["network"].update(kind="explicit"), "network.neighbours", "must list"),
+        (
+            lambda c: c["network"].update(kind="explicit", neighbours=[1, 99]),
+            "network.neighbours[1]",
+            "another robot id",
+        ),
+        (lambda c: c["comms"].update(backend="carrier-pigeon"), "comms.backend", "must be one of"),
+        (
+            lambda c: c["comms"]["settings"].update(chanel="x"),
+            "comms.settings.chanel",
+            "unknown key",
+        ),
+        (
+            lambda c: c["body"]["settings"].update(time_constant=-2),
+            "body.settings.time_constant",
+            "positive",
+        ),
+        (lambda c: c.pop("robot"), "robot", "is required"),
+        (lambda c: c["swarm"].update(ids=[0, 1, 1]), "swarm.ids", "must not repeat"),
+        (lambda c: c["leader"].update(frequency="fast"), "leader.frequency", "must be a number"),
+    ],
+)
+def test_errors_name_the_key(write_config, mutate, key: str, fragment: str) -> None:
+    data = base_config()
+    mutate(data)
+    path = write_config(data)
+    with pytest.raises(ConfigError) as info:
+        config.load(path)
+    err = info.value
+    assert err.file == str(path)
+    assert err.key == key, str(err)
+    assert fragment in str(err)
+    assert "\n" not in str(err)
+
+
+def test_leader_needs_its_section(write_config) -> None:
+    data = base_config(0, robot={"id": 0, "role": "leader"})
+    del data["leader"]
+    with pytest.raises(ConfigError, match=r"leader: is required for robot.role: leader"):
+        config.load(write_config(data))
+
+
+def test_yaml_syntax_error_names_the_line(write_config, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("robot:\n  id: [1, 2\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: .*line \d+"):
+        config.load(bad)
+
+
+def test_cli_exits_2_with_one_line_naming_the_key(write_config) -> None:
+    path = write_config(base_config(3, network={"kind": "ring", "k": 3}))
+    proc = run_cli("run", "--config", str(path))
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines == [
+        f"marabunta: error: {path}: network.k: must be an even integer from 2 to 10, got 3"
+    ]
+
+
+def test_cli_missing_file_and_bad_flag(tmp_path: Path) -> None:
+    proc = run_cli("run", "--config", str(tmp_path / "nope.yaml"))
+    assert proc.returncode == 2 and "nope.yaml" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run_cli("swarm", "--k", "3")
+    assert proc.returncode == 2 and "--k must be an even integer" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    proc = run_cli("run", "--config")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1

@@ -1,0 +1,108 @@
+"""The 11-robot mock swarm: separate robot processes over real UDP loopback sockets, accelerated."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from marabunta.runtime.logs import read_records
+from marabunta.runtime.swarm import Swarm, SwarmSpec, run_swarm
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def slow_all_to_all(tmp_path_factory):
+    out = tmp_path_factory.mktemp("slow")
+    spec = SwarmSpec(out=out, robots=11, k=10, frequency=0.01, periods=1, settle=10, speedup=20)
+    return run_swarm(spec)
+
+
+def test_all_to_all_follows_a_slow_leader(slow_all_to_all) -> None:
+    swarm, run, resp = slow_all_to_all
+    assert sorted(run.tracks) == list(range(11))
+    assert run.leader_id == 0 and run.k == 10
+    assert len(resp.H_i) == 10
+    assert resp.H2_over_N > 0.9, resp.H_i
+    assert pytest.approx(sum(h * h for h in resp.H_i.values())) == resp.H2
+    # every robot really is its own process that talked over UDP
+    pids = {tr.header["pid"] for tr in run.tracks.values()}
+    assert len(pids) == 11
+    for tr in run.tracks.values():
+        assert tr.header["config"]["comms"]["backend"] == "udp"
+        assert tr.footer is not None and tr.footer["decoder"]["accepted"] > 100
+        if tr.robot_id:
+            assert tr.rx_count > 100
+
+
+def test_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path) -> None:
+    _swarm, _run, slow = slow_all_to_all
+    out = tmp_path / "fast"
+    proc = run_cli(
+        "swarm",
+        "--robots",
+        "11",
+        "--k",
+        "10",
+        "--frequency",
+        "0.1",
+        "--periods",
+        "2",
+        "--settle",
+        "10",
+        "--speedup",
+        "20",
+        "--out",
+        str(out),
+        "--json",
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert set(result) >= {"H2", "H2_over_N", "H_i"}
+    assert len(result["H_i"]) == 10
+    assert result["H2_over_N"] < 0.3
+    assert result["H2_over_N"] < slow.H2_over_N / 3
+    assert (out / "headings.png").stat().st_size > 10_000
+    assert json.loads((out / "response.json").read_text())["H2"] == result["H2"]
+
+
+def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path) -> None:
+    spec = SwarmSpec(
+        out=tmp_path, robots=11, k=2, frequency=0.05, periods=1.5, settle=0, speedup=10, ttl=1.5
+    )
+    swarm = Swarm(spec)
+    swarm.prepare()
+    swarm.start()
+    try:
+        while swarm.elapsed() < 8.0:
+            time.sleep(0.05)
+        swarm.procs[5].send_signal(signal.SIGKILL)
+        swarm.procs[5].wait(5)
+        swarm.wait(expect_dead={5})
+    except BaseException:
+        swarm.terminate()
+        raise
+    period = spec.period
+    victim = list(read_records(swarm.log_dir / "robot-5.jsonl"))
+    assert victim[0]["type"] == "header" and victim[-1]["type"] != "footer"
+    assert sum(r["type"] == "tick" for r in victim) > 50
+    for nb in (4, 6):
+        recs = list(read_records(swarm.log_dir / f"robot-{nb}.jsonl"))
+        last_rx = max(r["t_mono"] for r in recs if r["type"] == "rx" and r["from"] == 5)
+        ticks = [r for r in recs if r["type"] == "tick"]
+        assert any(5 in r["nbrs"] for r in ticks if r["t_mono"] < last_rx)
+        after = [r for r in ticks if r["t_mono"] > last_rx + spec.ttl + period]
+        assert after, "the run should go on well past the TTL"
+        assert all(5 not in r["nbrs"] for r in after)
+        lost = [r for r in recs if r["type"] == "event" and r["event"] == "neighbour_lost"]
+        assert [r["robot"] for r in lost] == [5]
+        assert spec.ttl <= lost[0]["t_mono"] - last_rx <= spec.ttl + period + 0.05
+        assert recs[-1]["type"] == "footer"
+    # robots that are not 5's neighbours never used it
+    far = [r for r in read_records(swarm.log_dir / "robot-8.jsonl") if r["type"] == "tick"]
+    assert all(5 not in r["nbrs"] for r in far)
