@@ -173,6 +173,15 @@ class RobotConfig:
     def log_dir(self) -> Path:
         return self.path(self.log.dir)
 
+    def load_key(self) -> bytes:
+        """The swarm key named by ``swarm.key_file``; errors name this config file and key."""
+        from marabunta.comms import keys
+
+        try:
+            return keys.load_key(self.key_path)
+        except UserError as err:
+            raise ConfigError(self.source, "swarm.key_file", str(err)) from err
+
     def to_dict(self) -> dict[str, Any]:
         """The file-level config as plain data (what the log header records)."""
         names = [f.name for f in dataclasses.fields(self) if f.init]

@@ -55,6 +55,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
 
+    c = sub.add_parser(
+        "check",
+        help="validate a robot's config and swarm key without running it",
+    )
+    c.add_argument("--config", required=True, metavar="FILE")
+    c.set_defaults(handler=cmd_check)
+
     g = sub.add_parser("keygen", help="write a new random swarm key file")
     g.add_argument("path", type=Path)
     g.add_argument("--force", action="store_true", help="overwrite an existing key")
@@ -174,4 +181,20 @@ def cmd_keygen(args: argparse.Namespace) -> int:
 
     keys.generate_key(args.path, overwrite=args.force)
     print(f"wrote a new swarm key to {args.path}")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from marabunta import config
+
+    cfg = config.load(args.config)
+    cfg.load_key()
+    role = cfg.robot.role
+    extra = f", leader at {cfg.leader.frequency:g} Hz" if cfg.is_leader and cfg.leader else ""
+    k = f" k={cfg.k_resolved}" if cfg.k_resolved is not None else ""
+    print(
+        f"{args.config}: ok: robot {cfg.robot.id} ({role}{extra}), {cfg.network.kind}{k}, "
+        f"neighbours {sorted(cfg.neighbours)}, comms {cfg.comms.backend}, body {cfg.body.backend}, "
+        f"logs in {cfg.log_dir}"
+    )
     return 0

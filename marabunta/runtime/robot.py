@@ -20,6 +20,7 @@ import logging
 import math
 import os
 import platform
+import resource
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,7 +32,7 @@ import numpy as np
 from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
-from marabunta.comms import keys, registry
+from marabunta.comms import registry
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import Decoder, StateSender
 from marabunta.comms.neighbours import NeighbourTable
@@ -305,6 +306,7 @@ class RobotRuntime:
                 "ticks": s.ticks,
                 "overruns": s.overruns,
                 "cpu_s": s.cpu_s,
+                "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                 "lateness_real_s": s.lateness_stats(self.clock.speedup),
                 "stop_reason": s.stop_reason,
                 "decoder": dict(self.decoder.stats),
@@ -325,7 +327,7 @@ def open_runtime(
     log_path: Path | None = None,
 ) -> RobotRuntime:
     """Open the key, the bus and the body a config names, and build the runtime."""
-    key = keys.load_key(cfg.key_path)
+    key = cfg.load_key()
     bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
     try:
         body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)

@@ -1,0 +1,57 @@
+#!/usr/bin/env python3
+"""Write one YAML config per robot of a real swarm (ring network, robot ids in ring order).
+
+    tools/make_configs.py --robots 11 --k 2 --frequency 0.04 --out configs/ \
+        --backend udp --interface 192.0.2.10
+
+Paths default to the layout of deploy/install-robot.sh (/etc/marabunta, /var/lib/marabunta).
+Each file is validated exactly as the robot will load it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from marabunta import config
+from marabunta.errors import UserError
+from marabunta.runtime.swarm import SwarmSpec, robot_config
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--robots", type=int, default=11)
+    p.add_argument("--k", type=int, default=2)
+    p.add_argument("--frequency", type=float, default=0.04, help="leader frequency (Hz)")
+    p.add_argument("--backend", default="udp")
+    p.add_argument("--interface", help="udp: the LAN address to use (same subnet for all)")
+    p.add_argument("--body", default="sim", help="body backend")
+    p.add_argument("--key-file", default="/etc/marabunta/swarm.key")
+    p.add_argument("--log-dir", default="/var/lib/marabunta/logs")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    try:
+        spec = SwarmSpec(out=args.out, robots=args.robots, k=args.k, frequency=args.frequency)
+        spec.backend = args.backend
+        if args.interface:
+            spec.comms_settings = {"interface": args.interface, "ttl": 1}
+        spec.check()
+        args.out.mkdir(parents=True, exist_ok=True)
+        for rid in range(args.robots):
+            data = robot_config(spec, rid)
+            data["swarm"]["key_file"] = args.key_file
+            data["log"]["dir"] = args.log_dir
+            data["body"] = {"backend": args.body, "settings": {}}
+            path = args.out / f"robot-{rid}.yaml"
+            config.dump(data, path)
+            config.load(path)
+            print(path)
+    except UserError as err:
+        print(f"make_configs: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
