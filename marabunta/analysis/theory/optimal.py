@@ -136,8 +136,8 @@ def fit_power_law(
     omega: ArrayLike,
     k_star: ArrayLike,
     *,
-    k_floor: int | None = None,
-    k_all: int | None = None,
+    k_floor: float | None = None,
+    k_all: float | None = None,
 ) -> PowerLawFit:
     """Fit ``k* = K0 ω^−γ`` over the bulk ``k_floor < k* < k_all``.
 
