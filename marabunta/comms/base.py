@@ -1,0 +1,187 @@
+"""The bus interface every comms backend implements.
+
+A :class:`Bus` moves opaque frames (``bytes``) between the robots of one swarm:
+``send`` broadcasts one frame to every other robot, ``recv`` returns the next
+frame heard.  A bus knows nothing about the wire format (see ``codec``), so a
+backend is only transport: UDP sockets, an in-process channel, later a radio.
+
+Error policy, shared by all backends:
+
+* ``OSError`` and library errors are converted at the boundary with
+  ``raise CommsError(...) from err``.
+* A *transient* send failure (full buffers, network momentarily down) is counted
+  in ``stats["send_errors"]`` (once per ``send()`` call), logged at debug level
+  and swallowed, so a control loop never dies from one lost frame (see
+  :data:`TRANSIENT_SEND_ERRNOS`).
+* ``send``/``recv`` on a closed bus raise :class:`CommsError`; ``close`` is
+  idempotent and also wakes a ``recv`` blocked in another thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import logging
+import threading
+from abc import ABC, abstractmethod
+from types import TracebackType
+from typing import Any, ClassVar
+
+from marabunta.errors import CommsError, ConfigError, UsageError
+from marabunta.schema import Invalid, join
+
+log = logging.getLogger(__name__)
+
+MAX_ROBOT_ID = 0xFFFF
+"""Robot ids travel as ``u16`` on the wire."""
+
+TRANSIENT_SEND_ERRNOS: frozenset[int] = frozenset(
+    code
+    for code in (
+        getattr(errno, name, None)
+        for name in (
+            "ENOBUFS",
+            "EAGAIN",
+            "EWOULDBLOCK",
+            "ENOMEM",
+            "ECONNREFUSED",
+            "EHOSTUNREACH",
+            "ENETUNREACH",
+            "EHOSTDOWN",
+            "ENETDOWN",
+            "EINTR",
+        )
+    )
+    if code is not None
+)
+"""errno values after which a send is dropped and counted instead of raised."""
+
+OPTIONS_FILE = "<comms>"
+"""File name used in :class:`ConfigError` when the real config file is not known."""
+
+OPTIONS_PATH = "comms.settings"
+"""Key path of backend options inside a robot config."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NoOptions:
+    """Options of a backend that has none."""
+
+
+def check_options(options: Any, file: str = OPTIONS_FILE) -> None:
+    """Run ``options.check()`` if defined, turning :class:`Invalid` into :class:`ConfigError`."""
+    check = getattr(options, "check", None)
+    if callable(check):
+        try:
+            check()
+        except Invalid as err:
+            raise ConfigError(file, join(OPTIONS_PATH, err.key), err.message) from None
+
+
+def is_transient(err: OSError) -> bool:
+    """True if a failed send should be counted and dropped rather than raised."""
+    return isinstance(err, (BlockingIOError, InterruptedError)) or (
+        err.errno in TRANSIENT_SEND_ERRNOS
+    )
+
+
+class Bus(ABC):
+    """Broadcast medium shared by the robots of one swarm.
+
+    Subclasses set ``Options`` (a frozen dataclass, the schema of
+    ``comms.settings``), implement :meth:`send`, :meth:`recv` and :meth:`_close`,
+    and open their resources in ``__init__`` after calling ``super().__init__``.
+    Implementations must call :meth:`_require_open` first in ``send``/``recv``.
+    """
+
+    Options: ClassVar[type[Any]] = NoOptions
+    """Frozen dataclass of this backend's options."""
+
+    def __init__(self, robot_id: int, options: Any = None) -> None:
+        if isinstance(robot_id, bool) or not isinstance(robot_id, int):
+            raise UsageError(f"robot id must be an integer, got {robot_id!r}")
+        if not 0 <= robot_id <= MAX_ROBOT_ID:
+            raise UsageError(f"robot id must be in 0..{MAX_ROBOT_ID}, got {robot_id}")
+        if options is None:
+            options = self.Options()
+        if not isinstance(options, self.Options):
+            raise TypeError(
+                f"{type(self).__name__} needs {self.Options.__name__} options, "
+                f"got {type(options).__name__}"
+            )
+        check_options(options)
+        self.robot_id: int = robot_id
+        self.options = options
+        self.stats: dict[str, int] = {"sent": 0, "received": 0, "send_errors": 0, "recv_errors": 0}
+        self._closed = False
+        self._close_lock = threading.Lock()
+
+    @abstractmethod
+    def send(self, data: bytes) -> None:
+        """Broadcast one frame to the swarm.  Transient failures are counted, not raised."""
+
+    @abstractmethod
+    def recv(self, timeout: float | None = None) -> bytes | None:
+        """Next frame heard; ``None`` blocks, ``0`` polls; ``None`` is returned on timeout."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Release the backend's resources; called once by :meth:`close`."""
+
+    def close(self) -> None:
+        """Close the bus; safe to call twice and from another thread than ``recv``."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        log.debug("closing %r", self)
+        self._close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` was called."""
+        return self._closed
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else "open"
+        return f"<{type(self).__name__} robot={self.robot_id} {state}>"
+
+    # -- helpers for implementations ------------------------------------------------
+
+    def _require_open(self) -> None:
+        """Raise :class:`CommsError` if the bus is closed."""
+        if self._closed:
+            raise CommsError(f"{type(self).__name__} of robot {self.robot_id} is closed")
+
+    def _send_failed(self, err: OSError, where: str) -> None:
+        """Log a transient send failure and return, or raise :class:`CommsError` for others.
+
+        The caller counts the ``send()`` call once, as ``sent`` if every datagram
+        went out and as ``send_errors`` otherwise, so ``sent + send_errors`` is
+        the number of ``send()`` calls that returned.
+        """
+        if is_transient(err):
+            log.debug("robot %d: send to %s dropped: %s", self.robot_id, where, err)
+            return
+        raise CommsError(f"{type(self).__name__}: send to {where} failed: {err}") from err
+
+
+__all__ = [
+    "MAX_ROBOT_ID",
+    "TRANSIENT_SEND_ERRNOS",
+    "Bus",
+    "NoOptions",
+    "check_options",
+    "is_transient",
+]

@@ -1,0 +1,91 @@
+"""The swarm's shared frame-authentication key, kept in a small hex text file.
+
+Why a file: every robot of a swarm needs the same secret to tag and check frames
+(see ``codec``), and a hex text file is easy to copy to robots and to inspect.
+Format: 32 bytes as 64 hexadecimal characters; whitespace and newlines are
+ignored.  The file should be readable by its owner only (mode 0600).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import stat
+import tempfile
+from pathlib import Path
+
+from marabunta.errors import UserError
+
+log = logging.getLogger(__name__)
+
+KEY_SIZE = 32
+"""Key length in bytes (the BLAKE2s maximum)."""
+
+
+def load_key(path: str | os.PathLike[str]) -> bytes:
+    """Read the key in ``path``; raise :class:`UserError` ``"<path>: ..."`` if it is unusable.
+
+    A key file readable by everyone is accepted with a logged warning.
+    """
+    try:
+        raw = Path(path).read_bytes()
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise UserError(f"{path}: key file not found") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: is a directory, expected a key file") from None
+    except OSError as err:
+        raise UserError(f"{path}: cannot read key file: {err.strerror or err}") from None
+    if mode & stat.S_IROTH:
+        log.warning("%s: key file is readable by everyone; run: chmod 600 %s", path, path)
+    try:
+        text = "".join(raw.decode("ascii").split())
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: key is not hexadecimal text") from None
+    if len(text) != 2 * KEY_SIZE:
+        raise UserError(
+            f"{path}: key must be {2 * KEY_SIZE} hex characters ({KEY_SIZE} bytes), got {len(text)}"
+        )
+    try:
+        return bytes.fromhex(text)
+    except ValueError:
+        raise UserError(f"{path}: key is not hexadecimal text") from None
+
+
+def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> bytes:
+    """Write a fresh random key to ``path`` with mode 0600 and return it.
+
+    Refuses to replace an existing file unless ``overwrite`` is true.  A new
+    file is created exclusively (``O_EXCL``); a replacement is written to a
+    temporary name and renamed, so the old mode never leaks onto the new key.
+    """
+    target = Path(path)
+    key = secrets.token_bytes(KEY_SIZE)
+    text = (key.hex() + "\n").encode("ascii")
+    tmp: str | None = None
+    try:
+        if overwrite:
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
+        else:
+            fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as handle:
+            os.fchmod(handle.fileno(), 0o600)
+            handle.write(text)
+        if tmp is not None:
+            os.replace(tmp, target)
+            tmp = None
+    except FileExistsError:
+        raise UserError(f"{path}: key file exists; refusing to overwrite it") from None
+    except FileNotFoundError:
+        raise UserError(f"{path}: directory {target.parent} does not exist") from None
+    except OSError as err:
+        raise UserError(f"{path}: cannot write key file: {err.strerror or err}") from None
+    finally:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+    log.info("wrote a new key to %s", path)
+    return key
+
+
+__all__ = ["KEY_SIZE", "generate_key", "load_key"]

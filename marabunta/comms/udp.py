@@ -1,0 +1,261 @@
+"""UDP bus: one datagram per frame, by multicast, broadcast or unicast fan-out.
+
+Modes:
+
+``multicast`` (default)
+    Every robot joins ``group`` on the local address ``interface`` and sends to
+    ``group:port``.  With the default ``interface`` 127.0.0.1 and TTL 0 all
+    robot processes of a mock swarm share one host: Linux ``lo`` has no
+    MULTICAST flag, but setting ``IP_MULTICAST_IF`` and the membership to
+    127.0.0.1 routes group traffic over ``lo`` anyway (verified on the
+    development machine; see ``docs/wire-format.md``).  Set ``interface`` to a
+    LAN address (TTL then defaults to 1) to span machines.
+``broadcast``
+    Send to ``broadcast_address:port`` (127.255.255.255 stays on the host).
+``unicast``
+    Send one datagram to each ``peers`` entry ``"a.b.c.d:port"``; each robot
+    listens on ``interface:port``.  For networks without multicast.
+
+Multicast and broadcast sockets bind the group/broadcast address with
+``SO_REUSEADDR``/``SO_REUSEPORT`` so many robot processes share one port, and
+hear their own frames looped back (the decoder drops them as ``own``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import ipaddress
+import logging
+import selectors
+import socket
+import struct
+import threading
+import time
+from typing import Literal
+
+from marabunta.comms.base import Bus, is_transient
+from marabunta.errors import CommsError
+from marabunta.schema import Invalid
+
+log = logging.getLogger(__name__)
+
+DEFAULT_GROUP = "239.255.77.77"
+"""Administratively scoped (RFC 2365) group: never routed off a site."""
+DEFAULT_PORT = 47800
+MAX_DATAGRAM = 65535
+
+Mode = Literal["multicast", "broadcast", "unicast"]
+
+
+def _ipv4(text: str) -> ipaddress.IPv4Address | None:
+    try:
+        return ipaddress.IPv4Address(text)
+    except ValueError:
+        return None
+
+
+def parse_peer(text: str) -> tuple[str, int]:
+    """``"a.b.c.d:port"`` -> ``(host, port)``; raise ``ValueError`` if malformed."""
+    host, sep, port_text = text.rpartition(":")
+    if not sep or _ipv4(host) is None or not port_text.isdigit():
+        raise ValueError(f"must look like 'a.b.c.d:port' (IPv4 literal), got {text!r}")
+    port = int(port_text)
+    if not 1 <= port <= 65535:
+        raise ValueError(f"port must be in 1..65535, got {text!r}")
+    return host, port
+
+
+@dataclasses.dataclass(frozen=True)
+class UdpOptions:
+    """Options of the ``udp`` backend (``comms.settings``)."""
+
+    mode: Mode = "multicast"
+    group: str = DEFAULT_GROUP
+    port: int = DEFAULT_PORT
+    interface: str = "127.0.0.1"
+    ttl: int | None = None
+    broadcast_address: str = "127.255.255.255"
+    peers: tuple[str, ...] = ()
+    rcvbuf: int = 0
+
+    def check(self) -> None:
+        if not 1 <= self.port <= 65535:
+            raise Invalid("port", f"must be in 1..65535, got {self.port!r}")
+        if _ipv4(self.interface) is None:
+            raise Invalid("interface", f"must be an IPv4 address, got {self.interface!r}")
+        group = _ipv4(self.group)
+        if group is None or not group.is_multicast:
+            raise Invalid("group", f"must be an IPv4 multicast address, got {self.group!r}")
+        if _ipv4(self.broadcast_address) is None:
+            raise Invalid(
+                "broadcast_address", f"must be an IPv4 address, got {self.broadcast_address!r}"
+            )
+        if self.ttl is not None and not 0 <= self.ttl <= 255:
+            raise Invalid("ttl", f"must be in 0..255, got {self.ttl!r}")
+        if self.rcvbuf < 0:
+            raise Invalid("rcvbuf", f"must be >= 0 (0 = OS default), got {self.rcvbuf!r}")
+        for i, peer in enumerate(self.peers):
+            try:
+                parse_peer(peer)
+            except ValueError as err:
+                raise Invalid(f"peers[{i}]", str(err)) from None
+        if self.mode == "unicast" and not self.peers:
+            raise Invalid("peers", "must list at least one 'host:port' in unicast mode")
+
+    @property
+    def effective_ttl(self) -> int:
+        """Multicast TTL: ``ttl``, else 0 on a loopback interface (stay on host), else 1."""
+        if self.ttl is not None:
+            return self.ttl
+        address = _ipv4(self.interface)
+        return 0 if address is not None and address.is_loopback else 1
+
+
+class UdpBus(Bus):
+    """Bus over UDP sockets; see the module docstring for the modes."""
+
+    Options = UdpOptions
+    options: UdpOptions
+
+    def __init__(self, robot_id: int, options: UdpOptions | None = None) -> None:
+        super().__init__(robot_id, options)
+        opts = self.options
+        self._buf = bytearray(MAX_DATAGRAM)
+        self._state_lock = threading.Lock()
+        self._readers = 0
+        self._released = False
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        self._selector = selectors.DefaultSelector()
+        try:
+            self._setup(opts)
+        except OSError as err:
+            self._release()
+            raise CommsError(
+                f"udp {opts.mode} bus of robot {robot_id} cannot open port {opts.port} "
+                f"on {opts.interface}: {err}"
+            ) from err
+        self._destinations = self._compute_destinations(opts)
+        log.debug("robot %d: udp %s bus on %s", robot_id, opts.mode, self.address)
+
+    def _setup(self, opts: UdpOptions) -> None:
+        sock = self._sock
+        sock.setblocking(False)
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        if opts.rcvbuf:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, opts.rcvbuf)
+        if opts.mode == "unicast":
+            sock.bind((opts.interface, opts.port))
+        else:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        if opts.mode == "multicast":
+            iface = socket.inet_aton(opts.interface)
+            sock.bind((opts.group, opts.port))
+            mreq = struct.pack("4s4s", socket.inet_aton(opts.group), iface)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, opts.effective_ttl)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        elif opts.mode == "broadcast":
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            sock.bind((opts.broadcast_address, opts.port))
+        self._selector.register(sock, selectors.EVENT_READ)
+        self._selector.register(self._wake_r, selectors.EVENT_READ)
+
+    def _compute_destinations(self, opts: UdpOptions) -> list[tuple[str, int]]:
+        if opts.mode == "multicast":
+            return [(opts.group, opts.port)]
+        if opts.mode == "broadcast":
+            return [(opts.broadcast_address, opts.port)]
+        me = (opts.interface, opts.port)
+        return [p for p in (parse_peer(text) for text in opts.peers) if p != me]
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """Local address the socket is bound to."""
+        host, port = self._sock.getsockname()[:2]
+        return str(host), int(port)
+
+    def _transmit(self, data: bytes, destination: tuple[str, int]) -> None:
+        self._sock.sendto(data, destination)
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram to each destination; transient failures are counted."""
+        self._require_open()
+        ok = True
+        for destination in self._destinations:
+            try:
+                self._transmit(data, destination)
+            except OSError as err:
+                if self._closed:
+                    self._require_open()
+                self._send_failed(err, f"{destination[0]}:{destination[1]}")
+                ok = False
+        self.stats["sent" if ok else "send_errors"] += 1
+
+    def recv(self, timeout: float | None = None) -> bytes | None:
+        """Next datagram; wait up to ``timeout`` seconds (``None`` = until one or close)."""
+        with self._state_lock:
+            self._require_open()
+            self._readers += 1
+        try:
+            return self._recv(timeout)
+        finally:
+            with self._state_lock:
+                self._readers -= 1
+                release = self._closed and self._readers == 0
+            if release:
+                self._release()
+
+    def _recv(self, timeout: float | None) -> bytes | None:
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        while True:
+            try:
+                n = self._sock.recv_into(self._buf)
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError as err:
+                self._require_open()
+                if not is_transient(err):
+                    raise CommsError(f"udp bus of robot {self.robot_id}: recv: {err}") from err
+                self.stats["recv_errors"] += 1
+                log.debug("robot %d: recv error ignored: %s", self.robot_id, err)
+            else:
+                self.stats["received"] += 1
+                return bytes(self._buf[:n])
+            wait = None if deadline is None else deadline - time.monotonic()
+            if wait is not None and wait <= 0:
+                return None
+            try:
+                self._selector.select(wait)
+            except (OSError, ValueError) as err:
+                self._require_open()
+                raise CommsError(f"udp bus of robot {self.robot_id}: select: {err}") from err
+            self._require_open()
+
+    def _release(self) -> None:
+        with self._state_lock:
+            if self._released:
+                return
+            self._released = True
+        for closer in (self._selector.close, self._sock.close, self._wake_r.close):
+            with contextlib.suppress(OSError, ValueError, KeyError):
+                closer()
+        self._wake_w.close()
+
+    def _close(self) -> None:
+        # A recv() blocked in another thread is woken and releases the sockets on
+        # its way out: closing them under it could leave it asleep in select().
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"x")
+        with self._state_lock:
+            busy = self._readers > 0
+        if not busy:
+            self._release()
+
+
+__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "UdpBus", "UdpOptions", "parse_peer"]
