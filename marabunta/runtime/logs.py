@@ -59,6 +59,10 @@ class JsonlWriter:
             json.dumps(record, separators=(",", ":"), default=_default, allow_nan=False)
         )
 
+    def write_line(self, line: str) -> None:
+        """Queue one pre-serialised JSON object (no newline); for hot paths."""
+        self._pending.append(line)
+
     def flush(self) -> None:
         if self._fd is None or not self._pending:
             return

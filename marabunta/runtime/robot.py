@@ -163,17 +163,12 @@ class RobotRuntime:
         if msg.sender not in self._known:
             self._known.add(msg.sender)
             self._event("neighbour_joined", t_mono, robot=msg.sender)
-        self.writer.write(
-            {
-                "type": "rx",
-                "from": msg.sender,
-                "seq": msg.seq,
-                "epoch": msg.epoch,
-                "t_sent": msg.t_wall_ns * 1e-9,
-                "t_wall": self.clock.wall(),
-                "t_mono": t_mono,
-                "heading": msg.heading,
-            }
+        # the hot path (one line per frame): formatted directly, same JSON as json.dumps;
+        # every number is an int or a finite float (the decoder rejects non-finite values)
+        self.writer.write_line(
+            f'{{"type":"rx","from":{msg.sender},"seq":{msg.seq},"epoch":{msg.epoch},'
+            f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{self.clock.wall()!r},'
+            f'"t_mono":{t_mono!r},"heading":{msg.heading!r}}}'
         )
 
     def _event(self, name: str, t_mono: float, **fields: Any) -> None:
