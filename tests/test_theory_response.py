@@ -18,7 +18,7 @@ RTOL = 1e-9
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a), np.asarray(b)
-    return float(np.max(np.abs(a - b) / np.abs(b)))
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
 
 
 def h2_control(adjacency: np.ndarray, omega: np.ndarray, leader: int = 0) -> np.ndarray:

@@ -59,6 +59,8 @@ Progress = Callable[[float, str], None]
 ZERO_MODE_TOL = 1e-12
 #: memory budget (bytes) of one batched block in the dense / eigen paths
 BLOCK_BYTES = 32 * 2**20
+#: size of the q = 1/(ω² + μ²) buffer of the ring sweep (about a core's L2 cache)
+RING_CHUNK_BYTES = 128 * 2**10
 
 METHODS = ("auto", "dense", "eig")
 
@@ -210,14 +212,22 @@ def h2_spectral(
     x = np.asarray(omega, dtype=float)
     mu = np.asarray(mu, dtype=float)
     p = np.broadcast_to(np.asarray(weights, dtype=float), mu.shape)
-    p0 = np.asarray(zero_weight, dtype=float)[..., None]
     s = float(shift)
-    nu = mu - s
-    feats = np.stack([p, p * mu, p * nu, p * nu * mu, p * nu * nu], axis=-1)  # (..., K, 5)
-    x2 = x * x
-    q = x2[:, None] + (mu * mu)[..., None, :]  # (..., n_ω, K)
+    feats = _features(mu, p, s)  # (..., K, 5)
+    q = (x * x)[:, None] + (mu * mu)[..., None, :]  # (..., n_ω, K)
     np.reciprocal(q, out=q)
-    r = q @ feats  # (..., n_ω, 5)
+    return _assemble(x, q @ feats, np.asarray(zero_weight, dtype=float)[..., None], s)
+
+
+def _features(mu: FloatArray, p: FloatArray, s: float) -> FloatArray:
+    """Columns ``[p, pμ, pν, pνμ, pν²]`` with ``ν = μ − s``: shape (..., K, 5)."""
+    nu = mu - s
+    return np.stack([p, p * mu, p * nu, p * nu * mu, p * nu * nu], axis=-1)
+
+
+def _assemble(x: FloatArray, r: FloatArray, p0: Any, s: float) -> FloatArray:
+    """H² from the five sums ``r = q @ features`` (last axis), see :func:`h2_spectral`."""
+    x2 = x * x
     a0 = p0 + x2 * r[..., 0]
     b0 = x * r[..., 1]
     a1 = p0 * (-s) + x2 * r[..., 2]
@@ -226,8 +236,7 @@ def h2_spectral(
     num = a2 - a1 * a1 - b1 * b1
     den = (x2 + s * s) * (a0 * a0 + b0 * b0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.maximum(num, 0.0) / den
-    return out
+        return np.maximum(num, 0.0) / den
 
 
 def _split_zero_modes(mu: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray, float]:
@@ -431,7 +440,9 @@ def h2_ring_sweep(
 ) -> FloatArray:
     """H² of the ring for every k in ``ks`` and ω in ``omega``: shape (len(ks), len(ω)).
 
-    Blocked over k (``block`` degrees at a time keep q = 1/(ω² + μ²) in cache).
+    The eigenvalues come ``block`` degrees at a time from one running sin² sum; for
+    each k, ``q = 1/(ω² + μ²)`` is formed chunk by chunk of ω in a reused buffer of
+    :data:`RING_CHUNK_BYTES` (in cache) and contracted at once by a small GEMM.
     """
     x, _ = _omega(omega, omega0)
     ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
@@ -442,13 +453,23 @@ def h2_ring_sweep(
     half = np.arange(1, m // 2 + 1)
     p = np.where(2 * half == m, 1.0, 2.0) / m
     out = np.empty((ks_arr.size, x.size))
-    # chunk ω so one (block, ω-chunk, H) buffer stays around BLOCK_BYTES / 16
-    w_chunk = max(1, (BLOCK_BYTES // 16) // (8 * block * max(1, half.size)))
+    x2 = x * x
+    # q = 1/(ω² + μ²) for one k and a chunk of ω lives in a reused buffer sized for L2
+    w_chunk = int(max(1, min(x.size, RING_CHUNK_BYTES // (8 * max(1, half.size)))))
+    buf = np.empty((w_chunk, half.size))
+    sums = np.empty((x.size, 5))
     done = 0
     for idx, mu in _ring_mu_blocks(n, ks_arr, block):
-        for ws in range(0, x.size, w_chunk):
-            sl = slice(ws, ws + w_chunk)
-            out[idx, sl] = h2_spectral(mu, p, x[sl], zero_weight=1.0 / m)
+        feats = _features(mu, np.broadcast_to(p, mu.shape), -1.0)
+        mu2 = mu * mu
+        for row, i in enumerate(idx):
+            for ws in range(0, x.size, w_chunk):
+                we = min(ws + w_chunk, x.size)
+                q = buf[: we - ws]
+                np.add(x2[ws:we, None], mu2[row], out=q)
+                np.reciprocal(q, out=q)
+                np.matmul(q, feats[row], out=sums[ws:we])
+            out[i] = _assemble(x, sums, 1.0 / m, -1.0)
         done += idx.size
         if progress is not None:
             progress(done / ks_arr.size, f"ring N={n}: {done}/{ks_arr.size} degrees")
