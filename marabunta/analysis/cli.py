@@ -6,11 +6,7 @@ import argparse
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    from marabunta.analysis import theory_cli
+    from marabunta.analysis import analyse_cli, theory_cli
 
     theory_cli.add_parser(sub)
-    try:
-        from marabunta.analysis import analyse_cli
-    except ImportError:  # pragma: no cover - added by the analyse work
-        return
     analyse_cli.add_parser(sub)

@@ -12,6 +12,7 @@ start-up transient is what gets dropped).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections.abc import Iterable, Sequence
@@ -55,6 +56,13 @@ class RunData:
     run_id: str
     k: int | None = None
     network: str = ""
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def window(self) -> tuple[float, float] | None:
+        """The measured window a run manifest (``run.json``) declares, if any."""
+        w = self.manifest.get("window")
+        return (float(w["t_start"]), float(w["t_end"])) if w else None
 
     @property
     def followers(self) -> list[int]:
@@ -158,7 +166,15 @@ def load_run(paths: Sequence[str | Path] | str | Path) -> RunData:
     freq = float((cfg.get("leader") or {}).get("frequency", math.nan))
     follower_hdr = next((tr.header for i, tr in tracks.items() if i != leaders[0]), lead.header)
     net = (follower_hdr.get("config") or {}).get("network", {})
+    manifest: dict[str, Any] = {}
+    folders = {f.parent for f in log_files(items)}
+    if len(folders) == 1 and (m := next(iter(folders)) / "run.json").exists():
+        try:
+            manifest = json.loads(m.read_text())
+        except ValueError as err:
+            raise LogFormatError(f"{m}: not JSON ({err})") from err
     return RunData(
+        manifest=manifest,
         tracks=tracks,
         leader_id=leaders[0],
         frequency=freq,
@@ -185,7 +201,16 @@ def default_window(run: RunData, transient: float = 0.0) -> tuple[float, float]:
 def response(
     run: RunData, t_start: float | None = None, t_end: float | None = None, transient: float = 0.0
 ) -> Response:
-    """H_i, H² and H²/N of a run over [t_start, t_end] (default: :func:`default_window`)."""
+    """H_i, H² and H²/N of a run over [t_start, t_end].
+
+    Defaults: the window of the run's manifest (``run.json``, written by the mock
+    swarm) when there is one and no ``transient`` is asked for, else :func:`default_window`.
+    """
+    if (t_start is None or t_end is None) and run.window is not None and not transient:
+        t_start, t_end = (
+            run.window[0] if t_start is None else t_start,
+            run.window[1] if t_end is None else t_end,
+        )
     if t_start is None or t_end is None:
         w0, w1 = default_window(run, transient)
         t_start = w0 if t_start is None else t_start

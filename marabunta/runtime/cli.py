@@ -43,8 +43,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         description="Start N robot processes (robot 0 leads), then print the collective response.",
     )
     s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
-    s.add_argument("--k", type=int, default=10, help="ring neighbours (k = N-1: all-to-all)")
-    s.add_argument("--frequency", type=float, default=0.04, metavar="HZ", help="leader frequency")
+    s.add_argument(
+        "--k", type=int, nargs="+", default=[10], help="ring neighbours (k = N-1: all-to-all)"
+    )
+    s.add_argument(
+        "--frequency",
+        type=float,
+        nargs="+",
+        default=[0.04],
+        metavar="HZ",
+        help="leader frequency; several k and frequencies run the whole grid",
+    )
     s.add_argument(
         "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
     )
@@ -127,16 +136,15 @@ def _progress_printer() -> object:
     return show
 
 
-def cmd_swarm(args: argparse.Namespace) -> int:
+def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
     from marabunta.analysis.plots import plot_headings
     from marabunta.runtime.swarm import SwarmSpec, run_swarm
 
-    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
     spec = SwarmSpec(
         out=out,
         robots=args.robots,
-        k=args.k,
-        frequency=args.frequency,
+        k=k,
+        frequency=frequency,
         periods=args.periods,
         settle=args.settle,
         speedup=args.speedup,
@@ -164,15 +172,51 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         "plot": str(png),
     }
     (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(result))
+    return result
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    from marabunta.runtime.swarm import SwarmSpec
+
+    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
+    grid = [(k, f) for f in args.frequency for k in args.k]
+    for k, f in grid:  # validate the whole grid before running any of it
+        SwarmSpec(
+            out=out,
+            robots=args.robots,
+            k=k,
+            frequency=f,
+            periods=args.periods,
+            settle=args.settle,
+            speedup=args.speedup,
+        ).check()
+    if len(grid) == 1:
+        result = _swarm_once(args, out, *grid[0])
+        if args.json:
+            print(json.dumps(result))
+            return 0
+        print(f"run {result['run_id']}: logs in {result['logs']}")
+        print("follower   H_i")
+        for rid, h in result["H_i"].items():
+            print(f"{rid:>8}   {h:+.3f}")
+        print(
+            f"H^2 = {result['H2']:.3f}   H^2/N = {result['H2_over_N']:.3f}   "
+            f"(N = {result['N']} followers)"
+        )
+        print(f"plot: {result['plot']}")
         return 0
-    print(f"run {swarm.run_id}: logs in {swarm.log_dir}")
-    print("follower   H_i")
-    for rid, h in sorted(resp.H_i.items()):
-        print(f"{rid:>8}   {h:+.3f}")
-    print(f"H^2 = {resp.H2:.3f}   H^2/N = {resp.H2_over_N:.3f}   (N = {len(resp.H_i)} followers)")
-    print(f"plot: {png}")
+    results = [_swarm_once(args, out / f"k{k}-f{f:g}", k, f) for k, f in grid]
+    summary = {"runs": results, "out": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    ks = sorted(set(args.k))
+    print("H^2/N      " + "".join(f"  k={k:<5}" for k in ks))
+    for f in args.frequency:
+        row = {r["k"]: r["H2_over_N"] for r in results if r["frequency_hz"] == f}
+        print(f"{f:>7g} Hz" + "".join(f"  {row[k]:<7.3f}" for k in ks))
+    print(f"runs in {out}; compare with the theory: marabunta analyse {out}")
     return 0
 
 

@@ -14,6 +14,7 @@ Layout of ``out``::
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -231,6 +232,27 @@ class Swarm:
                 p.kill()
                 p.wait()
 
+    def write_manifest(self) -> Path:
+        """``run.json`` beside the logs: the run's parameters and its measured window."""
+        t0, t1 = self.window()
+        spec = self.spec
+        manifest = {
+            "run_id": self.run_id,
+            "kind": "mock-swarm",
+            "robots": spec.robots,
+            "k": spec.k,
+            "frequency_hz": spec.frequency,
+            "periods": spec.periods,
+            "settle": spec.settle,
+            "speedup": spec.speedup,
+            "seed": spec.seed,
+            "clock_origin_wall": self.start_at,
+            "window": {"t_start": t0, "t_end": t1},
+        }
+        path = self.log_dir / "run.json"
+        path.write_text(json.dumps(manifest, indent=2) + "\n")
+        return path
+
     def window(self) -> tuple[float, float]:
         """The measured window on the logs' (accelerated) wall clock."""
         t0 = self.start_at + self.spec.settle
@@ -251,6 +273,7 @@ def run_swarm(
     except BaseException:
         swarm.terminate()
         raise
-    run = load_run(swarm.log_dir)
     t0, t1 = swarm.window()
+    swarm.write_manifest()
+    run = load_run(swarm.log_dir)
     return swarm, run, response(run, t0, t1)

@@ -1,0 +1,91 @@
+"""``marabunta analyse``: the collective response of logged runs, compared with the theory."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from marabunta.errors import UsageError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "analyse",
+        help="H_i and H² of logged runs, beside the theory, with omega0 fitted",
+        description=(
+            "Read the logs of one or more runs (mock or real robots), compute H_i, H² and H²/N "
+            "for each, fit the agents' effective frequency omega0 by least squares and plot "
+            "H²/N against k for each leader frequency beside the prediction."
+        ),
+    )
+    p.add_argument("paths", nargs="+", type=Path, help="run folders, or folders holding runs")
+    p.add_argument(
+        "--mapping",
+        choices=["phase", "lti"],
+        default="phase",
+        help="how the LTI response maps to the measured H_i (docs/experiment-vs-theory.md)",
+    )
+    p.add_argument("--omega0", type=float, help="use this omega0 (rad/s) instead of fitting it")
+    p.add_argument(
+        "--transient",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds dropped at the start of each run before whole periods are cut",
+    )
+    p.add_argument("--out", type=Path, help="folder for compare.png and analysis.json")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(handler=cmd_analyse)
+
+
+def cmd_analyse(args: argparse.Namespace) -> int:
+    from marabunta.analysis import compare
+
+    if args.omega0 is not None and not args.omega0 > 0:
+        raise UsageError(f"--omega0 must be positive, got {args.omega0}")
+    if args.transient < 0:
+        raise UsageError(f"--transient must be >= 0, got {args.transient}")
+    results = compare.analyse_runs(args.paths, transient=args.transient)
+    if args.omega0 is None:
+        fit = compare.fit_omega0(results, mapping=args.mapping)
+    else:
+        fit = compare.Fit(args.omega0, math.nan, math.nan, len(results), args.mapping)
+    out = args.out or (args.paths[0] if args.paths[0].is_dir() else args.paths[0].parent)
+    png = compare.plot_comparison(results, fit, out / "compare.png")
+    runs = []
+    for r in results:
+        pred = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, fit.mapping)
+        lti = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, "lti")
+        runs.append(
+            {
+                "path": str(r.path),
+                "run_id": r.run_id,
+                "k": r.k,
+                "frequency_hz": r.frequency,
+                "N": r.n_followers,
+                **r.response.to_json(),
+                "predicted_H2_over_N": pred,
+                "lti_H2_over_N": lti,
+            }
+        )
+    result = {"runs": runs, "fit": fit.to_json(), "plot": str(png)}
+    (out / "analysis.json").write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{'run':<28} {'k':>3} {'f (Hz)':>8} {'H^2':>7} {'H^2/N':>7} {'pred':>7} {'LTI':>7}")
+    for r in runs:
+        print(
+            f"{r['run_id'][:28]:<28} {r['k']:>3} {r['frequency_hz']:>8g} {r['H2']:>7.3f} "
+            f"{r['H2_over_N']:>7.3f} {r['predicted_H2_over_N']:>7.3f} {r['lti_H2_over_N']:>7.3f}"
+        )
+    if args.omega0 is None:
+        print(
+            f"fitted omega0 = {fit.omega0:.4g} ± {fit.sigma:.2g} rad/s "
+            f"({fit.mapping} mapping, {fit.n_runs} runs, RSS {fit.rss:.3g})"
+        )
+    print(f"plot: {png}", file=sys.stdout)
+    return 0
