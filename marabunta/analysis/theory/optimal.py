@@ -85,7 +85,7 @@ def default_ks(model: str, n: int) -> IntArray:
     """The degrees scanned for ``model``: all valid ones, except for ``random``.
 
     Every random-regular degree costs ``samples`` graph generations and
-    eigendecompositions, so there the scan is every valid k up to 32, then about 24
+    eigendecompositions, so there the scan is every valid k up to 32, then about 16
     log-spaced valid degrees, plus k = N (all-to-all).
     """
     ks = graphs.model_ks(model, n)
@@ -93,7 +93,7 @@ def default_ks(model: str, n: int) -> IntArray:
         return ks
     low = ks[ks <= 32]
     high = ks[ks > 32]
-    targets = np.geomspace(high[0], high[-1], 24)
+    targets = np.geomspace(high[0], high[-1], 16)
     picked = {int(high[np.abs(np.log(high) - np.log(t)).argmin()]) for t in targets}
     picked.add(int(ks[-1]))
     return np.array(sorted({*map(int, low), *picked}), dtype=np.int64)

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 from numpy.typing import ArrayLike, NDArray
 
 from marabunta.analysis.theory import graphs
@@ -82,6 +83,7 @@ __all__ = [
     "h2_ring",
     "h2_ring_sweep",
     "h2_spectral",
+    "leader_spectral_measure",
     "model_spectrum",
     "response_dense",
 ]
@@ -296,6 +298,27 @@ class SymmetrisedSpectrum:
         return out
 
 
+def leader_spectral_measure(w_sym: FloatArray, leader: int = 0) -> tuple[FloatArray, FloatArray]:
+    """Eigenvalues μ_m of a symmetric matrix and the weights ``p_m = V_ℓm²`` of node ℓ.
+
+    Only the leader's row of the eigenvectors is needed, so instead of a full
+    eigendecomposition: Householder tridiagonalisation ``W = Q T Qᵀ`` (LAPACK
+    ``sytrd``, lower, leader permuted to index 0, whose reflectors leave ``e_0``
+    fixed, so ``V_0m = U_0m``), then the tridiagonal eigenproblem ``T = U Λ Uᵀ``
+    (``stemr``, O(N²)).  About 3× faster than ``eigh`` with eigenvectors.
+    """
+    m = w_sym.shape[0]
+    order = np.concatenate([[leader], np.delete(np.arange(m), leader)])
+    a = np.asfortranarray(w_sym[np.ix_(order, order)])
+    if m == 1:
+        return a[0].copy(), np.ones(1)
+    _, d, e, _, info = scipy.linalg.lapack.dsytrd(a, lower=1, overwrite_a=1)
+    if info != 0:  # pragma: no cover - LAPACK failure
+        raise AnalysisError(f"tridiagonalisation failed (LAPACK info {info})")
+    mu, u = scipy.linalg.eigh_tridiagonal(d, e)
+    return mu, u[0] ** 2
+
+
 def eig_spectrum(adjacency: Any, leader: int = 0) -> NormalSpectrum | SymmetrisedSpectrum:
     """One symmetric eigendecomposition of an undirected graph, ready for many ω."""
     a = graphs.as_adjacency(adjacency)
@@ -305,8 +328,8 @@ def eig_spectrum(adjacency: Any, leader: int = 0) -> NormalSpectrum | Symmetrise
     a = 0.5 * (a + a.T)
     w = consensus_matrix(a)
     if _is_symmetric(w):
-        mu, v = scipy.linalg.eigh(0.5 * (w + w.T), driver="evd")
-        mu_nz, p_nz, p0 = _split_zero_modes(mu, v[ell] ** 2)
+        mu, p = leader_spectral_measure(0.5 * (w + w.T), ell)
+        mu_nz, p_nz, p0 = _split_zero_modes(mu, p)
         return NormalSpectrum(mu_nz, p_nz, p0, float(w[ell, ell]))
     d = _degrees(a)
     r = 1.0 / np.sqrt(d)
