@@ -124,3 +124,39 @@ def test_cli_missing_file_and_bad_flag(tmp_path: Path) -> None:
     assert len(proc.stderr.strip().splitlines()) == 1
     proc = run_cli("run", "--config")
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_k_auto_picks_k_star_from_the_theory(write_config) -> None:
+    from marabunta.analysis.theory import response
+
+    slow = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 3.0})
+    slow["leader"]["frequency"] = 0.005
+    cfg = config.load(write_config(slow))
+    assert cfg.k_resolved == 10 and cfg.neighbours == frozenset(set(range(11)) - {3})
+    fast = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 3.0})
+    fast["leader"]["frequency"] = 0.5
+    cfg = config.load(write_config(fast))
+    assert cfg.k_resolved == 2 and cfg.neighbours == frozenset({2, 4})
+    # the choice is the argmax of the linear response over the even ring degrees
+    choice = cfg.k_auto
+    assert choice is not None and choice["omega_model"] == pytest.approx(2 * 3.14159265 * 0.5 / 3)
+    import numpy as np
+
+    h2 = response.h2_ring_sweep(10, np.arange(2, 11, 2), np.array([choice["omega_model"]]))
+    assert int(np.arange(2, 11, 2)[np.argmax(h2[:, 0])]) == 2
+    assert set(choice["H2_over_N"]) == {2, 4, 6, 8, 10}
+
+
+def test_k_auto_needs_omega0_and_a_leader_frequency(write_config) -> None:
+    data = base_config(3, network={"kind": "ring", "k": "auto"})
+    with pytest.raises(ConfigError) as info:
+        config.load(write_config(data))
+    assert info.value.key == "network.omega0"
+    del data["leader"]
+    data["network"]["omega0"] = 3.0
+    with pytest.raises(ConfigError) as info:
+        config.load(write_config(data))
+    assert info.value.key == "leader.frequency"
+    data["network"]["k"] = "many"
+    with pytest.raises(ConfigError, match=r"network.k: must be an integer or one of 'auto'"):
+        config.load(write_config(data))

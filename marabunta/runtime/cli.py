@@ -10,8 +10,12 @@ import sys
 import time
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from marabunta.errors import UsageError
+
+if TYPE_CHECKING:
+    from marabunta.runtime.swarm import SwarmSpec
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -136,9 +140,9 @@ def _progress_printer() -> object:
     return show
 
 
-def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
-    from marabunta.analysis.plots import plot_headings
-    from marabunta.runtime.swarm import SwarmSpec, run_swarm
+def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -> SwarmSpec:
+    """The validated spec of one swarm run of the command line's grid."""
+    from marabunta.runtime.swarm import SwarmSpec
 
     spec = SwarmSpec(
         out=out,
@@ -151,6 +155,14 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         seed=args.seed,
     )
     spec.check()
+    return spec
+
+
+def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
+    from marabunta.analysis.plots import plot_headings
+    from marabunta.runtime.swarm import run_swarm
+
+    spec = _swarm_spec(args, out, k, frequency)
     if not args.json:
         print(
             f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
@@ -176,20 +188,10 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
 
 
 def cmd_swarm(args: argparse.Namespace) -> int:
-    from marabunta.runtime.swarm import SwarmSpec
-
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
     grid = [(k, f) for f in args.frequency for k in args.k]
     for k, f in grid:  # validate the whole grid before running any of it
-        SwarmSpec(
-            out=out,
-            robots=args.robots,
-            k=k,
-            frequency=f,
-            periods=args.periods,
-            settle=args.settle,
-            speedup=args.speedup,
-        ).check()
+        _swarm_spec(args, out, k, f)
     if len(grid) == 1:
         result = _swarm_once(args, out, *grid[0])
         if args.json:

@@ -1,0 +1,113 @@
+"""The experimental metric from logs: H_i = (1/T)∫cos(θ_i − θ_L)dt, H² = Σ H_i², H²/N."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from marabunta.analysis.experiment import default_window, load_run, response
+from marabunta.errors import LogFormatError
+from marabunta.runtime.logs import JsonlWriter
+
+
+def write_robot(
+    folder: Path,
+    rid: int,
+    role: str,
+    t: np.ndarray,
+    heading: np.ndarray,
+    frequency: float = 0.05,
+    k: int = 2,
+) -> Path:
+    path = folder / f"robot-{rid}.jsonl"
+    with JsonlWriter(path, fsync_interval=0) as w:
+        w.write(
+            {
+                "type": "header",
+                "run_id": "synthetic",
+                "robot_id": rid,
+                "role": role,
+                "k": k,
+                "config": {"leader": {"frequency": frequency}, "network": {"kind": "ring", "k": k}},
+            }
+        )
+        for n, (ti, hi) in enumerate(zip(t, heading, strict=True)):
+            wrapped = (hi + math.pi) % (2 * math.pi) - math.pi
+            w.write(
+                {
+                    "type": "tick",
+                    "n": n,
+                    "t_wall": float(ti),
+                    "t_mono": float(ti),
+                    "heading": float(wrapped),
+                }
+            )
+    return path
+
+
+def synthetic_run(folder: Path, lags: dict[int, float], f: float = 0.05, T: float = 100.0):
+    t = 1000.0 + np.arange(0, T, 0.1)
+    theta_l = 0.3 + 2 * math.pi * f * (t - t[0])
+    write_robot(folder, 0, "leader", t, theta_l, f)
+    for rid, lag in lags.items():
+        # followers tick out of phase with the leader, as real robots do
+        tf = t + 0.037 * rid
+        write_robot(folder, rid, "follower", tf, 0.3 + 2 * math.pi * f * (tf - t[0]) - lag, f)
+    return load_run(folder)
+
+
+def test_constant_lags_give_their_cosines(tmp_path: Path) -> None:
+    lags = {1: 0.1, 2: 0.5, 3: 1.2, 4: 2.5, 5: math.pi}
+    run = synthetic_run(tmp_path, lags)
+    resp = response(run)
+    for rid, lag in lags.items():
+        assert resp.H_i[rid] == pytest.approx(math.cos(lag), abs=1e-4)
+    assert resp.H2 == pytest.approx(sum(math.cos(v) ** 2 for v in lags.values()), abs=1e-3)
+    assert resp.H2_over_N == pytest.approx(resp.H2 / 5)
+    assert resp.periods == pytest.approx(round(resp.periods))  # whole leader periods
+
+
+def test_default_window_is_whole_periods_at_the_end(tmp_path: Path) -> None:
+    run = synthetic_run(tmp_path, {1: 0.2}, f=0.03, T=120.0)
+    t0, t1 = default_window(run)
+    assert (t1 - t0) * 0.03 == pytest.approx(3.0)
+    assert t1 == pytest.approx(min(tr.span[1] for tr in run.tracks.values()))
+
+
+def test_manifest_window_is_used(tmp_path: Path) -> None:
+    synthetic_run(tmp_path, {1: 0.2, 2: 0.4})
+    (tmp_path / "run.json").write_text(json.dumps({"window": {"t_start": 1010, "t_end": 1050}}))
+    run = load_run(tmp_path)
+    resp = response(run)
+    assert (resp.t_start, resp.t_end) == (1010, 1050)
+    assert resp.periods == pytest.approx(2.0)
+
+
+def test_a_sinusoidal_lag_averages(tmp_path: Path) -> None:
+    t = np.arange(0, 200, 0.05)
+    lead = 2 * math.pi * 0.05 * t
+    write_robot(tmp_path, 0, "leader", t, lead)
+    write_robot(tmp_path, 1, "follower", t, lead - 0.8 * np.sin(2 * math.pi * 0.1 * t))
+    resp = response(load_run(tmp_path), t_start=0.0, t_end=200.0)
+    # (1/T)∫cos(a sin x) = J0(a)
+    from scipy.special import j0
+
+    assert resp.H_i[1] == pytest.approx(float(j0(0.8)), abs=1e-3)
+
+
+def test_runs_need_one_leader_and_headers(tmp_path: Path) -> None:
+    t = np.arange(0, 10, 0.1)
+    write_robot(tmp_path, 1, "follower", t, t)
+    with pytest.raises(LogFormatError, match="exactly one leader"):
+        load_run(tmp_path)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "robot-0.jsonl").write_text('{"type": "tick", "t_wall": 1, "heading": 0}\n')
+    with pytest.raises(LogFormatError, match="no header"):
+        load_run(bad)
+    with pytest.raises(LogFormatError, match="no such"):
+        load_run(tmp_path / "missing")
