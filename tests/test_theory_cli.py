@@ -133,3 +133,29 @@ def test_figure_1_left_writes_csv_and_png(capsys: pytest.CaptureFixture[str], tm
     assert str(csv_path) in out and "%" in err  # progress on stderr
     header = csv_path.read_text().splitlines()[0].split(",")
     assert header[0] == "omega" and "H2_k2048" in header
+
+
+def test_figure_1_right_and_2_top_left_small(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """The figure code paths on small sizes (the real sizes run in minutes)."""
+    monkeypatch.setattr(figures, "FIG1_RIGHT_NS", (64, 128))
+    monkeypatch.setattr(
+        figures,
+        "fig2_models",
+        lambda: [
+            ("ring", "ring", 48),
+            ("mesh", "mesh", 48),
+            ("cave", "caveman", 47),
+            ("random", "random", 48),
+        ],
+    )
+    monkeypatch.setattr(figures, "FIG2_RANDOM_SAMPLES", 1)
+    seen: list[float] = []
+    paths = figures.run_figure("1-right", tmp_path, lambda f, _m: seen.append(f))
+    assert [p.suffix for p in paths] == [".csv", ".csv", ".png"]
+    assert seen and max(seen) == pytest.approx(1.0)
+    fit_rows = (tmp_path / "figure_1_right_fit.csv").read_text().splitlines()
+    assert fit_rows[0].startswith("N,K0,gamma") and fit_rows[-1].startswith("pooled")
+    paths = figures.run_figure("2-top-left", tmp_path, lambda f, _m: None)
+    rows = (tmp_path / "figure_2_top_left.csv").read_text().splitlines()
+    assert {r.split(",")[0] for r in rows[1:]} == {"ring", "mesh", "caveman", "random"}
+    assert paths[-1].stat().st_size > 1000

@@ -254,9 +254,10 @@ def figure_2_top_left(out: Path, progress: Progress) -> list[Path]:
     data = _write_csv(out / "figure_2_top_left.csv", ["model", "N", "omega", "k_star"], rows)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
-    markers = ["o", "s", "^", "d"]
-    for (label, kst), mk in zip(results.items(), markers, strict=True):
-        ax.loglog(omega, kst, mk, ms=2.5, label=label, alpha=0.8)
+    styles = [("o", 2.5, True), ("s", 4.5, False), ("^", 3.5, True), ("D", 6.0, False)]
+    for (label, kst), (mk, ms, filled) in zip(results.items(), styles, strict=True):
+        face = None if filled else "none"
+        ax.loglog(omega, kst, mk, ms=ms, mfc=face, mew=0.7, label=label, alpha=0.85)
     ax.set_xlabel(r"$\omega / \omega_0$")
     ax.set_ylabel(r"$k^*$")
     ax.set_title("Optimal degree by network model")
