@@ -46,6 +46,27 @@ def test_circulant_h2_matches_response_engine() -> None:
     assert np.allclose(np.sum(np.abs(h) ** 2, axis=1), ours, rtol=1e-9)
 
 
+def test_circulant_h2_matches_engine_weighted_ring() -> None:
+    """On the constraint (rows sum to zero) the profile is a degree-normalised weighted ring."""
+    response = pytest.importorskip("marabunta.analysis.theory.response")
+    rng = np.random.default_rng(11)
+    for n in (9, 16):
+        c = _random_profile(rng, n)
+        first_row = np.zeros(n + 1)
+        d = np.minimum(np.arange(1, n + 1), n + 1 - np.arange(1, n + 1))
+        first_row[1:] = c[d - 1]
+        omega = np.array([0.02, 0.5])
+        ours = [wt.h2_circulant(c, n, om) for om in omega]
+        assert np.allclose(response.h2_circulant(first_row, omega), ours, rtol=1e-9)
+
+
+def test_unweighted_k_star_agrees_with_the_fallback() -> None:
+    n, omega = 64, 0.05
+    ks = [*range(2, n, 2), n]
+    ours = [wt.h2_circulant(wt.heaviside_profile(n, k), n, omega) for k in ks]
+    assert wt.unweighted_k_star(n, omega) == ks[int(np.argmax(ours))]
+
+
 def test_heaviside_profile_is_the_unweighted_ring() -> None:
     n = 12
     for k in (2, 4, 8, 12):
