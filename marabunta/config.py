@@ -99,6 +99,9 @@ class NetworkSection:
     neighbours: list[int] | None = None
     ttl: float = 1.5  # s without news before a neighbour leaves the consensus
     omega0: float | None = None  # effective agent frequency (rad/s), for k: auto
+    # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
+    # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
+    auto_metric: Literal["lti", "phase"] = "lti"
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
@@ -232,6 +235,7 @@ def _auto_k(cfg: RobotConfig) -> int:
         n_followers=len(cfg.ids) - 1,
         frequency_hz=cfg.leader.frequency,
         omega0=cfg.network.omega0,
+        metric=cfg.network.auto_metric,
     )
     _set(cfg, "k_auto", choice)
     return int(choice["k"])

@@ -160,3 +160,14 @@ def test_k_auto_needs_omega0_and_a_leader_frequency(write_config) -> None:
     data["network"]["k"] = "many"
     with pytest.raises(ConfigError, match=r"network.k: must be an integer or one of 'auto'"):
         config.load(write_config(data))
+
+
+def test_k_auto_phase_metric_follows_the_heading_experiment(write_config) -> None:
+    data = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 3.7})
+    data["leader"]["frequency"] = 0.08
+    assert config.load(write_config(data)).k_resolved == 10  # the paper's linear H²
+    data["network"]["auto_metric"] = "phase"
+    cfg = config.load(write_config(data))
+    assert cfg.k_resolved == 2  # the nonlinear followers slip at k = 10
+    assert cfg.k_auto is not None and cfg.k_auto["metric"] == "phase"
+    assert cfg.k_auto["H2_over_N"][2] > cfg.k_auto["H2_over_N"][10] + 0.3

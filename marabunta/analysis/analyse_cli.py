@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("paths", nargs="+", type=Path, help="run folders, or folders holding runs")
     p.add_argument(
         "--mapping",
-        choices=["phase", "lti"],
+        choices=["phase", "ramp", "phasor", "real", "lti"],
         default="phase",
         help="how the LTI response maps to the measured H_i (docs/experiment-vs-theory.md)",
     )
@@ -48,6 +48,9 @@ def cmd_analyse(args: argparse.Namespace) -> int:
         raise UsageError(f"--omega0 must be positive, got {args.omega0}")
     if args.transient < 0:
         raise UsageError(f"--transient must be >= 0, got {args.transient}")
+    for path in args.paths:
+        if not path.exists():
+            raise UsageError(f"{path}: no such run folder or log file")
     results = compare.analyse_runs(args.paths, transient=args.transient)
     if args.omega0 is None:
         fit = compare.fit_omega0(results, mapping=args.mapping)

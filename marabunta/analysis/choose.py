@@ -25,8 +25,14 @@ def model_frequency(frequency_hz: float, omega0: float) -> float:
     return 2.0 * math.pi * frequency_hz / omega0
 
 
-def choose_ring_k(n_followers: int, frequency_hz: float, omega0: float | None) -> dict[str, Any]:
-    """The optimal even ring degree k* for N followers; a dict that the log header records."""
+def choose_ring_k(
+    n_followers: int, frequency_hz: float, omega0: float | None, metric: str = "lti"
+) -> dict[str, Any]:
+    """The optimal even ring degree k* for N followers; a dict that the log header records.
+
+    ``metric`` "lti" maximises the paper's H²(2πf/ω0); "phase" maximises the predicted
+    heading-consensus metric (Σ H_i² with H_i the steady cos of each follower's lag).
+    """
     if omega0 is None:
         raise Invalid(
             "network.omega0",
@@ -39,11 +45,18 @@ def choose_ring_k(n_followers: int, frequency_hz: float, omega0: float | None) -
 
     ks = np.arange(2, n_followers + 1, 2)
     omega = model_frequency(frequency_hz, omega0)
-    h2 = response.h2_ring_sweep(n_followers, ks, np.array([omega]))[:, 0]
+    if metric == "phase":
+        from marabunta.analysis.compare import predict_h2n
+
+        h2 = np.array([predict_h2n(n_followers, int(k), frequency_hz, omega0) for k in ks])
+        h2 *= n_followers
+    else:
+        h2 = response.h2_ring_sweep(n_followers, ks, np.array([omega]))[:, 0]
     best = int(ks[int(np.argmax(h2))])
     choice = {
         "k": best,
         "model": "ring",
+        "metric": metric,
         "n_followers": n_followers,
         "frequency_hz": frequency_hz,
         "omega0": omega0,

@@ -27,7 +27,9 @@ from marabunta.errors import AnalysisError, LogFormatError
 
 log = logging.getLogger(__name__)
 
-MAPPINGS = ("phase", "lti")
+#: "phase" (default), "ramp", "phasor", "real": see theory.simulate.predicted_H_i;
+#: "lti": the paper's |h_i|² read at ω = 2πf/ω0, for comparison.
+MAPPINGS = ("phase", "ramp", "phasor", "real", "lti")
 
 
 @dataclass
@@ -129,35 +131,43 @@ def predict_h2n(
 def fit_omega0(
     results: Sequence[RunResult],
     mapping: str = "phase",
-    bounds: tuple[float, float] = (0.05, 500.0),
+    bounds: tuple[float, float] = (0.2, 200.0),
 ) -> Fit:
-    """Least-squares ω0 (rad/s) matching predicted to measured H²/N over the runs."""
-    from scipy.optimize import least_squares
+    """Least-squares ω0 (rad/s) matching predicted to measured H²/N over the runs.
+
+    The cost is one-dimensional and, across the lock/slip transition, neither convex
+    nor smooth: a log-spaced scan finds the basin, a bounded Brent search refines it
+    between the scan's neighbours, and the Jacobian for σ is a central difference
+    of 1% in ω0 (wider than the cost's small-scale roughness).
+    """
+    from scipy.optimize import minimize_scalar
 
     if not results:
         raise AnalysisError("fitting omega0 needs at least one run")
     measured = np.array([r.h2n for r in results])
 
-    def residuals(p: np.ndarray) -> np.ndarray:
-        w0 = math.exp(float(p[0]))
+    def residuals(log_w0: float) -> np.ndarray:
+        w0 = math.exp(log_w0)
         pred = [predict_h2n(r.n_followers, r.k, r.frequency, w0, mapping) for r in results]
         return np.asarray(pred) - measured
 
+    def cost(log_w0: float) -> float:
+        return float(np.sum(residuals(log_w0) ** 2))
+
     lo, hi = (math.log(b) for b in bounds)
-    # coarse scan first: the residual is not convex in ω0 across the lock/slip transition
-    grid = np.linspace(lo, hi, 61)
-    costs = [float(np.sum(residuals(np.array([g])) ** 2)) for g in grid]
-    start = float(grid[int(np.argmin(costs))])
-    sol = least_squares(residuals, x0=[start], bounds=([lo], [hi]), x_scale=[1.0], diff_step=1e-4)
-    omega0 = math.exp(float(sol.x[0]))
-    rss = float(np.sum(sol.fun**2))
+    grid = np.linspace(lo, hi, 31)  # 26% steps in ω0
+    costs = [cost(float(g)) for g in grid]
+    i = int(np.argmin(costs))
+    a, b = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, grid.size - 1)])
+    best = minimize_scalar(cost, bounds=(a, b), method="bounded", options={"xatol": 1e-4})
+    x = float(best.x) if best.fun <= costs[i] else float(grid[i])
+    omega0 = math.exp(x)
+    rss = cost(x)
     n = len(results)
-    jtj = float(sol.jac[:, 0] @ sol.jac[:, 0])
-    if n > 1 and jtj > 0:
-        sigma_log = math.sqrt(rss / (n - 1) / jtj)
-        sigma = omega0 * sigma_log
-    else:
-        sigma = math.inf
+    h = 0.01
+    jac = (residuals(x + h) - residuals(x - h)) / (2 * h)
+    jtj = float(jac @ jac)
+    sigma = omega0 * math.sqrt(rss / (n - 1) / jtj) if n > 1 and jtj > 0 else math.inf
     return Fit(omega0, sigma, rss, n, mapping)
 
 
