@@ -476,27 +476,41 @@ def h2_ring_sweep(
     half = np.arange(1, m // 2 + 1)
     p = np.where(2 * half == m, 1.0, 2.0) / m
     out = np.empty((ks_arr.size, x.size))
-    x2 = x * x
-    # q = 1/(ω² + μ²) for one k and a chunk of ω lives in a reused buffer sized for L2
-    w_chunk = int(max(1, min(x.size, RING_CHUNK_BYTES // (8 * max(1, half.size)))))
-    buf = np.empty((w_chunk, half.size))
-    sums = np.empty((x.size, 5))
+    sweep = _RowSweep(x, half.size)
     done = 0
     for idx, mu in _ring_mu_blocks(n, ks_arr, block):
         feats = _features(mu, np.broadcast_to(p, mu.shape), -1.0)
-        mu2 = mu * mu
         for row, i in enumerate(idx):
-            for ws in range(0, x.size, w_chunk):
-                we = min(ws + w_chunk, x.size)
-                q = buf[: we - ws]
-                np.add(x2[ws:we, None], mu2[row], out=q)
-                np.reciprocal(q, out=q)
-                np.matmul(q, feats[row], out=sums[ws:we])
-            out[i] = _assemble(x, sums, 1.0 / m, -1.0)
+            out[i] = sweep.h2(mu[row], feats[row], 1.0 / m, -1.0)
         done += idx.size
         if progress is not None:
             progress(done / ks_arr.size, f"ring N={n}: {done}/{ks_arr.size} degrees")
     return out
+
+
+class _RowSweep:
+    """H² of many spectra on one ω grid, with q = 1/(ω² + μ²) in a reused buffer.
+
+    The buffer holds one spectrum × a chunk of ω (:data:`RING_CHUNK_BYTES`, about a
+    core's L2 cache); the five spectral sums are one small GEMM per chunk.
+    """
+
+    def __init__(self, x: FloatArray, n_modes: int) -> None:
+        self.x = x
+        self.x2 = x * x
+        self.chunk = int(max(1, min(x.size, RING_CHUNK_BYTES // (8 * max(1, n_modes)))))
+        self.buf = np.empty((self.chunk, n_modes))
+        self.sums = np.empty((x.size, 5))
+
+    def h2(self, mu: FloatArray, feats: FloatArray, p0: float, s: float) -> FloatArray:
+        mu2 = mu * mu
+        for ws in range(0, self.x.size, self.chunk):
+            we = min(ws + self.chunk, self.x.size)
+            q = self.buf[: we - ws]
+            np.add(self.x2[ws:we, None], mu2, out=q)
+            np.reciprocal(q, out=q)
+            np.matmul(q, feats, out=self.sums[ws:we])
+        return _assemble(self.x, self.sums, p0, s)
 
 
 # --------------------------------------------------------------------------- models
@@ -508,8 +522,16 @@ def h2_mesh_sweep(
     """H² of the 2D torus (N + 1 = L²) for every k: shape (len(ks), len(ω))."""
     x, _ = _omega(omega, omega0)
     m = int(n_followers) + 1
-    mu = graphs.mesh_eigenvalues(m, ks)[:, 1:]  # drop the μ = 0 mode (0, 0)
-    return h2_spectral(mu, 1.0 / m, x, zero_weight=1.0 / m)
+    ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
+    out = np.empty((ks_arr.size, x.size))
+    sweep = _RowSweep(x, m - 1)
+    p = np.full(m - 1, 1.0 / m)
+    for start in range(0, ks_arr.size, 16):
+        sl = slice(start, start + 16)
+        mu = graphs.mesh_eigenvalues(m, ks_arr[sl])[:, 1:]  # drop the μ = 0 mode (0, 0)
+        for row, i in enumerate(range(ks_arr.size)[sl]):
+            out[i] = sweep.h2(mu[row], _features(mu[row], p, -1.0), 1.0 / m, -1.0)
+    return out
 
 
 DEFAULT_SAMPLES = 10
