@@ -146,7 +146,10 @@ def test_phase_mapping_beats_the_alternatives(noiseless_sweep: sm.SweepResult) -
     best = np.max(_mapping_error(noiseless_sweep, "phase"), axis=1)
     for mapping in ("ramp", "phasor", "real"):
         other = np.max(_mapping_error(noiseless_sweep, mapping), axis=1)
-        assert np.all(best < other), mapping
+        # At 0.02 Hz every follower is locked and "phase" equals "ramp" to O(x^3).
+        assert np.all(best <= other + 1e-3), mapping
+        if mapping != "ramp":
+            assert np.all(best < other), mapping
     # Near the all-to-all threshold the linear ramp misses the loss of lock.
     assert _mapping_error(noiseless_sweep, "ramp")[1, -1] > 0.15
 

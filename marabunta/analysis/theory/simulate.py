@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import solve_ivp, trapezoid
+from scipy.integrate import solve_ivp
 from scipy.optimize import root
 
 from marabunta.analysis.theory import graphs, response
@@ -383,47 +383,52 @@ def _arg_jacobian(phi: FloatArray, a_fr: FloatArray, cols: NDArray[np.intp], n: 
     return np.imag(dz / z[:, None])
 
 
-def _phase_locked(
-    a: FloatArray, leader: int, x: float, s_transient: float, s_window: float
-) -> FloatArray:
+def _phase_locked(a: FloatArray, leader: int, x: float, s_window: float) -> FloatArray:
     """H_i of the continuous, noise-free protocol in the leader's rotating frame.
 
     In s = omega0 t: d phi_i/ds = x - arg(sum_j a_ij e^{i(phi_i - phi_j)}), from phi = 0
-    (everybody aligned, as in the simulation).  After the transient a Newton solve
-    polishes the locked state; if there is none nearby, cos phi is averaged over
-    the window (slipping followers).
+    (everybody aligned, as in the simulation).  After 10 / lambda_min (the slowest
+    linear relaxation) a Newton solve polishes the locked state; if there is none
+    nearby the followers slip and cos phi is averaged over ``s_window`` by
+    integrating d I_i/ds = cos phi_i alongside.
     """
     n = a.shape[0]
     followers = np.delete(np.arange(n), leader)
-    _, _, sub = _lag_profile(a, leader)
+    _, lam, sub = _lag_profile(a, leader)
     h = np.zeros(followers.size)
     if sub.size == 0:
         return h
     pos = np.searchsorted(followers, sub)
     a_fr = a[sub]
-    cols = sub
+    m = sub.size
 
     def rhs(_s: float, phi: FloatArray) -> FloatArray:
-        return x - _arg_drive(phi, a_fr, cols, n)
+        return x - _arg_drive(phi, a_fr, sub, n)
 
-    sol = solve_ivp(rhs, (0.0, s_transient), np.zeros(sub.size), rtol=1e-8, atol=1e-10)
+    s_tr = 10.0 / float(np.min(lam))
+    sol = solve_ivp(rhs, (0.0, s_tr), np.zeros(m), rtol=1e-8, atol=1e-10)
     phi_t = sol.y[:, -1]
     fix = root(
-        lambda p: _arg_drive(p, a_fr, cols, n) - x,
+        lambda p: _arg_drive(p, a_fr, sub, n) - x,
         phi_t,
-        jac=lambda p: _arg_jacobian(p, a_fr, cols, n),
+        jac=lambda p: _arg_jacobian(p, a_fr, sub, n),
         method="hybr",
     )
-    if fix.success and np.max(np.abs(fix.x - phi_t)) < 0.05:
-        stable = np.all(np.linalg.eigvals(_arg_jacobian(fix.x, a_fr, cols, n)).real > 0)
-        if stable:
+    # hybr can report "no progress" on an already-exact root: judge by the residual.
+    residual = np.max(np.abs(_arg_drive(fix.x, a_fr, sub, n) - x))
+    if residual < 1e-9 and np.max(np.abs(fix.x - phi_t)) < 0.05:
+        jac = _arg_jacobian(fix.x, a_fr, sub, n)
+        if np.all(np.linalg.eigvals(jac).real > 0):
             h[pos] = np.cos(fix.x)
             return h
-    grid = np.linspace(s_transient, s_transient + s_window, max(2001, int(40 * s_window) + 1))
+
+    def rhs_avg(_s: float, y: FloatArray) -> FloatArray:
+        return np.concatenate([x - _arg_drive(y[:m], a_fr, sub, n), np.cos(y[:m])])
+
     sol = solve_ivp(
-        rhs, (s_transient, grid[-1]), phi_t, t_eval=grid, rtol=1e-8, atol=1e-10, max_step=1.0
+        rhs_avg, (0.0, s_window), np.concatenate([phi_t, np.zeros(m)]), rtol=1e-8, atol=1e-10
     )
-    h[pos] = trapezoid(np.cos(sol.y), grid, axis=1) / s_window
+    h[pos] = sol.y[m:, -1] / s_window
     return h
 
 
@@ -476,8 +481,7 @@ def predicted_H_i(
         elif mapping == "ramp":
             out[i] = np.where(reach, np.cos(x * tau_hat), 0.0)
         else:
-            transient = default_transient(a, fi, omega0, latency, leader)
-            out[i] = _phase_locked(a, leader, x, omega0 * transient, omega0 * periods / fi)
+            out[i] = _phase_locked(a, leader, x, omega0 * periods / fi)
     return out.reshape(*f.shape, n_f)
 
 
