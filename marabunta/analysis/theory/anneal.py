@@ -45,6 +45,7 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -299,6 +300,28 @@ def cluster_summary(A: ArrayLike) -> dict[str, object]:
 # --------------------------------------------------------------------------- figure
 
 
+def _component_layout(g: Any) -> dict[int, FloatArray]:
+    """Each component on its own circle (cliques show as complete polygons), components
+    spread on a ring, largest first; radius grows with the component size."""
+    import networkx as nx
+
+    comps = sorted(nx.connected_components(g), key=len, reverse=True)
+    pos: dict[int, FloatArray] = {}
+    if len(comps) == 1:
+        return {int(v): p for v, p in nx.circular_layout(g).items()}
+    for c, nodes in enumerate(comps):
+        angle = 2 * np.pi * c / len(comps)
+        centre = 1.6 * np.array([np.cos(angle), np.sin(angle)])
+        members = sorted(nodes)
+        r = 0.2 + 0.12 * len(members)
+        for i, v in enumerate(members):
+            a = 2 * np.pi * i / len(members) + np.pi / 2
+            pos[int(v)] = centre + (0 if len(members) == 1 else r) * np.array(
+                [np.cos(a), np.sin(a)]
+            )
+    return pos
+
+
 def figure_2_bottom(
     out: Path,
     progress: Progress,
@@ -348,7 +371,7 @@ def figure_2_bottom(
     fig, axes = plt.subplots(nrow, ncol, figsize=(4 * ncol, 4 * nrow), squeeze=False)
     for ax, om, r in zip(axes.flat, omegas, results, strict=False):
         g = nx.from_numpy_array(r.adjacency)
-        pos = nx.spring_layout(g, seed=seed, k=1.2 / np.sqrt(n_agents))
+        pos = _component_layout(g)
         nx.draw_networkx(g, pos=pos, ax=ax, node_size=160, node_color="tab:blue", with_labels=False)
         ax.set_title(f"ω = {om:g}:  ⟨k⟩ = {r.mean_degree:.2f}")
         ax.set_axis_off()
