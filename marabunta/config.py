@@ -128,6 +128,9 @@ def _body_default() -> BackendSection:
 class LogSection:
     dir: str = "logs"
     fsync_interval: float = 1.0  # s between fsyncs (0 = never); flushes happen every tick
+    # rx records for every accepted frame ("all": clock offsets between every pair of
+    # robots) or only for the configured neighbours' frames (smaller logs in big swarms)
+    rx: Literal["all", "neighbours"] = "all"
 
     def check(self) -> None:
         if self.fsync_interval < 0:

@@ -24,7 +24,7 @@ from marabunta.runtime.logs import JsonlWriter, read_records
 from marabunta.runtime.robot import RobotRuntime
 
 
-def make_swarm(tmp_path: Path, n: int, k: int, frequency: float, channel: str):
+def make_swarm(tmp_path: Path, n: int, k: int, frequency: float, channel: str, rx: str = "all"):
     """n runtimes on one virtual channel sharing a manual clock (lock-step, no sleeps)."""
     clock = ManualClock()
     key = keys.generate_key(tmp_path / "swarm.key", overwrite=True)
@@ -37,6 +37,7 @@ def make_swarm(tmp_path: Path, n: int, k: int, frequency: float, channel: str):
             leader={"frequency": frequency, "initial_heading": 0.0},
             network={"kind": "ring", "k": k},
             comms={"backend": "virtual", "settings": {"channel": channel}},
+            log={"dir": "logs", "rx": rx},
         )
         cfg = config.from_mapping(data, source=f"robot{rid}.yaml", base_dir=tmp_path)
         bus = registry.open_bus("virtual", rid, cfg.comms_options)
@@ -118,6 +119,7 @@ def test_log_records_carry_both_clocks(tmp_path: Path) -> None:
         "neighbours": None,
         "ttl": 1.5,
         "omega0": None,
+        "auto_metric": "lti",
     }
     assert head["version"] and "t_mono" in head and "t_wall" in head
     ticks = [r for r in recs if r["type"] == "tick"]
@@ -255,3 +257,19 @@ def test_fixed_rate_loop_does_not_drift(tmp_path: Path, write_config) -> None:
         assert tn == pytest.approx(r["n"] * 0.02 + r["late"] - ticks[0]["late"], abs=1e-6)
     assert len(ticks) + summary.overruns == 51
     assert bus.closed
+
+
+@pytest.mark.parametrize("rx", ["all", "neighbours"])
+def test_only_configured_neighbours_enter_the_table(tmp_path: Path, rx: str) -> None:
+    clock, rts = make_swarm(tmp_path, n=7, k=2, frequency=0.05, channel=uuid.uuid4().hex, rx=rx)
+    step_all(clock, rts, 1.0)
+    close_all(rts)
+    assert set(rts[3].table.fresh(clock.monotonic())) <= {2, 4}
+    recs = list(read_records(rts[3].writer.path))
+    senders = {r["from"] for r in recs if r["type"] == "rx"}
+    assert senders == ({0, 1, 2, 4, 5, 6} if rx == "all" else {2, 4})
+    footer = recs[-1]
+    from_neighbours = sum(1 for r in recs if r["type"] == "rx" and r["from"] in (2, 4))
+    assert from_neighbours >= 18
+    assert footer["rx"]["not_a_neighbour"] == footer["decoder"]["accepted"] - from_neighbours
+    assert rts[0].table.fresh(clock.monotonic()) == {}  # the leader listens to nobody

@@ -117,6 +117,8 @@ class RobotRuntime:
         self._stop_reason = ""
         self._t0 = 0.0
         self._known: set[int] = set()
+        self.log_all_rx = cfg.log.rx == "all"
+        self.rx_stats = {"not_a_neighbour": 0}
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -159,17 +161,22 @@ class RobotRuntime:
         if msg is None:
             return
         t_mono = self.clock.monotonic()
-        self.table.update(msg, t_rx=t_mono)
-        if msg.sender not in self._known:
-            self._known.add(msg.sender)
-            self._event("neighbour_joined", t_mono, robot=msg.sender)
-        # the hot path (one line per frame): formatted directly, same JSON as json.dumps;
-        # every number is an int or a finite float (the decoder rejects non-finite values)
-        self.writer.write_line(
-            f'{{"type":"rx","from":{msg.sender},"seq":{msg.seq},"epoch":{msg.epoch},'
-            f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{self.clock.wall()!r},'
-            f'"t_mono":{t_mono!r},"heading":{msg.heading!r}}}'
-        )
+        listened = msg.sender in self.behaviour.neighbours
+        if listened:
+            self.table.update(msg, t_rx=t_mono)
+            if msg.sender not in self._known:
+                self._known.add(msg.sender)
+                self._event("neighbour_joined", t_mono, robot=msg.sender)
+        else:
+            self.rx_stats["not_a_neighbour"] += 1
+        if listened or self.log_all_rx:
+            # the hot path (one line per frame): formatted directly, same JSON as json.dumps;
+            # every number is an int or a finite float (the decoder rejects non-finite values)
+            self.writer.write_line(
+                f'{{"type":"rx","from":{msg.sender},"seq":{msg.seq},"epoch":{msg.epoch},'
+                f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{self.clock.wall()!r},'
+                f'"t_mono":{t_mono!r},"heading":{msg.heading!r}}}'
+            )
 
     def _event(self, name: str, t_mono: float, **fields: Any) -> None:
         self.writer.write(
@@ -254,9 +261,9 @@ class RobotRuntime:
         the leader's rotation and every tick deadline count from it, so robots
         that share it share their schedule even if some started late.
         """
-        cpu0 = time.process_time()
         self.writer.write(self._header())
         self.writer.flush()
+        cpu0 = time.process_time()  # the loop's CPU, without the one-off header work
         period = self.period
         now = self.clock.monotonic()
         self._t0 = t0 = now if start is None else start
@@ -305,6 +312,7 @@ class RobotRuntime:
                 "lateness_real_s": s.lateness_stats(self.clock.speedup),
                 "stop_reason": s.stop_reason,
                 "decoder": dict(self.decoder.stats),
+                "rx": dict(self.rx_stats),
                 "bus": dict(self.bus.stats),
                 "body": dict(self.body.stats),
             }
