@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from marabunta.analysis.theory import anneal as an
+from marabunta.analysis.theory import response
 from marabunta.errors import AnalysisError
 
 
@@ -40,7 +41,6 @@ def test_objective_matches_per_leader_solves(p: float, omega: float) -> None:
 
 
 def test_objective_matches_response_engine() -> None:
-    response = pytest.importorskip("marabunta.analysis.theory.response")
     rng = np.random.default_rng(5)
     A = _random_graph(rng, 8, 0.6)
     while np.any(A.sum(axis=1) == 0):

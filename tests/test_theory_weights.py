@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from marabunta.analysis.theory import response
 from marabunta.analysis.theory import weights as wt
 from marabunta.errors import AnalysisError
 
@@ -33,7 +34,6 @@ def test_circulant_h2_matches_dense(n: int, omega: float) -> None:
 
 
 def test_circulant_h2_matches_response_engine() -> None:
-    response = pytest.importorskip("marabunta.analysis.theory.response")
     n = 24
     omega = np.array([0.01, 0.3, 2.0])
     # Distance weights are not degree-normalised, so compare with the engine on the
@@ -48,7 +48,6 @@ def test_circulant_h2_matches_response_engine() -> None:
 
 def test_circulant_h2_matches_engine_weighted_ring() -> None:
     """On the constraint (rows sum to zero) the profile is a degree-normalised weighted ring."""
-    response = pytest.importorskip("marabunta.analysis.theory.response")
     rng = np.random.default_rng(11)
     for n in (9, 16):
         c = _random_profile(rng, n)

@@ -67,6 +67,7 @@ import scipy.fft as sfft
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
+from marabunta.analysis.theory import response
 from marabunta.errors import AnalysisError
 
 log = logging.getLogger(__name__)
@@ -312,8 +313,7 @@ def unweighted_k_star(
 ) -> int:
     """k*(omega) of the unweighted ring (even k <= k_max, and k = N).
 
-    Uses the response engine's ring sweep when it is present, otherwise the
-    circulant formula on Heaviside profiles.
+    Uses the response engine's ring sweep (``response.h2_ring_sweep``).
     """
     n_followers = _check_n(n_followers)
     omega = _check_omega(omega)
@@ -327,21 +327,8 @@ def unweighted_k_star(
 
 
 def _ring_sweep(n_followers: int, ks: Sequence[int], omega: float, omega0: float) -> FloatArray:
-    if omega0 == 1.0:
-        try:
-            from marabunta.analysis.theory import response
-        except ImportError:
-            response = None
-        if response is not None and hasattr(response, "h2_ring_sweep"):
-            out = np.asarray(response.h2_ring_sweep(n_followers, list(ks), np.array([omega])))
-            if out.shape in ((len(ks), 1), (1, len(ks)), (len(ks),)):
-                return out.reshape(len(ks))
-    return np.array(
-        [
-            h2_circulant(heaviside_profile(n_followers, k, omega0), n_followers, omega, omega0)
-            for k in ks
-        ]
-    )
+    """Unweighted ring H^2 for each k, from the response engine's blocked ring sweep."""
+    return response.h2_ring_sweep(n_followers, list(ks), np.array([omega]), omega0)[:, 0]
 
 
 # --------------------------------------------------------------------------- optimiser
