@@ -79,39 +79,48 @@ class SimBody(Body):
         self.t0 = clock()
         self.steps = 0  # sub-steps integrated since t0 (integer: no drift from summing dt)
         self.stats = {"substeps": 0, "saturated": 0}
-        self._noise = np.empty((0, 2))
+        self._noise: list[tuple[float, float]] = []
 
     # -- physics -------------------------------------------------------------
-    def _wheel_noise(self) -> tuple[float, float]:
-        if self.options.wheel_noise == 0.0:
-            return 0.0, 0.0
-        if not len(self._noise):
-            self._noise = self.rng.normal(0.0, self.options.wheel_noise, size=(256, 2))
-        (n_r, n_l), self._noise = self._noise[0], self._noise[1:]
-        return float(n_r), float(n_l)
+    def _noise_pair(self) -> tuple[float, float]:
+        """The next sub-step's wheel-speed noise (drawn from the seeded generator in blocks)."""
+        if not self._noise:
+            block = self.rng.normal(0.0, self.options.wheel_noise, size=(512, 2))
+            self._noise = [tuple(p) for p in block.tolist()][::-1]
+        return self._noise.pop()
 
     def _advance(self, now: float) -> None:
         o = self.options
-        half_l = 0.5 * o.wheel_base
-        r_max = o.max_wheel_speed / half_l
         due = math.floor((now - self.t0) / o.substep + 1e-9)
-        while self.steps < due:
-            r = wrap(self.target_heading - self.theta) / o.time_constant
-            if abs(r) > r_max:
-                r = math.copysign(r_max, r)
-                self.stats["saturated"] += 1
-            v_lim = o.max_wheel_speed - abs(r) * half_l
-            v = min(max(self.target_speed, -v_lim), v_lim)
-            n_r, n_l = self._wheel_noise()
-            v_r = min(max(v + r * half_l + n_r, -o.max_wheel_speed), o.max_wheel_speed)
-            v_l = min(max(v - r * half_l + n_l, -o.max_wheel_speed), o.max_wheel_speed)
-            dt = o.substep
-            self.theta = wrap(self.theta + (v_r - v_l) / o.wheel_base * dt)
-            v_fwd = 0.5 * (v_r + v_l)
-            self.x += v_fwd * math.cos(self.theta) * dt
-            self.y += v_fwd * math.sin(self.theta) * dt
-            self.steps += 1
-            self.stats["substeps"] += 1
+        if self.steps >= due:
+            return
+        # locals: this loop is the body's whole per-tick cost
+        dt, tau, base, v_max = o.substep, o.time_constant, o.wheel_base, o.max_wheel_speed
+        half_l = 0.5 * base
+        r_max = v_max / half_l
+        noisy = o.wheel_noise != 0.0
+        target, speed = self.target_heading, self.target_speed
+        theta, x, y = self.theta, self.x, self.y
+        cos, sin, pi, two_pi = math.cos, math.sin, math.pi, 2.0 * math.pi
+        saturated = 0
+        for _ in range(due - self.steps):
+            r = ((target - theta + pi) % two_pi - pi) / tau
+            if r > r_max or r < -r_max:
+                r = r_max if r > 0 else -r_max
+                saturated += 1
+            v_lim = v_max - abs(r) * half_l
+            v = v_lim if speed > v_lim else (-v_lim if speed < -v_lim else speed)
+            n_r, n_l = self._noise_pair() if noisy else (0.0, 0.0)
+            v_r = min(max(v + r * half_l + n_r, -v_max), v_max)
+            v_l = min(max(v - r * half_l + n_l, -v_max), v_max)
+            theta = (theta + (v_r - v_l) / base * dt + pi) % two_pi - pi
+            v_fwd = 0.5 * (v_r + v_l) * dt
+            x += v_fwd * cos(theta)
+            y += v_fwd * sin(theta)
+        self.stats["substeps"] += due - self.steps
+        self.stats["saturated"] += saturated
+        self.steps = due
+        self.theta, self.x, self.y = theta, x, y
 
     # -- Body interface --------------------------------------------------------
     def pose(self) -> Pose:

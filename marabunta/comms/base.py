@@ -124,6 +124,12 @@ class Bus(ABC):
     def recv(self, timeout: float | None = None) -> bytes | None:
         """Next frame heard; ``None`` blocks, ``0`` polls; ``None`` is returned on timeout."""
 
+    def recv_timed(self, timeout: float | None = None) -> tuple[bytes, float | None] | None:
+        """Like :meth:`recv`, with the frame's arrival time on the wall clock (s) if the
+        backend knows it (kernel timestamps), else ``None``: the caller then stamps it."""
+        data = self.recv(timeout)
+        return None if data is None else (data, None)
+
     @abstractmethod
     def _close(self) -> None:
         """Release the backend's resources; called once by :meth:`close`."""

@@ -30,6 +30,7 @@ import logging
 import selectors
 import socket
 import struct
+import sys
 import threading
 import time
 from typing import Literal
@@ -44,6 +45,10 @@ DEFAULT_GROUP = "239.255.77.77"
 """Administratively scoped (RFC 2365) group: never routed off a site."""
 DEFAULT_PORT = 47800
 MAX_DATAGRAM = 65535
+_SO_TIMESTAMPNS = 35  # Linux <asm-generic/socket.h>; not exported by Python's socket module
+_SCM_TIMESTAMPNS = _SO_TIMESTAMPNS
+_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
+_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 64
 
 Mode = Literal["multicast", "broadcast", "unicast"]
 
@@ -163,6 +168,13 @@ class UdpBus(Bus):
         elif opts.mode == "broadcast":
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             sock.bind((opts.broadcast_address, opts.port))
+        self._timestamps = False
+        if sys.platform.startswith("linux"):
+            # kernel receive timestamps: exact arrival times even when the robot loop
+            # drains its socket only once per tick
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._timestamps = True
         self._selector.register(sock, selectors.EVENT_READ)
         self._selector.register(self._wake_r, selectors.EVENT_READ)
 
@@ -199,6 +211,11 @@ class UdpBus(Bus):
 
     def recv(self, timeout: float | None = None) -> bytes | None:
         """Next datagram; wait up to ``timeout`` seconds (``None`` = until one or close)."""
+        got = self.recv_timed(timeout)
+        return None if got is None else got[0]
+
+    def recv_timed(self, timeout: float | None = None) -> tuple[bytes, float | None] | None:
+        """Next datagram with the kernel's arrival time (wall clock, s) where available."""
         with self._state_lock:
             self._require_open()
             self._readers += 1
@@ -211,11 +228,23 @@ class UdpBus(Bus):
             if release:
                 self._release()
 
-    def _recv(self, timeout: float | None) -> bytes | None:
+    def _read(self) -> tuple[bytes, float | None]:
+        if not self._timestamps:
+            n = self._sock.recv_into(self._buf)
+            return bytes(self._buf[:n]), None
+        n, ancdata, _flags, _addr = self._sock.recvmsg_into([self._buf], _ANC_SIZE)
+        stamp = None
+        for level, kind, data in ancdata:
+            if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(data) >= 16:
+                sec, nsec = _TIMESPEC.unpack_from(data)
+                stamp = sec + nsec * 1e-9
+        return bytes(self._buf[:n]), stamp
+
+    def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
         while True:
             try:
-                n = self._sock.recv_into(self._buf)
+                got = self._read()
             except (BlockingIOError, InterruptedError):
                 pass
             except OSError as err:
@@ -226,7 +255,7 @@ class UdpBus(Bus):
                 log.debug("robot %d: recv error ignored: %s", self.robot_id, err)
             else:
                 self.stats["received"] += 1
-                return bytes(self._buf[:n])
+                return got
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:
                 return None

@@ -32,16 +32,16 @@ class Clock:
         """Log time (s since the epoch): S× real time since the origin."""
         return self.origin_wall + self.speedup * (time.time() - self.origin_wall)
 
-    def real_seconds(self, dt: float) -> float:
-        """Real seconds that ``dt`` of clock time take."""
-        return dt / self.speedup
-
     def sleep(self, dt: float) -> None:
         if dt > 0:
             time.sleep(dt / self.speedup)
 
-    def waited(self, dt: float) -> None:
-        """Called after a blocking wait of ``dt`` clock seconds timed out (real time passed)."""
+    def at_real_wall(self, stamp: float) -> tuple[float, float]:
+        """(monotonic, wall) clock times of an event stamped ``stamp`` on the real wall clock
+        (e.g. a kernel receive timestamp)."""
+        now_real = time.time()
+        ago = max(0.0, now_real - stamp) * self.speedup
+        return self.monotonic() - ago, self.wall() - ago
 
 
 class ManualClock(Clock):
@@ -64,11 +64,8 @@ class ManualClock(Clock):
         if dt > 0:
             self.t += dt
 
-    def real_seconds(self, dt: float) -> float:
-        return 0.0  # never block: time only moves through waited()/advance()
-
-    def waited(self, dt: float) -> None:
-        self.t += max(0.0, dt)
+    def at_real_wall(self, stamp: float) -> tuple[float, float]:
+        return self.t, self.wall()  # no real time here: the event is "now"
 
     def advance(self, dt: float) -> None:
         self.t += dt

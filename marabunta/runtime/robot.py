@@ -44,9 +44,10 @@ from marabunta.runtime.logs import JsonlWriter
 
 log = logging.getLogger(__name__)
 
-#: Frames handled per wait before the loop checks its deadline again.
-MAX_FRAMES_PER_WAIT = 256
+#: Most frames handled per tick (a flood cannot stall the loop).
+MAX_FRAMES_PER_WAIT = 4096
 LOG_FORMAT = 1
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 
 
 def make_behaviour(cfg: RobotConfig) -> Behaviour:
@@ -156,11 +157,15 @@ class RobotRuntime:
             "python": platform.python_version(),
         }
 
-    def _on_frame(self, data: bytes) -> None:
+    def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
+        """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
         msg = self.decoder.decode(data)
         if msg is None:
             return
-        t_mono = self.clock.monotonic()
+        if stamp is None:
+            t_mono, t_wall = self.clock.monotonic(), self.clock.wall()
+        else:
+            t_mono, t_wall = self.clock.at_real_wall(stamp)
         listened = msg.sender in self.behaviour.neighbours
         if listened:
             self.table.update(msg, t_rx=t_mono)
@@ -174,7 +179,7 @@ class RobotRuntime:
             # every number is an int or a finite float (the decoder rejects non-finite values)
             self.writer.write_line(
                 f'{{"type":"rx","from":{msg.sender},"seq":{msg.seq},"epoch":{msg.epoch},'
-                f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{self.clock.wall()!r},'
+                f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{t_wall!r},'
                 f'"t_mono":{t_mono!r},"heading":{msg.heading!r}}}'
             )
 
@@ -190,27 +195,25 @@ class RobotRuntime:
         )
 
     def poll(self) -> int:
-        """Handle the frames already queued on the bus (bounded); return how many."""
+        """Handle the frames queued on the bus (bounded); return how many."""
         for n in range(MAX_FRAMES_PER_WAIT):
-            data = self.bus.recv(0.0)
-            if data is None:
+            got = self.bus.recv_timed(0.0)
+            if got is None:
                 return n
-            self._on_frame(data)
+            self._on_frame(*got)
         return MAX_FRAMES_PER_WAIT
 
     def _wait_until(self, deadline: float) -> None:
-        """Receive frames until the clock reaches ``deadline``, then drain what is queued."""
-        clock = self.clock
-        while not self._stop:
-            remaining = deadline - clock.monotonic()
-            if remaining <= 0:
-                self.poll()
-                return
-            data = self.bus.recv(clock.real_seconds(remaining))
-            if data is None:
-                clock.waited(remaining)
-            else:
-                self._on_frame(data)
+        """Sleep until ``deadline``, then handle every frame that arrived meanwhile.
+
+        One wake-up per tick whatever the swarm size: frames queue in the socket and
+        carry kernel arrival times, so nothing is lost in timing by reading them late,
+        and the consensus uses exactly the frames received before the tick.
+        """
+        remaining = deadline - self.clock.monotonic()
+        if remaining > 0 and not self._stop:
+            self.clock.sleep(remaining)
+        self.poll()
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
@@ -267,10 +270,13 @@ class RobotRuntime:
         period = self.period
         now = self.clock.monotonic()
         self._t0 = t0 = now if start is None else start
-        n = max(0, math.ceil((now - t0) / period))  # a late starter joins the schedule
+        # Robots sharing an origin tick asynchronously, as in the paper: each at its own
+        # phase (golden-ratio spread of the robot id), never all at the same instant.
+        offset = 0.0 if start is None else (self.cfg.robot.id * GOLDEN) % 1.0 * period
+        n = max(0, math.ceil((now - t0 - offset) / period))  # a late starter joins the schedule
         try:
             while not self._stop:
-                deadline = t0 + n * period
+                deadline = t0 + offset + n * period
                 self._wait_until(deadline)
                 if self._stop:
                     break
@@ -280,12 +286,13 @@ class RobotRuntime:
                     missed = int(lateness // period)
                     self.summary.overruns += missed
                     n += missed
+                    deadline += missed * period
                     lateness -= missed * period
                 self.tick(now, lateness)
                 if on_tick is not None:
                     on_tick(self.summary.ticks)
                 n += 1
-                if duration is not None and now - t0 >= duration - 1e-9:
+                if duration is not None and deadline + period > t0 + duration + 1e-9:
                     self._stop_reason = self._stop_reason or "duration reached"
                     break
         finally:
