@@ -269,3 +269,25 @@ def test_parse_peer() -> None:
     for bad in ("127.0.0.1", "127.0.0.1:0", "127.0.0.1:x", ":1", "host:1"):
         with pytest.raises(ValueError):
             parse_peer(bad)
+
+
+def test_recv_timed_carries_kernel_arrival_times(open_many: Callable[..., list[UdpBus]]) -> None:
+    a, b = open_many(2, group=random_group(), port=free_port())
+    a.send(b"warm-up")  # the kernel turns timestamping on asynchronously
+    time.sleep(0.05)
+    while b.recv(0.2) is not None:
+        pass
+    sent = []
+    for i in range(3):
+        sent.append(time.time())
+        a.send(bytes([i]) * 8)
+        time.sleep(0.1)
+    got = [b.recv_timed(1.0) for _ in range(3)]
+    read_at = time.time()
+    for t_sent, item in zip(sent, got, strict=True):
+        assert item is not None
+        _data, stamp = item
+        assert stamp is not None
+        # stamped on arrival, not when read (up to 0.3 s later)
+        assert t_sent - 0.001 <= stamp <= t_sent + 0.05 < read_at
+    assert [g[0] for g in got if g] == [bytes([i]) * 8 for i in range(3)]

@@ -24,7 +24,7 @@ def slow_all_to_all(tmp_path_factory):
 
 
 def test_all_to_all_follows_a_slow_leader(slow_all_to_all) -> None:
-    swarm, run, resp = slow_all_to_all
+    _swarm, run, resp = slow_all_to_all
     assert sorted(run.tracks) == list(range(11))
     assert run.leader_id == 0 and run.k == 10
     assert len(resp.H_i) == 10
