@@ -80,10 +80,11 @@ def cmd_analyse(args: argparse.Namespace) -> int:
         print(json.dumps(result))
         return 0
     print(f"{'run':<28} {'k':>3} {'f (Hz)':>8} {'H^2':>7} {'H^2/N':>7} {'pred':>7} {'LTI':>7}")
-    for r in runs:
+    for row in runs:
         print(
-            f"{r['run_id'][:28]:<28} {r['k']:>3} {r['frequency_hz']:>8g} {r['H2']:>7.3f} "
-            f"{r['H2_over_N']:>7.3f} {r['predicted_H2_over_N']:>7.3f} {r['lti_H2_over_N']:>7.3f}"
+            f"{row['run_id'][:28]:<28} {row['k']:>3} {row['frequency_hz']:>8g} "
+            f"{row['H2']:>7.3f} {row['H2_over_N']:>7.3f} {row['predicted_H2_over_N']:>7.3f} "
+            f"{row['lti_H2_over_N']:>7.3f}"
         )
     if args.omega0 is None:
         print(

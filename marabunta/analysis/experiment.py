@@ -153,7 +153,8 @@ def load_run(paths: Sequence[str | Path] | str | Path) -> RunData:
     """Load the logs of one run (a directory, or the robots' files)."""
     items = [paths] if isinstance(paths, (str, Path)) else list(paths)
     tracks: dict[int, RobotTrack] = {}
-    for f in log_files(items):
+    files = log_files(items)
+    for f in files:
         tr = load_track(f)
         if tr.robot_id in tracks:
             raise LogFormatError(f"{f}: robot {tr.robot_id} appears twice in this run")
@@ -167,7 +168,7 @@ def load_run(paths: Sequence[str | Path] | str | Path) -> RunData:
     follower_hdr = next((tr.header for i, tr in tracks.items() if i != leaders[0]), lead.header)
     net = (follower_hdr.get("config") or {}).get("network", {})
     manifest: dict[str, Any] = {}
-    folders = {f.parent for f in log_files(items)}
+    folders = {f.parent for f in files}
     if len(folders) == 1 and (m := next(iter(folders)) / "run.json").exists():
         try:
             manifest = json.loads(m.read_text())
