@@ -48,7 +48,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
     s.add_argument(
-        "--k", type=int, nargs="+", default=[10], help="ring neighbours (k = N-1: all-to-all)"
+        "--k",
+        type=int,
+        nargs="+",
+        default=None,
+        help="ring neighbours (default: the largest even k, all-to-all for odd N; k = N-1 is all)",
     )
     s.add_argument(
         "--frequency",
@@ -189,7 +193,8 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
 
 def cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
-    grid = [(k, f) for f in args.frequency for k in args.k]
+    ks = args.k or [max(2, (args.robots - 1) // 2 * 2)]
+    grid = [(k, f) for f in args.frequency for k in ks]
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
     if len(grid) == 1:
@@ -213,7 +218,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
         return 0
-    ks = sorted(set(args.k))
+    ks = sorted(set(ks))
     print("H^2/N      " + "".join(f"  k={k:<5}" for k in ks))
     for f in args.frequency:
         row = {r["k"]: r["H2_over_N"] for r in results if r["frequency_hz"] == f}
