@@ -106,3 +106,24 @@ def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path
     # robots that are not 5's neighbours never used it
     far = [r for r in read_records(swarm.log_dir / "robot-8.jsonl") if r["type"] == "tick"]
     assert all(5 not in r["nbrs"] for r in far)
+
+
+def test_grid_then_analyse_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "grid"
+    proc = run_cli(
+        "swarm", "--robots", "5", "--k", "2", "4", "--frequency", "0.05", "--periods", "1",
+        "--settle", "5", "--speedup", "20", "--out", str(out),
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "k=2" in proc.stdout and "k=4" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted(r["k"] for r in summary["runs"]) == [2, 4]
+    assert all(len(r["H_i"]) == 4 for r in summary["runs"])
+    proc = run_cli("analyse", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    measured = {r["k"]: r["H2_over_N"] for r in result["runs"]}
+    # analyse measures the same window the swarm did (the run manifest)
+    assert measured == {r["k"]: pytest.approx(r["H2_over_N"]) for r in summary["runs"]}
+    assert 0.5 < result["fit"]["omega0"] < 50 and result["fit"]["omega0_sigma"] > 0
+    assert (out / "compare.png").exists()
