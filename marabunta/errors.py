@@ -14,6 +14,8 @@ need to catch these::
     ├── CodecError                 base of wire-format problems
     │   └── DecodeError            one received frame was rejected (carries ``reason``)
     ├── BodyError                  the robot body (simulated or real driver) failed
+    ├── LogWriteError              a run log cannot be written (the runtime names log.dir)
+    ├── SwarmError                 a mock-swarm robot process failed to start or finish
     ├── LogFormatError             a run log cannot be read by the analysis tools
     └── AnalysisError              a theory or analysis computation cannot be done as asked
 
@@ -72,6 +74,14 @@ class DecodeError(CodecError):
 
 class BodyError(MarabuntaError):
     """The robot body (simulator or hardware driver) failed."""
+
+
+class LogWriteError(MarabuntaError):
+    """A run log cannot be created or written."""
+
+
+class SwarmError(MarabuntaError):
+    """A robot process of the mock swarm failed to start, crashed or hung."""
 
 
 class LogFormatError(MarabuntaError):

@@ -171,3 +171,12 @@ def test_k_auto_phase_metric_follows_the_heading_experiment(write_config) -> Non
     assert cfg.k_resolved == 2  # the nonlinear followers slip at k = 10
     assert cfg.k_auto is not None and cfg.k_auto["metric"] == "phase"
     assert cfg.k_auto["H2_over_N"][2] > cfg.k_auto["H2_over_N"][10] + 0.3
+
+
+def test_unwritable_log_dir_names_the_key(write_config, tmp_path: Path) -> None:
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("a file where the log folder should be")
+    path = write_config(base_config(3, log={"dir": str(blocker)}))
+    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert f"{path}: log.dir: cannot open log file" in proc.stderr

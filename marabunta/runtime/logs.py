@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from marabunta.errors import LogFormatError, MarabuntaError
+from marabunta.errors import LogFormatError, LogWriteError
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ class JsonlWriter:
                 self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644
             )
         except OSError as err:
-            raise MarabuntaError(f"cannot open log file {self.path}: {err.strerror}") from err
+            raise LogWriteError(f"cannot open log file {self.path}: {err.strerror}") from err
         self._pending: list[str] = []
         self.fsync_interval = fsync_interval
         self._last_sync = time.monotonic()

@@ -37,7 +37,7 @@ from marabunta.comms.base import Bus
 from marabunta.comms.codec import Decoder, StateSender
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
-from marabunta.errors import MarabuntaError
+from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
 from marabunta.geometry import Pose
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.logs import JsonlWriter
@@ -112,7 +112,11 @@ class RobotRuntime:
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
         path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
-        self.writer = JsonlWriter(path, fsync_interval=cfg.log.fsync_interval)
+        try:
+            self.writer = JsonlWriter(path, fsync_interval=cfg.log.fsync_interval)
+        except LogWriteError as err:
+            key = "log.dir" if log_path is None else ""
+            raise ConfigError(cfg.source, key, str(err)) from err
         self.summary = RunSummary(log_path=path)
         self._stop = False
         self._stop_reason = ""

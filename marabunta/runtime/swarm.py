@@ -31,7 +31,7 @@ from typing import Any
 
 from marabunta import config as config_mod
 from marabunta.comms import keys
-from marabunta.errors import MarabuntaError, UsageError
+from marabunta.errors import SwarmError, UsageError
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +165,7 @@ class Swarm:
             line = proc.stdout.readline() if ready else b""
             if line.strip() != b"ready":
                 self.terminate()
-                raise MarabuntaError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
+                raise SwarmError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
         # a moment for every robot to open its bus and body before the origin
         self.start_at = time.time() + 0.5
         for proc in self.procs.values():
@@ -204,7 +204,7 @@ class Swarm:
                 progress(min(1.0, max(0.0, self.elapsed() / self.spec.duration)), self.running())
             if time.time() > deadline:
                 self.terminate()
-                raise MarabuntaError("robots did not finish in time; terminated them")
+                raise SwarmError("robots did not finish in time; terminated them")
             time.sleep(poll)
         if progress is not None:
             progress(1.0, 0)
@@ -215,7 +215,7 @@ class Swarm:
         }
         if failed:
             rid, code = next(iter(failed.items()))
-            raise MarabuntaError(
+            raise SwarmError(
                 f"{len(failed)} robot(s) failed (robot {rid} exit {code}): {self._stderr_tail(rid)}"
             )
 
