@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import run_cli
 
+from marabunta.analysis.experiment import load_run
 from marabunta.runtime.logs import read_records
 from marabunta.runtime.swarm import Swarm, SwarmSpec, run_swarm
 
@@ -24,7 +25,7 @@ def slow_all_to_all(tmp_path_factory):
 
 
 def test_all_to_all_follows_a_slow_leader(slow_all_to_all) -> None:
-    _swarm, run, resp = slow_all_to_all
+    swarm, run, resp = slow_all_to_all
     assert sorted(run.tracks) == list(range(11))
     assert run.leader_id == 0 and run.k == 10
     assert len(resp.H_i) == 10
@@ -38,6 +39,10 @@ def test_all_to_all_follows_a_slow_leader(slow_all_to_all) -> None:
         assert tr.footer is not None and tr.footer["decoder"]["accepted"] > 100
         if tr.robot_id:
             assert tr.rx_count > 100
+    # one machine, one clock: the offsets estimated from the frames are ~0
+    aligned = load_run(swarm.log_dir, align="clocks")
+    assert aligned.offsets is not None and aligned.offsets.pairs == 55
+    assert max(abs(o) for o in aligned.offsets.offsets.values()) < 0.005
 
 
 def test_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path) -> None:

@@ -36,6 +36,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="seconds dropped at the start of each run before whole periods are cut",
     )
+    p.add_argument(
+        "--align",
+        choices=["auto", "clocks", "none"],
+        default="auto",
+        help="remove clock offsets estimated from rx records (auto: when robots ran on "
+        "several hosts)",
+    )
     p.add_argument("--out", type=Path, help="folder for compare.png and analysis.json")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=cmd_analyse)
@@ -51,7 +58,7 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     for path in args.paths:
         if not path.exists():
             raise UsageError(f"{path}: no such run folder or log file")
-    results = compare.analyse_runs(args.paths, transient=args.transient)
+    results = compare.analyse_runs(args.paths, transient=args.transient, align=args.align)
     if args.omega0 is None:
         fit = compare.fit_omega0(results, mapping=args.mapping)
     else:
@@ -72,6 +79,9 @@ def cmd_analyse(args: argparse.Namespace) -> int:
                 **r.response.to_json(),
                 "predicted_H2_over_N": pred,
                 "lti_H2_over_N": lti,
+                "clock_offsets": None
+                if r.clock_offsets is None
+                else {str(i): o for i, o in sorted(r.clock_offsets.items())},
             }
         )
     result = {"runs": runs, "fit": fit.to_json(), "plot": str(png)}

@@ -42,6 +42,7 @@ class RunResult:
     frequency: float
     n_followers: int
     response: Response
+    clock_offsets: dict[int, float] | None = None  # s, removed before measuring
 
     @property
     def h2n(self) -> float:
@@ -84,11 +85,13 @@ def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
     return sorted(found)
 
 
-def analyse_runs(paths: Iterable[str | Path], transient: float = 0.0) -> list[RunResult]:
-    """Load and measure every run found below ``paths``."""
+def analyse_runs(
+    paths: Iterable[str | Path], transient: float = 0.0, align: str = "auto"
+) -> list[RunResult]:
+    """Load and measure every run found below ``paths`` (``align``: see :func:`load_run`)."""
     out = []
     for d in find_run_dirs(paths):
-        run = load_run(d)
+        run = load_run(d, align=align)
         if run.network not in ("ring", "all") or run.k is None:
             log.warning("%s: not a ring run (network %r); skipped", d, run.network)
             continue
@@ -103,6 +106,7 @@ def analyse_runs(paths: Iterable[str | Path], transient: float = 0.0) -> list[Ru
                 run.frequency,
                 run.n_followers,
                 response(run, transient=transient),
+                None if run.offsets is None else run.offsets.offsets,
             )
         )
     if not out:

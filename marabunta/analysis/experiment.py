@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from marabunta.analysis.clocks import Offsets, estimate_offsets
 from marabunta.errors import LogFormatError
 from marabunta.runtime.logs import read_records
 
@@ -40,6 +41,8 @@ class RobotTrack:
     footer: dict[str, Any] | None = None
     rx_count: int = 0
     path: Path | None = None
+    #: per sender: (t_sent, t_wall at arrival) of every logged frame, for clock offsets
+    rx: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @property
     def span(self) -> tuple[float, float]:
@@ -57,6 +60,8 @@ class RunData:
     k: int | None = None
     network: str = ""
     manifest: dict[str, Any] = field(default_factory=dict)
+    #: clock offsets removed from the tracks (None: the logs' wall clocks were used as is)
+    offsets: Offsets | None = None
 
     @property
     def window(self) -> tuple[float, float] | None:
@@ -104,6 +109,7 @@ def load_track(path: str | Path) -> RobotTrack:
     t: list[float] = []
     h: list[float] = []
     rx = 0
+    rx_times: dict[int, tuple[list[float], list[float]]] = {}
     for rec in read_records(p):
         kind = rec["type"]
         if kind == "tick":
@@ -111,6 +117,9 @@ def load_track(path: str | Path) -> RobotTrack:
             h.append(rec["heading"])
         elif kind == "rx":
             rx += 1
+            sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
+            sent.append(rec["t_sent"])
+            arrived.append(rec["t_wall"])
         elif kind == "header":
             header = rec
         elif kind == "footer":
@@ -130,6 +139,7 @@ def load_track(path: str | Path) -> RobotTrack:
         footer=footer,
         rx_count=rx,
         path=p,
+        rx={j: (np.asarray(a), np.asarray(b)) for j, (a, b) in rx_times.items()},
     )
 
 
@@ -149,8 +159,16 @@ def log_files(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
-def load_run(paths: Sequence[str | Path] | str | Path) -> RunData:
-    """Load the logs of one run (a directory, or the robots' files)."""
+def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> RunData:
+    """Load the logs of one run (a directory, or the robots' files).
+
+    ``align``: "clocks" estimates each robot's clock offset from its rx records
+    (:mod:`marabunta.analysis.clocks`, the leader as reference) and removes it from
+    its tick times; "none" trusts the logs' wall clocks; "auto" aligns when the
+    robots ran on more than one host (one machine shares one clock).
+    """
+    if align not in ("auto", "clocks", "none"):
+        raise ValueError(f"align must be auto, clocks or none, got {align!r}")
     items = [paths] if isinstance(paths, (str, Path)) else list(paths)
     tracks: dict[int, RobotTrack] = {}
     files = log_files(items)
@@ -174,7 +192,19 @@ def load_run(paths: Sequence[str | Path] | str | Path) -> RunData:
             manifest = json.loads(m.read_text())
         except ValueError as err:
             raise LogFormatError(f"{m}: not JSON ({err})") from err
+    offsets = None
+    hosts = {tr.header.get("host") for tr in tracks.values()}
+    if align == "clocks" or (align == "auto" and len(hosts) > 1):
+        offsets = estimate_offsets(
+            {i: tr.rx for i, tr in tracks.items()}, sorted(tracks), reference=leaders[0]
+        )
+        for i, tr in tracks.items():
+            tr.t = tr.t - offsets.offsets[i]
+        log.info(
+            "clock offsets removed: %s (rms residual %.2g s)", offsets.offsets, offsets.rms_residual
+        )
     return RunData(
+        offsets=offsets,
         manifest=manifest,
         tracks=tracks,
         leader_id=leaders[0],
