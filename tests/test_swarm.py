@@ -106,7 +106,11 @@ def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path
         assert all(5 not in r["nbrs"] for r in after)
         lost = [r for r in recs if r["type"] == "event" and r["event"] == "neighbour_lost"]
         assert [r["robot"] for r in lost] == [5]
-        assert spec.ttl <= lost[0]["t_mono"] - last_rx <= spec.ttl + period + 0.05
+        # dropped at exactly the first tick after the TTL ran out (however late that tick)
+        t_lost = lost[0]["t_mono"]
+        assert t_lost - last_rx > spec.ttl
+        before = max(r["t_mono"] for r in ticks if r["t_mono"] < t_lost)
+        assert before - last_rx <= spec.ttl
         assert recs[-1]["type"] == "footer"
     # robots that are not 5's neighbours never used it
     far = [r for r in read_records(swarm.log_dir / "robot-8.jsonl") if r["type"] == "tick"]
