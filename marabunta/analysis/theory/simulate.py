@@ -157,15 +157,8 @@ def lock_threshold_hz(n_followers: int, omega0: float, latency: float = 0.0) -> 
 
 
 def _reachable(a: FloatArray, leader: int) -> NDArray[np.bool_]:
-    linked = (a + a.T) > 0
-    seen = np.zeros(a.shape[0], dtype=bool)
-    seen[leader] = True
-    frontier = seen.copy()
-    while frontier.any():
-        new = linked[:, frontier].any(axis=1) & ~seen
-        seen |= new
-        frontier = new
-    return seen
+    """Agents linked to the leader in either direction (the undirected component)."""
+    return response._reaches_leader(a + a.T, leader)
 
 
 def _lag_profile(a: FloatArray, leader: int) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
