@@ -60,6 +60,10 @@ def cmd_analyse(args: argparse.Namespace) -> int:
             raise UsageError(f"{path}: no such run folder or log file")
     results = compare.analyse_runs(args.paths, transient=args.transient, align=args.align)
     if args.omega0 is None:
+        print(
+            f"analyse: fitting omega0 to {len(results)} run(s), {args.mapping} mapping ...",
+            file=sys.stderr,
+        )
         fit = compare.fit_omega0(results, mapping=args.mapping)
     else:
         fit = compare.Fit(args.omega0, math.nan, math.nan, len(results), args.mapping)
