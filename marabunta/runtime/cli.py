@@ -112,8 +112,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     if start_at is not None:
-        while not runtime.stopping and time.time() < start_at:
-            time.sleep(min(0.05, start_at - time.time()))
+        while not runtime.stopping and (remaining := start_at - time.time()) > 0:
+            time.sleep(min(0.05, remaining))
     start = clock.origin_mono if start_at is not None else None
     summary = runtime.run(args.duration, start=start)
     late = summary.lateness_stats(clock.speedup)
