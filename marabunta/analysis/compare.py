@@ -12,6 +12,7 @@ comes from the Jacobian at the optimum, σ² = s²/(JᵀJ), s² = RSS/(n − 1).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Iterable, Sequence
@@ -114,10 +115,15 @@ def analyse_runs(
     return out
 
 
+@functools.lru_cache(maxsize=4096)
 def predict_h2n(
     n_followers: int, k: int, frequency_hz: float, omega0: float, mapping: str = "phase"
 ) -> float:
-    """Predicted experimental H²/N of a ring of N followers with degree k."""
+    """Predicted experimental H²/N of a ring of N followers with degree k.
+
+    Memoised: the ω0 fit, the plot and the report ask for the same points, and
+    repeated runs of one (k, f) share them.
+    """
     from marabunta.analysis.theory import graphs
     from marabunta.analysis.theory import response as lti
 
