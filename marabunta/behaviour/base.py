@@ -29,6 +29,10 @@ class Behaviour(ABC):
     #: Robot ids this behaviour listens to (empty = nobody, e.g. the leader).
     neighbours: frozenset[int] = frozenset()
 
+    def used(self, fresh: Mapping[int, Pose]) -> list[int]:
+        """The neighbour ids that count this tick: configured and fresh, sorted."""
+        return sorted(i for i in fresh if i in self.neighbours)
+
     @abstractmethod
     def step(self, t: float, own: Pose, neighbours: Mapping[int, Pose]) -> Command:
         """Return the command for this tick."""

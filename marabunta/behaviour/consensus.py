@@ -21,10 +21,6 @@ class HeadingConsensus(Behaviour):
         self.neighbours = frozenset(neighbours)
         self.cruise_speed = cruise_speed
 
-    def used(self, fresh: Mapping[int, Pose]) -> list[int]:
-        """The neighbour ids that enter the mean this tick (configured and fresh)."""
-        return sorted(i for i in fresh if i in self.neighbours)
-
     def step(self, t: float, own: Pose, neighbours: Mapping[int, Pose]) -> Command:
         mean = angular_mean(neighbours[i].heading for i in self.used(neighbours))
         return Command(own.heading if mean is None else mean, self.cruise_speed)

@@ -1,7 +1,7 @@
 """The robot process: a fixed-rate loop from network and sensors to actuators and logs.
 
-Each tick (period ΔT on the monotonic clock, deadlines ``t0 + n·ΔT`` so the loop
-never drifts; a tick that is more than one period late skips the missed
+Each tick (period ΔT on the monotonic clock, deadlines ``t0 + phase + n·ΔT`` so
+the loop never drifts; a tick that is more than one period late skips the missed
 deadlines instead of bursting):
 
 1. read the body's pose estimate and broadcast our own state;
@@ -9,9 +9,10 @@ deadlines instead of bursting):
 3. the behaviour computes the target; the body is commanded;
 4. one ``tick`` record is logged and the tick's records are written.
 
-Between ticks the loop waits on the bus until the next deadline, so every
-frame is timestamped when it arrives (``rx`` records, for clock-offset
-estimation later).  Malformed frames are counted by the decoder and dropped.
+Between ticks the loop sleeps; at each deadline it drains the frames queued on
+the bus, stamped with their arrival time (the kernel's on UDP), so ``rx``
+records and TTLs are exact with one wake-up per tick.  Malformed frames are
+counted by the decoder and dropped.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import os
 import platform
 import resource
 import time
-from collections.abc import Callable
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ log = logging.getLogger(__name__)
 #: Most frames handled per tick (a flood cannot stall the loop).
 MAX_FRAMES_PER_WAIT = 4096
 LOG_FORMAT = 1
+LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 
 
@@ -71,12 +73,13 @@ class RunSummary:
     ticks: int = 0
     overruns: int = 0
     cpu_s: float = 0.0
-    lateness: list[float] = field(default_factory=list)
+    #: lateness of the most recent ticks (bounded: a robot may run for weeks)
+    lateness: deque[float] = field(default_factory=lambda: deque(maxlen=LATENESS_WINDOW))
     stop_reason: str = ""
     log_path: Path | None = None
 
     def lateness_stats(self, speedup: float) -> dict[str, float]:
-        """Tick lateness in *real* seconds: p50, p99, max."""
+        """Tick lateness in *real* seconds over the last ticks kept: p50, p99, max."""
         if not self.lateness:
             return {"p50": 0.0, "p99": 0.0, "max": 0.0}
         late = np.asarray(self.lateness) / speedup
@@ -121,7 +124,6 @@ class RobotRuntime:
         self._stop = False
         self._stop_reason = ""
         self._t0 = 0.0
-        self._known: set[int] = set()
         self.log_all_rx = cfg.log.rx == "all"
         self.rx_stats = {"not_a_neighbour": 0}
 
@@ -172,9 +174,9 @@ class RobotRuntime:
             t_mono, t_wall = self.clock.at_real_wall(stamp)
         listened = msg.sender in self.behaviour.neighbours
         if listened:
+            joined = msg.sender not in self.table
             self.table.update(msg, t_rx=t_mono)
-            if msg.sender not in self._known:
-                self._known.add(msg.sender)
+            if joined:
                 self._event("neighbour_joined", t_mono, robot=msg.sender)
         else:
             self.rx_stats["not_a_neighbour"] += 1
@@ -226,13 +228,12 @@ class RobotRuntime:
         t_wall = self.clock.wall()
         self.bus.send(self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9)))
         for lost in self.table.expire(now):
-            self._known.discard(lost)
             self._event("neighbour_lost", now, robot=lost)
         fresh: dict[int, Pose] = {
             rid: Pose(e.state.x, e.state.y, e.state.heading)
             for rid, e in self.table.fresh(now).items()
         }
-        used = sorted(i for i in fresh if i in self.behaviour.neighbours)
+        used = self.behaviour.used(fresh)
         cmd = self.behaviour.step(t, pose, fresh)
         self.body.command(cmd.heading, cmd.speed)
         self.writer.write(
@@ -260,7 +261,6 @@ class RobotRuntime:
         duration: float | None = None,
         *,
         start: float | None = None,
-        on_tick: Callable[[int], None] | None = None,
     ) -> RunSummary:
         """Run until ``duration`` clock seconds after ``start`` or :meth:`request_stop`.
 
@@ -293,8 +293,6 @@ class RobotRuntime:
                     deadline += missed * period
                     lateness -= missed * period
                 self.tick(now, lateness)
-                if on_tick is not None:
-                    on_tick(self.summary.ticks)
                 n += 1
                 if duration is not None and deadline + period > t0 + duration + 1e-9:
                     self._stop_reason = self._stop_reason or "duration reached"
