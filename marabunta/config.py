@@ -257,11 +257,7 @@ def _resolve_backends(cfg: RobotConfig) -> None:
             known = ", ".join(reg.names())
             raise Invalid(f"{section}.backend", f"must be one of {known}, got {sec.backend!r}")
         try:
-            opts_cls = (
-                reg.options_class(sec.backend)
-                if section == "comms"
-                else (reg.get_body(sec.backend).Options)
-            )
+            opts_cls = reg.options_class(sec.backend)
         except UserError as err:
             raise Invalid(f"{section}.backend", str(err)) from err
         _set(cfg, attr, schema.build(opts_cls, sec.settings, f"{section}.settings"))

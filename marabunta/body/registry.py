@@ -37,6 +37,11 @@ def get_body(name: str) -> type[Body]:
     return cls
 
 
+def options_class(name: str) -> type[Any]:
+    """The settings dataclass of body backend ``name`` (as the comms registry has)."""
+    return get_body(name).Options
+
+
 def open_body(
     name: str,
     robot_id: int,
