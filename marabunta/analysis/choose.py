@@ -48,11 +48,10 @@ def choose_ring_k(
     if metric == "phase":
         from marabunta.analysis.compare import predict_h2n
 
-        h2 = np.array([predict_h2n(n_followers, int(k), frequency_hz, omega0) for k in ks])
-        h2 *= n_followers
-    else:
-        h2 = response.h2_ring_sweep(n_followers, ks, np.array([omega]))[:, 0]
-    best = int(ks[int(np.argmax(h2))])
+        h2n = np.array([predict_h2n(n_followers, int(k), frequency_hz, omega0) for k in ks])
+    else:  # the vectorised sweep: one pass over every k, also for large swarms
+        h2n = response.h2_ring_sweep(n_followers, ks, np.array([omega]))[:, 0] / n_followers
+    best = int(ks[int(np.argmax(h2n))])
     choice = {
         "k": best,
         "model": "ring",
@@ -61,7 +60,7 @@ def choose_ring_k(
         "frequency_hz": frequency_hz,
         "omega0": omega0,
         "omega_model": omega,
-        "H2_over_N": {int(k): float(v) / n_followers for k, v in zip(ks, h2, strict=True)},
+        "H2_over_N": {int(k): float(v) for k, v in zip(ks, h2n, strict=True)},
     }
     log.info(
         "k: auto chose k* = %d for N = %d followers, leader %.4g Hz, omega0 = %.4g rad/s",

@@ -181,9 +181,7 @@ def fit_omega0(
     return Fit(omega0, sigma, rss, n, mapping)
 
 
-def plot_comparison(
-    results: Sequence[RunResult], fit: Fit | None, path: str | Path, n_grid: int = 0
-) -> Path:
+def plot_comparison(results: Sequence[RunResult], fit: Fit | None, path: str | Path) -> Path:
     """Measured H²/N against k for each leader frequency, beside the predictions."""
     import matplotlib
 
