@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import types
-import typing
 from collections.abc import Mapping
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
@@ -166,4 +165,3 @@ def to_plain(obj: Any) -> Any:
 
 
 __all__ = ["Invalid", "build", "describe", "join", "to_plain"]
-_ = typing  # keep the import for forward references resolved by get_type_hints

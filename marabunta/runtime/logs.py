@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
 from collections.abc import Iterator
@@ -93,11 +92,6 @@ class JsonlWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def clean(value: float) -> float | None:
-    """JSON has no NaN/inf: map them to null."""
-    return value if math.isfinite(value) else None
 
 
 def read_records(path: str | Path) -> Iterator[dict[str, Any]]:
