@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from marabunta.runtime.logs import read_records
-from marabunta.runtime.swarm import Swarm, SwarmSpec
+from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
+from marabunta.logs.jsonl import read_records
 
 
 def startup(tmp: Path, repeats: int = 3) -> list[float]:

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from marabunta.analysis.theory import consensus_matrix, h2_dense, h2_ring_sweep, ring
+from marabunta.lab.theory import consensus_matrix, h2_dense, h2_ring_sweep, ring
 
 
 def main() -> None:

@@ -1,33 +1,50 @@
-"""The ``marabunta`` command line.
+"""The ``marabunta`` command line: thin on purpose.
 
-Sub-commands register themselves through ``add_parser(subparsers)`` functions
-living next to the code they drive; each sets ``handler`` (``args -> int``) on
-its parser.  This module only wires them together and turns errors into exit
-statuses: a :class:`~marabunta.errors.UserError` (bad config, bad argument,
-missing dependency) prints one line and exits 2 with no traceback; any other
+Each sub-command lives next to the code it drives, in a module with an
+``add_parser(subparsers)`` function that sets ``handler`` (``args -> int``).
+Only the module of the command being run is imported, so ``marabunta run`` on a
+robot never loads the lab side (swarm launcher, analysis, theory, plots, fleet).
+
+Errors become exit statuses here: a :class:`~marabunta.errors.UserError` (bad
+config, bad argument, missing dependency) prints one line and exits 2 with no
+traceback; a :class:`~marabunta.errors.RetryableError` (a port in use, a device
+not there yet) exits 75 (``EX_TEMPFAIL``) so systemd may restart; any other
 :class:`~marabunta.errors.MarabuntaError` prints one line and exits 1.
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
 
 from marabunta import __version__
-from marabunta.errors import MarabuntaError, UserError
+from marabunta.cli_base import ArgumentParser
+from marabunta.errors import EXIT_RETRY, EXIT_USER, MarabuntaError, RetryableError, UserError
+
+#: command -> (module with add_parser, one-line help).  Robot-side commands first.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("marabunta.runtime.cli", "run one robot (the process each robot's computer runs)"),
+    "check": ("marabunta.runtime.cli", "validate a robot's config, key, bus and body, then exit"),
+    "keygen": ("marabunta.runtime.cli", "write a new random swarm key file"),
+    "tune": ("marabunta.runtime.tune_cli", "Ziegler-Nichols relay tuning of the heading PID"),
+    "swarm": ("marabunta.lab.swarm.cli", "run a mock swarm of robot processes over loopback"),
+    "analyse": ("marabunta.lab.analysis.cli", "measured H²/N of runs beside the theory"),
+    "theory": ("marabunta.lab.theory.cli", "the linear-theory design tool"),
+    "fleet": ("marabunta.lab.fleet.cli", "deploy, start, stop and collect a real swarm over ssh"),
+}
 
 
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse, but a usage mistake is a single line on stderr and exit status 2."""
+def _command_of(argv: Sequence[str]) -> str | None:
+    for arg in argv:
+        if not arg.startswith("-"):
+            return arg if arg in COMMANDS else None
+    return None
 
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
-
-def build_parser() -> ArgumentParser:
+def build_parser(argv: Sequence[str] = ()) -> ArgumentParser:
+    """The parser; only the module of the command named in ``argv`` is imported."""
     parser = ArgumentParser(
         prog="marabunta",
         description="Leader-follower heading consensus for robot swarms.",
@@ -38,25 +55,41 @@ def build_parser() -> ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     sub.required = True
-
-    from marabunta.analysis import cli as analysis_cli
-    from marabunta.runtime import cli as runtime_cli
-
-    runtime_cli.add_parsers(sub)
-    analysis_cli.add_parsers(sub)
+    chosen = _command_of(argv)
+    loaded: set[str] = set()
+    for name, (module, help_text) in COMMANDS.items():
+        if name == chosen or (chosen is not None and module == COMMANDS[chosen][0]):
+            if module not in loaded:
+                try:
+                    mod = importlib.import_module(module)
+                except ModuleNotFoundError as err:
+                    if err.name != module:
+                        raise
+                    continue  # a command not installed in this build
+                mod.add_parser(sub)
+                loaded.add(module)
+        else:
+            sub.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     level = {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    handler = getattr(args, "handler", None)
+    if handler is None:
+        parser.error(f"{args.command}: this command is not available in this installation")
     try:
-        return int(args.handler(args) or 0)
+        return int(handler(args) or 0)
     except UserError as err:
         print(f"marabunta: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USER
+    except RetryableError as err:
+        print(f"marabunta: {err} (temporary; retry)", file=sys.stderr)
+        return EXIT_RETRY
     except MarabuntaError as err:
         print(f"marabunta: {type(err).__name__}: {err}", file=sys.stderr)
         return 1

@@ -232,7 +232,7 @@ def _auto_k(cfg: RobotConfig) -> int:
     """k*(ω) for the configured leader frequency, swarm size and ω0 (paper's conclusion)."""
     if cfg.leader is None:
         raise Invalid("leader.frequency", "is required when network.k is auto")
-    from marabunta.analysis.choose import choose_ring_k
+    from marabunta.lab.analysis.choose import choose_ring_k
 
     choice = choose_ring_k(
         n_followers=len(cfg.ids) - 1,

@@ -10,6 +10,8 @@ need to catch these::
     │   ├── ConfigError            a robot/swarm config file is wrong (names file and key path)
     │   ├── UsageError             a command-line argument is wrong
     │   └── DependencyError        an optional dependency needed by a chosen backend is missing
+    ├── RetryableError             a start-up failure a restart may fix; the CLI exits 75
+    │   └── DeviceUnavailable      a port in use, a serial device or radio not there (yet)
     ├── CommsError                 a comms backend failed to open, send or receive
     ├── CodecError                 base of wire-format problems
     │   └── DecodeError            one received frame was rejected (carries ``reason``)
@@ -24,6 +26,12 @@ the frame.  ``UserError`` subclasses carry a one-line message fit for the CLI.
 """
 
 from __future__ import annotations
+
+EXIT_USER = 2
+"""Exit status of a user mistake (bad config or argument): restarting cannot help."""
+
+EXIT_RETRY = 75
+"""Exit status (``EX_TEMPFAIL``) of a start-up failure that a restart may fix."""
 
 
 class MarabuntaError(Exception):
@@ -54,6 +62,14 @@ class UsageError(UserError):
 
 class DependencyError(UserError):
     """An optional dependency required by the selected backend is not installed."""
+
+
+class RetryableError(MarabuntaError):
+    """A start-up failure that a later restart may fix; the CLI exits with :data:`EXIT_RETRY`."""
+
+
+class DeviceUnavailable(RetryableError):
+    """A port is in use, or a serial device or radio is not (yet) there."""
 
 
 class CommsError(MarabuntaError):

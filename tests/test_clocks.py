@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marabunta.analysis.clocks import estimate_offsets
-from marabunta.analysis.experiment import load_run, response
-from marabunta.runtime.logs import JsonlWriter
+from marabunta.lab.analysis.clocks import estimate_offsets
+from marabunta.lab.analysis.experiment import load_run, response
+from marabunta.logs.jsonl import JsonlWriter
 
 F = 0.05
 TRUE_OFFSETS = {0: 0.0, 1: 0.4, 2: -0.25, 3: 1.5}  # s; robot clock minus the leader's

@@ -27,12 +27,12 @@ from marabunta.errors import CommsError, ConfigError, DependencyError, UsageErro
 
 @pytest.fixture(autouse=True)
 def restore_registry() -> Iterator[None]:
-    backends, loaded = dict(registry.BACKENDS), dict(registry._loaded)
+    backends, loaded = dict(registry.BACKENDS), dict(registry.COMMS._loaded)
     yield
     registry.BACKENDS.clear()
     registry.BACKENDS.update(backends)
-    registry._loaded.clear()
-    registry._loaded.update(loaded)
+    registry.COMMS._loaded.clear()
+    registry.COMMS._loaded.update(loaded)
 
 
 def _modules_after(code: str) -> set[str]:
@@ -128,8 +128,8 @@ def test_backend_raising_dependency_error_itself(
                 except ImportError as err:
                     raise DependencyError("lazy needs x: pip install x") from err
 
-            def send(self, data): pass
-            def recv(self, timeout=None): return None
+            def _send(self, data): pass
+            def _recv(self, timeout): return None
             def _close(self): pass
         """,
     )

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from conftest import run_cli
 
-from marabunta.analysis.compare import analyse_runs, fit_omega0, predict_h2n
-from marabunta.analysis.theory.simulate import effective_latency, simulate_heading_consensus
-from marabunta.runtime.logs import JsonlWriter
+from marabunta.lab.analysis.compare import analyse_runs, fit_omega0, predict_h2n
+from marabunta.lab.theory.simulate import effective_latency, simulate_heading_consensus
+from marabunta.logs.jsonl import JsonlWriter
 
 OMEGA0 = 4.0
 GRID = [(2, 0.02), (10, 0.02), (2, 0.06), (10, 0.06)]

@@ -127,7 +127,7 @@ def test_cli_missing_file_and_bad_flag(tmp_path: Path) -> None:
 
 
 def test_k_auto_picks_k_star_from_the_theory(write_config) -> None:
-    from marabunta.analysis.theory import response
+    from marabunta.lab.theory import response
 
     slow = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 3.0})
     slow["leader"]["frequency"] = 0.005

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marabunta.analysis.experiment import default_window, load_run, response
 from marabunta.errors import LogFormatError
-from marabunta.runtime.logs import JsonlWriter
+from marabunta.lab.analysis.experiment import default_window, load_run, response
+from marabunta.logs.jsonl import JsonlWriter
 
 
 def write_robot(

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from marabunta.comms import keys
-from marabunta.runtime.logs import read_records
+from marabunta.logs.jsonl import read_records
 
 pytestmark = pytest.mark.slow
 

@@ -16,11 +16,11 @@ import pytest
 from conftest import base_config
 
 from marabunta import config
-from marabunta.analysis.experiment import load_run, response
 from marabunta.body import open_body
 from marabunta.comms import keys, registry
+from marabunta.lab.analysis.experiment import load_run, response
+from marabunta.logs.jsonl import JsonlWriter, read_records
 from marabunta.runtime.clock import Clock, ManualClock
-from marabunta.runtime.logs import JsonlWriter, read_records
 from marabunta.runtime.robot import RobotRuntime
 
 
@@ -159,7 +159,7 @@ def test_writer_is_line_complete_after_kill_9(tmp_path: Path) -> None:
     path = tmp_path / "crash.jsonl"
     code = (
         "import sys, os\n"
-        "from marabunta.runtime.logs import JsonlWriter\n"
+        "from marabunta.logs.jsonl import JsonlWriter\n"
         f"w = JsonlWriter({str(path)!r}, fsync_interval=0)\n"
         "for i in range(200):\n"
         "    w.write({'type': 'tick', 'n': i, 'pad': 'x' * 500})\n"

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from conftest import run_cli
 
-from marabunta.analysis.experiment import load_run
-from marabunta.runtime.logs import read_records
-from marabunta.runtime.swarm import Swarm, SwarmSpec, run_swarm
+from marabunta.lab.analysis.experiment import load_run
+from marabunta.lab.swarm.launcher import Swarm, SwarmSpec, run_swarm
+from marabunta.logs.jsonl import read_records
 
 pytestmark = pytest.mark.slow
 

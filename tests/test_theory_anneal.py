@@ -7,9 +7,9 @@ import itertools
 import numpy as np
 import pytest
 
-from marabunta.analysis.theory import anneal as an
-from marabunta.analysis.theory import response
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import anneal as an
+from marabunta.lab.theory import response
 
 
 def _per_leader_reference(A: np.ndarray, omega: float, omega0: float = 1.0) -> float:

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from marabunta.analysis import theory as th
-from marabunta.analysis.theory import figures
 from marabunta.cli import main
+from marabunta.lab import theory as th
+from marabunta.lab.theory import figures
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -98,17 +98,17 @@ def test_figure_list_names_every_figure(capsys: pytest.CaptureFixture[str]) -> N
     assert code == 0
     for name in ("1-left", "1-right", "2-top-left", "2-top-right", "2-bottom", "4b", "4c"):
         assert name in out
-    assert figures.FIGURES["2-bottom"] == "marabunta.analysis.theory.anneal:figure_2_bottom"
-    assert figures.FIGURES["4c"] == "marabunta.analysis.theory.simulate:figure_4c"
+    assert figures.FIGURES["2-bottom"] == "marabunta.lab.theory.anneal:figure_2_bottom"
+    assert figures.FIGURES["4c"] == "marabunta.lab.theory.simulate:figure_4c"
 
 
 def test_figure_with_missing_module_is_a_clear_error(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path
 ) -> None:
-    monkeypatch.setitem(figures.FIGURES, "4c", "marabunta.analysis.theory.no_such:figure_4c")
+    monkeypatch.setitem(figures.FIGURES, "4c", "marabunta.lab.theory.no_such:figure_4c")
     code, _, err = run(capsys, "figure", "4c", "--out", str(tmp_path))
     assert code == 1 and "not available" in err and "Traceback" not in err
-    monkeypatch.setitem(figures.FIGURES, "4c", "marabunta.analysis.theory.graphs:no_such_fn")
+    monkeypatch.setitem(figures.FIGURES, "4c", "marabunta.lab.theory.graphs:no_such_fn")
     code, _, err = run(capsys, "figure", "4c", "--out", str(tmp_path))
     assert code == 1 and "no function" in err
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marabunta.analysis import theory as th
-from marabunta.analysis.theory import optimal
 from marabunta.errors import AnalysisError
+from marabunta.lab import theory as th
+from marabunta.lab.theory import optimal
 
 
 def test_k_star_matches_brute_force_dense() -> None:

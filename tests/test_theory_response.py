@@ -8,8 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from marabunta.analysis import theory as th
 from marabunta.errors import AnalysisError
+from marabunta.lab import theory as th
 
 control = pytest.importorskip("control")
 

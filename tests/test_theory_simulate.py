@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from marabunta.analysis.theory import simulate as sm
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import simulate as sm
 
 N = 10
 KS = (2, 4, 6, 8, 10)

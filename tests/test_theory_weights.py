@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marabunta.analysis.theory import response
-from marabunta.analysis.theory import weights as wt
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import response
+from marabunta.lab.theory import weights as wt
 
 
 def _dense_h2(W: np.ndarray, omega: float) -> float:

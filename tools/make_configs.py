@@ -16,7 +16,7 @@ from pathlib import Path
 
 from marabunta import config
 from marabunta.errors import UserError
-from marabunta.runtime.swarm import SwarmSpec, robot_config
+from marabunta.lab.swarm.launcher import SwarmSpec, robot_config
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,45 +1,29 @@
-"""Pick a body backend by name from config, importing it lazily."""
+"""Body backend names -> body classes, imported lazily (:mod:`marabunta.plugins`)."""
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from marabunta import schema
 from marabunta.body.base import Body
-from marabunta.errors import DependencyError, UsageError
+from marabunta.plugins import Registry
 
-BODIES: dict[str, str] = {
-    "sim": "marabunta.body.sim:SimBody",
-}
+OPTIONS_PATH = "body.settings"
 
+BODIES: Registry[Body] = Registry(
+    "body backend",
+    Body,
+    {
+        "sim": "marabunta.body.sim:SimBody",
+    },
+    OPTIONS_PATH,
+)
 
-def names() -> list[str]:
-    return sorted(BODIES)
-
-
-def get_body(name: str) -> type[Body]:
-    """The Body class registered as ``name`` (imported on first use)."""
-    try:
-        target = BODIES[name]
-    except KeyError:
-        raise UsageError(f"unknown body backend {name!r} (known: {', '.join(names())})") from None
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise DependencyError(
-            f"body backend {name!r} needs the missing module {err.name!r}; install it with pip"
-        ) from err
-    cls: type[Body] = getattr(module, attr)
-    return cls
-
-
-def options_class(name: str) -> type[Any]:
-    """The settings dataclass of body backend ``name`` (as the comms registry has)."""
-    return get_body(name).Options
+names = BODIES.names
+register = BODIES.register
+get_body = BODIES.get
+options_class = BODIES.options_class
 
 
 def open_body(
@@ -47,8 +31,12 @@ def open_body(
     robot_id: int,
     options: Mapping[str, Any] | Any | None = None,
     clock: Callable[[], float] = time.monotonic,
+    *,
+    file: str = "<body>",
 ) -> Body:
+    """Open body ``name`` for ``robot_id``; ``options`` is its Options or a mapping."""
     cls = get_body(name)
-    if options is None or isinstance(options, Mapping):
-        options = schema.build(cls.Options, options or {}, "body.settings")
-    return cls(robot_id, options, clock)
+    return cls(robot_id, BODIES.build_options(name, options, file), clock)
+
+
+__all__ = ["BODIES", "get_body", "names", "open_body", "options_class", "register"]

@@ -88,10 +88,19 @@ def is_transient(err: OSError) -> bool:
 class Bus(ABC):
     """Broadcast medium shared by the robots of one swarm.
 
-    Subclasses set ``Options`` (a frozen dataclass, the schema of
-    ``comms.settings``), implement :meth:`send`, :meth:`recv` and :meth:`_close`,
-    and open their resources in ``__init__`` after calling ``super().__init__``.
-    Implementations must call :meth:`_require_open` first in ``send``/``recv``.
+    A backend sets ``Options`` (a frozen dataclass, the schema of
+    ``comms.settings``), opens its resources in ``__init__`` after
+    ``super().__init__``, and implements three hooks:
+
+    * ``_send(data)``: transmit one frame; raise ``OSError`` on failure (the base
+      counts it and drops transient ones, see the module docstring);
+    * ``_recv(timeout)``: the next frame as ``(bytes, arrival wall time or None)``,
+      or ``None`` on timeout;
+    * ``_close()``: release resources; called once.
+
+    The base owns the bookkeeping every backend would otherwise repeat: the closed
+    check, the ``stats`` counters, the idempotent :meth:`close` and the context
+    manager.
     """
 
     Options: ClassVar[type[Any]] = NoOptions
@@ -116,23 +125,35 @@ class Bus(ABC):
         self._closed = False
         self._close_lock = threading.Lock()
 
-    @abstractmethod
+    # -- the public interface ------------------------------------------------------
+
     def send(self, data: bytes) -> None:
         """Broadcast one frame to the swarm.  Transient failures are counted, not raised."""
+        self._require_open()
+        try:
+            self._send(data)
+        except OSError as err:
+            self._require_open()  # closed under us: say so rather than blame the network
+            if not is_transient(err):
+                raise CommsError(f"{type(self).__name__}: send failed: {err}") from err
+            log.debug("robot %d: send dropped: %s", self.robot_id, err)
+            self.stats["send_errors"] += 1
+        else:
+            self.stats["sent"] += 1
 
-    @abstractmethod
     def recv(self, timeout: float | None = None) -> bytes | None:
         """Next frame heard; ``None`` blocks, ``0`` polls; ``None`` is returned on timeout."""
+        got = self.recv_timed(timeout)
+        return None if got is None else got[0]
 
     def recv_timed(self, timeout: float | None = None) -> tuple[bytes, float | None] | None:
         """Like :meth:`recv`, with the frame's arrival time on the wall clock (s) if the
         backend knows it (kernel timestamps), else ``None``: the caller then stamps it."""
-        data = self.recv(timeout)
-        return None if data is None else (data, None)
-
-    @abstractmethod
-    def _close(self) -> None:
-        """Release the backend's resources; called once by :meth:`close`."""
+        self._require_open()
+        got = self._recv(timeout)
+        if got is not None:
+            self.stats["received"] += 1
+        return got
 
     def close(self) -> None:
         """Close the bus; safe to call twice and from another thread than ``recv``."""
@@ -163,24 +184,24 @@ class Bus(ABC):
         state = "closed" if self._closed else "open"
         return f"<{type(self).__name__} robot={self.robot_id} {state}>"
 
-    # -- helpers for implementations ------------------------------------------------
+    # -- what a backend implements ---------------------------------------------------
+
+    @abstractmethod
+    def _send(self, data: bytes) -> None:
+        """Transmit one frame; raise ``OSError`` on failure."""
+
+    @abstractmethod
+    def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
+        """The next frame and its arrival wall time (or ``None``), or ``None`` on timeout."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Release the backend's resources; called once by :meth:`close`."""
 
     def _require_open(self) -> None:
         """Raise :class:`CommsError` if the bus is closed."""
         if self._closed:
             raise CommsError(f"{type(self).__name__} of robot {self.robot_id} is closed")
-
-    def _send_failed(self, err: OSError, where: str) -> None:
-        """Log a transient send failure and return, or raise :class:`CommsError` for others.
-
-        The caller counts the ``send()`` call once, as ``sent`` if every datagram
-        went out and as ``send_errors`` otherwise, so ``sent + send_errors`` is
-        the number of ``send()`` calls that returned.
-        """
-        if is_transient(err):
-            log.debug("robot %d: send to %s dropped: %s", self.robot_id, where, err)
-            return
-        raise CommsError(f"{type(self).__name__}: send to {where} failed: {err}") from err
 
 
 __all__ = [

@@ -195,24 +195,18 @@ class UdpBus(Bus):
     def _transmit(self, data: bytes, destination: tuple[str, int]) -> None:
         self._sock.sendto(data, destination)
 
-    def send(self, data: bytes) -> None:
-        """Send one datagram to each destination; transient failures are counted."""
-        self._require_open()
-        ok = True
+    def _send(self, data: bytes) -> None:
+        """One datagram to each destination; the first failure is raised after all tried."""
+        failure: OSError | None = None
         for destination in self._destinations:
             try:
                 self._transmit(data, destination)
             except OSError as err:
-                if self._closed:
-                    self._require_open()
-                self._send_failed(err, f"{destination[0]}:{destination[1]}")
-                ok = False
-        self.stats["sent" if ok else "send_errors"] += 1
-
-    def recv(self, timeout: float | None = None) -> bytes | None:
-        """Next datagram; wait up to ``timeout`` seconds (``None`` = until one or close)."""
-        got = self.recv_timed(timeout)
-        return None if got is None else got[0]
+                if failure is None:
+                    host, port = destination
+                    failure = OSError(err.errno, f"send to {host}:{port}: {err.strerror or err}")
+        if failure is not None:
+            raise failure
 
     def recv_timed(self, timeout: float | None = None) -> tuple[bytes, float | None] | None:
         """Next datagram with the kernel's arrival time (wall clock, s) where available."""
@@ -220,7 +214,7 @@ class UdpBus(Bus):
             self._require_open()
             self._readers += 1
         try:
-            return self._recv(timeout)
+            return super().recv_timed(timeout)
         finally:
             with self._state_lock:
                 self._readers -= 1
@@ -254,7 +248,6 @@ class UdpBus(Bus):
                 self.stats["recv_errors"] += 1
                 log.debug("robot %d: recv error ignored: %s", self.robot_id, err)
             else:
-                self.stats["received"] += 1
                 return got
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:

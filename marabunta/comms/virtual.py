@@ -68,15 +68,13 @@ class VirtualBus(Bus):
         with _channels_lock:
             _channels.setdefault(self.options.channel, []).append(self)
 
-    def send(self, data: bytes) -> None:
+    def _send(self, data: bytes) -> None:
         """Deliver ``data`` to every other open bus on the channel."""
-        self._require_open()
         frame = bytes(data)
         with _channels_lock:
             peers = [b for b in _channels.get(self.options.channel, ()) if b is not self]
         for peer in peers:
             peer._deliver(frame)
-        self.stats["sent"] += 1
 
     def _deliver(self, frame: bytes) -> None:
         with self._cond:
@@ -91,15 +89,14 @@ class VirtualBus(Bus):
             self._queue.append(frame)
             self._cond.notify()
 
-    def recv(self, timeout: float | None = None) -> bytes | None:
+    def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         """Next queued frame; wait up to ``timeout`` seconds (``None`` = forever)."""
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
         with self._cond:
             while True:
                 self._require_open()
                 if self._queue:
-                    self.stats["received"] += 1
-                    return self._queue.popleft()
+                    return self._queue.popleft(), None
                 if deadline is None:
                     self._cond.wait()
                     continue

@@ -1,1 +1,1 @@
-"""Runtime: the fixed-rate robot loop, clocks, JSON-Lines logs and the mock swarm launcher."""
+"""Runtime: the fixed-rate robot loop, clocks and the robot-side commands (run, check, keygen)."""

@@ -40,8 +40,8 @@ from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
 from marabunta.geometry import Pose
+from marabunta.logs.jsonl import JsonlWriter
 from marabunta.runtime.clock import Clock
-from marabunta.runtime.logs import JsonlWriter
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from marabunta.analysis.experiment import Response, RunData
+from marabunta.lab.analysis.experiment import Response, RunData
 
 
 def _wrapped(t: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,8 +26,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 from scipy.optimize import brentq
 
-from marabunta.analysis.theory import graphs, response
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import graphs, response
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ from marabunta.errors import AnalysisError, UsageError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from marabunta.cli import ArgumentParser
+    from marabunta.cli_base import ArgumentParser
 
     theory = sub.add_parser(
         "theory",
@@ -86,7 +86,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _check_model(args: argparse.Namespace, k: int | None = None) -> None:
-    from marabunta.analysis.theory import graphs
+    from marabunta.lab.theory import graphs
 
     if args.model not in graphs.MODELS:
         raise UsageError(f"--model must be one of {', '.join(graphs.MODELS)}, got {args.model!r}")
@@ -118,7 +118,7 @@ def _check_omega(values: list[float], flag: str = "--omega") -> None:
 
 
 def _samples(args: argparse.Namespace) -> int:
-    from marabunta.analysis.theory import response
+    from marabunta.lab.theory import response
 
     return response.DEFAULT_SAMPLES if args.samples is None else args.samples
 
@@ -140,7 +140,7 @@ def _emit(obj: dict[str, Any]) -> None:
 
 
 def cmd_response(args: argparse.Namespace) -> int:
-    from marabunta.analysis.theory import response
+    from marabunta.lab.theory import response
 
     _check_model(args, args.k)
     _check_omega(args.omega)
@@ -165,7 +165,7 @@ def cmd_response(args: argparse.Namespace) -> int:
 
 
 def cmd_optimal_k(args: argparse.Namespace) -> int:
-    from marabunta.analysis.theory import optimal
+    from marabunta.lab.theory import optimal
 
     _check_model(args)
     _check_omega(args.omega)
@@ -205,7 +205,7 @@ FREQUENCY_LABELS = {
 
 
 def cmd_frequencies(args: argparse.Namespace) -> int:
-    from marabunta.analysis.theory import optimal
+    from marabunta.lab.theory import optimal
 
     if args.n < 30:
         raise UsageError(f"--n must be >= 30 (k = 30 is compared), got {args.n}")
@@ -225,7 +225,7 @@ def cmd_frequencies(args: argparse.Namespace) -> int:
 def cmd_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from marabunta.analysis.theory import optimal
+    from marabunta.lab.theory import optimal
 
     _check_model(args)
     _check_omega([args.omega_min, args.omega_max], "--omega-min/--omega-max")
@@ -288,7 +288,7 @@ def _progress_printer() -> Any:
 
 
 def cmd_figure(args: argparse.Namespace) -> int:
-    from marabunta.analysis.theory import figures
+    from marabunta.lab.theory import figures
 
     if args.list:
         for name, target in figures.FIGURES.items():

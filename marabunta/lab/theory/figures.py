@@ -15,21 +15,21 @@ from pathlib import Path
 
 import numpy as np
 
-from marabunta.analysis.theory import graphs, optimal, response
 from marabunta.errors import AnalysisError, MarabuntaError
+from marabunta.lab.theory import graphs, optimal, response
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[float, str], None]
 
 FIGURES: dict[str, str] = {
-    "1-left": "marabunta.analysis.theory.figures:figure_1_left",
-    "1-right": "marabunta.analysis.theory.figures:figure_1_right",
-    "2-top-left": "marabunta.analysis.theory.figures:figure_2_top_left",
-    "2-top-right": "marabunta.analysis.theory.weights:figure_2_top_right",
-    "2-bottom": "marabunta.analysis.theory.anneal:figure_2_bottom",
-    "4b": "marabunta.analysis.theory.simulate:figure_4b",
-    "4c": "marabunta.analysis.theory.simulate:figure_4c",
+    "1-left": "marabunta.lab.theory.figures:figure_1_left",
+    "1-right": "marabunta.lab.theory.figures:figure_1_right",
+    "2-top-left": "marabunta.lab.theory.figures:figure_2_top_left",
+    "2-top-right": "marabunta.lab.theory.weights:figure_2_top_right",
+    "2-bottom": "marabunta.lab.theory.anneal:figure_2_bottom",
+    "4b": "marabunta.lab.theory.simulate:figure_4b",
+    "4c": "marabunta.lab.theory.simulate:figure_4c",
 }
 
 DESCRIPTIONS: dict[str, str] = {

@@ -11,7 +11,7 @@ convention.  Sizes:
 Besides the matrices this module provides the *spectra* of the vertex-transitive
 models (ring and mesh are Cayley graphs of Z_M and Z_L², so ``W`` is normal with known
 eigenvalues and uniform eigenvector weight ``1/M`` on every node), which the fast
-response paths in :mod:`marabunta.analysis.theory.response` use.
+response paths in :mod:`marabunta.lab.theory.response` use.
 
 Degree conventions (``k``):
 

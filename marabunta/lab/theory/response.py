@@ -30,7 +30,7 @@ spectral / eigen (:func:`h2_eig`, :func:`h2_spectral`)
     still much cheaper than the O(N³) dense solve.
 ring (:func:`h2_ring`, :func:`h2_ring_sweep`)
     The ring is circulant: ``p_m = 1/M``, μ_m in closed form for every k
-    (:func:`~marabunta.analysis.theory.graphs.ring_eigenvalues`), folded by
+    (:func:`~marabunta.lab.theory.graphs.ring_eigenvalues`), folded by
     ``μ_m = μ_{M−m}``; O(N) per (k, ω) in real arithmetic, blocked over k.
 """
 
@@ -47,8 +47,8 @@ import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import ArrayLike, NDArray
 
-from marabunta.analysis.theory import graphs
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import graphs
 
 log = logging.getLogger(__name__)
 

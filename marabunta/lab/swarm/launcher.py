@@ -263,7 +263,7 @@ def run_swarm(
     spec: SwarmSpec, progress: Callable[[float, int], None] | None = None
 ) -> tuple[Swarm, Any, Any]:
     """Run a whole mock swarm and return (swarm, run data, response)."""
-    from marabunta.analysis.experiment import load_run, response
+    from marabunta.lab.analysis.experiment import load_run, response
 
     swarm = Swarm(spec)
     swarm.prepare()

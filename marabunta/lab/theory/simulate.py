@@ -44,8 +44,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import solve_ivp
 from scipy.optimize import root
 
-from marabunta.analysis.theory import graphs, response
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import graphs, response
 
 log = logging.getLogger(__name__)
 

@@ -41,12 +41,12 @@ def choose_ring_k(
         )
     if not frequency_hz > 0:
         raise Invalid("leader.frequency", f"must be > 0 when network.k is auto, got {frequency_hz}")
-    from marabunta.analysis.theory import response
+    from marabunta.lab.theory import response
 
     ks = np.arange(2, n_followers + 1, 2)
     omega = model_frequency(frequency_hz, omega0)
     if metric == "phase":
-        from marabunta.analysis.compare import predict_h2n
+        from marabunta.lab.analysis.compare import predict_h2n
 
         h2n = np.array([predict_h2n(n_followers, int(k), frequency_hz, omega0) for k in ks])
     else:  # the vectorised sweep: one pass over every k, also for large swarms

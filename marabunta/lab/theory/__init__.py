@@ -2,7 +2,7 @@
 
 Public API (see ``docs/theory.md``)::
 
-    from marabunta.analysis.theory import ring, h2, h2_ring, h2_ring_sweep, k_star
+    from marabunta.lab.theory import ring, h2, h2_ring, h2_ring_sweep, k_star
 
 Conventions: N counts the followers, the network has N + 1 agents, the leader is
 agent 0 (or ``leader=``), ``W = ω0 (D⁻¹A − I)``, ``H(ω) = (iω − W_F)⁻¹ W_L``,
@@ -11,7 +11,7 @@ agent 0 (or ``leader=``), ``W = ω0 (D⁻¹A − I)``, ``H(ω) = (iω − W_F)�
 
 from __future__ import annotations
 
-from marabunta.analysis.theory.graphs import (
+from marabunta.lab.theory.graphs import (
     MODELS,
     all_to_all,
     as_adjacency,
@@ -27,7 +27,7 @@ from marabunta.analysis.theory.graphs import (
     ring_eigenvalues,
     validate_model_k,
 )
-from marabunta.analysis.theory.optimal import (
+from marabunta.lab.theory.optimal import (
     PaperFrequencies,
     PowerLawFit,
     crossover,
@@ -37,7 +37,7 @@ from marabunta.analysis.theory.optimal import (
     k_star,
     paper_frequencies,
 )
-from marabunta.analysis.theory.response import (
+from marabunta.lab.theory.response import (
     DEFAULT_SAMPLES,
     METHODS,
     consensus_matrix,

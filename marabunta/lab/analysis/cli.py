@@ -49,7 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_analyse(args: argparse.Namespace) -> int:
-    from marabunta.analysis import compare
+    from marabunta.lab.analysis import compare
 
     if args.omega0 is not None and not args.omega0 > 0:
         raise UsageError(f"--omega0 must be positive, got {args.omega0}")

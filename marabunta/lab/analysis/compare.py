@@ -3,7 +3,7 @@
 A run's experimental H_i is the time average of cos(θ_i − θ_L) under a
 continuously rotating leader: the phase lag of a unit phasor, not the gain
 |h_i| of a sinusoid.  The prediction therefore maps the LTI response through
-:func:`marabunta.analysis.theory.simulate.predicted_H_i` (see
+:func:`marabunta.lab.theory.simulate.predicted_H_i` (see
 docs/experiment-vs-theory.md), with the experiment's f in Hz mapped to the
 model's ω = 2πf/ω0.  ω0, the agents' effective response frequency (rad/s), is
 the one free parameter, fitted by least squares on log ω0; its 1σ uncertainty
@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from marabunta.analysis.choose import model_frequency
-from marabunta.analysis.experiment import Response, load_run, response
 from marabunta.errors import AnalysisError, LogFormatError
+from marabunta.lab.analysis.choose import model_frequency
+from marabunta.lab.analysis.experiment import Response, load_run, response
 
 log = logging.getLogger(__name__)
 
@@ -124,15 +124,15 @@ def predict_h2n(
     Memoised: the ω0 fit, the plot and the report ask for the same points, and
     repeated runs of one (k, f) share them.
     """
-    from marabunta.analysis.theory import graphs
-    from marabunta.analysis.theory import response as lti
+    from marabunta.lab.theory import graphs
+    from marabunta.lab.theory import response as lti
 
     if mapping not in MAPPINGS:
         raise AnalysisError(f"unknown mapping {mapping!r} (known: {', '.join(MAPPINGS)})")
     if mapping == "lti":
         w = model_frequency(frequency_hz, omega0)
         return float(lti.h2_ring(n_followers, k, np.array([w]))[0]) / n_followers
-    from marabunta.analysis.theory.simulate import predicted_H_i
+    from marabunta.lab.theory.simulate import predicted_H_i
 
     h = np.asarray(predicted_H_i(graphs.ring(n_followers, k), frequency_hz, omega0, mapping))
     return float(np.sum(h * h)) / n_followers

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from marabunta.analysis.clocks import Offsets, estimate_offsets
 from marabunta.errors import LogFormatError
-from marabunta.runtime.logs import read_records
+from marabunta.lab.analysis.clocks import Offsets, estimate_offsets
+from marabunta.logs.jsonl import read_records
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +163,7 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
     """Load the logs of one run (a directory, or the robots' files).
 
     ``align``: "clocks" estimates each robot's clock offset from its rx records
-    (:mod:`marabunta.analysis.clocks`, the leader as reference) and removes it from
+    (:mod:`marabunta.lab.analysis.clocks`, the leader as reference) and removes it from
     its tick times; "none" trusts the logs' wall clocks; "auto" aligns when the
     robots ran on more than one host (one machine shares one clock).
     """

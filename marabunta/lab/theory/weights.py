@@ -67,8 +67,8 @@ import scipy.fft as sfft
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
-from marabunta.analysis.theory import response
 from marabunta.errors import AnalysisError
+from marabunta.lab.theory import response
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""The mock swarm: N robot processes on one machine, and the emulated hardware they drive."""

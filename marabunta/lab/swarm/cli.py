@@ -1,0 +1,150 @@
+"""``marabunta swarm``: the mock-swarm launcher's command line (lab side)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from marabunta.lab.swarm.launcher import SwarmSpec
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser(
+        "swarm",
+        help="run a mock swarm of robot processes over loopback UDP",
+        description="Start N robot processes (robot 0 leads), then print the collective response.",
+    )
+    s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
+    s.add_argument(
+        "--k",
+        type=int,
+        nargs="+",
+        default=None,
+        help="ring neighbours (default: the largest even k, all-to-all for odd N; k = N-1 is all)",
+    )
+    s.add_argument(
+        "--frequency",
+        type=float,
+        nargs="+",
+        default=[0.04],
+        metavar="HZ",
+        help="leader frequency; several k and frequencies run the whole grid",
+    )
+    s.add_argument(
+        "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
+    )
+    s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
+    s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
+    s.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    s.set_defaults(handler=cmd_swarm)
+
+
+def _progress_printer() -> object:
+    tty = sys.stderr.isatty()
+    state = {"last": -1.0}
+
+    def show(frac: float, running: int) -> None:
+        step = math.floor(frac * 20)
+        if tty:
+            bar = "#" * step + "-" * (20 - step)
+            print(
+                f"\r[{bar}] {frac * 100:5.1f}%  {running} robots running", end="", file=sys.stderr
+            )
+            if frac >= 1.0:
+                print(file=sys.stderr)
+        elif step > state["last"]:
+            state["last"] = step
+            print(f"swarm: {frac * 100:5.1f}%  {running} robots running", file=sys.stderr)
+
+    return show
+
+
+def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -> SwarmSpec:
+    """The validated spec of one swarm run of the command line's grid."""
+    from marabunta.lab.swarm.launcher import SwarmSpec
+
+    spec = SwarmSpec(
+        out=out,
+        robots=args.robots,
+        k=k,
+        frequency=frequency,
+        periods=args.periods,
+        settle=args.settle,
+        speedup=args.speedup,
+        seed=args.seed,
+    )
+    spec.check()
+    return spec
+
+
+def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
+    from marabunta.lab.analysis.plots import plot_headings
+    from marabunta.lab.swarm.launcher import run_swarm
+
+    spec = _swarm_spec(args, out, k, frequency)
+    if not args.json:
+        print(
+            f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
+            f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
+            f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
+            file=sys.stderr,
+        )
+    swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+    png = plot_headings(run, resp, out / "headings.png")
+    result = {
+        "run_id": swarm.run_id,
+        "robots": spec.robots,
+        "k": spec.k,
+        "frequency_hz": spec.frequency,
+        "periods": spec.periods,
+        "speedup": spec.speedup,
+        **resp.to_json(),
+        "logs": str(swarm.log_dir),
+        "plot": str(png),
+    }
+    (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def cmd_swarm(args: argparse.Namespace) -> int:
+    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
+    ks = args.k or [max(2, (args.robots - 1) // 2 * 2)]
+    grid = [(k, f) for f in args.frequency for k in ks]
+    for k, f in grid:  # validate the whole grid before running any of it
+        _swarm_spec(args, out, k, f)
+    if len(grid) == 1:
+        result = _swarm_once(args, out, *grid[0])
+        if args.json:
+            print(json.dumps(result))
+            return 0
+        print(f"run {result['run_id']}: logs in {result['logs']}")
+        print("follower   H_i")
+        for rid, h in result["H_i"].items():
+            print(f"{rid:>8}   {h:+.3f}")
+        print(
+            f"H^2 = {result['H2']:.3f}   H^2/N = {result['H2_over_N']:.3f}   "
+            f"(N = {result['N']} followers)"
+        )
+        print(f"plot: {result['plot']}")
+        return 0
+    results = [_swarm_once(args, out / f"k{k}-f{f:g}", k, f) for k, f in grid]
+    summary = {"runs": results, "out": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    ks = sorted(set(ks))
+    print("H^2/N      " + "".join(f"  k={k:<5}" for k in ks))
+    for f in args.frequency:
+        row = {r["k"]: r["H2_over_N"] for r in results if r["frequency_hz"] == f}
+        print(f"{f:>7g} Hz" + "".join(f"  {row[k]:<7.3f}" for k in ks))
+    print(f"runs in {out}; compare with the theory: marabunta analyse {out}")
+    return 0
