@@ -26,7 +26,9 @@ from marabunta.errors import EXIT_RETRY, EXIT_USER, MarabuntaError, RetryableErr
 #: command -> (module with add_parser, one-line help).  Robot-side commands first.
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("marabunta.runtime.cli", "run one robot (the process each robot's computer runs)"),
+    "serve": ("marabunta.runtime.cli", "the robot's service: run when the lab says start"),
     "check": ("marabunta.runtime.cli", "validate a robot's config, key, bus and body, then exit"),
+    "status": ("marabunta.runtime.cli", "what this robot's service is doing, and its runs"),
     "keygen": ("marabunta.runtime.cli", "write a new random swarm key file"),
     "tune": ("marabunta.runtime.tune_cli", "Ziegler-Nichols relay tuning of the heading PID"),
     "swarm": ("marabunta.lab.swarm.cli", "run a mock swarm of robot processes over loopback"),

@@ -9,7 +9,7 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
-    log:     {dir: logs}
+    log:     {dir: logs}                      # default: $LOGS_DIRECTORY (systemd), else logs
 
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
 key path and what was expected, e.g.
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -124,9 +125,15 @@ def _body_default() -> BackendSection:
     return BackendSection("sim")
 
 
+LOGS_ENV = "LOGS_DIRECTORY"
+"""Set by systemd from the unit's ``LogsDirectory=``; the default ``log.dir`` when present."""
+
+
 @dataclass(frozen=True)
 class LogSection:
-    dir: str = "logs"
+    # None: $LOGS_DIRECTORY (the unit's LogsDirectory, writable under ProtectSystem=strict)
+    # when systemd sets it, else "logs" beside the config file
+    dir: str | None = None
     fsync_interval: float = 1.0  # s between fsyncs (0 = never); flushes happen every tick
     # rx records for every accepted frame ("all": clock offsets between every pair of
     # robots) or only for the configured neighbours' frames (smaller logs in big swarms)
@@ -177,7 +184,29 @@ class RobotConfig:
 
     @property
     def log_dir(self) -> Path:
-        return self.path(self.log.dir)
+        """``log.dir``; if unset, the service's ``$LOGS_DIRECTORY`` (first entry), else logs/."""
+        if self.log.dir is not None:
+            return self.path(self.log.dir)
+        env = os.environ.get(LOGS_ENV, "").split(":")[0]
+        return Path(env) if env else self.path("logs")
+
+    def check_log_dir(self) -> Path:
+        """Create the log folder if needed and prove it is writable; ConfigError naming log.dir."""
+        import tempfile
+
+        d = self.log_dir
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryFile(dir=d, prefix=".check-"):
+                pass
+        except OSError as err:
+            how = "" if self.log.dir is not None else f" (default: ${LOGS_ENV} or logs/)"
+            raise ConfigError(
+                self.source,
+                "log.dir",
+                f"cannot write logs in {d}{how}: {err.strerror or err}",
+            ) from err
+        return d
 
     def load_key(self) -> bytes:
         """The swarm key named by ``swarm.key_file``; errors name this config file and key."""

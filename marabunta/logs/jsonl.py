@@ -12,6 +12,7 @@ see docs/log-format.md.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -33,6 +34,15 @@ def _default(obj: Any) -> Any:
     if hasattr(obj, "item"):  # numpy scalar
         return obj.item()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _fsync(fd: int) -> None:
+    """fsync, except where the file cannot be synced (a pipe, some special files)."""
+    try:
+        os.fsync(fd)
+    except OSError as err:
+        if err.errno not in (errno.EINVAL, errno.EROFS, errno.ENOTSUP):
+            raise
 
 
 class JsonlWriter:
@@ -73,7 +83,7 @@ class JsonlWriter:
             view = view[n:]
         self.lines += data.count(b"\n")
         if self.fsync_interval and time.monotonic() - self._last_sync >= self.fsync_interval:
-            os.fsync(self._fd)
+            _fsync(self._fd)
             self._last_sync = time.monotonic()
 
     def close(self) -> None:
@@ -82,7 +92,7 @@ class JsonlWriter:
             return
         try:
             self.flush()
-            os.fsync(self._fd)
+            _fsync(self._fd)
         finally:
             os.close(self._fd)
             self._fd = None

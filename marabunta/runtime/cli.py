@@ -1,8 +1,10 @@
-"""``marabunta run``, ``marabunta check`` and ``marabunta keygen``: the robot-side commands."""
+"""The robot-side commands: ``run``, ``serve`` (the systemd service), ``check``, ``status``,
+``keygen``."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
@@ -35,12 +37,34 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", type=Path, metavar="FILE", help="log file (default under log.dir)")
     p.set_defaults(handler=cmd_run)
 
+    s = sub.add_parser(
+        "serve",
+        help="the robot's service: wait for start/stop commands from the lab, run on command",
+        description="Open comms and body, notify systemd READY, then run each run the lab "
+        "starts with 'marabunta fleet start' (at its start time) until SIGTERM.",
+    )
+    s.add_argument("--config", required=True, metavar="FILE", help="the robot's YAML config")
+    s.add_argument(
+        "--max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="staleness bound of commands, seconds between issue and reception (default 10)",
+    )
+    s.set_defaults(handler=cmd_serve)
+
     c = sub.add_parser(
         "check",
-        help="validate a robot's config and swarm key without running it",
+        help="validate a robot's config, swarm key and log folder without running it",
     )
     c.add_argument("--config", required=True, metavar="FILE")
+    c.add_argument("--json", action="store_true", help="one JSON object (for installers)")
     c.set_defaults(handler=cmd_check)
+
+    st = sub.add_parser("status", help="what this robot's service is doing, and its runs")
+    st.add_argument("--config", required=True, metavar="FILE")
+    st.add_argument("--json", action="store_true", help="one JSON object")
+    st.set_defaults(handler=cmd_status)
 
     g = sub.add_parser("keygen", help="write a new random swarm key file")
     g.add_argument("path", type=Path)
@@ -51,6 +75,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from marabunta import config
     from marabunta.runtime.clock import Clock
+    from marabunta.runtime.notify import Notifier
     from marabunta.runtime.robot import open_runtime
 
     if args.duration is not None and not args.duration > 0:
@@ -67,7 +92,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError:
             raise UsageError(f"expected a unix time on stdin, got {line.strip()!r}") from None
     clock = Clock(args.speedup, origin=start_at)
-    runtime = open_runtime(cfg, clock=clock, run_id=args.run_id, log_path=args.log)
+    notifier = Notifier.from_env()
+    runtime = open_runtime(
+        cfg, clock=clock, run_id=args.run_id, log_path=args.log, notifier=notifier
+    )
+    notifier.ready(f"run {runtime.run_id}: comms and body up")
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         runtime.request_stop(signal.Signals(signum).name)
@@ -76,6 +105,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     if start_at is not None:
         while not runtime.stopping and (remaining := start_at - time.time()) > 0:
+            notifier.watchdog()
             time.sleep(min(0.05, remaining))
     start = clock.origin_mono if start_at is not None else None
     summary = runtime.run(args.duration, start=start)
@@ -84,6 +114,49 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"robot {cfg.robot.id}: {summary.ticks} ticks, {summary.overruns} overruns, "
         f"p99 lateness {late['p99'] * 1e3:.2f} ms, {summary.stop_reason}; log {summary.log_path}"
     )
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from marabunta import config
+    from marabunta.runtime.clock import Clock
+    from marabunta.runtime.notify import Notifier
+    from marabunta.runtime.service import RobotService, open_service
+
+    cfg = config.load(args.config)
+    if args.max_age is not None and not args.max_age > 0:
+        raise UsageError(f"--max-age must be positive, got {args.max_age}")
+    service: RobotService = open_service(cfg, clock=Clock(), notifier=Notifier.from_env())
+    if args.max_age is not None:
+        service.commands.max_age = args.max_age
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        service.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    service.serve()
+    print(f"robot {cfg.robot.id}: service stopped ({service._stop_reason or 'done'})")
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from marabunta import config
+    from marabunta.runtime.status import robot_status
+
+    st = robot_status(config.load(args.config))
+    if args.json:
+        print(json.dumps(st, sort_keys=True))
+        return 0
+    svc = st["service"] or {}
+    print(f"robot {st['robot_id']} ({st['role']}), marabunta {st['version']}")
+    print(f"  service: {svc.get('state', 'never started')}  run: {svc.get('run_id') or '-'}")
+    if st["unit"]:
+        print(f"  unit: {st['unit'].get('ActiveState')} ({st['unit'].get('StatusText', '')})")
+    if st["clock_offset"] is not None:
+        print(f"  clock: {st['clock_offset'] * 1e3:+.3f} ms from its NTP source")
+    for r in st["runs"]:
+        print(f"  run {r['run_id']}: {r['bytes']} bytes, {'complete' if r['complete'] else 'open'}")
     return 0
 
 
@@ -100,6 +173,23 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     cfg = config.load(args.config)
     cfg.load_key()
+    log_dir = cfg.check_log_dir()
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "robot_id": cfg.robot.id,
+                    "role": cfg.robot.role,
+                    "comms": cfg.comms.backend,
+                    "body": cfg.body.backend,
+                    "key_file": str(cfg.key_path),
+                    "log_dir": str(log_dir),
+                    "devices": sorted(_device_paths(cfg)),
+                },
+                sort_keys=True,
+            )
+        )
+        return 0
     role = cfg.robot.role
     extra = f", leader at {cfg.leader.frequency:g} Hz" if cfg.is_leader and cfg.leader else ""
     k = f" k={cfg.k_resolved}" if cfg.k_resolved is not None else ""
@@ -109,3 +199,23 @@ def cmd_check(args: argparse.Namespace) -> int:
         f"logs in {cfg.log_dir}"
     )
     return 0
+
+
+def _device_paths(cfg: object) -> set[str]:
+    """Every ``/dev/...`` string in the comms and body settings (the installer orders the
+    unit after these devices)."""
+    found: set[str] = set()
+
+    def walk(value: object) -> None:
+        if isinstance(value, str) and value.startswith("/dev/"):
+            found.add(value)
+        elif isinstance(value, dict):
+            for v in value.values():
+                walk(v)
+        elif isinstance(value, (list, tuple)):
+            for v in value:
+                walk(v)
+
+    for section in ("comms", "body"):
+        walk(getattr(cfg, section).settings)
+    return found

@@ -24,6 +24,7 @@ import platform
 import resource
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,13 +36,15 @@ from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
 from marabunta.comms.base import Bus
-from marabunta.comms.codec import Decoder, StateSender
+from marabunta.comms.codec import Decoder, StateSender, is_command_frame
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
 from marabunta.geometry import Pose
 from marabunta.logs.jsonl import JsonlWriter
+from marabunta.logs.manifest import write_manifest
 from marabunta.runtime.clock import Clock
+from marabunta.runtime.notify import Notifier
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +106,15 @@ class RobotRuntime:
         key: bytes,
         run_id: str,
         log_path: Path | None = None,
+        notifier: Notifier | None = None,
+        owns_devices: bool = True,
+        header_extra: dict[str, Any] | None = None,
+        on_command: Callable[[bytes, float | None], None] | None = None,
     ) -> None:
+        """``notifier``: systemd's notify socket (watchdog, status, stopping);
+        ``owns_devices``: close bus and body at the end of the run and send STOPPING=1
+        (False when a service keeps them open across runs); ``header_extra``: more
+        header fields (the start command); ``on_command``: receives COMMAND frames."""
         self.cfg = cfg
         self.clock = clock
         self.bus = bus
@@ -126,6 +137,10 @@ class RobotRuntime:
         self._t0 = 0.0
         self.log_all_rx = cfg.log.rx == "all"
         self.rx_stats = {"not_a_neighbour": 0}
+        self.notifier = notifier
+        self.owns_devices = owns_devices
+        self.header_extra = dict(header_extra or {})
+        self.on_command = on_command
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -161,10 +176,14 @@ class RobotRuntime:
             "host": platform.node(),
             "pid": os.getpid(),
             "python": platform.python_version(),
+            **self.header_extra,
         }
 
     def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
+        if self.on_command is not None and is_command_frame(data):
+            self.on_command(data, stamp)
+            return
         msg = self.decoder.decode(data)
         if msg is None:
             return
@@ -255,6 +274,20 @@ class RobotRuntime:
         self.writer.flush()
         self.summary.ticks += 1
         self.summary.lateness.append(lateness)
+        self._heartbeat(len(fresh))
+
+    def _heartbeat(self, fresh: int) -> None:
+        """Watchdog ping and status line, from the loop itself (a hung loop stops both)."""
+        n = self.notifier
+        if n is None or not n.enabled:
+            return
+        n.watchdog()
+        if n.status_due():
+            rate = n.rate(self.summary.ticks)
+            n.status(
+                f"run {self.run_id}: {rate:.1f} ticks/s, {fresh}/{len(self.behaviour.neighbours)} "
+                f"neighbours fresh, tick {self.summary.ticks}"
+            )
 
     def run(
         self,
@@ -308,6 +341,11 @@ class RobotRuntime:
             self.body.stop()
         except MarabuntaError as err:
             log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
+        else:
+            self._event("motors_stopped", self.clock.monotonic())
+            self.writer.flush()
+        if self.owns_devices and self.notifier is not None:
+            self.notifier.stopping(f"stopping: {self._stop_reason or 'error'}")
         s = self.summary
         self.writer.write(
             {
@@ -327,8 +365,16 @@ class RobotRuntime:
             }
         )
         self.writer.close()
-        self.body.close()
-        self.bus.close()
+        if s.log_path is not None:
+            write_manifest(
+                s.log_path,
+                run_id=self.run_id,
+                robot_id=self.cfg.robot.id,
+                extra={"ticks": s.ticks, "stop_reason": s.stop_reason},
+            )
+        if self.owns_devices:
+            self.body.close()
+            self.bus.close()
 
 
 def open_runtime(
@@ -337,6 +383,7 @@ def open_runtime(
     clock: Clock,
     run_id: str | None = None,
     log_path: Path | None = None,
+    notifier: Notifier | None = None,
 ) -> RobotRuntime:
     """Open the key, the bus and the body a config names, and build the runtime."""
     key = cfg.load_key()
@@ -355,6 +402,7 @@ def open_runtime(
             key=key,
             run_id=run_id or default_run_id(clock),
             log_path=log_path,
+            notifier=notifier,
         )
     except BaseException:
         body.close()

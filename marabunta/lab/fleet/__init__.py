@@ -1,0 +1,1 @@
+"""The lab side of a real swarm: inventory, deploy, synchronous start/stop, status, collection."""

@@ -1,0 +1,50 @@
+"""Broadcast START/STOP commands to the swarm over its own comms (the lab's radio or LAN).
+
+The laptop opens a bus of the swarm's backend (``comms:`` in the inventory), as
+issuer ``issuer`` (not a robot id), and sends each command ``repeat`` times:
+a lossy medium drops frames, and a robot treats repeats of one command as one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from marabunta.comms import registry
+from marabunta.comms.codec import Command, CommandSender
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ISSUER = 0xFFFE
+REPEAT = 5
+INTERVAL = 0.2  # s between repeats
+
+
+def broadcast(
+    commands: list[Command],
+    *,
+    key: bytes,
+    backend: str,
+    settings: Mapping[str, Any],
+    issuer: int = DEFAULT_ISSUER,
+    repeat: int = REPEAT,
+    interval: float = INTERVAL,
+    sleep: Callable[[float], None] = time.sleep,
+) -> int:
+    """Send each command ``repeat`` times over a fresh bus; return the frames sent."""
+    sender = CommandSender(key, issuer)
+    sent = 0
+    with registry.open_bus(backend, issuer, dict(settings)) as bus:
+        for n in range(repeat):
+            for cmd in commands:
+                bus.send(sender.frame(cmd))
+                sent += 1
+            if n + 1 < repeat:
+                sleep(interval)
+        log.info("sent %d command frames (%s)", sent, bus.stats)
+    return sent
+
+
+__all__ = ["DEFAULT_ISSUER", "broadcast"]

@@ -1,0 +1,339 @@
+"""The robot as a service (``marabunta serve``): idle with comms and body up, runs on command.
+
+The service opens the key, the bus and the body once, tells systemd ``READY=1``
+and waits.  An authenticated START command from the lab ("start run R at wall
+time T with these parameters", :mod:`marabunta.comms.codec`) schedules run R; at
+T the fixed-rate loop of :class:`~marabunta.runtime.robot.RobotRuntime` runs it,
+on the same bus and body, until its duration or a STOP command; then the robot
+writes the run's manifest and waits again.  Every robot that heard the command
+starts at the same T (their clocks are kept together by chrony), so the swarm
+starts synchronously, like the wake-up of the original marabunta.
+
+Ignored, and counted in :attr:`RobotService.stats` / the decoder's stats:
+unauthenticated, stale or replayed frames (:class:`CommandDecoder`); a START while
+another run is scheduled or running (``busy``); a repeat of the command already
+accepted (``duplicate``); a run whose log already exists here (``exists``: a
+replay after a restart cannot overwrite a run); a run already over (``late``);
+parameters the config rejects (``invalid``).
+
+The idle loop pings systemd's watchdog, and so does the control loop during a
+run.  ``<log dir>/status.json`` says what the service is doing, for
+``marabunta status`` and ``marabunta fleet status``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from marabunta import __version__, config
+from marabunta.body import Body, open_body
+from marabunta.comms import registry
+from marabunta.comms.base import Bus
+from marabunta.comms.codec import (
+    COMMAND_MAX_AGE,
+    Command,
+    CommandDecoder,
+    CommandOp,
+    Decoder,
+    StateSender,
+    is_command_frame,
+)
+from marabunta.config import RobotConfig
+from marabunta.errors import MarabuntaError
+from marabunta.runtime.clock import Clock
+from marabunta.runtime.notify import Notifier
+from marabunta.runtime.robot import RobotRuntime
+
+log = logging.getLogger(__name__)
+
+IDLE_POLL = 0.2
+"""Longest wait (s) of the idle loop between two looks at the clock and the watchdog."""
+MAX_LEAD = 86400.0
+"""A START more than this many seconds ahead is refused (a typo in the lab, not a plan)."""
+STATUS_FILE = "status.json"
+
+
+class RobotService:
+    """Waits for START/STOP commands on the swarm's bus and runs the robot accordingly."""
+
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        *,
+        clock: Clock,
+        bus: Bus,
+        body: Body,
+        key: bytes,
+        notifier: Notifier | None = None,
+        max_age: float = COMMAND_MAX_AGE,
+    ) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.bus = bus
+        self.body = body
+        self.key = key
+        self.notifier = notifier or Notifier(None)
+        self.commands = CommandDecoder(key, max_age=max_age, wall=clock.wall)
+        # shared by every run: replay state and (epoch, seq) continue across runs
+        self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
+        self.sender = StateSender(key, cfg.robot.id, epoch=int(clock.wall()))
+        self.stats: dict[str, int] = dict.fromkeys(
+            ("scheduled", "stopped", "duplicate", "busy", "exists", "late", "invalid", "failed"),
+            0,
+        ) | {"other_robot": 0, "no_run": 0}
+        self.pending: Command | None = None
+        self.pending_cfg: RobotConfig | None = None
+        self.active: Command | None = None
+        self.runtime: RobotRuntime | None = None
+        self.last_run: dict[str, Any] | None = None
+        self.state = "starting"
+        self.since = clock.wall()
+        self._stop = False
+        self._stop_reason = ""
+
+    # -- control -----------------------------------------------------------------------
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Stop the service (and a run in progress) soon; signal-handler safe."""
+        self._stop = True
+        self._stop_reason = reason
+        if self.runtime is not None:
+            self.runtime.request_stop(reason)
+
+    @property
+    def status_path(self) -> Path:
+        return self.cfg.log_dir / STATUS_FILE
+
+    def serve(self) -> None:
+        """Idle, run when commanded, until :meth:`request_stop`; then stop the motors."""
+        self._set_state("idle")
+        self.notifier.ready(self._idle_status())
+        log.info("robot %d: ready, waiting for a start command", self.cfg.robot.id)
+        try:
+            while not self._stop:
+                cmd = self.pending
+                lead = self.cfg.control.period
+                if cmd is not None and self.clock.wall() >= cmd.t_at_ns * 1e-9 - lead:
+                    self._run(cmd)
+                    continue
+                timeout = IDLE_POLL
+                if cmd is not None:
+                    timeout = min(timeout, max(0.0, cmd.t_at_ns * 1e-9 - lead - self.clock.wall()))
+                got = self.bus.recv_timed(timeout)
+                if got is not None:
+                    self._on_frame(*got)
+                self.notifier.watchdog()
+                if self.notifier.status_due():
+                    self.notifier.status(self._idle_status())
+        finally:
+            self._shutdown()
+
+    # -- frames and commands -------------------------------------------------------------
+    def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
+        if is_command_frame(data):
+            self.on_command(data, stamp)
+        else:
+            self.decoder.decode(data)  # idle: keep the replay state, count what is heard
+
+    def on_command(self, data: bytes, stamp: float | None = None) -> None:
+        """Handle one COMMAND frame (idle, scheduled or during a run)."""
+        now = self.clock.wall() if stamp is None else stamp
+        cmd = self.commands.decode(data, now=now)
+        if cmd is None:
+            return
+        if not cmd.for_robot(self.cfg.robot.id):
+            self.stats["other_robot"] += 1
+            return
+        if cmd.op == CommandOp.START:
+            self._on_start(cmd)
+        else:
+            self._on_stop(cmd)
+
+    def _on_start(self, cmd: Command) -> None:
+        rid = self.cfg.robot.id
+        current = self.pending or self.active
+        if current is not None:
+            reason = "duplicate" if current.identity == cmd.identity else "busy"
+            self.stats[reason] += 1
+            if reason == "busy":
+                log.warning(
+                    "robot %d: start of run %s ignored: run %s is %s",
+                    rid,
+                    cmd.run_id,
+                    current.run_id,
+                    self.state,
+                )
+            return
+        now, t_at = self.clock.wall(), cmd.t_at_ns * 1e-9
+        if cmd.duration > 0 and now >= t_at + cmd.duration:
+            self._refuse("late", cmd, f"the run ended {now - t_at - cmd.duration:.1f} s ago")
+            return
+        if t_at > now + MAX_LEAD:
+            self._refuse("invalid", cmd, f"starts {t_at - now:.0f} s from now")
+            return
+        if (self.cfg.log_dir / cmd.run_id / f"robot-{rid}.jsonl").exists():
+            self._refuse("exists", cmd, "this robot already has a log for it")
+            return
+        try:
+            run_cfg = self._run_config(cmd)
+        except MarabuntaError as err:
+            self._refuse("invalid", cmd, str(err))
+            return
+        self.pending, self.pending_cfg = cmd, run_cfg
+        self.stats["scheduled"] += 1
+        self._set_state("scheduled")
+        log.info("robot %d: run %s at %.3f (in %.2f s)", rid, cmd.run_id, t_at, t_at - now)
+        self.notifier.status(self._idle_status())
+
+    def _refuse(self, reason: str, cmd: Command, why: str) -> None:
+        self.stats[reason] += 1
+        rid = self.cfg.robot.id
+        log.warning("robot %d: start of run %s refused (%s): %s", rid, cmd.run_id, reason, why)
+
+    def _on_stop(self, cmd: Command) -> None:
+        if self.pending is not None and cmd.run_id in ("", self.pending.run_id):
+            log.info("robot %d: scheduled run %s cancelled", self.cfg.robot.id, self.pending.run_id)
+            self.pending = self.pending_cfg = None
+            self.stats["stopped"] += 1
+            self._set_state("idle")
+        elif self.runtime is not None and cmd.run_id in ("", self.runtime.run_id):
+            if not self.runtime.stopping:
+                self.stats["stopped"] += 1
+            self.runtime.request_stop("stop command")
+        else:
+            self.stats["no_run"] += 1
+
+    def _run_config(self, cmd: Command) -> RobotConfig:
+        """The robot's config with the command's parameters, validated like the file."""
+        data = self.cfg.to_dict()
+        if not math.isnan(cmd.frequency):
+            data["leader"] = {**(data.get("leader") or {}), "frequency": cmd.frequency}
+        if cmd.k:
+            data["network"] = {**data["network"], "k": cmd.k}
+        return config.from_mapping(
+            data, source=f"{self.cfg.source} (run {cmd.run_id})", base_dir=self.cfg.base_dir
+        )
+
+    # -- a run -----------------------------------------------------------------------------
+    def _run(self, cmd: Command) -> None:
+        cfg = self.pending_cfg or self.cfg
+        self.pending = self.pending_cfg = None
+        t_at = cmd.t_at_ns * 1e-9
+        start = self.clock.monotonic() + (t_at - self.clock.wall())
+        try:
+            rt = RobotRuntime(
+                cfg,
+                clock=self.clock,
+                bus=self.bus,
+                body=self.body,
+                key=self.key,
+                run_id=cmd.run_id,
+                notifier=self.notifier,
+                owns_devices=False,
+                header_extra={"command": cmd.to_json(), "service": True},
+                on_command=self.on_command,
+            )
+        except MarabuntaError as err:
+            self.stats["failed"] += 1
+            log.error("robot %d: run %s cannot start: %s", self.cfg.robot.id, cmd.run_id, err)
+            self.last_run = {"run_id": cmd.run_id, "error": str(err)}
+            self._set_state("idle")
+            return
+        rt.decoder, rt.sender = self.decoder, self.sender
+        self.runtime, self.active = rt, cmd
+        self._set_state("running")
+        log.info("robot %d: run %s starting", self.cfg.robot.id, cmd.run_id)
+        summary = None
+        try:
+            summary = rt.run(cmd.duration or None, start=start)
+        finally:
+            self.runtime = self.active = None
+            self.last_run = {
+                "run_id": cmd.run_id,
+                "ticks": summary.ticks if summary else None,
+                "stop_reason": summary.stop_reason if summary else "error",
+                "log": str(rt.summary.log_path),
+                "t_end": self.clock.wall(),
+            }
+            self._set_state("idle")
+            self.notifier.status(self._idle_status())
+        log.info(
+            "robot %d: run %s ended: %d ticks, %s",
+            self.cfg.robot.id,
+            cmd.run_id,
+            summary.ticks,
+            summary.stop_reason,
+        )
+
+    # -- status ------------------------------------------------------------------------------
+    def _idle_status(self) -> str:
+        if self.pending is not None:
+            dt = self.pending.t_at_ns * 1e-9 - self.clock.wall()
+            return f"scheduled: run {self.pending.run_id} starts in {dt:.1f} s"
+        last = f"; last run {self.last_run['run_id']}" if self.last_run else ""
+        return f"idle: waiting for a start command{last}"
+
+    def _set_state(self, state: str) -> None:
+        self.state = state
+        self.since = self.clock.wall()
+        self._write_status()
+
+    def status(self) -> dict[str, Any]:
+        cmd = self.pending or self.active
+        return {
+            "robot_id": self.cfg.robot.id,
+            "role": self.cfg.robot.role,
+            "state": self.state,
+            "since": self.since,
+            "run_id": cmd.run_id if cmd else None,
+            "command": cmd.to_json() if cmd else None,
+            "last_run": self.last_run,
+            "pid": os.getpid(),
+            "version": __version__,
+            "stats": dict(self.stats),
+            "commands": dict(self.commands.stats),
+            "t_wall": time.time(),
+        }
+
+    def _write_status(self) -> None:
+        """``status.json`` in the log folder, replaced atomically."""
+        path = self.status_path
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_text(json.dumps(self.status(), sort_keys=True) + "\n")
+            os.replace(tmp, path)
+        except OSError as err:
+            log.warning("cannot write %s: %s", path, err)
+
+    def _shutdown(self) -> None:
+        try:
+            self.body.stop()
+        except MarabuntaError as err:
+            log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
+        self.notifier.stopping(f"stopping: {self._stop_reason or 'error'}")
+        self._set_state("stopped")
+        self.body.close()
+        self.bus.close()
+
+
+def open_service(
+    cfg: RobotConfig, *, clock: Clock, notifier: Notifier | None = None
+) -> RobotService:
+    """Open the key, the bus and the body a config names, and build the service."""
+    key = cfg.load_key()
+    cfg.check_log_dir()
+    bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
+    try:
+        body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)
+    except BaseException:
+        bus.close()
+        raise
+    return RobotService(cfg, clock=clock, bus=bus, body=body, key=key, notifier=notifier)
+
+
+__all__ = ["IDLE_POLL", "MAX_LEAD", "STATUS_FILE", "RobotService", "open_service"]
