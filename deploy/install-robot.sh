@@ -1,68 +1,321 @@
 #!/usr/bin/env bash
-# Install marabunta on one robot's single-board computer, as a systemd service.
+# Install (or update) marabunta on one robot's single-board computer, as the systemd service
+# marabunta@ID.  Idempotent: run it again with a new wheel or config to update the robot.
 #
-#   sudo deploy/install-robot.sh --config robot3.yaml --key swarm.key [--source DIR_OR_WHEEL]
+#   sudo deploy/install-robot.sh --id 3 --config robot-3.yaml --key swarm.key \
+#       --wheel marabunta-0.1.0-py3-none-any.whl [--wheelhouse DIR] [--chrony-server LAPTOP] \
+#       [--rfcomm 00:11:22:33:44:55[,CHANNEL[,DEVICE]]]
 #
 # Lays out:
-#   /opt/marabunta/venv            the package and its dependencies
-#   /etc/marabunta/robot.yaml      this robot's config (validated before anything is enabled)
-#   /etc/marabunta/swarm.key       the swarm key (0640 root:marabunta)
-#   /var/lib/marabunta/logs        run logs (the config's log.dir should point here)
-#   /etc/systemd/system/marabunta.service
-# then enables and starts the service.  --root DIR stages everything under DIR
-# instead (for inspection and tests); --no-systemd skips users and systemctl.
+#   /opt/marabunta/venv                 the wheel (robot dependencies only) in a venv
+#   /etc/marabunta/ID.yaml              this robot's config (0640 root:marabunta)
+#   /etc/marabunta/<swarm.key_file>     the swarm key (0600 marabunta:marabunta)
+#   /etc/marabunta/ID.rfcomm            the eBot's Bluetooth address (with --rfcomm)
+#   /var/log/marabunta/ID               run logs (the unit's LogsDirectory, default log.dir)
+#   /etc/sysusers.d/marabunta.conf      the service user
+#   /etc/systemd/system/marabunta@.service, marabunta-rfcomm@.service, and a drop-in
+#       marabunta@ID.service.d/50-devices.conf ordering the unit after the config's devices
+#   /etc/udev/rules.d/99-marabunta.rules     /dev/xbee, rfcomm permissions
+#   /etc/chrony/conf.d/marabunta.conf   chrony pointed at the lab laptop (--chrony-server)
+# then checks the config AS the service user, with the log folder the unit grants, and
+# (re)starts the service, failing loudly if it does not come up.
+#
+# Options:
+#   --wheel FILE | --source DIR   what to install (default: this checkout)
+#   --wheelhouse DIR              install offline from these wheels (pip --no-index)
+#   --python PY                   interpreter of the venv (default /usr/bin/python3: a
+#                                 service must not use an interpreter under /root or /home)
+#   --system-site-packages        let the venv see the system's packages (e.g. apt numpy)
+#   --root DIR                    stage everything under DIR (no apt, no systemctl): for
+#                                 inspection and tests; the user is created in DIR/etc
+#   --no-packages                 skip apt-get (bluez, chrony, python3-venv)
+#   --no-start                    install and check, but do not (re)start the service
 set -euo pipefail
 
 here=$(cd "$(dirname "$0")/.." && pwd)
 root=""
+id=""
 config=""
 key=""
-source="$here"
-systemd=1
+wheel=""
+source_dir=""
+wheelhouse=""
+python=/usr/bin/python3
 venv_args=()
+packages=1
+start=1
+chrony_server=""
+rfcomm=""
+user=marabunta
 
-die() { echo "install-robot: $*" >&2; exit 2; }
+die() { echo "install-robot: error: $*" >&2; exit 2; }
+step() { echo "install-robot: [$id] $*"; }
 
 while (($#)); do
     case "$1" in
+        --id) id=${2:?}; shift 2 ;;
         --config) config=${2:?}; shift 2 ;;
         --key) key=${2:?}; shift 2 ;;
-        --source) source=${2:?}; shift 2 ;;
-        --root) root=${2:?}; shift 2 ;;
-        --no-systemd) systemd=0; shift ;;
+        --wheel) wheel=${2:?}; shift 2 ;;
+        --source) source_dir=${2:?}; shift 2 ;;
+        --wheelhouse) wheelhouse=${2:?}; shift 2 ;;
+        --python) python=${2:?}; shift 2 ;;
         --system-site-packages) venv_args+=(--system-site-packages); shift ;;
-        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+        --root) root=${2:?}; shift 2 ;;
+        --no-packages) packages=0; shift ;;
+        --no-start) start=0; shift ;;
+        --chrony-server) chrony_server=${2:?}; shift 2 ;;
+        --rfcomm) rfcomm=${2:?}; shift 2 ;;
+        -h|--help) sed -n '2,37p' "$0"; exit 0 ;;
         *) die "unknown option $1 (see --help)" ;;
     esac
 done
+[[ "$id" =~ ^[0-9]+$ ]] || die "--id ROBOT_ID is required (an integer, the unit's instance)"
 [[ -n "$config" && -f "$config" ]] || die "--config FILE is required and must exist"
 [[ -n "$key" && -f "$key" ]] || die "--key FILE is required and must exist"
+[[ -z "$wheel" || -f "$wheel" ]] || die "--wheel $wheel: no such file"
+[[ -z "$wheelhouse" || -d "$wheelhouse" ]] || die "--wheelhouse $wheelhouse: no such folder"
+[[ -x "$python" ]] || die "--python $python: not an executable interpreter"
+[[ -z "$chrony_server" || "$chrony_server" =~ ^[A-Za-z0-9.:_-]+$ ]] ||
+    die "--chrony-server $chrony_server: not a host name or address"
+if [[ -n "$rfcomm" ]]; then
+    IFS=, read -r bt_addr bt_channel bt_dev <<<"$rfcomm"
+    [[ "$bt_addr" =~ ^([0-9A-Fa-f]{2}:){5}[0-9A-Fa-f]{2}$ ]] ||
+        die "--rfcomm $rfcomm: expected a Bluetooth address like 00:11:22:33:44:55[,CHANNEL[,DEV]]"
+    bt_channel=${bt_channel:-1}
+    bt_dev=${bt_dev:-0}
+fi
+if [[ -z "$root" ]]; then
+    ((EUID == 0)) || die "run as root (sudo), or stage with --root DIR"
+else
+    mkdir -p "$root"
+    root=$(cd "$root" && pwd)
+fi
+am_root=0
+((EUID == 0)) && am_root=1
 
 opt="$root/opt/marabunta"
 etc="$root/etc/marabunta"
-var="$root/var/lib/marabunta"
+logs="$root/var/log/marabunta/$id"
 unitdir="$root/etc/systemd/system"
+changed=()
 
-mkdir -p "$opt" "$etc" "$var/logs" "$unitdir"
-if [[ ! -x "$opt/venv/bin/python" ]]; then
-    python3 -m venv "${venv_args[@]}" "$opt/venv"
+# put FILE at DEST with MODE [OWNER:GROUP] only if its content or mode differ
+put() {
+    local src=$1 dest=$2 mode=$3 owner=${4:-}
+    mkdir -p "$(dirname "$dest")"
+    if [[ -f "$dest" ]] && cmp -s "$src" "$dest" &&
+        [[ "$(stat -c %a "$dest")" == "${mode#0}" ]]; then
+        [[ -z "$owner" || $am_root == 0 ]] || chown "$owner" "$dest"
+        return 0
+    fi
+    local tmp
+    tmp=$(mktemp "$dest.XXXXXX")
+    cat "$src" >"$tmp"
+    chmod "$mode" "$tmp"
+    [[ -z "$owner" || $am_root == 0 ]] || chown "$owner" "$tmp"
+    mv -f "$tmp" "$dest"
+    changed+=("${dest#"$root"}")
+}
+
+put_text() {  # put_text DEST MODE <<<content
+    local tmp
+    tmp=$(mktemp)
+    cat >"$tmp"
+    put "$tmp" "$1" "$2"
+    rm -f "$tmp"
+}
+
+# -- 1. system packages -----------------------------------------------------------------------
+if ((packages)) && [[ -z "$root" ]] && command -v apt-get >/dev/null; then
+    need=()
+    for p in bluez chrony python3-venv; do
+        dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
+    done
+    if ((${#need[@]})); then
+        step "installing system packages: ${need[*]}"
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}"
+    fi
 fi
-"$opt/venv/bin/python" -m pip install --quiet --disable-pip-version-check "$source"
-install -m 0644 "$here/README.md" "$opt/README.md"
 
-install -m 0644 "$config" "$etc/robot.yaml"
-install -m 0640 "$key" "$etc/swarm.key"
-# refuse to enable a robot whose config or key is wrong (the message names file and key)
-"$opt/venv/bin/marabunta" check --config "$etc/robot.yaml"
-install -m 0644 "$here/systemd/marabunta.service" "$unitdir/marabunta.service"
+# -- 2. the service user ------------------------------------------------------------------------
+step "service user '$user'"
+put "$here/systemd/sysusers.d/marabunta.conf" "$root/etc/sysusers.d/marabunta.conf" 0644
+if [[ -n "$root" ]]; then
+    # the staged user database starts as a copy of this machine's, so the staged user gets
+    # an id that is free here too and the system groups (dialout) keep their ids
+    mkdir -p "$root/etc"
+    for f in passwd group; do
+        [[ -f "$root/etc/$f" ]] || cp "/etc/$f" "$root/etc/$f"
+    done
+    systemd-sysusers --root="$root" "$root/etc/sysusers.d/marabunta.conf"
+elif command -v systemd-sysusers >/dev/null; then
+    systemd-sysusers /etc/sysusers.d/marabunta.conf
+elif ! id -u "$user" >/dev/null 2>&1; then
+    useradd --system --home-dir /var/lib/marabunta --no-create-home \
+        --shell /usr/sbin/nologin "$user"
+fi
+uid=$(awk -F: -v u="$user" '$1 == u {print $3}' "$root/etc/passwd")
+gid=$(awk -F: -v u="$user" '$1 == u {print $4}' "$root/etc/passwd")
+dialout=$(awk -F: '$1 == "dialout" {print $3}' "$root/etc/group")
+[[ -n "$uid" && -n "$gid" ]] || die "user $user was not created in $root/etc/passwd"
+owner="$uid:$gid"
 
-if ((systemd)) && [[ -z "$root" ]]; then
-    id -u marabunta >/dev/null 2>&1 || useradd --system --home /var/lib/marabunta \
-        --shell /usr/sbin/nologin marabunta
-    chown -R marabunta:marabunta "$var"
-    chgrp marabunta "$etc/swarm.key"
+# -- 3. the venv and the wheel ---------------------------------------------------------------------
+venv="$opt/venv"
+if [[ ! -x "$venv/bin/python" ]]; then
+    step "creating $venv"
+    mkdir -p "$opt"
+    "$python" -m venv "${venv_args[@]}" "$venv"
+    changed+=("/opt/marabunta/venv")
+fi
+index=()
+[[ -z "$wheelhouse" ]] || index=(--no-index --find-links "$wheelhouse")
+pip=("$venv/bin/python" -m pip --disable-pip-version-check --quiet install "${index[@]}")
+if [[ -z "$wheel" ]]; then
+    src=${source_dir:-$here}
+    build=$(mktemp -d)
+    trap 'rm -rf "$build"' EXIT
+    step "building a wheel from $src"
+    "$venv/bin/python" -m pip wheel --quiet --no-deps --disable-pip-version-check "${index[@]}" \
+        -w "$build" "$src"
+    wheel=$(ls "$build"/marabunta-*.whl)
+fi
+want=$(sha256sum "$wheel" | cut -d' ' -f1)
+have=$(cat "$opt/wheel.sha256" 2>/dev/null || true)
+if [[ "$want" != "$have" ]]; then
+    step "installing $(basename "$wheel") and its robot dependencies"
+    "${pip[@]}" "$wheel"
+    "${pip[@]}" --force-reinstall --no-deps "$wheel"
+    echo "$want" >"$opt/wheel.sha256"
+    changed+=("/opt/marabunta/venv ($(basename "$wheel"))")
+else
+    step "$(basename "$wheel") already installed"
+fi
+put "$here/README.md" "$opt/README.md" 0644
+exe="$venv/bin/marabunta"
+
+# -- 4. config and key -------------------------------------------------------------------------------
+step "config /etc/marabunta/$id.yaml"
+mkdir -p "$etc"
+chmod 0755 "$etc"
+cfg_id=$("$venv/bin/python" - "$config" <<'EOF'
+import sys, yaml
+data = yaml.safe_load(open(sys.argv[1], encoding="utf-8")) or {}
+robot = data.get("robot") if isinstance(data, dict) else None
+key = ((data.get("swarm") or {}) if isinstance(data, dict) else {}).get("key_file", "swarm.key")
+print((robot or {}).get("id", ""), key)
+EOF
+)
+read -r file_id key_file <<<"$cfg_id"
+[[ "$file_id" == "$id" ]] ||
+    die "$config: robot.id: is ${file_id:-missing}, but this is robot --id $id"
+case "$key_file" in
+    /etc/marabunta/*) [[ -z "$root" ]] || die "$config: swarm.key_file: use a path relative to" \
+        "the config (e.g. swarm.key) to stage with --root" ; key_dest="$root$key_file" ;;
+    /*) die "$config: swarm.key_file: must be in /etc/marabunta (relative: swarm.key), got $key_file" ;;
+    *) key_dest="$etc/$key_file" ;;
+esac
+put "$config" "$etc/$id.yaml" 0640 "0:$gid"
+# 0600, owned by the service user: the runtime refuses a key its group or others can read
+put "$key" "$key_dest" 0600 "$owner"
+if [[ -n "$rfcomm" ]]; then
+    put_text "$etc/$id.rfcomm" 0644 <<EOF
+# robot $id's eBot, bound by marabunta-rfcomm@$id.service (deploy/install-robot.sh --rfcomm)
+EBOT_ADDRESS=$bt_addr
+RFCOMM_CHANNEL=$bt_channel
+RFCOMM_DEVICE=$bt_dev
+EOF
+fi
+
+# -- 5. the log folder the unit grants (LogsDirectory=marabunta/%i) ---------------------------------------
+mkdir -p "$root/var/log/marabunta" "$logs"
+chmod 0755 "$root/var/log/marabunta" "$logs"
+((am_root == 0)) || chown "$owner" "$logs"
+
+# -- 6. check, as the service user, with exactly the unit's writable folder --------------------------------
+step "checking the config as user $user (uid $uid)"
+as_user=()
+if ((am_root)); then
+    groups=$gid${dialout:+,$dialout}
+    as_user=(setpriv --reuid="$uid" --regid="$gid" --groups="$groups" --inh-caps=-all
+        --no-new-privs)
+fi
+if ! out=$("${as_user[@]}" env -i PATH=/usr/bin:/bin LOGS_DIRECTORY="$logs" \
+    "$exe" check --json --config "$etc/$id.yaml" 2>&1); then
+    echo "$out" >&2
+    die "robot $id's config does not work as user $user; the service was not (re)started"
+fi
+log_dir=$(echo "$out" | "$venv/bin/python" -c 'import json,sys; print(json.load(sys.stdin)["log_dir"])')
+case "$log_dir/" in
+    "$logs"/*) ;;
+    *) die "$etc/$id.yaml: log.dir: the service may only write in /var/log/marabunta/$id" \
+        "(leave log.dir unset for that default), got $log_dir" ;;
+esac
+devices=$(echo "$out" | "$venv/bin/python" -c 'import json,sys; print(" ".join(json.load(sys.stdin)["devices"]))')
+
+# -- 7. units, drop-in, udev, chrony ----------------------------------------------------------------------
+step "systemd units and udev rules"
+put "$here/systemd/marabunta@.service" "$unitdir/marabunta@.service" 0644
+put "$here/systemd/marabunta-rfcomm@.service" "$unitdir/marabunta-rfcomm@.service" 0644
+put "$here/systemd/udev/99-marabunta.rules" "$root/etc/udev/rules.d/99-marabunta.rules" 0644
+dev_units=()
+for d in $devices; do
+    if command -v systemd-escape >/dev/null; then
+        dev_units+=("$(systemd-escape --path --suffix=device "$d")")
+    else
+        dev_units+=("$(echo "${d#/}" | sed 's/-/\\x2d/g; s#/#-#g').device")
+    fi
+done
+dropin=$(mktemp)
+{
+    echo "# written by deploy/install-robot.sh: the devices robot $id's config names"
+    echo "[Unit]"
+    if ((${#dev_units[@]})); then
+        echo "Wants=${dev_units[*]}"
+        echo "After=${dev_units[*]}"
+    fi
+} >"$dropin"
+put "$dropin" "$unitdir/marabunta@$id.service.d/50-devices.conf" 0644
+rm -f "$dropin"
+if [[ -n "$chrony_server" ]]; then
+    put_text "$root/etc/chrony/conf.d/marabunta.conf" 0644 <<EOF
+# written by deploy/install-robot.sh: follow the lab laptop's clock closely
+server $chrony_server iburst minpoll 2 maxpoll 4 prefer
+# a board without an RTC boots far off: step the clock during the first updates
+makestep 1 3
+EOF
+fi
+
+# -- 8. (re)start -----------------------------------------------------------------------------------------
+if [[ -z "$root" ]] && ((start)); then
+    step "enabling and (re)starting marabunta@$id"
     systemctl daemon-reload
-    systemctl enable --now marabunta.service
-    systemctl --no-pager status marabunta.service | head -n 5
+    if command -v udevadm >/dev/null; then
+        udevadm control --reload || true
+        udevadm trigger --subsystem-match=tty || true
+    fi
+    if [[ -n "$chrony_server" ]]; then
+        systemctl restart chrony.service || systemctl restart chronyd.service || true
+        systemctl enable chrony-wait.service 2>/dev/null || true
+    fi
+    systemctl enable "marabunta@$id.service"
+    if [[ -n "$rfcomm" ]]; then
+        systemctl enable "marabunta-rfcomm@$id.service"
+        systemctl restart "marabunta-rfcomm@$id.service"
+    fi
+    # Type=notify: restart returns once the runtime sent READY=1 (comms and body up)
+    if ! systemctl restart "marabunta@$id.service" ||
+        ! systemctl is-active --quiet "marabunta@$id.service"; then
+        journalctl -u "marabunta@$id.service" -n 20 --no-pager >&2 || true
+        echo "install-robot: error: marabunta@$id did not start" >&2
+        exit 1
+    fi
+    step "marabunta@$id is running: $(systemctl show -p StatusText --value "marabunta@$id.service")"
 fi
-echo "install-robot: installed marabunta in ${root:-/}"
+if ((${#changed[@]})); then
+    step "changed: ${changed[*]}"
+else
+    step "nothing changed"
+fi
+echo "install-robot: ok: robot $id installed in ${root:-/}"

@@ -369,8 +369,8 @@ __all__ = [
 #     17     1    u8    k          START: ring degree for this run, 0 = as configured
 #     18     2    u16   target     robot id, 0xFFFF = every robot
 #     20     8    i64   t_at_ns    START: wall time of the run's origin T (ns); STOP: 0
-#     28     4    f32   duration   START: s, 0 = until a STOP
-#     32     4    f32   frequency  START: leader frequency (Hz), NaN = as configured
+#     28     4    f32   duration   START: s, 0 = until a STOP (read back to 7 digits)
+#     32     4    f32   frequency  START: leader frequency (Hz), NaN = as configured (7 digits)
 #     36     20   bytes run_id     ASCII [A-Za-z0-9._-], NUL-padded (STOP: empty = any run)
 #     56     8    bytes tag        BLAKE2s(key, digest_size=8) over bytes 0..55
 #
@@ -544,6 +544,8 @@ def _parse_command(data: bytes, mac: Any) -> Command:
         and (op == CommandOp.STOP or t_at_ns > 0)
     ):
         raise DecodeError("value", f"field out of range in command {op.name}")
+    # f32 on the wire: back to the 7 significant digits float32 holds, so 0.04 stays 0.04
+    duration, freq = float(f"{duration:.7g}"), float(f"{freq:.7g}")
     return Command(op, run_id, t_at_ns, duration, freq, k, target, sender, seq, t_wall_ns)
 
 

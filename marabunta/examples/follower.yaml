@@ -1,5 +1,5 @@
 # One robot's marabunta config: a follower of the paper's experiment
-# (11 robots, ring network).  Install as /etc/marabunta/robot.yaml on the robot.
+# (11 robots, ring network).  Installed as /etc/marabunta/3.yaml by deploy/install-robot.sh.
 robot:
   id: 3                  # unique in the swarm; robots sit on the ring in id order
   role: follower         # follower | leader
@@ -25,5 +25,7 @@ body:
   backend: sim           # the simulated differential drive
   settings:
     time_constant: 0.15  # s, heading response; agent frequency ω0 = 1/τ
-log:
-  dir: logs              # JSON Lines, one file per robot and run
+log:                     # JSON Lines, one file per robot and run, in log.dir:
+  fsync_interval: 1.0    # s between fsyncs (a kill -9 loses nothing written; power loss < 1 s)
+  # dir: logs            # default: $LOGS_DIRECTORY (the service's /var/log/marabunta/<id>),
+                         # else logs/ beside this file; relative paths are from this file

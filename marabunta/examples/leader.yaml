@@ -19,4 +19,4 @@ comms:
 body:
   backend: sim
 log:
-  dir: logs
+  fsync_interval: 1.0    # log.dir unset: the service's /var/log/marabunta/<id>, else logs/

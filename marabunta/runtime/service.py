@@ -305,6 +305,7 @@ class RobotService:
         path = self.status_path
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(self.status(), sort_keys=True) + "\n")
             os.replace(tmp, path)
         except OSError as err:
