@@ -13,6 +13,9 @@ import yaml
 
 from marabunta.comms import keys
 
+# fixtures for installing marabunta as on a robot (wheel, wheelhouse, staging roots)
+pytest_plugins = ["robot_install"]
+
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:
     """A valid follower config mapping on the virtual backend; ``over`` replaces sections."""

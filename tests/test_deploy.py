@@ -1,17 +1,28 @@
-"""deploy/install-robot.sh staged into a folder, and tools/make_configs.py."""
+"""deploy/install-robot.sh staged under a folder, then the installed service run as its user inside
+the unit's sandbox; and tools/make_configs.py."""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import yaml
+from robot_install import REPO, install, passwd_entry, sandboxed_pid, unit_sandbox
+from test_notify import NotifySocket
 
 from marabunta.comms import keys
+from marabunta.comms.codec import Command, CommandOp
+from marabunta.lab.fleet.command import broadcast
+from marabunta.logs.jsonl import read_records
+from marabunta.logs.manifest import verify
 
-REPO = Path(__file__).resolve().parent.parent
+EXAMPLE = REPO / "marabunta" / "examples" / "follower.yaml"
 
 
 def make_configs(out: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -32,7 +43,8 @@ def test_make_configs_writes_valid_ring_configs(tmp_path: Path) -> None:
     assert data["robot"] == {"id": 0, "role": "leader"}
     assert data["network"]["k"] == 4
     assert data["comms"]["settings"]["interface"] == "192.0.2.10"
-    assert data["log"]["dir"] == "/var/lib/marabunta/logs"
+    # the installed layout: key beside the config, logs in the unit's LogsDirectory
+    assert data["swarm"]["key_file"] == "swarm.key" and "dir" not in data["log"]
 
 
 def test_make_configs_rejects_bad_k(tmp_path: Path) -> None:
@@ -41,51 +53,133 @@ def test_make_configs_rejects_bad_k(tmp_path: Path) -> None:
     assert "--k must be an even integer" in proc.stderr
 
 
+def wheel_requirements(wheel: Path) -> tuple[set[str], set[str]]:
+    """(base dependencies, dependencies of extras only) from the wheel's METADATA."""
+    import re
+    import zipfile
+
+    with zipfile.ZipFile(wheel) as z:
+        meta = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))
+        lines = z.read(meta).decode().splitlines()
+    base, extra = set(), set()
+    for line in lines:
+        if line.startswith("Requires-Dist:"):
+            req = line.split(":", 1)[1].strip()
+            name = re.match(r"[A-Za-z0-9._-]+", req).group(0).lower().replace("_", "-")
+            (extra if "extra ==" in req else base).add(name)
+    return base, extra - base
+
+
+def _wait(pred, timeout: float = 60.0, what: str = "condition") -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _ticks(path: Path) -> list[dict]:
+    return [r for r in read_records(path) if r["type"] == "tick"] if path.exists() else []
+
+
 @pytest.mark.slow
-def test_install_robot_stages_a_working_installation(tmp_path: Path) -> None:
-    cfgs = tmp_path / "cfgs"
-    assert make_configs(cfgs, "--robots", "5", "--k", "2").returncode == 0
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root: a real service user and a sandbox")
+def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandbox(
+    tmp_path: Path, stage_root, robot_wheel: Path, wheelhouse: Path
+) -> None:
+    root = stage_root()
     key = tmp_path / "swarm.key"
     keys.generate_key(key)
-    root = tmp_path / "root"
-    cfg = cfgs / "robot-3.yaml"
-    data = yaml.safe_load(cfg.read_text())
-    data["swarm"]["key_file"] = "swarm.key"  # next to robot.yaml under the staged /etc
-    data["log"]["dir"] = str(root / "var/lib/marabunta/logs")
-    cfg.write_text(yaml.safe_dump(data))
-    cmd = [
-        "bash",
-        str(REPO / "deploy" / "install-robot.sh"),
-        "--root",
-        str(root),
-        "--no-systemd",
-        "--system-site-packages",
-        "--config",
-        str(cfg),
-        "--key",
-        str(key),
-        "--source",
-        str(REPO),
-    ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    proc = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
     assert proc.returncode == 0, proc.stderr + proc.stdout
-    assert "ok: robot 3 (follower)" in proc.stdout
-    assert (root / "etc/systemd/system/marabunta.service").read_text().count("ExecStart=") == 1
-    assert (root / "etc/marabunta/swarm.key").stat().st_mode & 0o777 == 0o640
-    exe = root / "opt/marabunta/venv/bin/marabunta"
-    check = subprocess.run(
-        [str(exe), "check", "--config", str(root / "etc/marabunta/robot.yaml")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert check.returncode == 0, check.stderr
+    assert "ok: robot 3 installed" in proc.stdout
+    uid, gid = passwd_entry(root, "marabunta")
+    assert uid != 0 and gid != 0
+    staged_key = root / "etc/marabunta/swarm.key"
+    st = staged_key.stat()
+    assert (st.st_mode & 0o777, st.st_uid) == (0o600, uid)
+    cfg = root / "etc/marabunta/3.yaml"
+    assert cfg.read_bytes() == EXAMPLE.read_bytes() and cfg.stat().st_mode & 0o777 == 0o640
+    assert "server 192.0.2.1 iburst" in (root / "etc/chrony/conf.d/marabunta.conf").read_text()
+    assert (root / "etc/udev/rules.d/99-marabunta.rules").exists()
+    assert (root / "etc/sysusers.d/marabunta.conf").exists()
+    # the robot install has the wheel's base dependencies only, no extra (e.g. the lab's)
+    site = next((root / "opt/marabunta/venv/lib").glob("python3*/site-packages"))
+    installed = {p.name.split("-")[0].lower().replace("_", "-") for p in site.glob("*.dist-info")}
+    base, extras_only = wheel_requirements(robot_wheel)
+    assert base <= installed and not (extras_only & installed), extras_only & installed
 
-    # a broken config is refused before the unit is (re)installed
-    (root / "etc/systemd/system/marabunta.service").unlink()
-    data["network"]["k"] = 3
-    cfg.write_text(yaml.safe_dump(data))
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    # idempotent: a second run changes nothing
+    again = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
+    assert again.returncode == 0 and "nothing changed" in again.stdout, again.stdout
+
+    # the unit's sandbox really is read-only outside its logs folder (a check of the harness)
+    notify = NotifySocket(None)  # abstract: reachable from inside the private /tmp
+    argv, logs = unit_sandbox(root, 3, {"NOTIFY_SOCKET": notify.name, "WATCHDOG_USEC": "2000000"})
+    probe = [*argv[: argv.index("env")], "touch", str(root / "etc/marabunta/probe")]
+    assert subprocess.run(probe, capture_output=True, timeout=60).returncode != 0
+    assert logs == root / "var/log/marabunta/3" and logs.stat().st_uid == uid
+
+    svc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ready = notify.wait_for("READY", timeout=120, proc=svc)
+        assert ready["STATUS"].startswith("idle")
+        comms = yaml.safe_load(EXAMPLE.read_text())["comms"]
+        t_at = time.time() + 1.0
+        broadcast(
+            [Command(CommandOp.START, "first", int(t_at * 1e9))],
+            key=keys.load_key(key),
+            backend=comms["backend"],
+            settings=comms["settings"],
+        )
+        log = logs / "first" / "robot-3.jsonl"
+        _wait(lambda: len(_ticks(log)) >= 1, what="the first tick")
+        assert notify.wait_for("WATCHDOG")
+        broadcast([Command(CommandOp.STOP, "first")], key=keys.load_key(key),
+                  backend=comms["backend"], settings=comms["settings"])  # fmt: skip
+        _wait(lambda: (logs / "first" / "robot-3.manifest.json").exists(), what="the manifest")
+        assert verify(logs / "first", 3).status == "ok"
+        assert log.stat().st_uid == uid  # written by the service user
+        status = json.loads((logs / "status.json").read_text())
+        assert status["state"] == "idle" and status["last_run"]["stop_reason"] == "stop command"
+        os.kill(sandboxed_pid(svc.pid), signal.SIGTERM)  # as systemd: the service, not bwrap
+        notify.wait_for("STOPPING")
+        _out, err = svc.communicate(timeout=30)
+        assert svc.returncode == 0, err
+    finally:
+        if svc.poll() is None:
+            svc.kill()
+            svc.wait()
+        notify.close()
+    assert not (root / "etc/marabunta/probe").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root: a real service user")
+def test_installer_refuses_a_config_the_service_could_not_run(
+    tmp_path: Path, stage_root, robot_wheel: Path, wheelhouse: Path
+) -> None:
+    root = stage_root()
+    key = tmp_path / "swarm.key"
+    keys.generate_key(key)
+    data = yaml.safe_load(EXAMPLE.read_text())
+    # logs next to the config: /etc/marabunta/logs, read-only for the service
+    data["log"]["dir"] = "logs"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    proc = install(root, 3, bad, key, robot_wheel, wheelhouse)
     assert proc.returncode == 2
-    assert "network.k: must be an even integer from 2 to 4, got 3" in proc.stderr
-    assert not (root / "etc/systemd/system/marabunta.service").exists()
+    assert "3.yaml: log.dir: cannot write logs in" in proc.stderr
+    assert "the service was not (re)started" in proc.stderr
+    assert not (root / "etc/systemd/system/marabunta@.service").exists()
+    # a key the service user cannot use, a config for another robot: one line each, exit 2
+    data["log"].pop("dir")
+    bad.write_text(yaml.safe_dump(data))
+    proc = install(root, 4, bad, key, robot_wheel, wheelhouse)
+    assert proc.returncode == 2 and "robot.id: is 3, but this is robot --id 4" in proc.stderr
+    data["network"]["k"] = 3
+    bad.write_text(yaml.safe_dump(data))
+    proc = install(root, 3, bad, key, robot_wheel, wheelhouse)
+    assert proc.returncode == 2 and "network.k: must be an even integer" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -51,12 +51,18 @@ class NotifySocket:
             self.messages.append((time.monotonic(), fields))
             got.append(fields)
 
-    def wait_for(self, key: str, timeout: float = 60.0) -> dict[str, str]:
+    def wait_for(
+        self, key: str, timeout: float = 60.0, proc: subprocess.Popen | None = None
+    ) -> dict[str, str]:
+        """The first message with ``key``; fails early (with its stderr) if ``proc`` exits."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             for m in self.drain(0.2):
                 if key in m:
                     return m
+            if proc is not None and proc.poll() is not None:
+                err = proc.stderr.read() if proc.stderr else ""
+                raise AssertionError(f"exited {proc.returncode} before {key}: {err[-2000:]}")
         raise AssertionError(f"no {key} notification within {timeout} s")
 
     def close(self) -> None:

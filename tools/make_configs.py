@@ -4,8 +4,9 @@
     tools/make_configs.py --robots 11 --k 2 --frequency 0.04 --out configs/ \
         --backend udp --interface 192.0.2.10
 
-Paths default to the layout of deploy/install-robot.sh (/etc/marabunta, /var/lib/marabunta).
-Each file is validated exactly as the robot will load it.
+Paths default to the layout of deploy/install-robot.sh: the key beside the config
+(/etc/marabunta/swarm.key) and no log.dir, so the service logs to its LogsDirectory
+(/var/log/marabunta/<id>).  Each file is validated exactly as the robot will load it.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backend", default="udp")
     p.add_argument("--interface", help="udp: the LAN address to use (same subnet for all)")
     p.add_argument("--body", default="sim", help="body backend")
-    p.add_argument("--key-file", default="/etc/marabunta/swarm.key")
-    p.add_argument("--log-dir", default="/var/lib/marabunta/logs")
+    p.add_argument("--key-file", default="swarm.key", help="relative to the config file")
+    p.add_argument("--log-dir", help="default: the service's LogsDirectory")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     try:
@@ -41,7 +42,10 @@ def main(argv: list[str] | None = None) -> int:
         for rid in range(args.robots):
             data = robot_config(spec, rid)
             data["swarm"]["key_file"] = args.key_file
-            data["log"]["dir"] = args.log_dir
+            if args.log_dir:
+                data["log"]["dir"] = args.log_dir
+            else:
+                data["log"].pop("dir", None)
             data["body"] = {"backend": args.body, "settings": {}}
             path = args.out / f"robot-{rid}.yaml"
             config.dump(data, path)
