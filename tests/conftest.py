@@ -13,8 +13,9 @@ import yaml
 
 from marabunta.comms import keys
 
-# fixtures for installing marabunta as on a robot (wheel, wheelhouse, staging roots)
-pytest_plugins = ["robot_install"]
+# fixtures for installing marabunta as on a robot (wheel, wheelhouse, staging roots), and
+# real sshd processes on loopback standing in for the robots' computers
+pytest_plugins = ["robot_install", "sshd_robots"]
 
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:
