@@ -190,7 +190,7 @@ def unit_sandbox(root: Path, instance: int, env: dict[str, str]) -> tuple[list[s
         *(a for d in ("/home", "/root", "/run/user") if Path(d).is_dir() for a in ("--tmpfs", d)),
         "--bind", str(logs), str(logs),
         "--unshare-ipc",
-        "--die-with-parent",
+        "--die-with-parent",  # lost at setpriv's change of user: see kill_sandboxed
         "--chdir", "/",
         "--",
         "setpriv",
@@ -208,15 +208,31 @@ def unit_sandbox(root: Path, instance: int, env: dict[str, str]) -> tuple[list[s
 
 
 def sandboxed_pid(bwrap_pid: int, timeout: float = 30.0) -> int:
-    """The pid of the command bwrap started (systemd signals the service itself, not a
-    wrapper: SIGTERM to bwrap would kill the service without its clean shutdown)."""
+    """The pid of the command bwrap started: systemd signals the service itself, and SIGTERM
+    to bwrap would kill the service without its clean shutdown."""
     import time
 
     end = time.monotonic() + timeout
-    path = Path(f"/proc/{bwrap_pid}/task/{bwrap_pid}/children")
+    pid = bwrap_pid
     while time.monotonic() < end:
+        path = Path(f"/proc/{pid}/task/{pid}/children")
         kids = path.read_text().split() if path.exists() else []
         if kids:
-            return int(kids[0])
+            pid = int(kids[0])
+            exe = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0]
+            if not exe.endswith(b"bwrap"):
+                return pid
+            continue
         time.sleep(0.02)
     raise AssertionError("bwrap started no child")
+
+
+def kill_sandboxed(proc: subprocess.Popen) -> None:
+    """SIGKILL a sandboxed service and its bwrap (cleanup after a failed test)."""
+    import contextlib
+
+    if proc.poll() is None:
+        with contextlib.suppress(AssertionError, ProcessLookupError, FileNotFoundError):
+            os.kill(sandboxed_pid(proc.pid, timeout=2), 9)
+        proc.kill()
+    proc.wait()

@@ -13,7 +13,14 @@ from pathlib import Path
 
 import pytest
 import yaml
-from robot_install import REPO, install, passwd_entry, sandboxed_pid, unit_sandbox
+from robot_install import (
+    REPO,
+    install,
+    kill_sandboxed,
+    passwd_entry,
+    sandboxed_pid,
+    unit_sandbox,
+)
 from test_notify import NotifySocket
 
 from marabunta.comms import keys
@@ -148,9 +155,7 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
         _out, err = svc.communicate(timeout=30)
         assert svc.returncode == 0, err
     finally:
-        if svc.poll() is None:
-            svc.kill()
-            svc.wait()
+        kill_sandboxed(svc)
         notify.close()
     assert not (root / "etc/marabunta/probe").exists()
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from robot_install import REPO, sandboxed_pid, unit_sandbox
+from robot_install import REPO, kill_sandboxed, sandboxed_pid, unit_sandbox
 from sshd_robots import SilentHost, free_port
 
 from marabunta.comms import keys
@@ -151,7 +151,15 @@ def test_deploy_start_stop_collect_over_real_ssh(
     assert again.returncode == 0 and "nothing changed" in row(again.stdout, 1), again.stdout
 
     # -- the services: run as systemd would, as the service user in the unit's sandbox ---------
-    services = {}
+    services: dict[int, subprocess.Popen] = {}
+    try:
+        _run_the_fleet(tmp_path, inv, ids, roots, services, lab)
+    finally:
+        for svc in services.values():
+            kill_sandboxed(svc)
+
+
+def _run_the_fleet(tmp_path, inv, ids, roots, services, lab) -> None:  # type: ignore[no-untyped-def]
     for rid in ids:
         argv, _logs = unit_sandbox(roots[rid], rid, {})
         services[rid] = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
