@@ -15,19 +15,24 @@ Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
 key path and what was expected, e.g.
 ``robot3.yaml: network.k: must be an even integer from 2 to 10, got 3``.
 Unknown keys are errors.  Relative paths are relative to the config file.
+
+The file itself is untrusted input: it is read with a size bound and only if it
+is a regular file (:mod:`marabunta.files`), must be UTF-8, and is parsed by a
+YAML loader with depth, alias-expansion and duplicate-key limits
+(:mod:`marabunta.yamlsafe`).  Every number has a range: a value that validates
+must also run (no hang from a microscopic step, no crash from a huge one).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 
-from marabunta import schema
+from marabunta import files, schema, yamlsafe
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
 
@@ -72,8 +77,12 @@ class LeaderSection:
     initial_heading: float = 0.0  # degrees
 
     def check(self) -> None:
-        if not (math.isfinite(self.frequency) and 0 <= self.frequency <= 10):
+        if not 0 <= self.frequency <= 10:
             raise Invalid("frequency", f"must be a number of Hz from 0 to 10, got {self.frequency}")
+        if not -360 <= self.initial_heading <= 360:
+            raise Invalid(
+                "initial_heading", f"must be degrees from -360 to 360, got {self.initial_heading}"
+            )
 
 
 @dataclass(frozen=True)
@@ -106,8 +115,8 @@ class NetworkSection:
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
             raise Invalid("ttl", f"must be a positive number of seconds, got {self.ttl}")
-        if self.omega0 is not None and not self.omega0 > 0:
-            raise Invalid("omega0", f"must be a positive number (rad/s), got {self.omega0}")
+        if self.omega0 is not None and not 0 < self.omega0 <= 1000:
+            raise Invalid("omega0", f"must be a number of rad/s in (0, 1000], got {self.omega0}")
 
 
 @dataclass(frozen=True)
@@ -133,8 +142,12 @@ class LogSection:
     rx: Literal["all", "neighbours"] = "all"
 
     def check(self) -> None:
-        if self.fsync_interval < 0:
-            raise Invalid("fsync_interval", f"must be >= 0, got {self.fsync_interval}")
+        if not 0 <= self.fsync_interval <= 3600:
+            raise Invalid(
+                "fsync_interval", f"must be seconds from 0 to 3600, got {self.fsync_interval}"
+            )
+        if not self.dir:
+            raise Invalid("dir", "must name a folder")
 
 
 @dataclass(frozen=True)
@@ -228,10 +241,25 @@ def _check_network(cfg: RobotConfig) -> frozenset[int]:
     return neighbour_set("all", ids, cfg.robot.id)
 
 
+AUTO_K_MAX_ROBOTS = {"lti": 1024, "phase": 32}
+"""Largest swarm for which ``k: auto`` is computed at start-up, per metric.  The
+"phase" prediction grows about as N³ (measured: 0.9 s for 11 robots, 56 s for 101
+on a loaded 2-core machine); beyond these sizes a robot would hang before its first
+tick, so the config is refused and k must be given (``marabunta theory optimal-k``)."""
+
+
 def _auto_k(cfg: RobotConfig) -> int:
     """k*(ω) for the configured leader frequency, swarm size and ω0 (paper's conclusion)."""
     if cfg.leader is None:
         raise Invalid("leader.frequency", "is required when network.k is auto")
+    limit = AUTO_K_MAX_ROBOTS[cfg.network.auto_metric]
+    if len(cfg.ids) > limit:
+        raise Invalid(
+            "network.k",
+            f"auto (auto_metric {cfg.network.auto_metric}) is computed at start-up only for "
+            f"swarms of at most {limit} robots; set k to an even integer, got {len(cfg.ids)} "
+            "robots",
+        )
     from marabunta.lab.analysis.choose import choose_ring_k
 
     choice = choose_ring_k(
@@ -286,21 +314,20 @@ def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = No
     return cfg
 
 
+MAX_CONFIG_BYTES = 1 << 20
+"""A robot config is about 1 kB; 1 MiB leaves room for 65,535 explicit ``swarm.ids``."""
+
+
 def load(path: str | Path) -> RobotConfig:
     """Read and validate one robot's YAML file."""
     p = Path(path)
     name = str(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(name, "", f"cannot read the file ({err.strerror or err})") from err
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(err, "problem", None) or "invalid YAML"
-        raise ConfigError(name, "", f"{problem}{where}") from err
+        data = yamlsafe.load(files.read_small_file(p, MAX_CONFIG_BYTES).data)
+    except files.FileProblem as err:
+        raise ConfigError(name, "", f"cannot use the config file: it {err}") from None
+    except yamlsafe.YamlError as err:
+        raise ConfigError(name, err.key, err.message) from None
     return from_mapping(data, source=name, base_dir=p.resolve().parent)
 
 

@@ -65,7 +65,15 @@ class DependencyError(UserError):
 
 
 class RetryableError(MarabuntaError):
-    """A start-up failure that a later restart may fix; the CLI exits with :data:`EXIT_RETRY`."""
+    """A start-up failure that a later restart may fix; the CLI exits with :data:`EXIT_RETRY`.
+
+    ``key`` optionally names the backend setting at fault (e.g. ``"port"``); the runtime
+    prefixes the config file and section when it reports the error.
+    """
+
+    def __init__(self, message: str = "", *, key: str = "") -> None:
+        self.key = key
+        super().__init__(message)
 
 
 class DeviceUnavailable(RetryableError):
@@ -73,7 +81,11 @@ class DeviceUnavailable(RetryableError):
 
 
 class CommsError(MarabuntaError):
-    """A comms backend failed (socket, radio or serial trouble)."""
+    """A comms backend failed (socket, radio or serial trouble); ``key`` as for RetryableError."""
+
+    def __init__(self, message: str = "", *, key: str = "") -> None:
+        self.key = key
+        super().__init__(message)
 
 
 class CodecError(MarabuntaError):
@@ -89,7 +101,11 @@ class DecodeError(CodecError):
 
 
 class BodyError(MarabuntaError):
-    """The robot body (simulator or hardware driver) failed."""
+    """The robot body (simulator or hardware driver) failed; ``key`` as for RetryableError."""
+
+    def __init__(self, message: str = "", *, key: str = "") -> None:
+        self.key = key
+        super().__init__(message)
 
 
 class LogWriteError(MarabuntaError):

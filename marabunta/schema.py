@@ -6,16 +6,25 @@ rejecting unknown keys, wrong types and failed checks with a message that names
 the key path.  A dataclass may define ``check(self)`` raising :class:`Invalid`
 for value rules (ranges, cross-field constraints).
 
-Supported field types: ``bool``, ``int``, ``float`` (ints accepted), ``str``,
-``Literal[...]``, ``X | None``, ``list[X]``/``tuple[X, ...]``, ``dict[str, X]``
-and nested dataclasses.
+Supported field types: ``bool``, ``int`` (64-bit at most), ``float`` (ints
+accepted; NaN and infinities refused, for every field of every section and
+backend at once), ``str``, ``Literal[...]``, ``X | None``, ``list[X]``/
+``tuple[X, ...]``, ``dict[str, X]`` and nested dataclasses.
+
+Why not a library (msgspec, pydantic): measured in ``bench/bench_config_validation.py``
+and explained in the README's "Bad input" section.  In short, pydantic's import
+alone costs more than the rest of a robot's start-up, and msgspec, cheap as it is,
+accepts NaN and ignores unknown keys of a dataclass, so the walkers that make this
+module strict would stay anyway.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import types
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 T = TypeVar("T")
@@ -30,6 +39,13 @@ class Invalid(Exception):
         super().__init__(f"{key}: {message}" if key else message)
 
 
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1
+"""Every integer field is a signed 64-bit value at most: no option needs more, and a
+4000-digit integer would make even printing it in an error message fail."""
+
+
 def join(path: str, key: str | int) -> str:
     """Join key paths: ``join("network", "k") == "network.k"``, lists use ``[i]``."""
     if isinstance(key, int):
@@ -39,10 +55,33 @@ def join(path: str, key: str | int) -> str:
     return f"{path}.{key}" if path else key
 
 
+def join_user(path: str, key: Any) -> str:
+    """:func:`join` for a key read from a file: one that is not a plain name (a newline,
+    a dot, 10 kB of text) is quoted and shortened, so a key path stays one short line."""
+    text = str(key)
+    if _PLAIN_KEY.fullmatch(text):
+        return join(path, text)
+    return f"{path}[{describe(text)}]"
+
+
 def describe(value: Any) -> str:
-    """Short repr of a user value for error messages."""
-    text = repr(value)
+    """Short repr of a user value for error messages (never fails, never long)."""
+    if isinstance(value, int) and not INT_MIN <= value <= INT_MAX:
+        return f"an integer of {value.bit_length()} bits"
+    try:
+        text = repr(value)
+    except Exception:  # a value whose repr fails (e.g. nested beyond the recursion limit)
+        text = f"<{type(value).__name__}>"
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+_SCALAR_NAMES = {
+    type(None): "null",
+    bool: "true or false",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+}
 
 
 def _type_name(tp: Any) -> str:
@@ -53,76 +92,121 @@ def _type_name(tp: Any) -> str:
         return " or ".join(_type_name(a) for a in get_args(tp))
     if origin in (list, tuple):
         return "a list"
-    if origin in (dict, Mapping):
+    if origin in (dict, Mapping) or dataclasses.is_dataclass(tp):
         return "a mapping"
-    if dataclasses.is_dataclass(tp):
-        return "a mapping"
-    if tp is type(None):
-        return "null"
-    if tp is bool:
-        return "true or false"
-    if tp is int:
-        return "an integer"
-    if tp is float:
-        return "a number"
-    if tp is str:
-        return "a string"
-    return getattr(tp, "__name__", str(tp))
+    return _SCALAR_NAMES.get(tp) or getattr(tp, "__name__", str(tp))
+
+
+# -- converters: one per kind of type, dispatched by _convert ------------------------------
+
+
+def _wrong(tp: Any, value: Any, path: str) -> Invalid:
+    return Invalid(path, f"must be {_type_name(tp)}, got {describe(value)}")
+
+
+def _literal(tp: Any, value: Any, path: str) -> Any:
+    allowed = get_args(tp)
+    if value in allowed and type(value) in {type(a) for a in allowed}:
+        return value
+    raise _wrong(tp, value, path)
+
+
+def _union(tp: Any, value: Any, path: str) -> Any:
+    args = [a for a in get_args(tp) if a is not type(None)]
+    if value is None and len(args) < len(get_args(tp)):
+        return None
+    errors = []
+    for arg in args:
+        try:
+            return _convert(arg, value, path)
+        except Invalid as err:
+            errors.append(err)
+    if len(errors) == 1:
+        raise errors[0]
+    raise _wrong(tp, value, path)
+
+
+def _sequence(tp: Any, value: Any, path: str) -> Any:
+    if not isinstance(value, (list, tuple)):
+        raise _wrong(tp, value, path)
+    (item_tp, *_rest) = get_args(tp) or (Any,)
+    items = [_convert(item_tp, v, join(path, i)) for i, v in enumerate(value)]
+    return tuple(items) if get_origin(tp) is tuple else items
+
+
+def _mapping(tp: Any, value: Any, path: str) -> Any:
+    if not isinstance(value, Mapping):
+        raise _wrong(tp, value, path)
+    _key_tp, val_tp = get_args(tp) or (str, Any)
+    return {str(k): _convert(val_tp, v, join_user(path, k)) for k, v in value.items()}
+
+
+def _bool(tp: Any, value: Any, path: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    raise _wrong(tp, value, path)
+
+
+def _int(tp: Any, value: Any, path: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise _wrong(tp, value, path)
+    if not INT_MIN <= value <= INT_MAX:
+        raise Invalid(path, f"must be an integer of at most 64 bits, got {describe(value)}")
+    return value
+
+
+def _float(tp: Any, value: Any, path: str) -> float:
+    """A finite number: NaN and infinities are refused here, for every float field at once."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise _wrong(tp, value, path)
+    number = float(_int(int, value, path)) if isinstance(value, int) else value
+    if not math.isfinite(number):
+        raise Invalid(path, f"must be a finite number, got {describe(value)}")
+    return number
+
+
+def _str(tp: Any, value: Any, path: str) -> str:
+    if isinstance(value, str):
+        return value
+    raise _wrong(tp, value, path)
+
+
+_BY_ORIGIN: dict[Any, Callable[[Any, Any, str], Any]] = {
+    Literal: _literal,
+    Union: _union,
+    types.UnionType: _union,
+    list: _sequence,
+    tuple: _sequence,
+    dict: _mapping,
+    Mapping: _mapping,
+}
+_BY_TYPE: dict[Any, Callable[[Any, Any, str], Any]] = {
+    bool: _bool,
+    int: _int,
+    float: _float,
+    str: _str,
+}
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:
-    origin = get_origin(tp)
+    """``value`` checked (and, for ``float``/``tuple``, converted) as type ``tp``."""
     if tp is Any:
         return value
-    if origin is Literal:
-        if value in get_args(tp) and type(value) in {type(a) for a in get_args(tp)}:
-            return value
-        raise Invalid(path, f"must be {_type_name(tp)}, got {describe(value)}")
-    if origin in (Union, types.UnionType):
-        args = get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _convert(arg, value, path)
-            except Invalid as err:
-                errors.append(err)
-        if len(errors) == 1:
-            raise errors[0]
-        raise Invalid(path, f"must be {_type_name(tp)}, got {describe(value)}")
-    if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise Invalid(path, f"must be a list, got {describe(value)}")
-        (item_tp, *_rest) = get_args(tp) or (Any,)
-        items = [_convert(item_tp, v, join(path, i)) for i, v in enumerate(value)]
-        return tuple(items) if origin is tuple else items
-    if origin in (dict, Mapping):
-        if not isinstance(value, Mapping):
-            raise Invalid(path, f"must be a mapping, got {describe(value)}")
-        _key_tp, val_tp = get_args(tp) or (str, Any)
-        return {str(k): _convert(val_tp, v, join(path, str(k))) for k, v in value.items()}
     if dataclasses.is_dataclass(tp):
         return build(tp, value, path)  # type: ignore[arg-type]
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise Invalid(path, f"must be true or false, got {describe(value)}")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise Invalid(path, f"must be an integer, got {describe(value)}")
-    if tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        raise Invalid(path, f"must be a number, got {describe(value)}")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise Invalid(path, f"must be a string, got {describe(value)}")
-    raise TypeError(f"unsupported schema type {tp!r} at {path}")
+    converter = _BY_ORIGIN.get(get_origin(tp)) or _BY_TYPE.get(tp)
+    if converter is None:
+        raise TypeError(f"unsupported schema type {tp!r} at {path}")
+    return converter(tp, value, path)
+
+
+def _run_check(obj: Any, path: str) -> None:
+    check = getattr(obj, "check", None)
+    if callable(check):
+        try:
+            check()
+        except Invalid as err:
+            raise Invalid(join(path, err.key), err.message) from None
 
 
 def build(cls: type[T], data: Any, path: str = "") -> T:
@@ -136,7 +220,7 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
     unknown = [k for k in data if k not in fields]
     if unknown:
         known = ", ".join(sorted(fields))
-        raise Invalid(join(path, str(unknown[0])), f"unknown key (known keys: {known})")
+        raise Invalid(join_user(path, unknown[0]), f"unknown key (known keys: {known})")
     kwargs: dict[str, Any] = {}
     for name, field in fields.items():
         if name in data:
@@ -144,12 +228,7 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
         elif field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
             raise Invalid(join(path, name), f"is required ({_type_name(hints[name])})")
     obj = cls(**kwargs)
-    check = getattr(obj, "check", None)
-    if callable(check):
-        try:
-            check()
-        except Invalid as err:
-            raise Invalid(join(path, err.key), err.message) from None
+    _run_check(obj, path)
     return obj
 
 
@@ -164,4 +243,4 @@ def to_plain(obj: Any) -> Any:
     return obj
 
 
-__all__ = ["Invalid", "build", "describe", "join", "to_plain"]
+__all__ = ["Invalid", "build", "describe", "join", "join_user", "to_plain"]

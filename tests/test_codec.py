@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 import math
 import re
 import stat
@@ -406,6 +405,7 @@ def test_load_key_tolerates_whitespace(tmp_path: Path) -> None:
 def test_load_key_errors_are_one_line_with_path(tmp_path: Path, content: str, message: str) -> None:
     path = tmp_path / "k"
     path.write_text(content)
+    path.chmod(0o600)
     with pytest.raises(UserError, match=message) as info:
         load_key(path)
     text = str(info.value)
@@ -415,25 +415,27 @@ def test_load_key_errors_are_one_line_with_path(tmp_path: Path, content: str, me
 def test_load_key_binary_and_missing(tmp_path: Path) -> None:
     path = tmp_path / "k"
     path.write_bytes(b"\xff" * 64)
+    path.chmod(0o600)
     with pytest.raises(UserError, match="not hexadecimal"):
         load_key(path)
+    missing = re.escape(str(tmp_path / "missing"))
     with pytest.raises(
-        UserError, match=f"^{re.escape(str(tmp_path / 'missing'))}: key file not found$"
+        UserError, match=f"^{missing}: key file not found; create one with: marabunta keygen "
     ):
         load_key(tmp_path / "missing")
     with pytest.raises(UserError, match="directory"):
         load_key(tmp_path)
 
 
-def test_world_readable_key_only_warns(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o620, 0o602, 0o610])
+def test_key_open_to_group_or_others_is_refused(tmp_path: Path, mode: int) -> None:
+    """Any group or other permission bit refuses the key, as OpenSSH refuses such a key."""
     path = tmp_path / "k"
     path.write_text(KEY.hex())
-    path.chmod(0o644)
-    with caplog.at_level(logging.WARNING, logger="marabunta.comms.keys"):
-        assert load_key(path) == KEY
-    assert "readable by everyone" in caplog.text
-    caplog.clear()
-    path.chmod(0o600)
-    with caplog.at_level(logging.WARNING, logger="marabunta.comms.keys"):
+    path.chmod(mode)
+    with pytest.raises(UserError, match=rf"\(mode 0{mode:o}\).*chmod 600 {re.escape(str(path))}$"):
         load_key(path)
-    assert caplog.text == ""
+    path.chmod(0o600)
+    assert load_key(path) == KEY
+    path.chmod(0o400)
+    assert load_key(path) == KEY

@@ -20,7 +20,7 @@ import pytest
 
 from marabunta.comms import Decoder, StateSender, open_bus
 from marabunta.comms.udp import UdpBus, UdpOptions, parse_peer
-from marabunta.errors import CommsError, ConfigError
+from marabunta.errors import CommsError, ConfigError, DeviceUnavailable
 
 KEY = b"u" * 32
 _used_ports: set[int] = set()
@@ -196,13 +196,18 @@ def test_transient_send_errors_are_counted_not_raised(
     assert isinstance(info.value.__cause__, OSError)
 
 
-def test_unicast_port_in_use_is_a_comms_error() -> None:
+def test_unicast_port_in_use_is_retryable() -> None:
+    """EADDRINUSE may clear by itself (the old process exiting): DeviceUnavailable, exit 75."""
     port = free_port()
     peers = (f"127.0.0.1:{port}",)
     with UdpBus(1, UdpOptions(mode="unicast", port=port, peers=peers)):
-        with pytest.raises(CommsError, match=f"cannot open port {port}") as info:
+        with pytest.raises(DeviceUnavailable, match=f"cannot open port {port}.*already running"):
             UdpBus(2, UdpOptions(mode="unicast", port=port, peers=peers))
-        assert isinstance(info.value.__cause__, OSError)
+        try:
+            UdpBus(2, UdpOptions(mode="unicast", port=port, peers=peers))
+        except DeviceUnavailable as err:
+            assert err.key == "port"
+            assert isinstance(err.__cause__, OSError) and err.__cause__.errno == errno.EADDRINUSE
 
 
 def test_robot_processes_share_one_port() -> None:

@@ -71,7 +71,7 @@ def test_paper_example_message(write_config) -> None:
         (
             lambda c: c["body"]["settings"].update(time_constant=-2),
             "body.settings.time_constant",
-            "positive",
+            "from 0.001 to 100 s, got -2",
         ),
         (lambda c: c.pop("robot"), "robot", "is required"),
         (lambda c: c["swarm"].update(ids=[0, 1, 1]), "swarm.ids", "must not repeat"),

@@ -46,14 +46,32 @@ class SimOptions:
     seed: int | None = None  # None = robot id
 
     def check(self) -> None:
-        for name in ("time_constant", "wheel_base", "max_wheel_speed", "substep", "arena"):
-            if getattr(self, name) <= 0:
-                raise Invalid(name, f"must be a positive number, got {getattr(self, name)!r}")
-        for name in ("wheel_noise", "heading_measurement_noise"):
-            if getattr(self, name) < 0:
-                raise Invalid(name, f"must be >= 0, got {getattr(self, name)!r}")
+        for name, (low, high, unit) in _RANGES.items():
+            value = getattr(self, name)
+            if value is not None and not low <= value <= high:
+                span = f"{low:g} to {high:g} {unit}" if unit else f"{low} to {high}"
+                raise Invalid(name, f"must be from {span}, got {value!r}")
         if self.substep > self.time_constant:
             raise Invalid("substep", f"must not exceed time_constant ({self.time_constant})")
+
+
+SEED_MAX = 2**63 - 1
+
+#: every numeric option's range: a value inside runs (the floor on substep bounds the
+#: sub-steps per second at 10,000, so a tick never integrates millions of them)
+_RANGES: dict[str, tuple[float, float, str]] = {
+    "time_constant": (1e-3, 100.0, "s"),
+    "wheel_base": (1e-3, 10.0, "m"),
+    "max_wheel_speed": (1e-3, 10.0, "m/s"),
+    "wheel_noise": (0.0, 10.0, "m/s"),
+    "heading_measurement_noise": (0.0, math.pi, "rad"),
+    "substep": (1e-4, 1.0, "s"),
+    "arena": (1e-3, 1e4, "m"),
+    "x": (-1e6, 1e6, "m"),
+    "y": (-1e6, 1e6, "m"),
+    "heading": (-360.0, 360.0, "degrees"),
+    "seed": (0, SEED_MAX, ""),
+}
 
 
 class SimBody(Body):

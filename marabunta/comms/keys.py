@@ -3,7 +3,8 @@
 Why a file: every robot of a swarm needs the same secret to tag and check frames
 (see ``codec``), and a hex text file is easy to copy to robots and to inspect.
 Format: 32 bytes as 64 hexadecimal characters; whitespace and newlines are
-ignored.  The file should be readable by its owner only (mode 0600).
+ignored.  The file must be private to its owner (mode 0600): one that its group
+or others can read is refused, as OpenSSH refuses such a private key.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import stat
 import tempfile
 from pathlib import Path
 
+from marabunta import files
 from marabunta.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -23,24 +25,36 @@ KEY_SIZE = 32
 """Key length in bytes (the BLAKE2s maximum)."""
 
 
+MAX_KEY_FILE_BYTES = 4096
+"""A key file is 65 bytes; anything much larger is not a key (or is /dev/zero)."""
+
+
+def _check_private(path: str | os.PathLike[str], mode: int) -> None:
+    """Refuse a key its group or others may access, as OpenSSH refuses such a private key."""
+    if os.name == "posix" and mode & 0o077:
+        raise UserError(
+            f"{path}: key file is accessible by group or others (mode "
+            f"{stat.S_IMODE(mode):04o}); a swarm key must be private: run chmod 600 {path}"
+        )
+
+
 def load_key(path: str | os.PathLike[str]) -> bytes:
     """Read the key in ``path``; raise :class:`UserError` ``"<path>: ..."`` if it is unusable.
 
-    A key file readable by everyone is accepted with a logged warning.
+    The file must be a regular file of at most :data:`MAX_KEY_FILE_BYTES` (a FIFO or a
+    device is refused, never read) and private to its owner (no group or other bits).
     """
     try:
-        raw = Path(path).read_bytes()
-        mode = os.stat(path).st_mode
-    except FileNotFoundError:
-        raise UserError(f"{path}: key file not found") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a directory, expected a key file") from None
-    except OSError as err:
-        raise UserError(f"{path}: cannot read key file: {err.strerror or err}") from None
-    if mode & stat.S_IROTH:
-        log.warning("%s: key file is readable by everyone; run: chmod 600 %s", path, path)
+        found = files.read_small_file(path, MAX_KEY_FILE_BYTES)
+    except files.FileProblem as err:
+        if str(err) == "not found":
+            raise UserError(
+                f"{path}: key file not found; create one with: marabunta keygen {path}"
+            ) from None
+        raise UserError(f"{path}: cannot use the key file: it {err}") from None
+    _check_private(path, found.mode)
     try:
-        text = "".join(raw.decode("ascii").split())
+        text = "".join(found.data.decode("ascii").split())
     except UnicodeDecodeError:
         raise UserError(f"{path}: key is not hexadecimal text") from None
     if len(text) != 2 * KEY_SIZE:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import ipaddress
 import logging
 import selectors
@@ -36,7 +37,7 @@ import time
 from typing import Literal
 
 from marabunta.comms.base import Bus, is_transient
-from marabunta.errors import CommsError
+from marabunta.errors import CommsError, DeviceUnavailable
 from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,20 @@ _TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 64
 
 Mode = Literal["multicast", "broadcast", "unicast"]
+
+MAX_RCVBUF = 1 << 28
+"""Largest ``rcvbuf`` accepted (256 MiB); Linux caps the buffer at ``net.core.rmem_max``."""
+
+#: errno at open -> (setting at fault, why a restart may fix it): exit 75, not 2
+_RETRYABLE_OPEN_ERRNOS: dict[int, tuple[str, str]] = {
+    errno.EADDRINUSE: ("port", "another process holds it; is this robot already running?"),
+    errno.EADDRNOTAVAIL: ("interface", "no network interface has this address (yet)"),
+    errno.ENODEV: ("interface", "no such network device (yet)"),
+    errno.ENETDOWN: ("interface", "the network is down"),
+    errno.ENETUNREACH: ("interface", "the network is unreachable"),
+}
+#: errno at open -> setting at fault, for failures a restart cannot fix (exit 2)
+_OPEN_ERRNO_KEYS: dict[int, str] = {errno.EACCES: "port", errno.EPERM: "port"}
 
 
 def _ipv4(text: str) -> ipaddress.IPv4Address | None:
@@ -98,8 +113,11 @@ class UdpOptions:
             )
         if self.ttl is not None and not 0 <= self.ttl <= 255:
             raise Invalid("ttl", f"must be in 0..255, got {self.ttl!r}")
-        if self.rcvbuf < 0:
-            raise Invalid("rcvbuf", f"must be >= 0 (0 = OS default), got {self.rcvbuf!r}")
+        if not 0 <= self.rcvbuf <= MAX_RCVBUF:
+            raise Invalid(
+                "rcvbuf",
+                f"must be a byte count from 0 (OS default) to {MAX_RCVBUF}, got {self.rcvbuf!r}",
+            )
         for i, peer in enumerate(self.peers):
             try:
                 parse_peer(peer)
@@ -137,10 +155,14 @@ class UdpBus(Bus):
             self._setup(opts)
         except OSError as err:
             self._release()
-            raise CommsError(
+            where = (
                 f"udp {opts.mode} bus of robot {robot_id} cannot open port {opts.port} "
-                f"on {opts.interface}: {err}"
-            ) from err
+                f"on {opts.interface}: {err.strerror or err}"
+            )
+            retry = _RETRYABLE_OPEN_ERRNOS.get(err.errno or 0)
+            if retry is not None:
+                raise DeviceUnavailable(f"{where} ({retry[1]})", key=retry[0]) from err
+            raise CommsError(where, key=_OPEN_ERRNO_KEYS.get(err.errno or 0, "")) from err
         self._destinations = self._compute_destinations(opts)
         log.debug("robot %d: udp %s bus on %s", robot_id, opts.mode, self.address)
 

@@ -39,8 +39,10 @@ class VirtualOptions:
             raise Invalid("channel", "must be a non-empty string")
         if not (math.isfinite(self.drop_rate) and 0.0 <= self.drop_rate <= 1.0):
             raise Invalid("drop_rate", f"must be in [0, 1], got {self.drop_rate!r}")
-        if self.max_queue < 1:
-            raise Invalid("max_queue", f"must be at least 1, got {self.max_queue!r}")
+        if not 1 <= self.max_queue <= 1_000_000:
+            raise Invalid("max_queue", f"must be from 1 to 1000000, got {self.max_queue!r}")
+        if not 0 <= self.seed <= 2**63 - 1:
+            raise Invalid("seed", f"must be from 0 to 2**63-1, got {self.seed!r}")
 
 
 _channels: dict[str, list[VirtualBus]] = {}
