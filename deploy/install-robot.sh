@@ -6,7 +6,8 @@
 # Lays out:
 #   /opt/marabunta/venv            the package and its dependencies
 #   /etc/marabunta/robot.yaml      this robot's config (validated before anything is enabled)
-#   /etc/marabunta/swarm.key       the swarm key (0640 root:marabunta)
+#   /etc/marabunta/swarm.key       the swarm key (0600 marabunta:marabunta: marabunta refuses
+#                                  a key its group or others can read, as OpenSSH does)
 #   /var/lib/marabunta/logs        run logs (the config's log.dir should point here)
 #   /etc/systemd/system/marabunta.service
 # then enables and starts the service.  --root DIR stages everything under DIR
@@ -31,7 +32,7 @@ while (($#)); do
         --root) root=${2:?}; shift 2 ;;
         --no-systemd) systemd=0; shift ;;
         --system-site-packages) venv_args+=(--system-site-packages); shift ;;
-        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
         *) die "unknown option $1 (see --help)" ;;
     esac
 done
@@ -51,7 +52,7 @@ fi
 install -m 0644 "$here/README.md" "$opt/README.md"
 
 install -m 0644 "$config" "$etc/robot.yaml"
-install -m 0640 "$key" "$etc/swarm.key"
+install -m 0600 "$key" "$etc/swarm.key"
 # refuse to enable a robot whose config or key is wrong (the message names file and key)
 "$opt/venv/bin/marabunta" check --config "$etc/robot.yaml"
 install -m 0644 "$here/systemd/marabunta.service" "$unitdir/marabunta.service"
@@ -60,7 +61,7 @@ if ((systemd)) && [[ -z "$root" ]]; then
     id -u marabunta >/dev/null 2>&1 || useradd --system --home /var/lib/marabunta \
         --shell /usr/sbin/nologin marabunta
     chown -R marabunta:marabunta "$var"
-    chgrp marabunta "$etc/swarm.key"
+    chown marabunta:marabunta "$etc/swarm.key"
     systemctl daemon-reload
     systemctl enable --now marabunta.service
     systemctl --no-pager status marabunta.service | head -n 5

@@ -71,7 +71,7 @@ def test_install_robot_stages_a_working_installation(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr + proc.stdout
     assert "ok: robot 3 (follower)" in proc.stdout
     assert (root / "etc/systemd/system/marabunta.service").read_text().count("ExecStart=") == 1
-    assert (root / "etc/marabunta/swarm.key").stat().st_mode & 0o777 == 0o640
+    assert (root / "etc/marabunta/swarm.key").stat().st_mode & 0o777 == 0o600
     exe = root / "opt/marabunta/venv/bin/marabunta"
     check = subprocess.run(
         [str(exe), "check", "--config", str(root / "etc/marabunta/robot.yaml")],

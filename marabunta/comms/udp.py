@@ -58,9 +58,9 @@ MAX_RCVBUF = 1 << 28
 
 #: errno at open -> (setting at fault, why a restart may fix it): exit 75, not 2
 _RETRYABLE_OPEN_ERRNOS: dict[int, tuple[str, str]] = {
-    errno.EADDRINUSE: ("port", "another process holds it; is this robot already running?"),
-    errno.EADDRNOTAVAIL: ("interface", "no network interface has this address (yet)"),
-    errno.ENODEV: ("interface", "no such network device (yet)"),
+    errno.EADDRINUSE: ("port", "another process holds it: is this robot already running?"),
+    errno.EADDRNOTAVAIL: ("interface", "no network interface has this address yet"),
+    errno.ENODEV: ("interface", "no such network device yet"),
     errno.ENETDOWN: ("interface", "the network is down"),
     errno.ENETUNREACH: ("interface", "the network is unreachable"),
 }
@@ -161,7 +161,7 @@ class UdpBus(Bus):
             )
             retry = _RETRYABLE_OPEN_ERRNOS.get(err.errno or 0)
             if retry is not None:
-                raise DeviceUnavailable(f"{where} ({retry[1]})", key=retry[0]) from err
+                raise DeviceUnavailable(f"{where}; {retry[1]}", key=retry[0]) from err
             raise CommsError(where, key=_OPEN_ERRNO_KEYS.get(err.errno or 0, "")) from err
         self._destinations = self._compute_destinations(opts)
         log.debug("robot %d: udp %s bus on %s", robot_id, opts.mode, self.address)

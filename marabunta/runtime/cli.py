@@ -3,13 +3,28 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
 from pathlib import Path
 from types import FrameType
 
-from marabunta.errors import UsageError
+from marabunta.errors import EXIT_RETRY, EXIT_USER, UsageError
+
+EXIT_STATUSES = f"""exit statuses:
+  0    the run ended as asked (--duration reached, SIGINT or SIGTERM)
+  1    the run failed after start-up (the bus, body or log failed); a restart may help
+  {EXIT_USER}    a mistake a restart cannot fix: a bad config, key file or argument;
+       one line on stderr names the file and the key
+  {EXIT_RETRY}   start-up failed for a reason a restart may fix: the bus's port is in use,
+       its interface address or a device is not there (yet); systemd restarts it
+  130  interrupted before the run started
+"""
+
+MAX_START_OFFSET = 86_400.0
+"""--start-at (or the origin read from stdin) must be within a day of now: a typo
+such as an origin in the year 2500 would otherwise wait silently for ever."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,6 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "run",
         help="run one robot (the process each robot's computer runs)",
         description="Run one robot from its YAML config until SIGINT/SIGTERM or --duration.",
+        epilog=EXIT_STATUSES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", required=True, metavar="FILE", help="the robot's YAML config")
     p.add_argument("--run-id", help="run id (default: UTC start time)")
@@ -38,6 +55,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser(
         "check",
         help="validate a robot's config and swarm key without running it",
+        description="Check everything `run` checks at start-up, then exit: the config, the "
+        "swarm key, the bus (bound, then released), the body (opened, then closed) and the "
+        "log folder (written, then cleaned up).  Exit statuses as for `run`.",
+        epilog=EXIT_STATUSES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     c.add_argument("--config", required=True, metavar="FILE")
     c.set_defaults(handler=cmd_check)
@@ -53,19 +75,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     from marabunta.runtime.clock import Clock
     from marabunta.runtime.robot import open_runtime
 
-    if args.duration is not None and not args.duration > 0:
-        raise UsageError(f"--duration must be positive, got {args.duration}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not 0 < args.speedup <= 1000:
         raise UsageError(f"--speedup must be in (0, 1000], got {args.speedup}")
+    start_at = None if args.start_at is None else _start_time(args.start_at, "--start-at")
     cfg = config.load(args.config)
-    start_at = args.start_at
     if args.start_from_stdin:
         print("ready", flush=True)
-        line = sys.stdin.readline()
+        line = sys.stdin.readline(100)
         try:
             start_at = float(line)
         except ValueError:
             raise UsageError(f"expected a unix time on stdin, got {line.strip()!r}") from None
+        start_at = _start_time(start_at, "the start time on stdin")
     clock = Clock(args.speedup, origin=start_at)
     runtime = open_runtime(cfg, clock=clock, run_id=args.run_id, log_path=args.log)
 
@@ -87,6 +110,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _start_time(value: float, what: str) -> float:
+    """A common clock origin: a finite unix time within :data:`MAX_START_OFFSET` of now."""
+    if not (math.isfinite(value) and abs(value - time.time()) <= MAX_START_OFFSET):
+        raise UsageError(f"{what} must be a unix time within a day of now, got {value!r}")
+    return value
+
+
 def cmd_keygen(args: argparse.Namespace) -> int:
     from marabunta.comms import keys
 
@@ -97,15 +127,16 @@ def cmd_keygen(args: argparse.Namespace) -> int:
 
 def cmd_check(args: argparse.Namespace) -> int:
     from marabunta import config
+    from marabunta.runtime.robot import check_startup
 
     cfg = config.load(args.config)
-    cfg.load_key()
+    check_startup(cfg)
     role = cfg.robot.role
     extra = f", leader at {cfg.leader.frequency:g} Hz" if cfg.is_leader and cfg.leader else ""
     k = f" k={cfg.k_resolved}" if cfg.k_resolved is not None else ""
     print(
         f"{args.config}: ok: robot {cfg.robot.id} ({role}{extra}), {cfg.network.kind}{k}, "
         f"neighbours {sorted(cfg.neighbours)}, comms {cfg.comms.backend}, body {cfg.body.backend}, "
-        f"logs in {cfg.log_dir}"
+        f"logs in {cfg.log_dir} (key read, bus bound, body opened, log folder written)"
     )
     return 0

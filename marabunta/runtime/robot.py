@@ -17,11 +17,13 @@ counted by the decoder and dropped.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
 import platform
 import resource
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,10 +40,18 @@ from marabunta.comms.base import Bus
 from marabunta.comms.codec import Decoder, StateSender
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
-from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
+from marabunta.errors import (
+    BodyError,
+    CommsError,
+    ConfigError,
+    LogWriteError,
+    MarabuntaError,
+    RetryableError,
+)
 from marabunta.geometry import Pose
 from marabunta.logs.jsonl import JsonlWriter
 from marabunta.runtime.clock import Clock
+from marabunta.schema import join
 
 log = logging.getLogger(__name__)
 
@@ -331,6 +341,82 @@ class RobotRuntime:
         self.bus.close()
 
 
+def _startup_error(cfg: RobotConfig, section: str, err: MarabuntaError) -> MarabuntaError:
+    """A bus or body that failed to open, as the error the CLI reports: the file and key
+    named, exit 75 if a restart may fix it (:class:`RetryableError`), else exit 2."""
+    key = join(f"{section}.settings", getattr(err, "key", ""))
+    if isinstance(err, RetryableError):
+        return type(err)(f"{cfg.source}: {key}: {err}", key=key)
+    return ConfigError(cfg.source, key, str(err))
+
+
+def open_parts(cfg: RobotConfig, clock: Clock) -> tuple[bytes, Bus, Body]:
+    """Open what a robot needs at start-up, in the order ``run`` does: key, bus, body.
+
+    ``run`` and ``check`` share this, so whatever ``run`` refuses here ``check`` refuses
+    with the same message and exit status.
+    """
+    key = cfg.load_key()
+    try:
+        bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
+    except (CommsError, RetryableError) as err:
+        raise _startup_error(cfg, "comms", err) from err
+    try:
+        body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)
+    except (BodyError, RetryableError) as err:
+        bus.close()
+        raise _startup_error(cfg, "body", err) from err
+    except BaseException:
+        bus.close()
+        raise
+    return key, bus, body
+
+
+def probe_log_dir(cfg: RobotConfig) -> None:
+    """Check a run could write its log under ``log.dir``, then leave no trace.
+
+    Creates the missing folders of ``log.dir``, a run folder in it and a file in that
+    (what ``run`` creates), writes and syncs the file, then removes all it created.
+    """
+    target = cfg.log_dir
+    created: list[Path] = []
+    try:
+        missing = [target, *target.parents]
+        for folder in reversed(missing[: next(i for i, p in enumerate(missing) if p.exists())]):
+            folder.mkdir()
+            created.append(folder)
+        run_dir = Path(tempfile.mkdtemp(prefix=".marabunta-check-", dir=target))
+        created.append(run_dir)
+        probe = run_dir / f"robot-{cfg.robot.id}.jsonl"
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | os.O_CLOEXEC)
+        try:
+            os.write(fd, b"{}\n")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            probe.unlink()
+    except OSError as err:
+        raise ConfigError(
+            cfg.source, "log.dir", f"cannot write logs in {target}: {err.strerror or err}"
+        ) from err
+    finally:
+        for folder in reversed(created):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+
+
+def check_startup(cfg: RobotConfig) -> None:
+    """Everything ``run`` checks before its first tick, without running: open the key,
+    the bus and the body (then release them) and probe the log folder."""
+    clock = Clock()
+    _key, bus, body = open_parts(cfg, clock)
+    try:
+        probe_log_dir(cfg)
+    finally:
+        body.close()
+        bus.close()
+
+
 def open_runtime(
     cfg: RobotConfig,
     *,
@@ -339,13 +425,7 @@ def open_runtime(
     log_path: Path | None = None,
 ) -> RobotRuntime:
     """Open the key, the bus and the body a config names, and build the runtime."""
-    key = cfg.load_key()
-    bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
-    try:
-        body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)
-    except BaseException:
-        bus.close()
-        raise
+    key, bus, body = open_parts(cfg, clock)
     try:
         return RobotRuntime(
             cfg,
