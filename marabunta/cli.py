@@ -73,6 +73,11 @@ def build_parser(argv: Sequence[str] = ()) -> ArgumentParser:
     return parser
 
 
+def _one_line(err: BaseException) -> str:
+    """The message on one line whatever it holds (a file name with a newline, say)."""
+    return " ".join(str(err).splitlines())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
@@ -85,13 +90,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(handler(args) or 0)
     except UserError as err:
-        print(f"marabunta: error: {err}", file=sys.stderr)
+        print(f"marabunta: error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USER
     except RetryableError as err:
-        print(f"marabunta: {err} (temporary; retry)", file=sys.stderr)
+        print(f"marabunta: {_one_line(err)} (temporary; retry)", file=sys.stderr)
         return EXIT_RETRY
     except MarabuntaError as err:
-        print(f"marabunta: {type(err).__name__}: {err}", file=sys.stderr)
+        print(f"marabunta: {type(err).__name__}: {_one_line(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("marabunta: interrupted", file=sys.stderr)

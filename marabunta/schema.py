@@ -21,6 +21,7 @@ module strict would stay anyway.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 import types
@@ -200,6 +201,13 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     return converter(tp, value, path)
 
 
+@functools.cache
+def _fields(cls: type) -> tuple[dict[str, Any], dict[str, dataclasses.Field[Any]]]:
+    """Type hints and init fields of ``cls``, resolved once (string annotations are slow)."""
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    return get_type_hints(cls), fields
+
+
 def _run_check(obj: Any, path: str) -> None:
     check = getattr(obj, "check", None)
     if callable(check):
@@ -215,8 +223,7 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
         data = {}
     if not isinstance(data, Mapping):
         raise Invalid(path, f"must be a mapping, got {describe(data)}")
-    hints = get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    hints, fields = _fields(cls)
     unknown = [k for k in data if k not in fields]
     if unknown:
         known = ", ".join(sorted(fields))
