@@ -41,7 +41,12 @@ MAX_INT_CHARS = 100
 """Longest integer literal constructed (a 64-bit one in binary with ``_`` separators fits)."""
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
-_Base: type[Any] = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+_PARSER: type[Any] = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+# with libyaml: the Python composer (which the limits hook) over the C parser's events;
+# without: SafeLoader, whose own composer is the Python one
+_BASES: tuple[type[Any], ...] = (
+    (Composer, _PARSER) if _PARSER is not yaml.SafeLoader else (_PARSER,)
+)
 
 
 class YamlError(Exception):
@@ -104,12 +109,12 @@ def _find(root: Node | None, match: Callable[[Node], bool]) -> str:
     return next((path for path, node in _walk(root) if match(node)), "")
 
 
-class LimitedLoader(Composer, _Base):  # type: ignore[misc]
+class LimitedLoader(*_BASES):  # type: ignore[misc]
     """Safe loader with depth, expansion and duplicate-key limits (see the module docstring)."""
 
     def __init__(self, stream: str) -> None:
-        _Base.__init__(self, stream)
-        Composer.__init__(self)  # the Python composer, over the C parser's events
+        _PARSER.__init__(self, stream)
+        Composer.__init__(self)
         self._path: list[str | int | None] = []
         self._nodes = 0
         self._deepest = 0

@@ -428,3 +428,43 @@ def test_strange_keys_stay_on_one_short_line(tmp_path: Path) -> None:
         config.load(path)
     assert "\n" not in str(info.value) and len(str(info.value)) < 400 + len(str(path))
     assert info.value.key.startswith("network['a\\nbxxx")
+
+
+PURE_PYTHON_PROBE = r"""
+import sys, yaml
+del yaml.CSafeLoader  # as on a PyYAML built without libyaml
+from marabunta import yamlsafe
+assert yamlsafe.LimitedLoader.__mro__[1] is yaml.SafeLoader
+for name, doc in [
+    ("deep", b"a: " + b"[" * 1000 + b"]" * 1000),
+    ("bomb", sys.stdin.buffer.read()),
+    ("dup", b"a: {b: 1, b: 2}"),
+    ("utf8", b"a: {b: \xff}"),
+]:
+    try:
+        yamlsafe.load(doc)
+    except yamlsafe.YamlError as err:
+        print(name, err.key, err.message.split(" (")[0])
+print(yamlsafe.load(b"x: &x {a: 1}\ny: *x"))
+"""
+
+
+def test_the_limits_hold_without_libyaml(tmp_path: Path) -> None:
+    """The pure-Python SafeLoader fallback enforces the same limits with the same messages."""
+    bomb = alias_bomb(tmp_path)[0].read_bytes()
+    proc = subprocess.run(
+        [sys.executable, "-c", PURE_PYTHON_PROBE],
+        input=bomb,
+        capture_output=True,
+        timeout=HANG_TIMEOUT,
+        preexec_fn=_limit_memory,
+    )
+    assert proc.returncode == 0, proc.stderr.decode()
+    assert proc.stdout.decode().splitlines() == [
+        "deep a[0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0][0]"
+        "[0][0][0][0][0] nests deeper than 32 levels",
+        "bomb f[0] expands to more than 100000 YAML nodes through aliases such as *e",
+        "dup a.b is a duplicate key",
+        "utf8 a.b is not UTF-8 text",
+        "{'x': {'a': 1}, 'y': {'a': 1}}",
+    ]
