@@ -241,22 +241,65 @@ def test_robot_log_survives_kill_9(write_config, tmp_path: Path) -> None:
     assert recs[-1]["type"] != "footer"
 
 
-def test_fixed_rate_loop_does_not_drift(tmp_path: Path, write_config) -> None:
-    cfg = config.load(write_config(base_config(1, control={"period": 0.02})))
-    clock = Clock()
+def _drift_runtime(write_config, clock: Clock, period: float) -> RobotRuntime:
+    cfg = config.load(write_config(base_config(1, control={"period": period})))
     bus = registry.open_bus("virtual", 1, {"channel": uuid.uuid4().hex})
     body = open_body("sim", 1, cfg.body_options, clock=clock.monotonic)
-    rt = RobotRuntime(
+    return RobotRuntime(
         cfg, clock=clock, bus=bus, body=body, key=keys.load_key(cfg.key_path), run_id="drift"
     )
+
+
+def test_fixed_rate_loop_does_not_drift(write_config) -> None:
+    """Real clock, whatever the machine's load: every tick starts at t0 + j·ΔT plus its own
+    lateness, for an integer j.  A loop that scheduled each tick ΔT after the previous one
+    would put its deadlines off that grid by the sum of all earlier latenesses."""
+    period = 0.02
+    rt = _drift_runtime(write_config, Clock(), period)
     summary = rt.run(duration=1.0)
     ticks = [r for r in read_records(summary.log_path) if r["type"] == "tick"]
-    t = [r["t_mono"] - ticks[0]["t_mono"] for r in ticks]
-    # deadlines are t0 + n*ΔT: tick n starts late by its lateness only, never accumulates
-    for r, tn in zip(ticks, t, strict=True):
-        assert tn == pytest.approx(r["n"] * 0.02 + r["late"] - ticks[0]["late"], abs=1e-6)
-    assert len(ticks) + summary.overruns == 51
-    assert bus.closed
+    t0 = ticks[0]["t_mono"] - ticks[0]["late"]
+    slots = [(r["t_mono"] - r["late"] - t0) / period for r in ticks]
+    for j in slots:
+        assert j == pytest.approx(round(j), abs=1e-6)
+    slots_i = [round(j) for j in slots]
+    assert slots_i == sorted(set(slots_i))  # each deadline at most once, in order
+    # every deadline of the 1 s run was either ticked or counted as an overrun
+    assert len(ticks) + summary.overruns == slots_i[-1] + 1 == 51  # deadlines 0 s .. 1 s
+    assert rt.bus.closed
+
+
+class StallingClock(ManualClock):
+    """A manual clock on which the tick numbered ``stall_at`` takes ``stall`` seconds."""
+
+    def __init__(self, stall_at: int, stall: float) -> None:
+        super().__init__(start=10.0)
+        self.stall_at, self.stall, self.calls = stall_at, stall, 0
+
+
+def test_a_stall_skips_deadlines_and_the_loop_returns_to_its_grid(write_config) -> None:
+    """Explicit time: tick 9 (t = 0.18 s) stalls 50 ms at ΔT = 20 ms, so the loop wakes at
+    0.23 s.  Deadline 10 (0.20 s) is more than a period late: it is counted as an overrun,
+    not burst through.  Deadline 11 (0.22 s) runs at once, 10 ms late, and from deadline 12
+    on the ticks sit on the original grid."""
+    period, stall = 0.02, 0.05
+    clock = StallingClock(stall_at=10, stall=stall)
+    rt = _drift_runtime(write_config, clock, period)
+    real_tick = rt.tick
+
+    def tick(now: float, lateness: float) -> None:
+        real_tick(now, lateness)
+        if rt.summary.ticks == clock.stall_at:
+            clock.advance(stall)
+
+    rt.tick = tick  # type: ignore[method-assign]
+    summary = rt.run(duration=1.0)
+    ticks = [r for r in read_records(summary.log_path) if r["type"] == "tick"]
+    times = [r["t_mono"] - 10.0 for r in ticks]
+    grid = [j * period for j in range(10)] + [0.18 + stall] + [j * period for j in range(12, 51)]
+    assert times == pytest.approx(grid, abs=1e-9)
+    assert summary.overruns == 1
+    assert ticks[10]["late"] == pytest.approx(0.18 + stall - 11 * period, abs=1e-9)
 
 
 @pytest.mark.parametrize("rx", ["all", "neighbours"])

@@ -24,6 +24,12 @@ from marabunta.errors import LogFormatError, LogWriteError
 
 log = logging.getLogger(__name__)
 
+LOG_FORMAT = 1
+"""Version of the record layout, written in every header (docs/log-format.md)."""
+
+RECORD_TYPES = ("header", "tick", "rx", "event", "footer")
+"""The ``type`` of every record a robot writes."""
+
 
 def _default(obj: Any) -> Any:
     if isinstance(obj, (set, frozenset)):

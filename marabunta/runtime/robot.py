@@ -40,14 +40,13 @@ from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
 from marabunta.geometry import Pose
-from marabunta.logs.jsonl import JsonlWriter
+from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter
 from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
 
 #: Most frames handled per tick (a flood cannot stall the loop).
 MAX_FRAMES_PER_WAIT = 4096
-LOG_FORMAT = 1
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 

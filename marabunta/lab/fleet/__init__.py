@@ -1,0 +1,1 @@
+"""The fleet: deploy, start, stop and collect a real swarm over ssh (lab side)."""

@@ -1,0 +1,1 @@
+"""Localisation: the Kalman pose estimate of a real robot (filterpy)."""
