@@ -49,7 +49,7 @@ from marabunta.errors import (
     RetryableError,
 )
 from marabunta.geometry import Pose
-from marabunta.logs.jsonl import JsonlWriter
+from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter
 from marabunta.runtime.clock import Clock
 from marabunta.schema import join
 
@@ -57,7 +57,6 @@ log = logging.getLogger(__name__)
 
 #: Most frames handled per tick (a flood cannot stall the loop).
 MAX_FRAMES_PER_WAIT = 4096
-LOG_FORMAT = 1
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 
