@@ -57,15 +57,16 @@ class SimOptions:
 
 SEED_MAX = 2**63 - 1
 
-#: every numeric option's range: a value inside runs (the floor on substep bounds the
-#: sub-steps per second at 10,000, so a tick never integrates millions of them)
+#: every numeric option's range: a value inside runs.  The floor on substep bounds the
+#: work: a sub-step costs 1.5-7 µs (idle to loaded machine), so 1 ms sub-steps keep an
+#: 11-robot mock swarm at speedup 20 within about one core; a 1 ns step used to hang.
 _RANGES: dict[str, tuple[float, float, str]] = {
     "time_constant": (1e-3, 100.0, "s"),
     "wheel_base": (1e-3, 10.0, "m"),
     "max_wheel_speed": (1e-3, 10.0, "m/s"),
     "wheel_noise": (0.0, 10.0, "m/s"),
     "heading_measurement_noise": (0.0, math.pi, "rad"),
-    "substep": (1e-4, 1.0, "s"),
+    "substep": (1e-3, 1.0, "s"),
     "arena": (1e-3, 1e4, "m"),
     "x": (-1e6, 1e6, "m"),
     "y": (-1e6, 1e6, "m"),
