@@ -291,6 +291,23 @@ def _resolve_backends(cfg: RobotConfig) -> None:
         _set(cfg, attr, schema.build(opts_cls, sec.settings, f"{section}.settings"))
 
 
+PACKAGE_DIR = Path(__file__).resolve().parent
+"""The installed package (and, in a checkout, the repo's ``marabunta/``): read-only reference."""
+
+
+def _check_outside_package(cfg: RobotConfig, source: str) -> None:
+    """Keys and logs never land inside the package, e.g. beside a shipped example, where a
+    ``git add .`` would commit a swarm key or a pip upgrade would delete the logs."""
+    for key, path in (("swarm.key_file", cfg.key_path), ("log.dir", cfg.log_dir)):
+        resolved = path.expanduser().resolve()
+        if resolved == PACKAGE_DIR or PACKAGE_DIR in resolved.parents:
+            raise Invalid(
+                key,
+                f"resolves to {resolved}, inside the marabunta package; copy the example out "
+                f"first (cp {source} robot.yaml) or give an absolute path",
+            )
+
+
 def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = None) -> RobotConfig:
     """Validate plain data (parsed YAML) into a :class:`RobotConfig`."""
     try:
@@ -309,6 +326,7 @@ def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = No
             )
         _set(cfg, "neighbours", _check_network(cfg))
         _resolve_backends(cfg)
+        _check_outside_package(cfg, source)
     except Invalid as err:
         raise ConfigError(source, err.key, err.message) from None
     return cfg

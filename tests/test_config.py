@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -14,8 +15,11 @@ EXAMPLES = Path(config.__file__).parent / "examples"
 
 
 @pytest.mark.parametrize("name", ["follower.yaml", "leader.yaml"])
-def test_shipped_examples_load(name: str) -> None:
-    cfg = config.load(EXAMPLES / name)
+def test_shipped_examples_load(name: str, tmp_path: Path) -> None:
+    copy = tmp_path / name  # as a user would: copied out of the package first
+    copy.write_text((EXAMPLES / name).read_text())
+    cfg = config.load(copy)
+    assert cfg.key_path == tmp_path / "swarm.key"
     assert cfg.ids == list(range(11))
     assert cfg.control.period == 0.1
     assert cfg.comms_options.mode == "multicast"
@@ -24,6 +28,17 @@ def test_shipped_examples_load(name: str) -> None:
     else:
         assert cfg.neighbours == frozenset({2, 4})
         assert cfg.body_options.time_constant == 0.15
+
+
+@pytest.mark.parametrize("name", ["follower.yaml", "leader.yaml"])
+def test_an_example_run_in_place_writes_nothing_into_the_package(name: str) -> None:
+    before = sorted(p.name for p in EXAMPLES.iterdir())
+    proc = run_cli("run", "--config", str(EXAMPLES / name), "--duration", "0.2")
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert re.search(r"swarm\.key_file: resolves to .*inside the marabunta package; copy", lines[0])
+    assert sorted(p.name for p in EXAMPLES.iterdir()) == before  # no key, no logs/
 
 
 def test_typed_objects_and_relative_paths(write_config) -> None:
