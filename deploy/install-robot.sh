@@ -7,7 +7,8 @@
 #       [--rfcomm 00:11:22:33:44:55[,CHANNEL[,DEVICE]]]
 #
 # Lays out:
-#   /opt/marabunta/venv                 the wheel (robot dependencies only) in a venv
+#   /opt/marabunta/venv                 the wheel and deploy/requirements-robot.txt in a venv
+#                                       (no lab extra: no matplotlib, no networkx)
 #   /etc/marabunta/ID.yaml              this robot's config (0640 root:marabunta)
 #   /etc/marabunta/<swarm.key_file>     the swarm key (0600 marabunta:marabunta)
 #   /etc/marabunta/ID.rfcomm            the eBot's Bluetooth address (with --rfcomm)
@@ -185,7 +186,10 @@ want=$(sha256sum "$wheel" | cut -d' ' -f1)
 have=$(cat "$opt/wheel.sha256" 2>/dev/null || true)
 if [[ "$want" != "$have" ]]; then
     step "installing $(basename "$wheel") and its robot dependencies"
-    "${pip[@]}" "$wheel"
+    # the robot's dependencies only (deploy/requirements-robot.txt); filterpy without the
+    # matplotlib it declares but never imports, and the wheel itself without resolving deps
+    "${pip[@]}" -r "$here/deploy/requirements-robot.txt"
+    "${pip[@]}" --no-deps "filterpy>=1.4"
     "${pip[@]}" --force-reinstall --no-deps "$wheel"
     echo "$want" >"$opt/wheel.sha256"
     changed+=("/opt/marabunta/venv ($(basename "$wheel"))")

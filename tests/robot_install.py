@@ -54,15 +54,16 @@ def wheelhouse(robot_wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> P
     venv = tmp_path_factory.mktemp("dl") / "venv"
     subprocess.run([ROBOT_PYTHON, "-m", "venv", str(venv)], check=True, timeout=300)
     pip = [str(venv / "bin" / "python"), "-m", "pip", "download", "-q", "-d", str(house)]
+    req = ["-r", str(REPO / "deploy" / "requirements-robot.txt")]
     offline = subprocess.run(
-        [*pip, "--no-index", "--find-links", str(house), str(robot_wheel)],
+        [*pip, "--no-index", "--find-links", str(house), *req, str(robot_wheel)],
         capture_output=True,
         text=True,
         timeout=600,
     )
     if offline.returncode != 0:
         online = subprocess.run(
-            [*pip, str(robot_wheel)], capture_output=True, text=True, timeout=1200
+            [*pip, *req, str(robot_wheel)], capture_output=True, text=True, timeout=1200
         )
         assert online.returncode == 0, online.stderr
     for stale in house.glob("marabunta-*.whl"):

@@ -111,11 +111,13 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     assert "server 192.0.2.1 iburst" in (root / "etc/chrony/conf.d/marabunta.conf").read_text()
     assert (root / "etc/udev/rules.d/99-marabunta.rules").exists()
     assert (root / "etc/sysusers.d/marabunta.conf").exists()
-    # the robot install has the wheel's base dependencies only, no extra (e.g. the lab's)
+    # the robot install: the wheel's base dependencies, and nothing of the lab's extra
     site = next((root / "opt/marabunta/venv/lib").glob("python3*/site-packages"))
     installed = {p.name.split("-")[0].lower().replace("_", "-") for p in site.glob("*.dist-info")}
     base, extras_only = wheel_requirements(robot_wheel)
-    assert base <= installed and not (extras_only & installed), extras_only & installed
+    assert base <= installed, base - installed
+    lab_only = {"matplotlib", "networkx"}
+    assert lab_only <= extras_only and not lab_only & installed, lab_only & installed
 
     # idempotent: a second run changes nothing
     again = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")

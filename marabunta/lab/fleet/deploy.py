@@ -28,7 +28,7 @@ from marabunta.lab.fleet.runner import Outcome
 log = logging.getLogger(__name__)
 
 INSTALL_TIMEOUT = 1800.0  # s: a first install on a Pi (numpy, scipy) is slow
-BUNDLE_FILES = ("deploy/install-robot.sh", "README.md")
+BUNDLE_FILES = ("deploy/install-robot.sh", "deploy/requirements-robot.txt", "README.md")
 BUNDLE_DIRS = ("systemd",)
 
 
