@@ -153,8 +153,8 @@ class LogSection:
             raise Invalid(
                 "fsync_interval", f"must be seconds from 0 to 3600, got {self.fsync_interval}"
             )
-        if not self.dir:
-            raise Invalid("dir", "must name a folder")
+        if self.dir is not None and not self.dir:
+            raise Invalid("dir", "must name a folder (or be left out: the service's logs folder)")
 
 
 @dataclass(frozen=True)
@@ -202,24 +202,6 @@ class RobotConfig:
             return self.path(self.log.dir)
         env = os.environ.get(LOGS_ENV, "").split(":")[0]
         return Path(env) if env else self.path("logs")
-
-    def check_log_dir(self) -> Path:
-        """Create the log folder if needed and prove it is writable; ConfigError naming log.dir."""
-        import tempfile
-
-        d = self.log_dir
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryFile(dir=d, prefix=".check-"):
-                pass
-        except OSError as err:
-            how = "" if self.log.dir is not None else f" (default: ${LOGS_ENV} or logs/)"
-            raise ConfigError(
-                self.source,
-                "log.dir",
-                f"cannot write logs in {d}{how}: {err.strerror or err}",
-            ) from err
-        return d
 
     def load_key(self) -> bytes:
         """The swarm key named by ``swarm.key_file``; errors name this config file and key."""

@@ -32,8 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from marabunta import __version__, config
-from marabunta.body import Body, open_body
-from marabunta.comms import registry
+from marabunta.body import Body
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
     COMMAND_MAX_AGE,
@@ -48,7 +47,7 @@ from marabunta.config import RobotConfig
 from marabunta.errors import MarabuntaError
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
-from marabunta.runtime.robot import RobotRuntime
+from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
 
 log = logging.getLogger(__name__)
 
@@ -325,16 +324,16 @@ class RobotService:
 def open_service(
     cfg: RobotConfig, *, clock: Clock, notifier: Notifier | None = None
 ) -> RobotService:
-    """Open the key, the bus and the body a config names, and build the service."""
-    key = cfg.load_key()
-    cfg.check_log_dir()
-    bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
+    """Open the key, the bus and the body a config names (as ``run`` and ``check`` do, with
+    the same errors and exit statuses), check the log folder, and build the service."""
+    key, bus, body = open_parts(cfg, clock)
     try:
-        body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)
+        probe_log_dir(cfg)
+        return RobotService(cfg, clock=clock, bus=bus, body=body, key=key, notifier=notifier)
     except BaseException:
+        body.close()
         bus.close()
         raise
-    return RobotService(cfg, clock=clock, bus=bus, body=body, key=key, notifier=notifier)
 
 
 __all__ = ["IDLE_POLL", "MAX_LEAD", "STATUS_FILE", "RobotService", "open_service"]
