@@ -9,7 +9,8 @@
 # Lays out:
 #   /opt/marabunta/venv                 the wheel and deploy/requirements-robot.txt in a venv
 #                                       (no lab extra: no matplotlib, no networkx)
-#   /etc/marabunta/ID.yaml              this robot's config (0640 root:marabunta)
+#   /etc/marabunta/ID.yaml              this robot's config (0644: no secret; fleet status
+#                                       reads it as the ssh user)
 #   /etc/marabunta/<swarm.key_file>     the swarm key (0600 marabunta:marabunta)
 #   /etc/marabunta/ID.rfcomm            the eBot's Bluetooth address (with --rfcomm)
 #   /var/log/marabunta/ID               run logs (the unit's LogsDirectory, default log.dir)
@@ -220,7 +221,7 @@ case "$key_file" in
     /*) die "$config: swarm.key_file: must be in /etc/marabunta (relative: swarm.key), got $key_file" ;;
     *) key_dest="$etc/$key_file" ;;
 esac
-put "$config" "$etc/$id.yaml" 0640 "0:$gid"
+put "$config" "$etc/$id.yaml" 0644 "0:0"
 # 0600, owned by the service user: the runtime refuses a key its group or others can read
 put "$key" "$key_dest" 0600 "$owner"
 if [[ -n "$rfcomm" ]]; then
@@ -238,6 +239,12 @@ chmod 0755 "$root/var/log/marabunta" "$logs"
 ((am_root == 0)) || chown "$owner" "$logs"
 
 # -- 6. check, as the service user, with exactly the unit's writable folder --------------------------------
+# the check opens the bus and the body as the service does: a running service holding the
+# radio or the eBot's port would make it fail, so an update stops it first
+if [[ -z "$root" ]] && systemctl is-active --quiet "marabunta@$id.service" 2>/dev/null; then
+    step "stopping marabunta@$id for the update"
+    systemctl stop "marabunta@$id.service"
+fi
 step "checking the config as user $user (uid $uid)"
 as_user=()
 if ((am_root)); then

@@ -107,7 +107,7 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     st = staged_key.stat()
     assert (st.st_mode & 0o777, st.st_uid) == (0o600, uid)
     cfg = root / "etc/marabunta/3.yaml"
-    assert cfg.read_bytes() == EXAMPLE.read_bytes() and cfg.stat().st_mode & 0o777 == 0o640
+    assert cfg.read_bytes() == EXAMPLE.read_bytes() and cfg.stat().st_mode & 0o777 == 0o644
     assert "server 192.0.2.1 iburst" in (root / "etc/chrony/conf.d/marabunta.conf").read_text()
     assert (root / "etc/udev/rules.d/99-marabunta.rules").exists()
     assert (root / "etc/sysusers.d/marabunta.conf").exists()

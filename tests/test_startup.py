@@ -172,7 +172,7 @@ def test_port_in_use_is_retryable_then_succeeds(tmp_path: Path) -> None:
 
 
 def test_systemd_unit_restarts_on_75_and_not_on_2() -> None:
-    unit = (Path(__file__).resolve().parent.parent / "systemd" / "marabunta.service").read_text()
+    unit = (Path(__file__).resolve().parent.parent / "systemd" / "marabunta@.service").read_text()
     lines = {
         line.split("=", 1)[0]: line.split("=", 1)[1] for line in unit.splitlines() if "=" in line
     }
