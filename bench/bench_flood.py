@@ -128,13 +128,9 @@ def flooder(port: int, kind: str, rate: float, seconds: float, start_at: float) 
                 errors += 1
             sent += 1
     elapsed = time.monotonic() - t0
-    print(
-        json.dumps(
-            {"sent": sent, "errors": errors, "seconds": elapsed, "t_start": start_at,
-             "t_end": start_at + elapsed}  # fmt: skip
-        ),
-        flush=True,
-    )
+    report = {"sent": sent, "errors": errors, "seconds": elapsed}
+    report.update(t_start=start_at, t_end=start_at + elapsed)
+    print(json.dumps(report), flush=True)
 
 
 # -- one case ------------------------------------------------------------------------------
@@ -180,9 +176,7 @@ def run_case(
     lo, hi = fl["t_start"], fl["t_end"]
     ticks = [r for r in recs if r["type"] == "tick" and lo <= r["t_wall"] <= hi]
     missed = sum(1 for r in ticks if set(r["nbrs"]) != {0, 2})
-    lost = [
-        r for r in recs if r.get("event") == "neighbour_lost" and lo <= r["t_wall"] <= hi + 1.5
-    ]
+    lost = [r for r in recs if r.get("event") == "neighbour_lost" and lo <= r["t_wall"] <= hi + 1.5]
     rx = [r for r in recs if r["type"] == "rx" and r["from"] in (0, 2) and lo <= r["t_sent"] <= hi]
     expected_rx = 2 * 10 * (hi - lo)  # 2 neighbours at 10 Hz
     late = np.asarray([r["late"] for r in ticks]) if ticks else np.zeros(1)
@@ -224,9 +218,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-flood-") as tmp:
         for case in args.case or DEFAULT_CASES:
             kind, rate = case.split(":")
-            rows.append(
-                run_case(Path(tmp), kind, float(rate), args.seconds, args.warmup, extra)
-            )
+            rows.append(run_case(Path(tmp), kind, float(rate), args.seconds, args.warmup, extra))
     if args.json:
         print(json.dumps(rows, indent=1))
         return
