@@ -102,9 +102,10 @@ def flooder(port: int, kind: str, rate: float, seconds: float, start_at: float) 
                 for i, (s, e, q, h) in enumerate(fields)
             ]
 
-        pool = build()
     while time.time() < start_at:
         time.sleep(min(0.01, max(0.0, start_at - time.time())))
+    if kind != "random":
+        pool = build()  # timestamps from now on
     t0 = time.monotonic()
     end = t0 + seconds
     sent = errors = 0
@@ -197,6 +198,7 @@ def run_case(
         "kernel_drops": bus.get("kernel_drops"),
         "cpu_share": footer["cpu_s"] / total,
         "decoder": footer["decoder"],
+        "rx": footer.get("rx", {}),
     }
 
 
@@ -240,7 +242,7 @@ def main() -> None:
         )
     for r in rows:
         rejected = {k: v for k, v in r["decoder"].items() if v and k != "accepted"}
-        print(f"  {r['kind']}:{r['rate']:.0f} decoder rejections: {rejected}")
+        print(f"  {r['kind']}:{r['rate']:.0f} decoder rejections: {rejected}; rx: {r['rx']}")
 
 
 if __name__ == "__main__":

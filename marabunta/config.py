@@ -7,6 +7,7 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
     control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
+                                                     # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
     log:     {dir: logs}
@@ -102,10 +103,18 @@ class NetworkSection:
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
+    # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony); the
+    # same value as comms.freshness.DEFAULT_WINDOW (docs/wire-format.md, "Freshness")
+    clock_window: float = 1.0
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
             raise Invalid("ttl", f"must be a positive number of seconds, got {self.ttl}")
+        if not 0.001 <= self.clock_window <= 86400:
+            raise Invalid(
+                "clock_window",
+                f"must be a number of seconds from 0.001 to 86400, got {self.clock_window}",
+            )
         if self.omega0 is not None and not self.omega0 > 0:
             raise Invalid("omega0", f"must be a positive number (rad/s), got {self.omega0}")
 

@@ -20,6 +20,8 @@ from marabunta.comms.codec import (
     HEADING_LIMIT,
     MAX_FRAME_SIZE,
     POSITION_LIMIT,
+    REASONS,
+    VERSION,
     Decoder,
     Encoder,
     MsgType,
@@ -28,6 +30,7 @@ from marabunta.comms.codec import (
     encode,
     parse,
 )
+from marabunta.comms.freshness import DEFAULT_WINDOW, Freshness
 from marabunta.comms.keys import KEY_SIZE, generate_key, load_key
 from marabunta.errors import CodecError, DecodeError, UserError
 
@@ -59,8 +62,15 @@ def retag(body: bytes, key: bytes = KEY) -> bytes:
     return body + hashlib.blake2s(body, key=key, digest_size=8).digest()
 
 
+NOW = MSG.t_wall_ns  # the receiver's wall clock in these tests: MSG is fresh
+SEC = 1_000_000_000
+
+
 def decoder(**kw: object) -> Decoder:
-    args: dict[str, object] = {"key": KEY, "known_ids": range(20), "own_id": 1}
+    """A decoder of robots 0..19, we being robot 1, whose clock reads NOW."""
+    args: dict[str, object] = {
+        "key": KEY, "known_ids": range(20), "own_id": 1, "wall_ns": lambda: NOW,
+    }  # fmt: skip
     args.update(kw)
     return Decoder(**args)  # type: ignore[arg-type]
 
@@ -71,7 +81,7 @@ def decoder(**kw: object) -> Decoder:
 def test_frame_size_and_layout_are_as_documented() -> None:
     data = frame()
     assert len(data) == FRAME_SIZE == 40 <= MAX_FRAME_SIZE
-    assert data[0] == 1 and data[1] == MsgType.STATE == 1
+    assert data[0] == VERSION == 2 and data[1] == MsgType.STATE == 1
     assert struct.unpack_from("<H", data, 2)[0] == MSG.sender
     assert struct.unpack_from("<I", data, 4)[0] == MSG.epoch
     assert struct.unpack_from("<I", data, 8)[0] == MSG.seq
@@ -147,13 +157,14 @@ def rejected(data: bytes, reason: str, dec: Decoder | None = None) -> None:
         (b"", "truncated"),
         (frame()[:-1], "truncated"),
         (frame() + b"\x00", "oversized"),
-        (b"\x02" + frame()[1:], "version"),
+        (b"\x01" + frame()[1:], "version"),  # version 1 frames are refused
+        (b"\x03" + frame()[1:], "version"),
         (frame()[:1] + b"\x02" + frame()[2:], "type"),
         (frame()[:-1] + bytes([frame()[-1] ^ 1]), "tag"),
         (frame()[:22] + bytes([frame()[22] ^ 0x10]) + frame()[23:], "tag"),
         (encode(MSG, OTHER_KEY), "tag"),
     ],
-    ids=["empty", "short", "long", "version", "type", "tag-byte", "body-byte", "other-key"],
+    ids=["empty", "short", "long", "v1", "v3", "type", "tag-byte", "body-byte", "other-key"],
 )
 def test_stateless_rejections(data: bytes, reason: str) -> None:
     with pytest.raises(DecodeError) as info:
@@ -163,23 +174,25 @@ def test_stateless_rejections(data: bytes, reason: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "offset,fmt,value",
+    "offset,fmt,value,at_decoder",
     [
-        (20, "<f", math.nan),
-        (20, "<f", 3.2),  # heading beyond pi
-        (24, "<f", math.inf),
-        (28, "<f", -2 * POSITION_LIMIT),
-        (12, "<q", -5),  # t_wall_ns negative
+        (20, "<f", math.nan, "value"),
+        (20, "<f", 3.2, "value"),  # heading beyond pi
+        (24, "<f", math.inf, "value"),
+        (28, "<f", -2 * POSITION_LIMIT, "value"),
+        (12, "<q", -5, "clock_skew"),  # t_wall_ns negative: 53 years before NOW
     ],
 )
-def test_value_rejections_need_a_valid_tag(offset: int, fmt: str, value: float) -> None:
+def test_value_rejections_need_a_valid_tag(
+    offset: int, fmt: str, value: float, at_decoder: str
+) -> None:
     body = bytearray(frame()[:32])
     struct.pack_into(fmt, body, offset, value)
     data = retag(bytes(body))
     with pytest.raises(DecodeError) as info:
         parse(data, KEY)
     assert info.value.reason == "value"
-    rejected(data, "value")
+    rejected(data, at_decoder)
 
 
 def test_length_is_checked_before_version() -> None:
@@ -197,29 +210,45 @@ def test_tag_is_checked_before_values() -> None:
 def test_unknown_sender_own_and_replay() -> None:
     dec = decoder(known_ids=[2, 3])
     rejected(frame(sender=9), "unknown_sender", dec)
-    rejected(frame(sender=1), "own", dec)  # own_id is implicitly known
+    ours = frame(sender=1, epoch=77, seq=3)
+    dec.note_sent(ours)
+    rejected(ours, "own", dec)  # own_id is implicitly known; our echo is "own"
+    rejected(frame(sender=1, epoch=77, seq=2), "own", dec)  # an older frame of ours
     assert dec.decode(frame(sender=2, seq=5)) is not None
     rejected(frame(sender=2, seq=5), "replay", dec)  # duplicate
-    rejected(frame(sender=2, seq=4), "replay", dec)  # older
-    rejected(frame(sender=2, seq=9, epoch=MSG.epoch - 1), "replay", dec)  # older epoch
-    assert dec.decode(frame(sender=2, seq=6)) is not None
+    rejected(frame(sender=2, seq=6, t_wall_ns=NOW - 1), "replay", dec)  # older timestamp
+    assert dec.decode(frame(sender=2, seq=6, t_wall_ns=NOW + 1)) is not None
     assert dec.decode(frame(sender=3, seq=1)) is not None  # per-sender state
     assert dec.stats["accepted"] == 3
     assert dec.last_seen(2) == (MSG.epoch, 6)
 
 
-def test_rebooted_sender_with_new_epoch_is_accepted_despite_lower_seq() -> None:
+def test_order_is_the_timestamp_so_a_restart_is_heard_whatever_its_epoch_and_seq() -> None:
     dec = decoder()
-    assert dec.decode(frame(sender=4, epoch=100, seq=5000)) is not None
-    assert dec.decode(frame(sender=4, epoch=101, seq=1)) is not None
-    rejected(frame(sender=4, epoch=100, seq=5001), "replay", dec)
+    assert dec.decode(frame(sender=4, epoch=100, seq=5000, t_wall_ns=NOW - SEC // 2)) is not None
+    # restarted: a smaller random epoch, seq from 1, a later timestamp
+    assert dec.decode(frame(sender=4, epoch=7, seq=1, t_wall_ns=NOW - SEC // 4)) is not None
+    rejected(frame(sender=4, epoch=100, seq=5001, t_wall_ns=NOW - SEC // 3), "replay", dec)
+    assert dec.stats["restarts"] == 1 and dec.stats["id_clash"] == 0
+
+
+def test_clock_window_bounds_are_inclusive() -> None:
+    window = round(DEFAULT_WINDOW * SEC)
+    dec = decoder()
+    assert dec.decode(frame(sender=4, t_wall_ns=NOW - window)) is not None
+    assert dec.decode(frame(sender=5, t_wall_ns=NOW + window)) is not None
+    rejected(frame(sender=6, t_wall_ns=NOW - window - 1), "clock_skew", dec)
+    rejected(frame(sender=6, t_wall_ns=NOW + window + 1), "clock_skew", dec)
+    wide = decoder(window=3600.5)
+    assert wide.decode(frame(sender=6, t_wall_ns=NOW - 3600 * SEC)) is not None
 
 
 def test_forget_allows_a_sender_back() -> None:
     dec = decoder()
-    assert dec.decode(frame(sender=4, epoch=100)) is not None
+    assert dec.decode(frame(sender=4, t_wall_ns=NOW)) is not None
+    rejected(frame(sender=4, t_wall_ns=NOW - 1), "replay", dec)
     dec.forget(4)
-    assert dec.decode(frame(sender=4, epoch=99)) is not None
+    assert dec.decode(frame(sender=4, t_wall_ns=NOW - 1)) is not None
     dec.forget()
     assert dec.last_seen(4) is None
 
@@ -237,35 +266,177 @@ def test_decoder_counts_non_bytes_as_internal(junk: object) -> None:
 def test_decoder_accepts_bytearray_and_memoryview() -> None:
     dec = decoder()
     assert dec.decode(bytearray(frame(seq=1))) is not None
-    assert dec.decode(memoryview(frame(seq=2))) is not None
+    assert dec.decode(memoryview(frame(seq=2, t_wall_ns=NOW + 1))) is not None
 
 
 def test_decoder_never_raises_on_internal_bug(monkeypatch: pytest.MonkeyPatch) -> None:
     def boom(*_args: object) -> None:
         raise RuntimeError("bug")
 
-    monkeypatch.setattr(codec, "_parse", boom)
+    monkeypatch.setattr(Freshness, "check", boom)
     rejected(frame(), "internal")
+
+
+# -- the order of checks: no MAC for a frame that cannot be valid ----------------------
+
+
+class CountingDecoder(Decoder):
+    """A decoder that counts the MACs it computes (the tag checks)."""
+
+    macs = 0
+
+    def _tag_ok(self, data: bytes) -> bool:
+        self.macs += 1
+        return super()._tag_ok(data)
+
+
+def counting(**kw: object) -> CountingDecoder:
+    args: dict[str, object] = {
+        "key": KEY, "known_ids": range(20), "own_id": 1, "wall_ns": lambda: NOW,
+    }  # fmt: skip
+    args.update(kw)
+    return CountingDecoder(**args)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "data,reason",
+    [
+        (frame()[:39], "truncated"),
+        (frame() + b"\x00", "oversized"),
+        (b"\x01" + frame()[1:], "version"),
+        (frame()[:1] + b"\x07" + frame()[2:], "type"),
+        (frame(sender=25), "unknown_sender"),
+    ],
+    ids=["truncated", "oversized", "version", "type", "unknown"],
+)
+def test_frames_that_cannot_be_valid_cost_no_mac(data: bytes, reason: str) -> None:
+    """(Skewed frames cost at most one MAC per sender per second: see the probe test.)"""
+    dec = counting()
+    for _ in range(100):
+        rejected(data, reason, dec)
+    assert dec.macs == 0
+
+
+def test_own_echo_and_stale_frames_cost_no_mac() -> None:
+    dec = counting()
+    assert dec.decode(frame(sender=2)) is not None
+    assert dec.macs == 1
+    for _ in range(100):
+        rejected(frame(sender=2), "replay", dec)  # not newer than what we accepted
+    ours = frame(sender=1, epoch=9, seq=4)
+    dec.note_sent(ours)
+    rejected(ours, "own", dec)
+    assert dec.macs == 1
+
+
+def test_a_plausible_forgery_costs_exactly_one_mac() -> None:
+    dec = counting()
+    good = frame(sender=2)
+    rejected(good[:-1] + bytes([good[-1] ^ 0xFF]), "tag", dec)
+    assert dec.macs == 1
+
+
+# -- reports: wrong clocks, restarts, duplicate ids --------------------------------------
+
+
+def reporting(**kw: object) -> tuple[Decoder, list[tuple[str, dict]]]:
+    seen: list[tuple[str, dict]] = []
+    return decoder(report=lambda event, fields: seen.append((event, fields)), **kw), seen
+
+
+def test_a_wrong_clock_is_reported_once_per_sender_with_its_offset() -> None:
+    now = [NOW]
+    dec, seen = reporting(wall_ns=lambda: now[0])
+    behind = StateSender(KEY, 4, wall_ns=lambda: now[0] - 3600 * SEC)
+    ahead = StateSender(KEY, 5, wall_ns=lambda: now[0] + 90 * SEC)
+    for _ in range(30):  # 3 s of frames from each
+        rejected(behind.next(0.0, 0.0, 0.0), "clock_skew", dec)
+        rejected(ahead.next(0.0, 0.0, 0.0), "clock_skew", dec)
+        now[0] += SEC // 10
+    assert [(e, f["robot"]) for e, f in seen] == [("clock_skew", 4), ("clock_skew", 5)]
+    assert seen[0][1]["offset_s"] == pytest.approx(-3600.0)
+    assert seen[1][1]["offset_s"] == pytest.approx(90.0)
+    assert seen[0][1]["message"].startswith("robot 4's clock is off by 3600 s (behind ours")
+    assert dec.stats["clock_skew"] == 60
+    # robot 4's clock is fixed: heard at once, and said so; a new error is a new report
+    fixed = StateSender(KEY, 4, epoch=behind.epoch, wall_ns=lambda: now[0])
+    assert dec.decode(fixed.next(0.0, 0.0, 0.0)) is not None
+    assert seen[-1][0] == "clock_ok" and seen[-1][1]["robot"] == 4
+    now[0] += 2 * SEC  # past the probe interval
+    rejected(behind.next(0.0, 0.0, 0.0), "clock_skew", dec)
+    assert [e for e, f in seen if f["robot"] == 4] == ["clock_skew", "clock_ok", "clock_skew"]
+
+
+def test_skewed_forgeries_report_nothing_and_cost_one_mac_per_sender_per_second() -> None:
+    now = [NOW]
+    seen: list[str] = []
+    dec = counting(wall_ns=lambda: now[0], report=lambda event, fields: seen.append(event))
+    for i in range(1000):  # 10 s of 100 forgeries/s, skewed, claiming to be robots 2 and 3
+        body = bytes([VERSION, 1]) + struct.pack("<HIIq", 2 + i % 2, 1, i, now[0] - 3600 * SEC)
+        rejected(body + bytes(20), "clock_skew", dec)
+        now[0] += SEC // 100
+    assert seen == []
+    assert 2 * 10 <= dec.macs <= 2 * (10 + 1)  # 2 senders, one probe per PROBE_INTERVAL
+
+
+def test_our_own_id_from_another_robot_is_a_duplicate_id() -> None:
+    dec, seen = reporting()
+    mine = StateSender(KEY, 1, wall_ns=lambda: NOW)
+    twin = StateSender(KEY, 1, wall_ns=lambda: NOW + 1)
+    for _ in range(5):
+        echo = mine.next(0.0, 0.0, 0.0)
+        dec.note_sent(echo)
+        rejected(echo, "own", dec)
+        rejected(twin.next(0.0, 0.0, 0.0), "duplicate_id", dec)
+    assert [(e, f["robot"]) for e, f in seen] == [("duplicate_id", 1)]  # reported once
+    assert "with our id 1" in seen[0][1]["message"]
+
+
+def test_two_robots_with_one_id_are_told_apart_from_a_restart() -> None:
+    t = [NOW]
+    dec, seen = reporting(wall_ns=lambda: t[0])
+
+    def clock() -> int:
+        t[0] += SEC // 20
+        return t[0]
+
+    first = StateSender(KEY, 4, epoch=111, wall_ns=clock)
+    assert dec.decode(first.next(0.0, 0.0, 0.0)) is not None
+    restarted = StateSender(KEY, 4, epoch=222, wall_ns=clock)  # first one is gone
+    for _ in range(5):
+        assert dec.decode(restarted.next(0.0, 0.0, 0.0)) is not None
+    assert dec.stats["restarts"] == 1 and dec.stats["id_clash"] == 0
+    assert [e for e, _f in seen] == ["restart"]
+    twin = StateSender(KEY, 4, epoch=333, wall_ns=clock)  # a second robot with id 4
+    for _ in range(5):  # both send, interleaved in time
+        assert dec.decode(twin.next(0.0, 0.0, 0.0)) is not None
+        assert dec.decode(restarted.next(0.0, 0.0, 0.0)) is not None
+    # 333 once looked like a restart; every switch back is a clash
+    assert dec.stats["restarts"] == 2 and dec.stats["id_clash"] == 9
+    assert [e for e, _f in seen] == ["restart", "restart", "duplicate_id"]
+    assert "two robots are sending frames with id 4" in seen[-1][1]["message"]
 
 
 # -- StateSender ---------------------------------------------------------------------
 
 
 def test_state_sender_counts_seq_and_uses_epoch_and_clock() -> None:
-    sender = StateSender(KEY, 5, wall_ns=lambda: 1_234_000_000_007)
+    sender = StateSender(KEY, 5, epoch=1234, wall_ns=lambda: NOW)
     assert sender.epoch == 1234 and sender.seq == 0
     dec = decoder()
     first = dec.decode(sender.next(0.5, 1.0, 2.0))
-    second = dec.decode(sender.next(0.6, 1.0, 2.0, t_wall_ns=99))
+    second = dec.decode(sender.next(0.6, 1.0, 2.0, t_wall_ns=NOW + 99))
     assert first is not None and second is not None
-    assert (first.sender, first.epoch, first.seq, first.t_wall_ns) == (
-        5,
-        1234,
-        1,
-        1_234_000_000_007,
-    )
-    assert (second.seq, second.t_wall_ns) == (2, 99)
+    assert (first.sender, first.epoch, first.seq, first.t_wall_ns) == (5, 1234, 1, NOW)
+    assert (second.seq, second.t_wall_ns) == (2, NOW + 99)
     assert Encoder is StateSender
+
+
+def test_state_sender_draws_a_random_epoch_per_incarnation() -> None:
+    # with a fixed clock: the epoch is not the start second, so restarts differ
+    epochs = {StateSender(KEY, 5, wall_ns=lambda: NOW).epoch for _ in range(50)}
+    assert len(epochs) == 50  # 50 draws of 32 bits: a collision has odds of 3e-7
+    assert all(0 <= e < 2**32 for e in epochs)
 
 
 def test_state_sender_wraps_heading() -> None:
@@ -278,7 +449,7 @@ def test_state_sender_rolls_epoch_over_at_seq_limit() -> None:
     sender = StateSender(KEY, 5, epoch=10)
     sender._seq = 2**32 - 1
     out = parse(sender.next(0.0, 0.0, 0.0), KEY)
-    assert (out.epoch, out.seq) == (11, 1)
+    assert out.epoch != 10 and out.seq == 1
 
 
 def test_state_sender_rejects_bad_values() -> None:
@@ -306,7 +477,18 @@ def test_random_bytes_never_raise_and_are_never_accepted(data: bytes) -> None:
 @FUZZ
 @given(st.binary(min_size=FRAME_SIZE, max_size=FRAME_SIZE))
 def test_random_frames_with_valid_header_are_rejected(tail: bytes) -> None:
-    data = b"\x01\x01" + tail[2:]
+    data = bytes([VERSION, 1]) + tail[2:]
+    dec = decoder()
+    assert dec.decode(data) is None
+    assert dec.stats["accepted"] == dec.stats["internal"] == 0
+    assert sum(dec.stats[r] for r in REASONS) == 1
+
+
+@FUZZ
+@given(st.integers(0, 19).filter(lambda s: s != 1), st.binary(min_size=20, max_size=20))
+def test_random_frames_with_a_plausible_header_fail_on_the_tag(sender: int, tail: bytes) -> None:
+    """Known sender, fresh timestamp: only the tag can tell, and it does."""
+    data = bytes([VERSION, 1]) + struct.pack("<HIIq", sender, 5, 6, NOW) + tail
     dec = decoder()
     assert dec.decode(data) is None
     assert dec.stats["tag"] == 1
@@ -336,14 +518,15 @@ def test_mutated_frames_are_never_accepted(msg: StateMessage, flips: list[tuple[
     data = bytearray(valid)
     for index, xor in flips:
         data[index] ^= xor
-    dec = decoder(own_id=None)
+    dec = decoder(own_id=None, wall_ns=lambda: msg.t_wall_ns)  # the original is fresh
     result = dec.decode(bytes(data))
     if bytes(data) == valid:  # flips cancelled out: the original frame
         assert result == parse(valid, KEY)
     else:
         assert result is None
         assert dec.stats["accepted"] == 0 and dec.stats["internal"] == 0
-        assert sum(dec.stats[r] for r in ("version", "type", "tag")) == 1
+        cheap = ("version", "type", "unknown_sender", "clock_skew", "tag")
+        assert sum(dec.stats[r] for r in cheap) == 1
 
 
 @FUZZ

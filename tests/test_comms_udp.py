@@ -109,9 +109,12 @@ def test_unicast_fan_out_skips_self(open_many: Callable[..., list[UdpBus]]) -> N
 def test_state_frames_end_to_end_with_decoder(open_many: Callable[..., list[UdpBus]]) -> None:
     a, b, c = open_many(3, group=random_group(), port=free_port())
     senders = {bus.robot_id: StateSender(KEY, bus.robot_id, epoch=9) for bus in (a, b, c)}
-    for bus in (a, b, c):
-        bus.send(senders[bus.robot_id].next(0.5, 1.0, -1.0))
     decoder = Decoder(KEY, known_ids=[1, 2, 3], own_id=a.robot_id)
+    for bus in (a, b, c):
+        frame = senders[bus.robot_id].next(0.5, 1.0, -1.0)
+        if bus is a:
+            decoder.note_sent(frame)  # our own frame, looped back: "own", not a duplicate id
+        bus.send(frame)
     heard = {m.sender for m in map(decoder.decode, recv_all(a, 3)) if m is not None}
     assert heard == {2, 3} and decoder.stats["own"] == 1
 

@@ -16,8 +16,11 @@ class FakeClock:
         return self.t
 
 
-def state(sender: int, seq: int, epoch: int = 1, heading: float = 0.0) -> StateMessage:
-    return StateMessage(sender, epoch, seq, 0, heading, 0.0, 0.0)
+def state(
+    sender: int, seq: int, epoch: int = 1, heading: float = 0.0, t: int | None = None
+) -> StateMessage:
+    """A state sent at ``t`` ns (default: ``seq``, so seq order is time order)."""
+    return StateMessage(sender, epoch, seq, seq if t is None else t, heading, 0.0, 0.0)
 
 
 def test_update_uses_clock_and_keeps_latest() -> None:
@@ -34,14 +37,16 @@ def test_update_uses_clock_and_keeps_latest() -> None:
 
 
 def test_older_or_duplicate_updates_are_ignored() -> None:
+    """Order is the sender's timestamp (docs/wire-format.md), whatever epoch and seq say."""
     table = NeighbourTable(clock=FakeClock())
-    table.update(state(2, 5, epoch=10), t_rx=1.0)
-    assert not table.update(state(2, 4, epoch=10), t_rx=2.0)
-    assert not table.update(state(2, 5, epoch=10), t_rx=2.0)
-    assert not table.update(state(2, 99, epoch=9), t_rx=2.0)
-    assert table.get(2) == Entry(state(2, 5, epoch=10), 1.0)
-    assert table.update(state(2, 1, epoch=11), t_rx=3.0)  # rebooted: new epoch wins
-    assert table.get(2) == Entry(state(2, 1, epoch=11), 3.0)
+    table.update(state(2, 5, epoch=10, t=500), t_rx=1.0)
+    assert not table.update(state(2, 4, epoch=10, t=400), t_rx=2.0)  # older
+    assert not table.update(state(2, 5, epoch=10, t=500), t_rx=2.0)  # duplicate
+    assert not table.update(state(2, 99, epoch=99, t=499), t_rx=2.0)  # older, any epoch
+    assert table.get(2) == Entry(state(2, 5, epoch=10, t=500), 1.0)
+    # restarted: a new random epoch, maybe smaller, seq from 1, a later timestamp
+    assert table.update(state(2, 1, epoch=3, t=600), t_rx=3.0)
+    assert table.get(2) == Entry(state(2, 1, epoch=3, t=600), 3.0)
 
 
 def test_fresh_and_expire_follow_ttl_with_explicit_clock() -> None:

@@ -6,6 +6,7 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -88,7 +89,10 @@ def test_malformed_frames_are_counted_and_dropped(tmp_path: Path) -> None:
     step_all(clock, rts, 0.1)
     captured = spy.recv(0.0)
     assert captured is not None
-    for junk in (b"", b"\x01", b"\xff" * 40, b"\x00" * 200, captured[:-1] + b"\x00", captured):
+    # a forgery: the captured frame restamped 0.5 s later (fresh, so its tag is checked)
+    (t_sent,) = struct.unpack_from("<q", captured, 12)
+    forged = captured[:12] + struct.pack("<q", t_sent + 500_000_000) + captured[20:]
+    for junk in (b"", b"\x01", b"\xff" * 40, b"\x00" * 200, forged, captured):
         noise.send(junk)
     step_all(clock, rts, 1.0)
     stats = rts[1].decoder.stats
@@ -120,6 +124,7 @@ def test_log_records_carry_both_clocks(tmp_path: Path) -> None:
         "ttl": 1.5,
         "omega0": None,
         "auto_metric": "lti",
+        "clock_window": 1.0,
     }
     assert head["version"] and "t_mono" in head and "t_wall" in head
     ticks = [r for r in recs if r["type"] == "tick"]

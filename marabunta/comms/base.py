@@ -15,6 +15,12 @@ Error policy, shared by all backends:
   :data:`TRANSIENT_SEND_ERRNOS`).
 * ``send``/``recv`` on a closed bus raise :class:`CommsError`; ``close`` is
   idempotent and also wakes a ``recv`` blocked in another thread.
+
+The receive path of a robot loop is :meth:`Bus.recv_nowait` (the next queued
+frame, no waiting, no timestamp) with :meth:`Bus.arrival` (the arrival time of
+that frame, asked only for frames worth it) and :meth:`Bus.rx_queue` (how full
+the receive queue is and how many frames it dropped): under a flood, reading a
+frame must cost as little as possible, and the loop must see the queue filling.
 """
 
 from __future__ import annotations
@@ -61,6 +67,16 @@ OPTIONS_FILE = "<comms>"
 
 OPTIONS_PATH = "comms.settings"
 """Key path of backend options inside a robot config."""
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class RxQueue:
+    """A receive queue's state: the share of its capacity in use, and frames it dropped."""
+
+    fill: float
+    """Share of the queue's capacity in use now, 0..1 (for UDP: bytes queued / SO_RCVBUF)."""
+    drops: int
+    """Frames the queue dropped since the bus opened because it was full."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +140,7 @@ class Bus(ABC):
         self.stats: dict[str, int] = {"sent": 0, "received": 0, "send_errors": 0, "recv_errors": 0}
         self._closed = False
         self._close_lock = threading.Lock()
+        self._arrival: float | None = None
 
     # -- the public interface ------------------------------------------------------
 
@@ -154,6 +171,28 @@ class Bus(ABC):
         if got is not None:
             self.stats["received"] += 1
         return got
+
+    def recv_nowait(self) -> bytes | None:
+        """The next queued frame, or ``None`` at once: the fast path of a drain loop.
+
+        No arrival time is read (see :meth:`arrival`).  For the thread that drains
+        the bus; a concurrent :meth:`close` makes it raise :class:`CommsError`.
+        """
+        if self._closed:
+            self._require_open()
+        data = self._recv_nowait()
+        if data is not None:
+            self.stats["received"] += 1
+        return data
+
+    def arrival(self) -> float | None:
+        """Arrival time (real wall clock, s) of the frame :meth:`recv_nowait` returned last,
+        if the backend knows it (kernel timestamps), else ``None``: the caller stamps it."""
+        return self._arrival
+
+    def rx_queue(self) -> RxQueue | None:
+        """The receive queue's fill and drops, if the backend can tell (else ``None``)."""
+        return None
 
     def close(self) -> None:
         """Close the bus; safe to call twice and from another thread than ``recv``."""
@@ -198,6 +237,14 @@ class Bus(ABC):
     def _close(self) -> None:
         """Release the backend's resources; called once by :meth:`close`."""
 
+    def _recv_nowait(self) -> bytes | None:
+        """Next queued frame or ``None``; backends with a cheaper read override this."""
+        got = self._recv(0.0)
+        if got is None:
+            return None
+        self._arrival = got[1]
+        return got[0]
+
     def _require_open(self) -> None:
         """Raise :class:`CommsError` if the bus is closed."""
         if self._closed:
@@ -209,6 +256,7 @@ __all__ = [
     "TRANSIENT_SEND_ERRNOS",
     "Bus",
     "NoOptions",
+    "RxQueue",
     "check_options",
     "is_transient",
 ]

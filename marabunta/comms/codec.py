@@ -3,10 +3,10 @@
 One STATE frame is 40 bytes, little-endian, no padding::
 
     offset size type  field      meaning
-    0      1    u8    version    format version, 1
+    0      1    u8    version    format version, 2
     1      1    u8    type       1 = STATE
     2      2    u16   sender     robot id of the sender
-    4      4    u32   epoch      sender process start, whole seconds of wall clock
+    4      4    u32   epoch      random id of the sender's incarnation, drawn at start
     8      4    u32   seq        per-epoch sequence number, starts at 1
     12     8    i64   t_wall_ns  sender wall clock at send, ns since the Unix epoch
     20     4    f32   heading    rad, in [-pi, pi]
@@ -16,14 +16,15 @@ One STATE frame is 40 bytes, little-endian, no padding::
 
 Why: a robot broadcasts its state ~10 times a second over links as small as an
 XBee payload (~73 bytes), so the frame is fixed-size binary, and because the
-medium is shared it carries a keyed tag plus an ``(epoch, seq)`` freshness pair
-so forged, corrupted and replayed frames are dropped.  ``epoch`` lets a rebooted
-robot (whose ``seq`` restarts at 1) be heard again: freshness is compared
-lexicographically on ``(epoch, seq)``.
+medium is shared it carries a keyed tag, and a timestamp, epoch and seq that let
+a receiver drop replayed frames and recognise restarts and duplicate ids (rules
+in :mod:`marabunta.comms.freshness`).  Version 2 has version 1's layout; what
+changed is the meaning of ``epoch`` (random, no longer the start second) and
+freshness (a timestamp window and order instead of ``(epoch, seq)`` order).
 
 :func:`encode` and :func:`parse` are stateless and raise; :class:`Decoder` adds
-the sender, own-frame and replay checks, never raises and counts why frames were
-dropped.  :class:`StateSender` holds the sender's id, epoch and seq counter.
+the sender, own-frame and freshness checks, never raises and counts why frames
+were dropped.  :class:`StateSender` holds the sender's id, epoch and seq counter.
 See ``docs/wire-format.md``.
 """
 
@@ -35,16 +36,18 @@ import hashlib
 import hmac
 import logging
 import math
+import secrets
 import struct
 import time
 from collections.abc import Callable, Collection
 from typing import Any
 
+from marabunta.comms.freshness import DEFAULT_WINDOW, Freshness, Note
 from marabunta.errors import CodecError, DecodeError
 
 log = logging.getLogger(__name__)
 
-VERSION = 1
+VERSION = 2
 TAG_SIZE = 8
 _BODY = struct.Struct("<BBHIIqfff")
 BODY_SIZE = _BODY.size  # 32
@@ -79,14 +82,24 @@ REASONS: tuple[str, ...] = (
     "oversized",
     "version",
     "type",
+    "unknown_sender",
+    "own",
+    "clock_skew",
+    "replay",
     "tag",
     "value",
-    "unknown_sender",
-    "replay",
-    "own",
+    "duplicate_id",
     "internal",
 )
-"""Rejection reasons, in check order (``internal`` = a bug caught by :class:`Decoder`)."""
+"""Rejection reasons, in check order (``internal`` = a bug caught by :class:`Decoder`).
+
+Everything before ``tag`` is checked on the unauthenticated header, so a frame
+that cannot be valid costs no MAC; only ``value`` and ``duplicate_id`` are
+counted for frames known to come from a key holder.
+"""
+
+NOTES: tuple[str, ...] = ("restarts", "id_clash")
+"""Counters of accepted frames that showed a sender restart or two senders sharing an id."""
 
 
 class MsgType(enum.IntEnum):
@@ -109,9 +122,9 @@ class StateMessage:
     type: MsgType = MsgType.STATE
 
     @property
-    def freshness(self) -> tuple[int, int]:
-        """``(epoch, seq)``: a larger pair is a newer frame from the same sender."""
-        return (self.epoch, self.seq)
+    def freshness(self) -> int:
+        """Order key of one sender's frames: its timestamp (a larger one is newer)."""
+        return self.t_wall_ns
 
 
 def _check_key(key: bytes) -> None:
@@ -206,75 +219,239 @@ def parse(data: bytes, key: bytes) -> StateMessage:
     """Check and unpack one frame without any state; raise :class:`DecodeError` with ``reason``.
 
     Checks, in order: length (``truncated``/``oversized``), ``version``, ``type``,
-    ``tag``, ``value``.  Sender, own-frame and replay checks need state: see
+    ``tag``, ``value``.  Sender, own-frame and freshness checks need state and a
+    clock: see
     :class:`Decoder`.
     """
     _check_key(key)
     return _parse(data, _mac(key))
 
 
+_HEAD = struct.Struct("<HIIq")  # sender, epoch, seq, t_wall_ns at offset 2
+_VALUES = struct.Struct("<fff")  # heading, x, y at offset 20
+_STATE = int(MsgType.STATE)
+
+PROBE_INTERVAL = 1.0
+"""Seconds between tag checks of one sender's skewed frames (to report a wrong clock)."""
+
+Report = Callable[[str, dict[str, Any]], None]
+"""``report(event, fields)``: how a :class:`Decoder` tells its owner what it noticed."""
+
+
+def _seconds(value: float) -> str:
+    return f"{value:.0f}" if abs(value) >= 10 else f"{value:.2f}"
+
+
 class Decoder:
     """Stateful receive-side checks; :meth:`decode` never raises.
 
     ``known_ids`` are the robots we accept frames from (``own_id`` is implicitly
-    known so our own looped-back frames count as ``own``, not ``unknown_sender``).
-    The newest accepted ``(epoch, seq)`` per sender is remembered; a frame that
-    is not newer is a ``replay``.
+    known so that frames carrying our id are recognised).  Checks run cheapest
+    first, and everything up to the freshness window and order is read from the
+    unauthenticated header, so a frame that cannot be valid costs no MAC (see
+    :data:`REASONS` and docs/wire-format.md).  Freshness is
+    :class:`~marabunta.comms.freshness.Freshness`: a ``window`` (s) around
+    ``wall_ns()`` (the receiver's wall clock, ns; called only for frames that
+    reach that check) and a strictly rising timestamp per sender.
+
+    ``report(event, fields)`` is told, and the log warned, of: ``clock_skew``
+    (once per sender until it is heard in the window again, and only after its
+    tag checked out), ``clock_ok``, ``restart`` and ``duplicate_id`` (once per
+    sender).  Call :meth:`note_sent` with every frame we send, so that our own
+    frames are told apart from another robot's frames with our id.
     """
 
-    def __init__(self, key: bytes, known_ids: Collection[int], own_id: int | None = None) -> None:
+    def __init__(
+        self,
+        key: bytes,
+        known_ids: Collection[int],
+        own_id: int | None = None,
+        *,
+        window: float = DEFAULT_WINDOW,
+        wall_ns: Callable[[], int] = time.time_ns,
+        report: Report | None = None,
+    ) -> None:
         _check_key(key)
         self._proto = _mac(key)
         self.own_id = own_id
         self.known_ids: frozenset[int] = frozenset(known_ids) | (
             frozenset() if own_id is None else frozenset({own_id})
         )
-        self.stats: dict[str, int] = {"accepted": 0, **dict.fromkeys(REASONS, 0)}
-        self._last: dict[int, tuple[int, int]] = {}
+        self.freshness = Freshness(window)
+        self.wall_ns = wall_ns
+        self._report_to = report
+        self.stats: dict[str, int] = {
+            "accepted": 0,
+            **dict.fromkeys(REASONS, 0),
+            **dict.fromkeys(NOTES, 0),
+        }
+        self._own_epochs: dict[int, int] = {}  # epoch -> highest seq we sent in it
+        self._skewed: dict[int, float] = {}  # sender -> reported offset (s)
+        self._probed: dict[int, int] = {}  # sender -> now_ns of the last skew tag check
+        self._probe_ns = round(PROBE_INTERVAL * 1e9)
+        self._clashed: set[int] = set()
 
-    def decode(self, data: bytes) -> StateMessage | None:
-        """The frame's message, or ``None`` (reason counted in :attr:`stats`) if rejected."""
+    # -- the receive path --------------------------------------------------------------
+
+    def decode(self, data: bytes, now_ns: int | None = None) -> StateMessage | None:
+        """The frame's message, or ``None`` (reason counted in :attr:`stats`) if rejected.
+
+        ``now_ns`` is the receiver's wall clock at arrival; default ``wall_ns()``.
+        """
         try:
-            msg = _parse(data, self._proto.copy())
-            if msg.sender not in self.known_ids:
-                raise DecodeError("unknown_sender", f"sender {msg.sender} is not a known robot")
-            if msg.sender == self.own_id:
-                raise DecodeError("own", "our own frame")
-            fresh = (msg.epoch, msg.seq)
-            last = self._last.get(msg.sender)
-            if last is not None and fresh <= last:
-                raise DecodeError("replay", f"sender {msg.sender}: {fresh} is not after {last}")
-            self._last[msg.sender] = fresh
-        except DecodeError as err:
-            self.stats[err.reason] = self.stats.get(err.reason, 0) + 1
-            if err.reason != "own":
-                log.debug("frame dropped (%s): %s", err.reason, err)
-            return None
+            out = self._decode(data, now_ns)
         except Exception:
             self.stats["internal"] += 1
             log.debug("frame dropped (internal error)", exc_info=True)
             return None
+        if type(out) is str:
+            self.stats[out] += 1
+            return None
         self.stats["accepted"] += 1
-        return msg
+        return out
+
+    def _decode(self, data: bytes, now_ns: int | None) -> StateMessage | str:
+        """The message, or the reason to reject it; the cheapest checks first."""
+        if type(data) is not bytes:
+            if not isinstance(data, (bytearray, memoryview)):
+                raise TypeError(f"frame must be bytes, got {type(data).__name__}")
+            data = bytes(data)
+        if len(data) != FRAME_SIZE:
+            return "truncated" if len(data) < FRAME_SIZE else "oversized"
+        if data[0] != VERSION:
+            return "version"
+        if data[1] != _STATE:
+            return "type"
+        sender, epoch, seq, t_ns = _HEAD.unpack_from(data, 2)
+        if sender not in self.known_ids:
+            return "unknown_sender"
+        own = sender == self.own_id
+        if own and seq <= self._own_epochs.get(epoch, -1):
+            return "own"  # our frame looped back (or replayed to us)
+        now = self.wall_ns() if now_ns is None else now_ns
+        reason = self.freshness.check(sender, t_ns, now)
+        if reason is not None:
+            if reason == "clock_skew":
+                self._probe_skew(data, sender, t_ns, now)
+            return reason
+        if not self._tag_ok(data):
+            return "tag"
+        heading, x, y = _VALUES.unpack_from(data, 20)
+        if not (
+            math.isfinite(heading)
+            and abs(heading) <= HEADING_LIMIT
+            and math.isfinite(x)
+            and abs(x) <= POSITION_LIMIT
+            and math.isfinite(y)
+            and abs(y) <= POSITION_LIMIT
+            and t_ns >= 0
+        ):
+            return "value"
+        if own:  # a key holder sends with our id, and it is not us
+            self._clash(sender, f"another robot is sending frames with our id {sender}")
+            return "duplicate_id"
+        note = self.freshness.commit(sender, epoch, seq, t_ns)
+        if note is not Note.SAME and note is not Note.FIRST:
+            if note is Note.RESTART:
+                self.stats["restarts"] += 1
+                self._report("restart", logging.INFO, f"robot {sender} restarted", robot=sender)
+            else:
+                self.stats["id_clash"] += 1
+                self._clash(sender, f"two robots are sending frames with id {sender}")
+        if self._skewed and sender in self._skewed:
+            del self._skewed[sender]
+            self._probed.pop(sender, None)
+            self._report(
+                "clock_ok",
+                logging.INFO,
+                f"robot {sender}'s clock is within ±{self.freshness.window:g} s again",
+                robot=sender,
+            )
+        return StateMessage(sender, epoch, seq, t_ns, heading, x, y)
+
+    def _tag_ok(self, data: bytes) -> bool:
+        mac = self._proto.copy()
+        mac.update(data[:BODY_SIZE])
+        return hmac.compare_digest(mac.digest(), data[BODY_SIZE:])
+
+    def _probe_skew(self, data: bytes, sender: int, t_ns: int, now_ns: int) -> None:
+        """Report a sender's wrong clock once, if a skewed frame of it is authentic.
+
+        At most one tag check per sender per :data:`PROBE_INTERVAL`, so a flood of
+        skewed forgeries costs no more MACs than the swarm has robots.
+        """
+        if sender in self._skewed:
+            return
+        last = self._probed.get(sender)
+        if last is not None and 0 <= now_ns - last < self._probe_ns:
+            return
+        self._probed[sender] = now_ns
+        if not self._tag_ok(data):
+            return
+        offset = (t_ns - now_ns) / 1e9
+        self._skewed[sender] = offset
+        side = "ahead of" if offset > 0 else "behind"
+        self._report(
+            "clock_skew",
+            logging.WARNING,
+            f"robot {sender}'s clock is off by {_seconds(abs(offset))} s ({side} ours; "
+            f"window ±{self.freshness.window:g} s): its frames are dropped",
+            robot=sender,
+            offset_s=offset,
+        )
+
+    def _clash(self, sender: int, message: str) -> None:
+        if sender in self._clashed:
+            return
+        self._clashed.add(sender)
+        self._report(
+            "duplicate_id", logging.WARNING, f"{message}: is one id configured twice?", robot=sender
+        )
+
+    def _report(self, event: str, level: int, message: str, **fields: Any) -> None:
+        log.log(level, "%s", message)
+        if self._report_to is not None:
+            self._report_to(event, {"message": message, **fields})
+
+    # -- our own frames and the state ------------------------------------------------------
+
+    def note_sent(self, frame: bytes) -> None:
+        """Remember that we sent ``frame``: its echo, and replays of it, count as ``own``."""
+        epoch, seq = _EPOCH_SEQ.unpack_from(frame, 4)
+        if seq > self._own_epochs.get(epoch, -1):
+            self._own_epochs[epoch] = seq
+            if len(self._own_epochs) > 4:  # a new epoch only after 2**32 frames
+                del self._own_epochs[next(iter(self._own_epochs))]
 
     def last_seen(self, sender: int) -> tuple[int, int] | None:
-        """Newest accepted ``(epoch, seq)`` of ``sender``, if any."""
-        return self._last.get(sender)
+        """``(epoch, seq)`` of the newest accepted frame of ``sender``, if any."""
+        state = self.freshness.last(sender)
+        return None if state is None else (state.epoch, state.seq)
 
     def forget(self, sender: int | None = None) -> None:
-        """Drop the replay state of ``sender`` (of all if ``None``)."""
-        if sender is None:
-            self._last.clear()
-        else:
-            self._last.pop(sender, None)
+        """Drop the freshness state of ``sender`` (of all if ``None``)."""
+        self.freshness.forget(sender)
+
+
+_EPOCH_SEQ = struct.Struct("<II")
+
+
+def new_epoch(avoid: int | None = None) -> int:
+    """A random epoch (u32) for a new incarnation of a sender, different from ``avoid``."""
+    while True:
+        epoch = secrets.randbits(32)
+        if epoch != avoid:
+            return epoch
 
 
 class StateSender:
     """Builds successive STATE frames of one robot: holds its id, epoch and seq counter.
 
-    ``epoch`` defaults to the wall clock's whole seconds now (the process start,
-    in practice); ``seq`` of the first frame is 1.  When ``seq`` would overflow
-    u32 the epoch is bumped and ``seq`` restarts, so freshness keeps increasing.
+    ``epoch`` defaults to a random u32 drawn now (:func:`new_epoch`): it names
+    this incarnation of the sender, so that receivers tell a restart from a replay
+    and two robots that share an id from one.  ``seq`` of the first frame is 1.
+    When ``seq`` would overflow u32 a new epoch is drawn and ``seq`` restarts.
+    ``wall_ns`` is the clock of the frames' timestamps.
     """
 
     def __init__(
@@ -290,7 +467,7 @@ class StateSender:
         self.sender = _check_int("sender", sender, 0, U16_MAX)
         self._wall_ns = wall_ns
         if epoch is None:
-            epoch = wall_ns() // 1_000_000_000
+            epoch = new_epoch()
         self._epoch = _check_int("epoch", epoch, 0, U32_MAX)
         self._seq = 0
 
@@ -309,7 +486,7 @@ class StateSender:
     ) -> StateMessage:
         """Next message (advances ``seq``); ``heading`` is wrapped to [-pi, pi]."""
         if self._seq >= U32_MAX:
-            self._epoch = _check_int("epoch", self._epoch + 1, 0, U32_MAX)
+            self._epoch = new_epoch(avoid=self._epoch)
             self._seq = 0
         self._seq += 1
         if isinstance(heading, (int, float)) and math.isfinite(heading):
@@ -340,7 +517,9 @@ __all__ = [
     "FRAME_SIZE",
     "HEADING_LIMIT",
     "MAX_FRAME_SIZE",
+    "NOTES",
     "POSITION_LIMIT",
+    "PROBE_INTERVAL",
     "REASONS",
     "VERSION",
     "Decoder",
@@ -349,5 +528,6 @@ __all__ = [
     "StateMessage",
     "StateSender",
     "encode",
+    "new_epoch",
     "parse",
 ]

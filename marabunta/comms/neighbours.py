@@ -43,8 +43,9 @@ class NeighbourTable:
     def update(self, msg: StateMessage, t_rx: float | None = None) -> bool:
         """Store ``msg`` received at ``t_rx`` (default: now); False if it is not newer.
 
-        "Newer" is ``(epoch, seq)`` greater than the stored entry's, so a frame
-        delivered out of order never overwrites a fresher one.
+        "Newer" is a later sender timestamp than the stored entry's (the decoder's
+        order, see ``freshness``), so a frame delivered out of order never
+        overwrites a fresher one, and a restarted sender is taken whatever its epoch.
         """
         if t_rx is None:
             t_rx = self._clock()

@@ -19,12 +19,24 @@ Modes:
 Multicast and broadcast sockets bind the group/broadcast address with
 ``SO_REUSEADDR``/``SO_REUSEPORT`` so many robot processes share one port, and
 hear their own frames looped back (the decoder drops them as ``own``).
+
+Receive path (Linux): a frame is read with a plain ``recv_into`` (0.8 µs, where
+``recvmsg`` with a timestamp in ancillary data costs about 2.5 µs: measured in
+``bench/bench_flood.py --micro``), so junk costs little under a flood.  Its kernel
+arrival time is fetched afterwards, only for the frames the caller keeps, with the
+``SIOCGSTAMPNS`` ioctl (the stamp of the last datagram read).  ``SO_MEMINFO``
+gives the bytes queued, the buffer size and the socket's drop counter, the one
+``SO_RXQ_OVFL`` reports, without ancillary data on every read: :meth:`rx_queue`
+and ``stats["kernel_drops"]``.  The receive buffer defaults to 4 MiB asked
+(``rcvbuf``), which the kernel doubles and caps at ``net.core.rmem_max``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
+import fcntl
 import ipaddress
 import logging
 import selectors
@@ -35,7 +47,7 @@ import threading
 import time
 from typing import Literal
 
-from marabunta.comms.base import Bus, is_transient
+from marabunta.comms.base import Bus, RxQueue, is_transient
 from marabunta.errors import CommsError
 from marabunta.schema import Invalid
 
@@ -45,10 +57,14 @@ DEFAULT_GROUP = "239.255.77.77"
 """Administratively scoped (RFC 2365) group: never routed off a site."""
 DEFAULT_PORT = 47800
 MAX_DATAGRAM = 65535
-_SO_TIMESTAMPNS = 35  # Linux <asm-generic/socket.h>; not exported by Python's socket module
-_SCM_TIMESTAMPNS = _SO_TIMESTAMPNS
-_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
-_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 64
+DEFAULT_RCVBUF = 4 << 20
+"""Receive buffer asked for by default (bytes); Linux doubles it, capped by rmem_max."""
+MAX_RCVBUF = 64 << 20
+"""Largest ``rcvbuf`` accepted: beyond it a config is surely a mistake."""
+_SIOCGSTAMPNS = 0x8907  # Linux SIOCGSTAMPNS_OLD: arrival time of the last datagram read
+_TIMESPEC = struct.Struct("@ll")  # the ioctl's struct timespec (time_t and long are native)
+_SO_MEMINFO = 55  # Linux <asm-generic/socket.h>; not exported by Python's socket module
+_MEMINFO = struct.Struct("9I")  # SK_MEMINFO_*: rmem_alloc, rcvbuf, ..., drops (index 8)
 
 Mode = Literal["multicast", "broadcast", "unicast"]
 
@@ -82,7 +98,7 @@ class UdpOptions:
     ttl: int | None = None
     broadcast_address: str = "127.255.255.255"
     peers: tuple[str, ...] = ()
-    rcvbuf: int = 0
+    rcvbuf: int = DEFAULT_RCVBUF
 
     def check(self) -> None:
         if not 1 <= self.port <= 65535:
@@ -98,8 +114,10 @@ class UdpOptions:
             )
         if self.ttl is not None and not 0 <= self.ttl <= 255:
             raise Invalid("ttl", f"must be in 0..255, got {self.ttl!r}")
-        if self.rcvbuf < 0:
-            raise Invalid("rcvbuf", f"must be >= 0 (0 = OS default), got {self.rcvbuf!r}")
+        if not 0 <= self.rcvbuf <= MAX_RCVBUF:
+            raise Invalid(
+                "rcvbuf", f"must be 0 (OS default) to {MAX_RCVBUF} bytes, got {self.rcvbuf!r}"
+            )
         for i, peer in enumerate(self.peers):
             try:
                 parse_peer(peer)
@@ -168,13 +186,20 @@ class UdpBus(Bus):
         elif opts.mode == "broadcast":
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             sock.bind((opts.broadcast_address, opts.port))
-        self._timestamps = False
+        self.rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self._timestamps = self._meminfo = False
         if sys.platform.startswith("linux"):
             # kernel receive timestamps: exact arrival times even when the robot loop
-            # drains its socket only once per tick
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-                self._timestamps = True
+            # drains its socket only once per tick.  The first SIOCGSTAMPNS turns them
+            # on (and fails with ENOENT: nothing was received yet).
+            try:
+                fcntl.ioctl(sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+            except OSError as err:
+                self._timestamps = err.errno == errno.ENOENT
+            with contextlib.suppress(OSError, struct.error):
+                _MEMINFO.unpack(sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size))
+                self._meminfo = True
+                self.stats["kernel_drops"] = 0
         self._selector.register(sock, selectors.EVENT_READ)
         self._selector.register(self._wake_r, selectors.EVENT_READ)
 
@@ -223,16 +248,54 @@ class UdpBus(Bus):
                 self._release()
 
     def _read(self) -> tuple[bytes, float | None]:
+        n = self._sock.recv_into(self._buf)
+        return bytes(self._buf[:n]), self._stamp()
+
+    def _stamp(self) -> float | None:
+        """Kernel arrival time of the last datagram read (real wall clock), if known."""
         if not self._timestamps:
+            return None
+        try:
+            raw = fcntl.ioctl(self._sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+        except (OSError, ValueError):
+            return None
+        sec, nsec = _TIMESPEC.unpack(raw)
+        return sec + nsec * 1e-9
+
+    def recv_nowait(self) -> bytes | None:
+        """The next queued datagram or ``None``: one ``recv_into`` (see :meth:`Bus.recv_nowait`)."""
+        if self._closed:
+            self._require_open()
+        try:
             n = self._sock.recv_into(self._buf)
-            return bytes(self._buf[:n]), None
-        n, ancdata, _flags, _addr = self._sock.recvmsg_into([self._buf], _ANC_SIZE)
-        stamp = None
-        for level, kind, data in ancdata:
-            if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(data) >= 16:
-                sec, nsec = _TIMESPEC.unpack_from(data)
-                stamp = sec + nsec * 1e-9
-        return bytes(self._buf[:n]), stamp
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as err:
+            self._require_open()
+            if not is_transient(err):
+                raise CommsError(f"udp bus of robot {self.robot_id}: recv: {err}") from err
+            self.stats["recv_errors"] += 1
+            return None
+        self.stats["received"] += 1
+        return bytes(self._buf[:n])
+
+    def arrival(self) -> float | None:
+        """Kernel arrival time of the frame :meth:`recv_nowait` returned last (one ioctl)."""
+        return self._stamp()
+
+    def rx_queue(self) -> RxQueue | None:
+        """Bytes queued / buffer size, and the kernel's drops on this socket (SO_MEMINFO)."""
+        if not self._meminfo or self._closed:
+            return None
+        try:
+            info = _MEMINFO.unpack(
+                self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
+            )
+        except (OSError, ValueError):
+            return None
+        drops = info[8]
+        self.stats["kernel_drops"] = drops
+        return RxQueue(info[0] / max(1, info[1]), drops)
 
     def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -280,4 +343,12 @@ class UdpBus(Bus):
             self._release()
 
 
-__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "UdpBus", "UdpOptions", "parse_peer"]
+__all__ = [
+    "DEFAULT_GROUP",
+    "DEFAULT_PORT",
+    "DEFAULT_RCVBUF",
+    "MAX_RCVBUF",
+    "UdpBus",
+    "UdpOptions",
+    "parse_peer",
+]

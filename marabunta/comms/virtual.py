@@ -19,7 +19,7 @@ import random
 import threading
 import time
 
-from marabunta.comms.base import Bus
+from marabunta.comms.base import Bus, RxQueue
 from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
@@ -104,6 +104,16 @@ class VirtualBus(Bus):
                 if remaining <= 0:
                     return None
                 self._cond.wait(remaining)
+
+    def _recv_nowait(self) -> bytes | None:
+        with self._cond:
+            self._require_open()
+            return self._queue.popleft() if self._queue else None
+
+    def rx_queue(self) -> RxQueue:
+        """Queue fill (frames / ``max_queue``) and overflow drops (not ``drop_rate`` losses)."""
+        with self._cond:
+            return RxQueue(len(self._queue) / self.options.max_queue, self.stats["overflow"])
 
     def pending(self) -> int:
         """Frames waiting in this bus's queue."""

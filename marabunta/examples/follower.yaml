@@ -16,6 +16,7 @@ network:
   kind: ring             # ring | all | explicit
   k: 2                   # ring: even, 2 .. size-1 (size-1 = all-to-all), or auto
   ttl: 1.5               # s of silence before a neighbour leaves the consensus
+  clock_window: 1.0      # s a frame's timestamp may be off our clock (sync clocks with NTP)
 comms:
   backend: udp           # udp | virtual
   settings:

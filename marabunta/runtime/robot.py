@@ -13,6 +13,18 @@ Between ticks the loop sleeps; at each deadline it drains the frames queued on
 the bus, stamped with their arrival time (the kernel's on UDP), so ``rx``
 records and TTLs are exact with one wake-up per tick.  Malformed frames are
 counted by the decoder and dropped.
+
+Under a flood one read per tick is not enough: the socket's buffer fills and the
+kernel drops real frames with the junk.  So before each read the loop looks at
+how full the receive queue is (:meth:`Bus.rx_queue`) and how fast it filled
+since the last read, and wakes that much more often in the next periods, so
+that a read finds the queue at most :data:`TARGET_FILL` full (never more often
+than every :data:`MIN_GAP` of a period; back to one read per tick when the
+flood stops).  Reads are bounded by time, not by frame count: a read between
+ticks stops at the next deadline, the reads of one period together use at most
+:data:`DRAIN_SHARE` of it in CPU time, and the read just before a tick at most
+:data:`FINAL_SHARE`, so ticks stay on time.  A read cut short is counted
+(``rx.cut_short`` in the footer) and the next one follows at once.
 """
 
 from __future__ import annotations
@@ -34,8 +46,8 @@ from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
-from marabunta.comms.base import Bus
-from marabunta.comms.codec import Decoder, StateSender
+from marabunta.comms.base import Bus, RxQueue
+from marabunta.comms.codec import REASONS, Decoder, StateMessage, StateSender
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
@@ -45,8 +57,16 @@ from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
 
-#: Most frames handled per tick (a flood cannot stall the loop).
-MAX_FRAMES_PER_WAIT = 4096
+DRAIN_SHARE = 0.5
+"""Most CPU time reads may take, as a share of each period (a flood cannot starve the robot)."""
+FINAL_SHARE = 0.02
+"""Most of a period the read just before a tick may take (so that the tick is on time)."""
+MIN_GAP = 1 / 50
+"""Shortest time between two reads, as a share of the period."""
+TARGET_FILL = 0.25
+"""Read often enough that the receive queue is at most this full when read."""
+CHECK_EVERY = 32
+"""Frames read between two looks at the clock while draining."""
 LOG_FORMAT = 1
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
@@ -77,6 +97,9 @@ class RunSummary:
     lateness: deque[float] = field(default_factory=lambda: deque(maxlen=LATENESS_WINDOW))
     stop_reason: str = ""
     log_path: Path | None = None
+    #: frames the decoder rejected, and the receive queue's drops (None: not known)
+    rejected: int = 0
+    kernel_drops: int | None = None
 
     def lateness_stats(self, speedup: float) -> dict[str, float]:
         """Tick lateness in *real* seconds over the last ticks kept: p50, p99, max."""
@@ -110,8 +133,15 @@ class RobotRuntime:
         self.body = body
         self.run_id = run_id
         self.behaviour = make_behaviour(cfg)
-        self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
-        self.sender = StateSender(key, cfg.robot.id, epoch=int(clock.wall()))
+        self.decoder = Decoder(
+            key,
+            known_ids=cfg.ids,
+            own_id=cfg.robot.id,
+            window=cfg.network.clock_window,
+            wall_ns=self._arrival_wall_ns,
+            report=self._on_report,
+        )
+        self.sender = StateSender(key, cfg.robot.id)  # a random epoch: this incarnation
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
         path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
@@ -125,7 +155,17 @@ class RobotRuntime:
         self._stop_reason = ""
         self._t0 = 0.0
         self.log_all_rx = cfg.log.rx == "all"
-        self.rx_stats = {"not_a_neighbour": 0}
+        self.rx_stats: dict[str, float] = {
+            "not_a_neighbour": 0,
+            "reads": 0,
+            "cut_short": 0,
+            "max_fill": 0.0,
+        }
+        self._gap = self.period  # clock seconds between reads (shorter under a flood)
+        self._drained_at: float | None = None  # when the last read emptied the queue
+        self._drops = 0
+        self._backlog = False  # the last read was cut short: frames are waiting
+        self._times: tuple[float, float] | None = None  # the frame being handled: (mono, wall)
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -163,15 +203,35 @@ class RobotRuntime:
             "python": platform.python_version(),
         }
 
+    def _frame_times(self) -> tuple[float, float]:
+        """(monotonic, wall) clock times of the frame being handled: its arrival if known.
+
+        Asked lazily: the kernel's arrival time costs a system call, which junk that
+        fails the cheap header checks never pays.
+        """
+        times = self._times
+        if times is None:
+            stamp = self.bus.arrival()
+            if stamp is None:
+                times = self.clock.monotonic(), self.clock.wall()
+            else:
+                times = self.clock.at_real_wall(stamp)
+            self._times = times
+        return times
+
+    def _arrival_wall_ns(self) -> int:
+        return int(self._frame_times()[1] * 1e9)
+
     def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
+        self._times = None if stamp is None else self.clock.at_real_wall(stamp)
         msg = self.decoder.decode(data)
-        if msg is None:
-            return
-        if stamp is None:
-            t_mono, t_wall = self.clock.monotonic(), self.clock.wall()
-        else:
-            t_mono, t_wall = self.clock.at_real_wall(stamp)
+        if msg is not None:
+            self._accept(msg)
+
+    def _accept(self, msg: StateMessage) -> None:
+        """An accepted frame: into the neighbour table (if a neighbour) and the log."""
+        t_mono, t_wall = self._frame_times()
         listened = msg.sender in self.behaviour.neighbours
         if listened:
             joined = msg.sender not in self.table
@@ -200,33 +260,106 @@ class RobotRuntime:
             }
         )
 
+    def _on_report(self, event: str, fields: dict[str, Any]) -> None:
+        """The decoder noticed something about a sender (a wrong clock, a duplicate id)."""
+        self._event(event, self.clock.monotonic(), **fields)
+
     def poll(self) -> int:
-        """Handle the frames queued on the bus (bounded); return how many."""
-        for n in range(MAX_FRAMES_PER_WAIT):
-            got = self.bus.recv_timed(0.0)
-            if got is None:
-                return n
-            self._on_frame(*got)
-        return MAX_FRAMES_PER_WAIT
+        """Handle the frames queued on the bus, for at most :data:`DRAIN_SHARE` of a period."""
+        share = DRAIN_SHARE * self.period
+        return self._drain(self.clock.monotonic() + share, share / self.clock.speedup)
+
+    def _drain(self, until: float, cpu: float) -> int:
+        """Handle queued frames until the queue is empty, the clock passes ``until`` or
+        ``cpu`` seconds of this thread's CPU time are spent; return how many."""
+        mono, cpu_time = self.clock.monotonic, time.thread_time
+        start, cpu_end = mono(), cpu_time() + cpu
+        queue = self.bus.rx_queue()
+        recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
+        n = 0
+        self._backlog = False
+        while (data := recv()) is not None:
+            self._times = None
+            msg = decode(data)
+            if msg is not None:
+                accept(msg)
+            n += 1
+            if n % CHECK_EVERY == 0 and (mono() >= until or cpu_time() >= cpu_end):
+                self.rx_stats["cut_short"] += 1
+                self._backlog = True
+                break
+        self.rx_stats["reads"] += 1
+        end = mono()
+        if queue is not None and self._drained_at is not None:
+            self._adapt(queue, start - self._drained_at, end - start)
+        self._drained_at = end
+        return n
+
+    def _adapt(self, queue: RxQueue, idle: float, busy: float) -> None:
+        """Choose the gap to the next read from the last one, which found the queue
+        ``queue.fill`` full after ``idle`` s and took ``busy`` s.
+
+        Two limits, both from rates measured over idle + busy:
+        the queue must be at most TARGET_FILL full at a read,
+            gap <= TARGET_FILL · idle / fill,
+        and a read must take at most half of FINAL_SHARE·ΔT, so that the read
+        just before a tick is short,  gap <= FINAL_SHARE·ΔT / 2 · (idle + busy) / busy;
+        within [MIN_GAP·ΔT, ΔT], growing at most 2× per read.  New kernel drops mean
+        the gap was too long: the shortest gap.
+        """
+        fill = queue.fill
+        if fill > self.rx_stats["max_fill"]:
+            self.rx_stats["max_fill"] = fill
+        low, high = MIN_GAP * self.period, self.period
+        if queue.drops > self._drops:
+            self._drops = queue.drops
+            self._gap = low
+            return
+        if idle <= 0:
+            return
+        wanted = high
+        if fill > 0:
+            wanted = min(wanted, TARGET_FILL * idle / fill)
+        if busy > 0:
+            wanted = min(wanted, 0.5 * FINAL_SHARE * self.period * (idle + busy) / busy)
+        self._gap = min(high, max(low, min(wanted, 2.0 * self._gap)))
 
     def _wait_until(self, deadline: float) -> None:
-        """Sleep until ``deadline``, then handle every frame that arrived meanwhile.
+        """Sleep until ``deadline``, reading the bus meanwhile as often as it needs.
 
-        One wake-up per tick whatever the swarm size: frames queue in the socket and
-        carry kernel arrival times, so nothing is lost in timing by reading them late,
-        and the consensus uses exactly the frames received before the tick.
+        With no flood that is one read at the deadline, whatever the swarm size:
+        frames queue in the socket and carry kernel arrival times, so nothing is
+        lost in timing by reading them late, and the consensus uses the frames
+        received before the tick.  Under a flood the reads come every ``_gap``
+        (at once after a read that was cut short), stop at the deadline, and use
+        at most :data:`DRAIN_SHARE` of a CPU; see the module docstring.
         """
-        remaining = deadline - self.clock.monotonic()
+        mono, cpu_time = self.clock.monotonic, time.thread_time
+        cpu_left = DRAIN_SHARE * self.period / self.clock.speedup
+        while not self._stop and cpu_left > 0:
+            if not self._backlog:
+                if mono() + self._gap >= deadline:
+                    break
+                self.clock.sleep(self._gap)
+            if mono() >= deadline:
+                break
+            start = cpu_time()
+            self._drain(deadline, cpu_left)
+            cpu_left -= cpu_time() - start
+        remaining = deadline - mono()
         if remaining > 0 and not self._stop:
             self.clock.sleep(remaining)
-        self.poll()
+        final = FINAL_SHARE * self.period
+        self._drain(max(mono(), deadline) + final, final / self.clock.speedup)
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
         t = now - self._t0
         pose = self.body.pose()
         t_wall = self.clock.wall()
-        self.bus.send(self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9)))
+        frame = self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9))
+        self.decoder.note_sent(frame)  # so that its echo is ours, not a duplicate id's
+        self.bus.send(frame)
         for lost in self.table.expire(now):
             self._event("neighbour_lost", now, robot=lost)
         fresh: dict[int, Pose] = {
@@ -309,6 +442,9 @@ class RobotRuntime:
         except MarabuntaError as err:
             log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
         s = self.summary
+        queue = self.bus.rx_queue() if not self.bus.closed else None
+        s.kernel_drops = None if queue is None else queue.drops
+        s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
         self.writer.write(
             {
                 "type": "footer",
