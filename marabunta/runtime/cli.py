@@ -80,9 +80,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     start = clock.origin_mono if start_at is not None else None
     summary = runtime.run(args.duration, start=start)
     late = summary.lateness_stats(clock.speedup)
+    drops = "" if summary.kernel_drops is None else f", {summary.kernel_drops} kernel drops"
     print(
         f"robot {cfg.robot.id}: {summary.ticks} ticks, {summary.overruns} overruns, "
-        f"p99 lateness {late['p99'] * 1e3:.2f} ms, {summary.stop_reason}; log {summary.log_path}"
+        f"p99 lateness {late['p99'] * 1e3:.2f} ms, {summary.rejected} frames rejected{drops}, "
+        f"{summary.stop_reason}; log {summary.log_path}"
     )
     return 0
 
