@@ -20,11 +20,19 @@ sent), the kernel's drops on the socket (if the footer has them) and robot 1's C
 
     python3 bench/bench_flood.py                              # the README cases
     python3 bench/bench_flood.py --case badtag:20000 --seconds 20
+    python3 bench/bench_flood.py --nice -5                    # robots at the systemd unit's Nice
+    python3 bench/bench_flood.py --micro                      # µs per datagram read, per check
+
+``--micro`` times, on one loopback socket, the ways to read a datagram (``recv_into``;
+``recvmsg_into`` with the kernel timestamp as ancillary data; ``recv_into`` then the
+``SIOCGSTAMPNS`` ioctl) and the decoder on junk and on forgeries: the figures behind
+the design of the receive path (docs/wire-format.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -137,8 +145,92 @@ def flooder(port: int, kind: str, rate: float, seconds: float, start_at: float) 
 # -- one case ------------------------------------------------------------------------------
 
 
+def micro(n: int = 5000) -> None:
+    """µs per datagram of each way to read, and of the decoder's rejections (best of 5)."""
+    import fcntl
+
+    from marabunta.comms.codec import VERSION, Decoder
+
+    rng = random.Random(5)
+    junk = [rng.randbytes(40) for _ in range(1024)]
+    t = time.time_ns()
+    head = struct.Struct("<BBHIIqfff")
+    forged = [
+        head.pack(VERSION, 1, 0, 5, i, t + 100_000_000 + i, 0.0, 1.0, 2.0) + rng.randbytes(8)
+        for i in range(1024)
+    ]
+
+    def sock_pair(*opts: int) -> tuple[socket.socket, socket.socket]:
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        for opt in opts:
+            rx.setsockopt(socket.SOL_SOCKET, opt, 1)
+        rx.setblocking(False)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        tx.connect(rx.getsockname())
+        return rx, tx
+
+    def per_datagram(rx: socket.socket, tx: socket.socket, read, pool: list[bytes]) -> float:
+        best = float("inf")
+        for _ in range(5):
+            for i in range(n):
+                tx.send(pool[i & 1023])
+            time.sleep(0.02)
+            count, t0 = 0, time.perf_counter()
+            while True:
+                try:
+                    read()
+                except BlockingIOError:
+                    break
+                count += 1
+            best = min(best, (time.perf_counter() - t0) / max(count, 1) * 1e6)
+        return best
+
+    buf = bytearray(65535)
+    anc = socket.CMSG_SPACE(16)
+    rows = []
+    rx, tx = sock_pair()
+    rows.append(("recv_into", per_datagram(rx, tx, lambda: rx.recv_into(buf), junk)))
+    rx2, tx2 = sock_pair(35)  # SO_TIMESTAMPNS
+    rows.append(
+        (
+            "recvmsg_into + SCM_TIMESTAMPNS",
+            per_datagram(rx2, tx2, lambda: rx2.recvmsg_into([buf], anc), junk),
+        )
+    )
+    rx3, tx3 = sock_pair()
+    with contextlib.suppress(OSError):
+        fcntl.ioctl(rx3.fileno(), 0x8907, bytes(16))  # turns stamping on
+    stamp = bytearray(16)
+
+    def read_and_stamp() -> None:
+        rx3.recv_into(buf)
+        fcntl.ioctl(rx3.fileno(), 0x8907, stamp, True)
+
+    rows.append(("recv_into + SIOCGSTAMPNS", per_datagram(rx3, tx3, read_and_stamp, junk)))
+    dec = Decoder(bytes(32), known_ids=range(3), own_id=1)
+    for label, data in (("random 40 B", junk[0]), ("forged tag", forged[0])):
+        best = float("inf")
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                dec.decode(data)
+            best = min(best, (time.perf_counter() - t0) / n * 1e6)
+        rows.append((f"Decoder.decode, {label}", best))
+    print(f"µs per datagram (best of 5 x {n}); load average {os.getloadavg()[0]:.1f}")
+    for label, us in rows:
+        print(f"  {label:34s} {us:6.2f}")
+
+
 def run_case(
-    tmp: Path, kind: str, rate: float, seconds: float, warmup: float, extra_udp: dict
+    tmp: Path,
+    kind: str,
+    rate: float,
+    seconds: float,
+    warmup: float,
+    extra_udp: dict,
+    nice: int = 0,
 ) -> dict:
     case = tmp / f"{kind}-{int(rate)}"
     case.mkdir()
@@ -154,7 +246,14 @@ def run_case(
             sys.executable, "-m", "marabunta", "run", "--config", str(path), "--run-id", "flood",
             "--duration", str(total), "--start-at", repr(start_at),
         ]  # fmt: skip
-        procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+        procs.append(
+            subprocess.Popen(
+                cmd,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                preexec_fn=(lambda: os.nice(nice)) if nice else None,
+            )
+        )
     flood = None
     if rate > 0:
         cmd = [
@@ -208,12 +307,17 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="flood duration")
     parser.add_argument("--warmup", type=float, default=3.0)
     parser.add_argument("--rcvbuf", type=int, default=None, help="comms.settings.rcvbuf")
+    parser.add_argument("--nice", type=int, default=0, help="robots' niceness (systemd: -5)")
+    parser.add_argument("--micro", action="store_true", help="µs per datagram read and check")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--flooder", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.flooder:
         port, kind, rate, secs, start = args.flooder
         flooder(int(port), kind, float(rate), float(secs), float(start))
+        return
+    if args.micro:
+        micro()
         return
     extra = {} if args.rcvbuf is None else {"rcvbuf": args.rcvbuf}
     rows = []
@@ -224,8 +328,8 @@ def main() -> None:
     if args.json:
         print(json.dumps(rows, indent=1))
         return
-    print(f"flood {args.seconds:g} s at robot 1 (3 robots, ΔT 0.1 s, unicast loopback); "
-          f"load average {os.getloadavg()[0]:.1f}")  # fmt: skip
+    print(f"flood {args.seconds:g} s at robot 1 (3 robots, ΔT 0.1 s, unicast loopback, "
+          f"nice {args.nice}); load average {os.getloadavg()[0]:.1f}")  # fmt: skip
     head = (
         f"{'kind':>7} {'rate/s':>8} {'sent/s':>8} {'ticks':>5} {'miss':>5} {'lost':>4} "
         f"{'overrun':>7} {'p50ms':>6} {'p99ms':>6} {'maxms':>7} {'real rx':>7} {'kdrops':>7} "

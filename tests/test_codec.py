@@ -13,7 +13,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from marabunta.comms import codec
 from marabunta.comms.codec import (
     FLOAT32_REL_ERROR,
     FRAME_SIZE,

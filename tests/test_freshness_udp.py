@@ -165,6 +165,7 @@ def test_a_clock_an_hour_off_is_rejected_and_reported_once_per_sender(
         1: 1,
         0: 3,
     }
+    assert {e["robot"] for e in ahead.events("clock_skew")} == {1, 2}
     assert "robot 2's clock is off by 3600 s (behind ours" in caplog.text
 
 

@@ -187,6 +187,8 @@ class UdpBus(Bus):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             sock.bind((opts.broadcast_address, opts.port))
         self.rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self._fd = sock.fileno()
+        self._timespec = bytearray(_TIMESPEC.size)
         self._timestamps = self._meminfo = False
         if sys.platform.startswith("linux"):
             # kernel receive timestamps: exact arrival times even when the robot loop
@@ -253,13 +255,13 @@ class UdpBus(Bus):
 
     def _stamp(self) -> float | None:
         """Kernel arrival time of the last datagram read (real wall clock), if known."""
-        if not self._timestamps:
+        if not self._timestamps or self._closed:
             return None
-        try:
-            raw = fcntl.ioctl(self._sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+        try:  # into a reused buffer: half the cost of a new bytes object per call
+            fcntl.ioctl(self._fd, _SIOCGSTAMPNS, self._timespec, True)
         except (OSError, ValueError):
             return None
-        sec, nsec = _TIMESPEC.unpack(raw)
+        sec, nsec = _TIMESPEC.unpack(self._timespec)
         return sec + nsec * 1e-9
 
     def recv_nowait(self) -> bytes | None:

@@ -85,6 +85,20 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     return spec
 
 
+def _receive_summary(run: object) -> dict[str, int]:
+    """Frames rejected and kernel receive drops over every robot's footer."""
+    from marabunta.comms.codec import REASONS
+
+    total = {"rejected": 0, "kernel_drops": 0, "overruns": 0}
+    for track in getattr(run, "tracks", {}).values():
+        footer = track.footer or {}
+        decoder = footer.get("decoder", {})
+        total["rejected"] += sum(decoder.get(r, 0) for r in REASONS if r != "own")
+        total["kernel_drops"] += footer.get("bus", {}).get("kernel_drops", 0)
+        total["overruns"] += footer.get("overruns", 0)
+    return total
+
+
 def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
     from marabunta.lab.analysis.plots import plot_headings
     from marabunta.lab.swarm.launcher import run_swarm
@@ -107,6 +121,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         "periods": spec.periods,
         "speedup": spec.speedup,
         **resp.to_json(),
+        "receive": _receive_summary(run),
         "logs": str(swarm.log_dir),
         "plot": str(png),
     }
@@ -132,6 +147,11 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         print(
             f"H^2 = {result['H2']:.3f}   H^2/N = {result['H2_over_N']:.3f}   "
             f"(N = {result['N']} followers)"
+        )
+        rx = result["receive"]
+        print(
+            f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
+            f"{rx['overruns']} overruns over {result['robots']} robots"
         )
         print(f"plot: {result['plot']}")
         return 0
