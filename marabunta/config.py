@@ -34,6 +34,7 @@ from typing import Any, Literal
 import yaml
 
 from marabunta import files, schema, yamlsafe
+from marabunta.comms.freshness import DEFAULT_WINDOW
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
 
@@ -112,9 +113,9 @@ class NetworkSection:
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
-    # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony); the
-    # same value as comms.freshness.DEFAULT_WINDOW (docs/wire-format.md, "Freshness")
-    clock_window: float = 1.0
+    # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony;
+    # docs/wire-format.md, "Freshness")
+    clock_window: float = DEFAULT_WINDOW
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
