@@ -8,10 +8,12 @@ restart (a new epoch) from two senders sharing an id (an epoch that comes back).
 from __future__ import annotations
 
 import pytest
+from conftest import base_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from marabunta import config
+from marabunta.errors import ConfigError
 from marabunta.comms.freshness import DEFAULT_WINDOW, RETIRED_EPOCHS, Freshness, Note
 
 S = 1_000_000_000
@@ -113,3 +115,11 @@ def test_bad_window(window: object) -> None:
 
 def test_the_config_default_is_the_documented_window() -> None:
     assert config.NetworkSection().clock_window == DEFAULT_WINDOW == 1.0
+
+
+@pytest.mark.parametrize("window", [0, -1.0, 1e-4, 1e6, float("nan"), float("inf"), "1 s"])
+def test_a_bad_clock_window_is_a_config_error_naming_the_key(window: object) -> None:
+    data = base_config(network={"kind": "ring", "k": 2, "clock_window": window})
+    with pytest.raises(ConfigError, match=r"^robot3\.yaml: network\.clock_window: ") as info:
+        config.from_mapping(data, source="robot3.yaml")
+    assert "\n" not in str(info.value)
