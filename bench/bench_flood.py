@@ -275,7 +275,10 @@ def run_case(
     assert footer["type"] == "footer"
     lo, hi = fl["t_start"], fl["t_end"]
     ticks = [r for r in recs if r["type"] == "tick" and lo <= r["t_wall"] <= hi]
-    missed = sum(1 for r in ticks if set(r["nbrs"]) != {0, 2})
+    # a neighbour that was never heard before the flood (a slow start) is not a loss
+    full = [r["t_wall"] for r in recs if r["type"] == "tick" and set(r["nbrs"]) == {0, 2}]
+    late_start = not full or full[0] > lo
+    missed = sum(1 for r in ticks if set(r["nbrs"]) != {0, 2} and full and r["t_wall"] > full[0])
     lost = [r for r in recs if r.get("event") == "neighbour_lost" and lo <= r["t_wall"] <= hi + 1.5]
     rx = [r for r in recs if r["type"] == "rx" and r["from"] in (0, 2) and lo <= r["t_sent"] <= hi]
     expected_rx = 2 * 10 * (hi - lo)  # 2 neighbours at 10 Hz
@@ -288,6 +291,7 @@ def run_case(
         "sent": fl["sent"],
         "ticks": len(ticks),
         "ticks_missing_nbr": missed,
+        "late_start": late_start,
         "lost_events": len(lost),
         "overruns": footer["overruns"],
         "late_p50_ms": float(np.percentile(late, 50)) * 1e3,
@@ -338,6 +342,8 @@ def main() -> None:
     print(head)
     for r in rows:
         kd = "n/a" if r["kernel_drops"] is None else str(r["kernel_drops"])
+        if r["late_start"]:
+            print(f"  (a neighbour of robot 1 was first heard after the flood began: {r['kind']})")
         print(
             f"{r['kind']:>7} {r['rate']:>8.0f} {r['achieved']:>8.0f} {r['ticks']:>5} "
             f"{r['ticks_missing_nbr']:>5} {r['lost_events']:>4} {r['overruns']:>7} "

@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from marabunta import config
-from marabunta.errors import ConfigError
 from marabunta.comms.freshness import DEFAULT_WINDOW, RETIRED_EPOCHS, Freshness, Note
+from marabunta.errors import ConfigError
 
 S = 1_000_000_000
 NOW = 1_800_000_000 * S

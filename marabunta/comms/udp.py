@@ -20,15 +20,16 @@ Multicast and broadcast sockets bind the group/broadcast address with
 ``SO_REUSEADDR``/``SO_REUSEPORT`` so many robot processes share one port, and
 hear their own frames looped back (the decoder drops them as ``own``).
 
-Receive path (Linux): a frame is read with a plain ``recv_into`` (0.8 µs, where
-``recvmsg`` with a timestamp in ancillary data costs about 2.5 µs: measured in
-``bench/bench_flood.py --micro``), so junk costs little under a flood.  Its kernel
-arrival time is fetched afterwards, only for the frames the caller keeps, with the
-``SIOCGSTAMPNS`` ioctl (the stamp of the last datagram read).  ``SO_MEMINFO``
-gives the bytes queued, the buffer size and the socket's drop counter, the one
-``SO_RXQ_OVFL`` reports, without ancillary data on every read: :meth:`rx_queue`
-and ``stats["kernel_drops"]``.  The receive buffer defaults to 4 MiB asked
-(``rcvbuf``), which the kernel doubles and caps at ``net.core.rmem_max``.
+Receive path (Linux): a frame is read with a plain ``recv_into``, about half
+the cost of a ``recvmsg`` that brings the kernel timestamp as ancillary data
+(``bench/bench_flood.py --micro``), so junk costs little under a flood.  The
+arrival time is fetched afterwards, only for frames that pass the decoder's
+header checks, with the ``SIOCGSTAMPNS`` ioctl (the stamp of the last datagram
+read).  ``SO_MEMINFO`` gives the bytes queued, the buffer size and the socket's
+drop counter (the one ``SO_RXQ_OVFL`` would put in ancillary data on every
+read): :meth:`UdpBus.rx_queue` and ``stats["kernel_drops"]``.  The receive
+buffer defaults to 4 MiB asked (``rcvbuf``), which the kernel doubles and caps
+at ``net.core.rmem_max``.
 """
 
 from __future__ import annotations

@@ -23,7 +23,8 @@ than every :data:`MIN_GAP` of a period; back to one read per tick when the
 flood stops).  Reads are bounded by time, not by frame count: a read between
 ticks stops at the next deadline, the reads of one period together use at most
 :data:`DRAIN_SHARE` of it in CPU time, and the read just before a tick at most
-:data:`FINAL_SHARE`, so ticks stay on time.  A read cut short is counted
+:data:`FINAL_SHARE` (under a flood only :data:`CHECK_EVERY` frames: the reads
+between ticks do the work), so ticks stay on time.  A read cut short is counted
 (``rx.cut_short`` in the footer) and the next one follows at once.
 """
 
@@ -73,7 +74,7 @@ FINAL_SHARE = 0.02
 """Most of a period the read just before a tick may take (so that the tick is on time)."""
 MIN_GAP = 1 / 50
 """Shortest time between two reads, as a share of the period."""
-TARGET_FILL = 0.25
+TARGET_FILL = 0.1
 """Read often enough that the receive queue is at most this full when read."""
 CHECK_EVERY = 32
 """Frames read between two looks at the clock while draining."""
@@ -300,21 +301,18 @@ class RobotRuntime:
         self.rx_stats["reads"] += 1
         end = mono()
         if queue is not None and self._drained_at is not None:
-            self._adapt(queue, start - self._drained_at, end - start)
+            self._adapt(queue, start - self._drained_at)
         self._drained_at = end
         return n
 
-    def _adapt(self, queue: RxQueue, idle: float, busy: float) -> None:
+    def _adapt(self, queue: RxQueue, idle: float) -> None:
         """Choose the gap to the next read from the last one, which found the queue
-        ``queue.fill`` full after ``idle`` s and took ``busy`` s.
+        ``queue.fill`` full after ``idle`` s.
 
-        Two limits, both from rates measured over idle + busy:
-        the queue must be at most TARGET_FILL full at a read,
-            gap <= TARGET_FILL · idle / fill,
-        and a read must take at most half of FINAL_SHARE·ΔT, so that the read
-        just before a tick is short,  gap <= FINAL_SHARE·ΔT / 2 · (idle + busy) / busy;
-        within [MIN_GAP·ΔT, ΔT], growing at most 2× per read.  New kernel drops mean
-        the gap was too long: the shortest gap.
+        The fill rate is fill / idle, so a read finds the queue at most TARGET_FILL
+        full if  gap <= TARGET_FILL · idle / fill,  within [MIN_GAP·ΔT, ΔT], growing
+        at most 2× per read.  New kernel drops mean the gap was too long: the
+        shortest gap.
         """
         fill = queue.fill
         if fill > self.rx_stats["max_fill"]:
@@ -326,11 +324,7 @@ class RobotRuntime:
             return
         if idle <= 0:
             return
-        wanted = high
-        if fill > 0:
-            wanted = min(wanted, TARGET_FILL * idle / fill)
-        if busy > 0:
-            wanted = min(wanted, 0.5 * FINAL_SHARE * self.period * (idle + busy) / busy)
+        wanted = high if fill <= 0 else TARGET_FILL * idle / fill
         self._gap = min(high, max(low, min(wanted, 2.0 * self._gap)))
 
     def _wait_until(self, deadline: float) -> None:
@@ -358,7 +352,10 @@ class RobotRuntime:
         remaining = deadline - mono()
         if remaining > 0 and not self._stop:
             self.clock.sleep(remaining)
-        final = FINAL_SHARE * self.period
+        # the read before the tick: everything (but at most FINAL_SHARE of a period) when
+        # one read per period suffices; under a flood the reads between ticks did the work,
+        # so only a glance (CHECK_EVERY frames) and the tick is on time
+        final = FINAL_SHARE * self.period if self._gap >= self.period else 0.0
         self._drain(max(mono(), deadline) + final, final / self.clock.speedup)
 
     def tick(self, now: float, lateness: float) -> None:
