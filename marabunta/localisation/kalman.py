@@ -1,0 +1,303 @@
+"""Extended Kalman localiser of a differential-drive robot from its gyro and wheel encoders.
+
+The only module of marabunta that imports filterpy (which imports scipy): it is loaded
+only by the body that localises with it, never by ``marabunta run`` on the ``sim`` body.
+The import costs about a second on a small machine (bench/bench_control.py measures it).
+
+State and model (filterpy notation; SI units, radians)::
+
+    x = [x, y, θ, v_R, v_L]ᵀ          position (m), heading (rad, wrapped), wheel speeds (m/s)
+    L: wheel base (m)
+
+Predict (midpoint rule, second order in dt along arcs)::
+
+    x⁻ = f(x) :  x + v̄·dt·cos φ,  y + v̄·dt·sin φ,  wrap(θ + ω̄·dt),
+                 v_R + a·(u_R − v_R),  v_L + a·(u_L − v_L)
+    v̄ = (v̄_R + v̄_L)/2,  ω̄ = (v̄_R − v̄_L)/L,  φ = θ + ω̄·dt/2,  v̄_i = v_i + b·(u_i − v_i)
+
+    With the commanded wheel speeds u and first-order wheels of time constant τ_w the
+    wheel step is exact: a = 1 − e^(−dt/τ_w) and the interval's mean speed uses
+    b = 1 − (τ_w/dt)·a.  Without a command (or τ_w None) a = b = 0: a random walk.
+    F = ∂f/∂x   (the Jacobian below, evaluated at the prior state)
+    P⁻ = F P Fᵀ + Q,   Q = diag(q_xy, q_xy, q_θ, q_w, q_w)·dt    (Q scales with dt)
+
+Update from one stream sample, z = [ω_gyro − b_g, v_R,enc, v_L,enc]ᵀ (b_g: gyro bias)::
+
+    h(x) = H x,   H = [[0, 0, 0, 1/L, −1/L], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]]
+    R = diag(r_gyro, r_enc, r_enc)
+    y = z − H x⁻,  S = H P⁻ Hᵀ + R,  K = P⁻ Hᵀ S⁻¹,  x = x⁻ + K y
+    P = (I − K H) P⁻ (I − K H)ᵀ + K R Kᵀ      (Joseph form, filterpy's update)
+
+These residuals are rates, so they need no wrapping; the heading state is wrapped after
+every step, and an absolute heading fix (:meth:`DiffDriveEKF.update_heading`) uses the
+wrapped residual y = wrap(z − θ), so the filter survives ±π crossings.  P is
+symmetrised after each step, so it stays symmetric positive definite over long runs.
+
+Gyro bias: :class:`GyroBias` averages the gyro while the robot stands still at start-up
+(the encoders read ~0); its sample variance also gives the gyro's r_gyro.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from marabunta.geometry import Pose, wrap
+from marabunta.schema import Invalid
+
+log = logging.getLogger(__name__)
+
+#: r_gyro ((rad/s)²) until the start-up samples give one, when r_gyro is not configured
+R_GYRO_DEFAULT = 1e-4
+#: least r_gyro taken from start-up samples: 10× the quantisation noise of the eBot's gyro
+#: (one count = 1/130.5 °/s = 1.34e-4 rad/s, variance q²/12 = 1.5e-9)
+R_GYRO_FLOOR = 1.5e-8
+ORIGIN = Pose(0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class KalmanOptions:
+    """Noise model and geometry of the localiser (SI units: m, s, rad)."""
+
+    wheel_base: float = 0.1  # L (m)
+    wheel_time_constant: float | None = 0.1  # τ_w (s) of the wheels' response; None = unknown
+    q_xy: float = 1e-6  # process noise of x and y per second (m²/s): wheel slip
+    q_heading: float = 1e-5  # process noise of θ per second (rad²/s)
+    q_wheel: float = 0.01  # process noise of each wheel speed per second ((m/s)²/s)
+    # gyro rate noise variance ((rad/s)²); None = the start-up samples' variance (floored)
+    r_gyro: float | None = None
+    r_encoder: float = 1e-4  # encoder speed noise variance ((m/s)²)
+    bias_samples: int = 20  # stationary gyro samples averaged for the bias at start-up
+    stationary_speed: float = 0.005  # m/s: encoders below this count as standing still
+
+    def check(self) -> None:
+        for name in ("wheel_base", "q_xy", "q_heading", "q_wheel", "r_gyro", "r_encoder"):
+            value = getattr(self, name)
+            if value is None and name == "r_gyro":
+                continue
+            if not (math.isfinite(value) and value > 0):
+                raise Invalid(name, f"must be a positive number, got {value!r}")
+        if self.wheel_time_constant is not None and not self.wheel_time_constant > 0:
+            raise Invalid("wheel_time_constant", "must be a positive number of seconds or null")
+        if self.bias_samples < 1:
+            raise Invalid("bias_samples", f"must be at least 1, got {self.bias_samples}")
+        if not self.stationary_speed >= 0:
+            raise Invalid("stationary_speed", f"must be >= 0, got {self.stationary_speed}")
+
+
+class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
+    """filterpy's EKF with the nonlinear state transition f(x) (filterpy: override predict_x)."""
+
+    f_x: np.ndarray
+
+    def predict_x(self, u: object = 0) -> None:
+        self.x = self.f_x
+
+
+class DiffDriveEKF:
+    """EKF over [x, y, θ, v_R, v_L]: :meth:`predict` with dt, :meth:`update` with a sample."""
+
+    def __init__(
+        self,
+        options: KalmanOptions | None = None,
+        pose: Pose = ORIGIN,
+        *,
+        p0: tuple[float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 1e-4, 1e-4),
+    ) -> None:
+        self.options = o = options or KalmanOptions()
+        kf = _MidpointEKF(dim_x=5, dim_z=3)
+        kf.x = np.array([pose.x, pose.y, wrap(pose.heading), 0.0, 0.0])
+        kf.P = np.diag(np.asarray(p0, dtype=float))
+        inv_l = 1.0 / o.wheel_base
+        self.H = np.array(
+            [[0.0, 0.0, 0.0, inv_l, -inv_l], [0.0, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]]
+        )
+        self.H_heading = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
+        self.r_gyro = R_GYRO_DEFAULT if o.r_gyro is None else o.r_gyro
+        self.R = np.diag([self.r_gyro, o.r_encoder, o.r_encoder])
+        self._q = np.array([o.q_xy, o.q_xy, o.q_heading, o.q_wheel, o.q_wheel])
+        self.kf = kf
+        self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
+        self.stats = {"predicts": 0, "updates": 0, "heading_fixes": 0}
+
+    # -- state -------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        return self.kf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.kf.P
+
+    def pose(self) -> Pose:
+        x = self.kf.x
+        return Pose(float(x[0]), float(x[1]), float(x[2]))
+
+    def set_gyro(self, bias: float, variance: float | None = None) -> None:
+        """Use gyro bias b_g (rad/s) and, unless ``r_gyro`` is configured, the measured
+        noise variance (floored at :data:`R_GYRO_FLOOR`) as r_gyro."""
+        self.bias = float(bias)
+        if variance is not None and self.options.r_gyro is None:
+            self.r_gyro = max(float(variance), R_GYRO_FLOOR)
+            self.R[0, 0] = self.r_gyro
+
+    # -- filter ------------------------------------------------------------------
+    def predict(self, dt: float, command: tuple[float, float] | None = None) -> None:
+        """Propagate by ``dt`` s; ``command`` = commanded wheel speeds (u_R, u_L) in m/s."""
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        kf, o = self.kf, self.options
+        px, py, th, vr, vl = kf.x
+        inv_l = 1.0 / o.wheel_base
+        tau = o.wheel_time_constant
+        if command is None or tau is None:
+            a = b = 0.0
+            ur, ul = vr, vl
+        else:
+            # first-order wheels, exact over the interval: v(dt) = v + a·(u − v) and
+            # the interval's mean speed v̄ = v + b·(u − v)
+            ur, ul = command
+            r = dt / tau
+            a = -math.expm1(-r)
+            b = 1.0 - a / r
+        mr, ml = vr + b * (ur - vr), vl + b * (ul - vl)  # v̄_R, v̄_L
+        v = 0.5 * (mr + ml)
+        w = (mr - ml) * inv_l
+        phi = th + 0.5 * w * dt
+        c, s = math.cos(phi), math.sin(phi)
+        kf.f_x = np.array(
+            [
+                px + v * dt * c,
+                py + v * dt * s,
+                wrap(th + w * dt),
+                vr + a * (ur - vr),
+                vl + a * (ul - vl),
+            ]
+        )
+        # F = ∂f/∂x at the prior: ∂v̄/∂v = 1 − b, ∂φ/∂v̄_R = dt/(2L), ∂φ/∂v̄_L = −dt/(2L)
+        g = 1.0 - b
+        dphi = 0.5 * dt * inv_l
+        vdt = v * dt
+        hc, hs = 0.5 * dt * c, 0.5 * dt * s
+        kf.F = np.array(
+            [
+                [1.0, 0.0, -vdt * s, g * (hc - vdt * s * dphi), g * (hc + vdt * s * dphi)],
+                [0.0, 1.0, vdt * c, g * (hs + vdt * c * dphi), g * (hs - vdt * c * dphi)],
+                [0.0, 0.0, 1.0, g * dt * inv_l, -g * dt * inv_l],
+                [0.0, 0.0, 0.0, 1.0 - a, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 1.0 - a],
+            ]
+        )
+        kf.Q = np.diag(self._q * dt)  # Q = diag(q)·dt
+        kf.predict()  # x = f(x); P = F P Fᵀ + Q
+        self._symmetrise()
+        self.stats["predicts"] += 1
+
+    def update(self, gyro_rate: float, v_right: float, v_left: float) -> None:
+        """Fuse one sample: gyro yaw rate (rad/s, bias included) and encoder speeds (m/s)."""
+        z = np.array([gyro_rate - self.bias, v_right, v_left])
+        if not np.all(np.isfinite(z)):
+            raise ValueError(f"non-finite measurement {z.tolist()}")
+        H = self.H
+        self.kf.update(z, lambda _x: H, lambda x: H @ x, R=self.R)  # Joseph-form update
+        self._after_update()
+        self.stats["updates"] += 1
+
+    def update_heading(self, heading: float, variance: float) -> None:
+        """Fuse an absolute heading fix (rad) with the wrapped residual y = wrap(z − θ)."""
+        if not (math.isfinite(heading) and variance > 0):
+            raise ValueError(f"bad heading fix {heading!r} with variance {variance!r}")
+        H = self.H_heading
+        self.kf.update(
+            np.array([heading]),
+            lambda _x: H,
+            lambda x: H @ x,
+            R=np.array([[variance]]),
+            residual=lambda a, b: np.array([wrap(float(a[0] - b[0]))]),
+        )
+        self._after_update()
+        self.stats["heading_fixes"] += 1
+
+    def _after_update(self) -> None:
+        self.kf.x[2] = wrap(float(self.kf.x[2]))
+        self._symmetrise()
+
+    def _symmetrise(self) -> None:
+        P = self.kf.P
+        self.kf.P = 0.5 * (P + P.T)
+
+
+class GyroBias:
+    """Mean and variance of the gyro while the robot stands still (encoders below a speed)."""
+
+    def __init__(self, samples: int = 20, stationary_speed: float = 0.005) -> None:
+        self.needed = samples
+        self.stationary_speed = stationary_speed
+        self._rates: list[float] = []
+        self.rejected = 0  # samples taken while a wheel moved
+
+    @property
+    def done(self) -> bool:
+        return len(self._rates) >= self.needed
+
+    def add(self, gyro_rate: float, v_right: float, v_left: float) -> bool:
+        """Offer one sample; return True once enough stationary samples are in."""
+        if not self.done:
+            if max(abs(v_right), abs(v_left)) > self.stationary_speed or not math.isfinite(
+                gyro_rate
+            ):
+                self.rejected += 1
+            else:
+                self._rates.append(gyro_rate)
+        return self.done
+
+    @property
+    def bias(self) -> float:
+        return float(np.mean(self._rates)) if self._rates else 0.0
+
+    @property
+    def variance(self) -> float | None:
+        return float(np.var(self._rates, ddof=1)) if len(self._rates) > 1 else None
+
+
+class Localiser:
+    """Start-up gyro-bias calibration, then one EKF predict + update per stream sample."""
+
+    def __init__(self, options: KalmanOptions | None = None, pose: Pose = ORIGIN) -> None:
+        self.options = o = options or KalmanOptions()
+        self.ekf = DiffDriveEKF(o, pose)
+        self.calibration = GyroBias(o.bias_samples, o.stationary_speed)
+
+    @property
+    def calibrated(self) -> bool:
+        return self.calibration.done
+
+    def step(
+        self,
+        dt: float,
+        gyro_rate: float,
+        v_right: float,
+        v_left: float,
+        command: tuple[float, float] | None = None,
+    ) -> Pose:
+        """Feed one sample ``dt`` s after the previous one; return the pose estimate.
+
+        Until the bias is known the samples calibrate the gyro (the robot must stand still;
+        the pose is held).  ``command``: the wheel speeds (m/s) commanded over the interval.
+        """
+        if not self.calibration.done:
+            if self.calibration.add(gyro_rate, v_right, v_left):
+                c = self.calibration
+                self.ekf.set_gyro(c.bias, c.variance)
+                log.info("gyro bias %.5f rad/s (variance %s)", c.bias, c.variance)
+            return self.ekf.pose()
+        self.ekf.predict(dt, command)
+        self.ekf.update(gyro_rate, v_right, v_left)
+        return self.ekf.pose()
+
+
+__all__ = ["DiffDriveEKF", "GyroBias", "KalmanOptions", "Localiser"]
