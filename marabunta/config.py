@@ -260,7 +260,15 @@ def _resolve_backends(cfg: RobotConfig) -> None:
             opts_cls = reg.options_class(sec.backend)
         except UserError as err:
             raise Invalid(f"{section}.backend", str(err)) from err
-        _set(cfg, attr, schema.build(opts_cls, sec.settings, f"{section}.settings"))
+        path = f"{section}.settings"
+        opts = schema.build(opts_cls, sec.settings, path)
+        resolve = getattr(opts, "resolve", None)  # backend paths relative to the config file
+        if resolve is not None:
+            try:
+                opts = resolve(cfg.base_dir)
+            except Invalid as err:
+                raise Invalid(schema.join(path, err.key), err.message) from None
+        _set(cfg, attr, opts)
 
 
 def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = None) -> RobotConfig:

@@ -16,6 +16,7 @@ BODIES: Registry[Body] = Registry(
     Body,
     {
         "sim": "marabunta.body.sim:SimBody",
+        "ebot": "marabunta.body.ebot:EbotBody",
     },
     OPTIONS_PATH,
 )

@@ -64,7 +64,8 @@ Time: firmware time is a :class:`~marabunta.runtime.clock.Clock`'s monotonic tim
 minus the boot instant, so it runs ``speedup`` times faster than real time, like the
 mock swarm's robots.  Faults (:meth:`EmulatedEbot.drop_link`): ``hangup`` closes the
 pty (the device node disappears; a fresh pty and the same symlink come back after
-the outage) and ``mute`` keeps the pty but reads and answers nothing.
+the outage), ``mute`` keeps the pty but reads and answers nothing, and ``quiet``
+still obeys commands but sends nothing (a half-broken link).
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ RANGE_ANGLES = tuple(math.radians(a) for a in (-135.0, -90.0, 0.0, 90.0, 135.0, 
 MAX_INPUT = 4096  # bytes of unframed input kept (a flood of garbage cannot grow memory)
 MAX_OUTPUT = 8192  # bytes queued towards the pty before lines are dropped
 
-Fault = Literal["hangup", "mute"]
+Fault = Literal["hangup", "mute", "quiet"]
 
 
 @dataclass(frozen=True)
@@ -234,6 +235,7 @@ class FirmwareState:
     last_wheels_rx: float | None = None  # firmware time of the last 8w command
     deadman_at: float | None = None
     deadman_fired: list[float] = field(default_factory=list)  # firmware times it fired
+    halts: list[float] = field(default_factory=list)  # firmware times 2H arrived
 
 
 class EmulatedEbot:
@@ -274,7 +276,6 @@ class EmulatedEbot:
         self.slave_path = ""
         self.fault: Fault | None = None
         self.fault_until = math.inf
-        self._fault_duration = 0.0
         self._host: FirmwareHost | None = None
         self.open_pty()
 
@@ -329,8 +330,8 @@ class EmulatedEbot:
         self.advance(t)
         self.fault = kind
         self.fault_until = t + duration
-        self._fault_duration = duration
-        self.fw.enabled = self.fw.opened = self.fw.streaming = False
+        if kind != "quiet":
+            self.fw.enabled = self.fw.opened = self.fw.streaming = False
         if kind == "hangup":
             self.stats["hangups"] += 1
             if self._host is not None:
@@ -342,6 +343,7 @@ class EmulatedEbot:
         log.info("eBot %d: link %s for %.2f s", self.o.robot_id, kind, duration)
 
     def _end_fault(self) -> None:
+        self.outbuf.clear()
         if self.fault == "hangup":
             self.open_pty()
             if self._host is not None:
@@ -382,7 +384,8 @@ class EmulatedEbot:
         """A copy of the protocol state (from any thread)."""
         with self.lock:
             self.advance(self.now())
-            return replace(self.fw, deadman_fired=list(self.fw.deadman_fired))
+            fw = self.fw
+            return replace(fw, deadman_fired=list(fw.deadman_fired), halts=list(fw.halts))
 
     # -- firmware input ---------------------------------------------------------
     def feed(self, data: bytes, t: float) -> None:
@@ -444,6 +447,7 @@ class EmulatedEbot:
         if letter == "H":
             self.pending.append((t + self.o.latency, 0.0, 0.0))
             self.fw.led = False
+            self.fw.halts.append(t)
         elif letter == "L":
             self.fw.led = True
         elif letter == "l":
@@ -545,6 +549,11 @@ class EmulatedEbot:
             return
         if self.fault == "mute" or self.o.silent:
             return  # a stuck link: bytes vanish
+        if self.fault == "quiet":
+            self.outbuf.clear()  # it hears, but what it says is lost
+            self.feed(data, self.now())
+            self.outbuf.clear()
+            return
         self.feed(data, self.now())
 
     def service(self, t: float) -> float:
@@ -620,10 +629,14 @@ class FirmwareHost:
         with contextlib.suppress(BlockingIOError, OSError):
             os.write(self._wake_w, b"x")
 
-    def run(self, until: float | None = None) -> None:
-        """Serve until :meth:`stop` (or ``until`` real seconds from now)."""
+    def run(self, until: float | None = None, parent: int | None = None) -> None:
+        """Serve until :meth:`stop`, ``until`` real seconds from now, or process ``parent``
+        is no longer this process's parent (it died: orphans do not outlive robots)."""
         end = math.inf if until is None else time.monotonic() + until
         while not self._stop.is_set() and time.monotonic() < end:
+            if parent is not None and os.getppid() != parent:
+                log.warning("parent process %d is gone; stopping", parent)
+                break
             with self.lock:
                 while self._faults:
                     kind, duration = self._faults.popleft()
@@ -697,6 +710,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="firmware seconds a signalled fault lasts")  # fmt: skip
     ap.add_argument("--duration", type=float, default=None, help="real seconds to serve")
     ap.add_argument("--robot-id", type=int, default=0, help="id of the first robot")
+    ap.add_argument("--exit-with-parent", action="store_true",
+                    help="stop when the process that started this one dies")  # fmt: skip
     _option_args(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="ebot-firmware %(levelname)s: %(message)s")
@@ -724,7 +739,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_stop)
     print("ready " + " ".join(bot.port for bot in host.robots), flush=True)
     try:
-        host.run(args.duration)
+        host.run(args.duration, parent=os.getppid() if args.exit_with_parent else None)
     finally:
         host.stop()
     return 0

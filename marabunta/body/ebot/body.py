@@ -1,0 +1,345 @@
+"""The ``ebot`` body: the serial driver, the Kalman localiser and the heading PID, composed.
+
+Per control tick::
+
+    pose():     every stream sample since the last tick -> localiser (predict over the
+                sample's dt from the robot's t_ms, update from gyro z and the encoders)
+    command(θ*, v):  ω = PID(wrap(θ* − θ̂)) limited to ±max_turn_rate,
+                (u_L, u_R) = wheel_fractions(v, ω) (rotation first), sent as ``8w``
+
+Start-up: open the port (or start the emulated firmware first, ``emulate: true``), do
+the handshake, then hold the wheels still until the localiser has the gyro bias.
+filterpy is imported here and nowhere else on the robot side.  PID gains are
+``kp``, ``ti``, ``td`` of ``body.settings``, or the file ``gains_file`` names (YAML
+written by ``marabunta tune``: a mapping with at least kp, ti, td).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import yaml
+
+from marabunta.body.base import Body
+from marabunta.body.ebot import protocol
+from marabunta.body.ebot.driver import DriverConfig, EbotDriver
+from marabunta.body.ebot.protocol import StreamFormat
+from marabunta.control.pid import Gains, HeadingPID
+from marabunta.errors import BodyError, DeviceUnavailable
+from marabunta.geometry import Pose
+from marabunta.localisation.kalman import KalmanOptions, Localiser
+from marabunta.schema import Invalid
+
+log = logging.getLogger(__name__)
+
+EMULATOR_MODULE = "marabunta.lab.swarm.ebot_firmware"  # started as a process, never imported
+MAX_GAP = 1.0  # s between samples beyond which the localiser re-synchronises its time
+
+
+@dataclass(frozen=True)
+class EbotOptions:
+    """``body.settings`` of an eBot (SI units and radians unless the name says otherwise)."""
+
+    port: str = "/dev/rfcomm0"  # device path or pyserial URL (loop://, socket://host:port)
+    baudrate: int = 115200
+    # start the emulated firmware as a subprocess on a pty and drive it (port is ignored)
+    emulate: bool = False
+    emulator_args: list[str] = field(default_factory=list)  # extra emulator command-line args
+    handshake_interval: float = 0.5  # s between <<1? queries
+    handshake_attempts: int = 40
+    enable_wait: float = 1.0
+    open_wait: float = 0.4
+    flush_wait: float = 0.2
+    keepalive: float = 0.2  # s; the firmware's dead-man fires after 0.5 s
+    stale_timeout: float = 1.0
+    reconnect_min: float = 0.25
+    reconnect_max: float = 5.0
+    max_line: int = 256
+    gyro_scale: float = 130.5  # counts per °/s
+    gyro_sign: Literal[1, -1] = 1  # +1: counter-clockwise yaw reads positive
+    accel_scale: float = 16384.0  # counts per g
+    no_echo_mm: float = 2450.0
+    wheel_base: float = 0.1  # L (m); also the localiser's
+    top_speed: float = 0.3  # wheel speed at a command of ±1 (m/s)
+    max_turn_rate: float = 4.0  # PID output limit (rad/s); the gyro reads up to 4.36
+    kp: float = 3.0  # PID, standard form Kp (e + ∫e/Ti + Td de/dt); the original eBot's
+    ti: float = 11.0
+    td: float = 0.01
+    gains_file: str | None = None  # YAML from `marabunta tune`; overrides kp, ti, td
+    localiser: KalmanOptions = field(default_factory=KalmanOptions)
+    calibration_timeout: float = 10.0  # s to collect the stationary gyro samples
+    x: float = 0.0  # initial pose (m, m, degrees)
+    y: float = 0.0
+    heading: float = 0.0
+
+    def check(self) -> None:
+        positive = (
+            "handshake_interval", "enable_wait", "keepalive", "stale_timeout", "reconnect_min",
+            "reconnect_max", "gyro_scale", "accel_scale", "wheel_base", "top_speed",
+            "max_turn_rate", "kp", "ti", "calibration_timeout",
+        )  # fmt: skip
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise Invalid(name, f"must be a positive number, got {value!r}")
+        for name in ("open_wait", "flush_wait", "td"):
+            if not getattr(self, name) >= 0:
+                raise Invalid(name, f"must be >= 0, got {getattr(self, name)!r}")
+        if self.handshake_attempts < 1:
+            raise Invalid(
+                "handshake_attempts", f"must be at least 1, got {self.handshake_attempts}"
+            )
+        if self.max_line < 32:
+            raise Invalid("max_line", f"must be at least 32 bytes, got {self.max_line}")
+        if not self.keepalive < 0.5:
+            raise Invalid("keepalive", f"must be under the 0.5 s dead-man, got {self.keepalive}")
+        if self.localiser.wheel_base not in (KalmanOptions.wheel_base, self.wheel_base):
+            raise Invalid("localiser.wheel_base", "is taken from body.settings.wheel_base")
+        if self.gains_file is not None and Path(self.gains_file).is_absolute():
+            read_gains(Path(self.gains_file))  # a relative one once resolve() has placed it
+
+    def resolve(self, base_dir: Path) -> EbotOptions:
+        """Paths relative to the config file's folder (config.py calls this)."""
+        if self.gains_file is None or Path(self.gains_file).is_absolute():
+            return self
+        resolved = replace(self, gains_file=str(base_dir / Path(self.gains_file).expanduser()))
+        resolved.check()
+        return resolved
+
+    def gains(self) -> tuple[float, float, float]:
+        """(Kp, Ti, Td): the gains file's if one is named, else the settings'."""
+        if self.gains_file is not None:
+            return read_gains(Path(self.gains_file))
+        return self.kp, self.ti, self.td
+
+    def driver_config(self, port: str) -> DriverConfig:
+        return DriverConfig(
+            port=port,
+            baudrate=self.baudrate,
+            handshake_interval=self.handshake_interval,
+            handshake_attempts=self.handshake_attempts,
+            enable_wait=self.enable_wait,
+            open_wait=self.open_wait,
+            flush_wait=self.flush_wait,
+            keepalive=self.keepalive,
+            stale_timeout=self.stale_timeout,
+            reconnect_min=self.reconnect_min,
+            reconnect_max=self.reconnect_max,
+            max_line=self.max_line,
+        )
+
+    def stream_format(self) -> StreamFormat:
+        return StreamFormat(
+            gyro_scale=self.gyro_scale,
+            accel_scale=self.accel_scale,
+            no_echo_mm=self.no_echo_mm,
+            max_wheel_mm_s=max(2000.0, 4000.0 * self.top_speed),
+        )
+
+
+def read_gains(path: Path) -> tuple[float, float, float]:
+    """(Kp, Ti, Td) from a gains file; Invalid("gains_file", ...) when it is unusable."""
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise Invalid("gains_file", f"cannot read {path} ({err.strerror or err})") from err
+    except yaml.YAMLError as err:
+        raise Invalid("gains_file", f"{path} is not valid YAML") from err
+    if not isinstance(data, dict):
+        raise Invalid("gains_file", f"{path} must hold a mapping with kp, ti and td")
+    values = []
+    for key in ("kp", "ti", "td"):
+        v = data.get(key)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or v < 0 or (key != "td" and v == 0):
+            raise Invalid("gains_file", f"{path}: {key} must be a positive number, got {v!r}")
+        values.append(float(v))
+    return values[0], values[1], values[2]
+
+
+class _Emulator:
+    """The emulated firmware as a child process on a fresh pty (robot side: a subprocess)."""
+
+    def __init__(self, robot_id: int, o: EbotOptions, timeout: float = 60.0) -> None:
+        self.dir = Path(tempfile.mkdtemp(prefix="marabunta-ebot-"))
+        self.port = str(self.dir / "ebot")
+        cmd = [
+            sys.executable, "-m", EMULATOR_MODULE, "--pty-link", self.port,
+            "--robot-id", str(robot_id), "--seed", str(robot_id), "--exit-with-parent",
+            "--x", repr(o.x), "--y", repr(o.y), "--heading", repr(o.heading),
+            "--wheel-base", repr(o.wheel_base), "--top-speed", repr(o.top_speed),
+            *o.emulator_args,
+        ]  # fmt: skip
+        self.proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
+        line = self.proc.stdout.readline() if ready else b""
+        if not line.startswith(b"ready"):
+            self.close()
+            err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+            tail = (err.strip().splitlines() or ["no output"])[-1]
+            raise BodyError(f"the emulated eBot did not start: {tail}")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None:
+                stream.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+class EbotBody(Body):
+    """An eBot over Bluetooth serial (or the emulated firmware on a pty)."""
+
+    Options = EbotOptions
+
+    def __init__(
+        self, robot_id: int, options: EbotOptions, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        super().__init__(robot_id, options, clock)
+        o = options
+        self._emulator = _Emulator(robot_id, o) if o.emulate else None
+        port = self._emulator.port if self._emulator else o.port
+        self.driver = EbotDriver(o.driver_config(port), clock, o.stream_format())
+        try:
+            self.identity = self.driver.connect()
+            kp, ti, td = o.gains()
+            self.pid = HeadingPID(
+                Gains.standard(kp, ti, td),
+                output_limits=(-o.max_turn_rate, o.max_turn_rate),
+                clock=clock,
+            )
+            start = Pose(o.x, o.y, math.radians(o.heading))
+            self.localiser = Localiser(replace(o.localiser, wheel_base=o.wheel_base), start)
+            self._gyro = o.gyro_sign * math.pi / 180.0  # °/s -> rad/s, CCW positive
+            self._last_t_ms: int | None = None
+            self._wheel_speeds: tuple[float, float] = (0.0, 0.0)  # commanded (v_R, v_L) m/s
+            self._pose = start
+            self._counts = {"samples_used": 0, "time_resyncs": 0, "wheel_commands": 0}
+            self.driver.start()
+            self._calibrate()
+        except BaseException:
+            self.driver.close()
+            if self._emulator is not None:
+                self._emulator.close()
+            raise
+        self._refresh_stats()
+
+    def _calibrate(self) -> None:
+        """Hold still until the localiser has averaged the stationary gyro (its bias)."""
+        timeout = self.options.calibration_timeout
+        end = self.clock() + timeout
+        while not self.localiser.calibrated:
+            self._consume()
+            if self.clock() > end:
+                got = self._counts["samples_used"]
+                raise DeviceUnavailable(
+                    f"eBot on {self.driver.config.port}: no gyro bias after {timeout:g} s "
+                    f"({got} stationary samples; is the robot standing still and streaming?)"
+                )
+            time.sleep(self.driver.config.poll)
+        log.info("robot %d: %s, gyro bias %.4f rad/s", self.robot_id, self.identity,
+                 self.localiser.ekf.bias)  # fmt: skip
+
+    def _consume(self) -> None:
+        """Feed every sample received since the last call to the localiser."""
+        loc, gyro, speeds = self.localiser, self._gyro, self._wheel_speeds
+        for sample, _t_rx in self.driver.drain():
+            t_ms = sample.t_ms
+            last, self._last_t_ms = self._last_t_ms, t_ms
+            dt = 0.0 if last is None else (t_ms - last) * 1e-3
+            if not 0.0 < dt <= MAX_GAP:
+                if last is not None:
+                    self._counts["time_resyncs"] += 1  # robot rebooted or a long outage
+                if loc.calibrated:
+                    continue
+                dt = 1e-3
+            self._pose = loc.step(
+                dt,
+                sample.gyro[2] * gyro,
+                sample.enc_right * 1e-3,
+                sample.enc_left * 1e-3,
+                command=speeds,
+            )
+            self._counts["samples_used"] += 1
+
+    def _refresh_stats(self) -> None:
+        self.stats = {
+            **self.driver.stats,
+            **self._counts,
+            **{f"pid_{k}": v for k, v in self.pid.stats.items()},
+            **{f"kalman_{k}": v for k, v in self.localiser.ekf.stats.items()},
+        }
+
+    # -- Body interface --------------------------------------------------------
+    def pose(self) -> Pose:
+        self._check_open()
+        self._consume()
+        return self._pose
+
+    def command(self, heading: float, speed: float) -> None:
+        self._check_open()
+        self._consume()
+        o = self.options
+        omega = self.pid.update(heading, self._pose.heading)
+        u_l, u_r = protocol.wheel_fractions(speed, omega, o.wheel_base, o.top_speed)
+        self._wheel_speeds = (u_r * o.top_speed, u_l * o.top_speed)
+        self.driver.wheels(u_l, u_r)
+        self._counts["wheel_commands"] += 1
+
+    def stop(self) -> None:
+        if self._closed:
+            return
+        self.driver.halt()
+        self._wheel_speeds = (0.0, 0.0)
+        self.pid.reset()
+        self._refresh_stats()
+
+    # -- the eBot's extras -------------------------------------------------------
+    def light(self) -> tuple[float, float] | None:
+        """(top, front) light sensor readings 0..1, None before the first sample."""
+        return self.driver.light()
+
+    def ranges(self) -> tuple[float | None, ...] | None:
+        """The six rangefinders (mm; None = no echo), rear right ... back."""
+        s = self.driver.latest
+        return None if s is None else s.ranges
+
+    def led(self, on: bool) -> None:
+        self._check_open()
+        self.driver.led(on)
+
+    def buzzer(self, ms: int, hz: int) -> None:
+        self._check_open()
+        try:
+            self.driver.buzzer(ms, hz)
+        except ValueError as err:
+            raise BodyError(str(err)) from err
+
+    def _close(self) -> None:
+        self._refresh_stats()
+        self.driver.close()
+        if self._emulator is not None:
+            self._emulator.close()
+
+
+__all__ = ["EbotBody", "EbotOptions", "read_gains"]
