@@ -1,0 +1,230 @@
+"""The ``ebot`` body (driver + Kalman localiser + heading PID) against the emulated firmware
+on real ptys, and through the command line."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import base_config, run_cli
+
+from marabunta import config, schema
+from marabunta.body import open_body
+from marabunta.body.ebot import EbotBody, EbotOptions
+from marabunta.errors import BodyError, ConfigError
+from marabunta.geometry import wrap
+from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+from marabunta.logs.jsonl import read_records
+from marabunta.runtime.clock import Clock
+
+SPEEDUP = 4.0  # firmware and body share an accelerated clock: shorter start-ups
+
+
+@pytest.fixture
+def host():
+    h = FirmwareHost(clock=Clock(SPEEDUP)).start()
+    yield h
+    h.stop()
+
+
+@pytest.fixture
+def body(host, tmp_path: Path):
+    made: list[EbotBody] = []
+
+    def make(fw: dict | None = None, **settings) -> tuple[EbotBody, object]:
+        pose = {"x": 5.0, "y": 5.0, "heading": 30.0}
+        bot = host.add(FirmwareOptions(**{**pose, **(fw or {})}), tmp_path / f"ebot{len(made)}")
+        b = open_body("ebot", 2, {"port": bot.port, **pose, **settings}, host.clock.monotonic)
+        made.append(b)
+        return b, bot
+
+    yield make
+    for b in made:
+        b.close()
+
+
+def drive(b: EbotBody, clock: Clock, heading: float, speed: float, seconds: float) -> None:
+    """Run the robot loop at 10 Hz of clock time for ``seconds``."""
+    end = clock.monotonic() + seconds
+    while clock.monotonic() < end:
+        b.pose()
+        b.command(heading, speed)
+        clock.sleep(0.1)
+
+
+def test_starts_at_its_configured_pose_with_the_gyro_bias_known(body) -> None:
+    b, _bot = body(fw={"gyro_bias": 1.5})
+    p = b.pose()
+    assert (p.x, p.y) == pytest.approx((5.0, 5.0), abs=1e-3)
+    assert p.heading == pytest.approx(math.radians(30.0), abs=0.01)
+    # bias estimated from the stationary start (20 samples, noise 0.3 °/s): ±0.2 °/s
+    assert math.degrees(b.localiser.ekf.bias) == pytest.approx(1.5, abs=0.2)
+    assert b.identity == "eBot-emu-0"
+
+
+def test_steers_to_the_commanded_heading_and_drives(body, host) -> None:
+    b, bot = body()
+    target = wrap(math.radians(30.0) + 2.5)  # a turn across +π
+    drive(b, host.clock, target, 0.05, 6.0)
+    truth = bot.truth()
+    assert abs(wrap(truth.heading - target)) < 0.1  # the PID got there
+    est = b.pose()
+    assert abs(wrap(est.heading - truth.heading)) < 0.05  # and the localiser knows it
+    assert math.hypot(est.x - truth.x, est.y - truth.y) < 0.05
+    moved = math.hypot(truth.x - 5.0, truth.y - 5.0)
+    assert 0.15 < moved < 0.35  # about 6 s at 0.05 m/s, less the turn
+    b.stop()
+    # every sample after the 20 stationary ones (and any rejected as moving) was fused
+    calibrating = 20 + b.localiser.calibration.rejected
+    assert b.stats["kalman_updates"] == b.stats["samples_used"] - calibrating
+    assert b.stats["pid_updates"] >= 50 and b.stats["wheel_commands"] >= 50
+
+
+def test_stop_stops_the_wheels_and_close_is_idempotent(body, host) -> None:
+    b, bot = body()
+    drive(b, host.clock, 0.0, 0.1, 1.0)
+    assert bot.truth().u_l != 0.0
+    b.stop()
+    t = host.clock.monotonic()
+    while bot.truth().u_l != 0.0 and host.clock.monotonic() < t + 20:
+        time.sleep(0.01)
+    assert bot.truth().u_l == bot.truth().u_r == 0.0
+    assert bot.firmware().halts
+    b.close()
+    b.close()
+    with pytest.raises(BodyError, match="closed"):
+        b.pose()
+    with pytest.raises(BodyError, match="closed"):
+        b.command(0.0, 0.0)
+    b.stop()  # safe after close
+
+
+def test_hostile_bytes_never_reach_the_localiser(body, host) -> None:
+    b, bot = body()
+    junk = [b"\nnan;" * 19 + b"\n", b"\n" + b"7" * 4000, b"\n1;2;3\n", os.urandom(200)]
+    end = host.clock.monotonic() + 3.0
+    i = 0
+    while host.clock.monotonic() < end:
+        with bot.lock:
+            os.write(bot.master, junk[i % len(junk)])
+        i += 1
+        b.pose()
+        b.command(1.0, 0.05)
+        host.clock.sleep(0.05)
+    b.stop()
+    s = b.stats
+    assert s["rejected_not_finite"] + s["rejected_overlong"] + s["rejected_field_count"] > 10
+    # only accepted samples were fused (the first ones calibrated the gyro)
+    calibrating = 20 + b.localiser.calibration.rejected
+    assert s["kalman_updates"] == s["samples_used"] - calibrating
+    assert s["samples"] - 2 <= s["samples_used"] <= s["samples"]  # (one may still be queued)
+    assert s["time_resyncs"] == 0
+    p = b.pose()
+    assert all(math.isfinite(v) for v in (p.x, p.y, p.heading))
+    assert abs(wrap(p.heading - bot.truth().heading)) < 0.1
+
+
+def test_light_ranges_led_and_buzzer(body) -> None:
+    b, bot = body(fw={"arena_width": 6.0, "arena_height": 6.0})
+    top, front = b.light()
+    assert 0 <= top <= 1 and 0 <= front <= 1
+    ranges = b.ranges()
+    assert ranges is not None and len(ranges) == 6
+    # at (5, 5) heading 30° in a 6 m arena: the front wall x = 6 is 1/cos 30° m away
+    assert ranges[2] == pytest.approx((1 / math.cos(math.radians(30)) - 0.05) * 1000, abs=30)
+    b.led(True)
+    b.buzzer(100, 440)
+    t = time.monotonic()
+    while not (bot.firmware().led and bot.firmware().buzzer) and time.monotonic() < t + 20:
+        time.sleep(0.01)
+    assert bot.firmware().led and bot.firmware().buzzer == (100, 440)
+    with pytest.raises(BodyError, match="buzzer frequency"):
+        b.buzzer(100, 0)
+
+
+def test_gains_come_from_settings_or_the_gains_file(body, tmp_path: Path) -> None:
+    b, _ = body(kp=2.0, ti=4.0, td=0.5)
+    assert (b.pid.gains.kp, b.pid.gains.ki, b.pid.gains.kd) == pytest.approx((2.0, 0.5, 1.0))
+    gains = tmp_path / "gains.yaml"
+    gains.write_text(yaml.safe_dump({"kp": 1.2, "ti": 2.0, "td": 0.25, "Ku": 2.0, "Tu": 4.0}))
+    b2, _ = body(gains_file=str(gains))
+    assert (b2.pid.gains.kp, b2.pid.gains.ti, b2.pid.gains.td) == pytest.approx((1.2, 2.0, 0.25))
+
+
+def test_options_are_validated() -> None:
+    with pytest.raises(schema.Invalid, match="keepalive"):
+        schema.build(EbotOptions, {"keepalive": 0.5})
+    with pytest.raises(schema.Invalid, match="unknown key"):
+        schema.build(EbotOptions, {"baud": 9600})
+    with pytest.raises(schema.Invalid, match="localiser.wheel_base"):
+        schema.build(EbotOptions, {"wheel_base": 0.12, "localiser": {"wheel_base": 0.2}})
+    with pytest.raises(schema.Invalid, match="localiser.q_xy"):
+        schema.build(EbotOptions, {"localiser": {"q_xy": -1}})
+
+
+def test_gains_file_is_relative_to_the_config_and_checked(write_config, tmp_path) -> None:
+    cfg = base_config(body={"backend": "ebot", "settings": {"gains_file": "tuned.yaml"}})
+    path = write_config(cfg)
+    with pytest.raises(ConfigError, match=r"body\.settings\.gains_file: cannot read .*tuned"):
+        config.load(path)
+    (tmp_path / "tuned.yaml").write_text("kp: 2.5\nti: 3.0\ntd: 0.4\n")
+    loaded = config.load(path)
+    assert loaded.body_options.gains() == (2.5, 3.0, 0.4)
+    (tmp_path / "tuned.yaml").write_text("kp: -1\nti: 3.0\ntd: 0.4\n")
+    proc = run_cli("check", "--config", str(path))
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "gains_file" in proc.stderr and "kp" in proc.stderr
+
+
+def _ebot_config(write_config, **settings) -> Path:
+    cfg = base_config(body={"backend": "ebot", "settings": settings})
+    return write_config(cfg)
+
+
+@pytest.mark.slow
+def test_run_on_a_missing_port_is_one_line_exit_75(write_config, tmp_path) -> None:
+    path = _ebot_config(write_config, port=str(tmp_path / "rfcomm0"))
+    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    assert proc.returncode == 75, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert "rfcomm0 cannot be opened: No such file or directory" in proc.stderr
+
+
+@pytest.mark.slow
+def test_run_on_a_silent_emulator_fails_within_the_handshake_limit(write_config) -> None:
+    path = _ebot_config(
+        write_config,
+        emulate=True,
+        emulator_args=["--silent"],
+        handshake_interval=0.5,
+        handshake_attempts=4,
+    )
+    t0 = time.monotonic()
+    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 75, proc.stderr
+    assert proc.stderr.count("\n") == 1
+    assert "did not answer the handshake within 2 s (4 queries)" in proc.stderr
+    # 2 s of handshake; the rest is interpreter start-up (slack for a loaded machine)
+    assert elapsed < 2.0 + 30.0
+
+
+@pytest.mark.slow
+def test_run_with_the_emulated_firmware_logs_ticks(write_config, tmp_path) -> None:
+    path = _ebot_config(write_config, emulate=True, x=2.0, y=3.0, heading=90.0)
+    log = tmp_path / "run.jsonl"
+    proc = run_cli("run", "--config", str(path), "--duration", "3", "--log", str(log))
+    assert proc.returncode == 0, proc.stderr
+    recs = list(read_records(log))
+    ticks = [r for r in recs if r["type"] == "tick"]
+    assert len(ticks) >= 25
+    assert ticks[0]["x"] == pytest.approx(2.0, abs=0.01)
+    assert ticks[0]["heading"] == pytest.approx(math.pi / 2, abs=0.05)
+    foot = recs[-1]
+    assert foot["type"] == "footer" and foot["body"]["handshakes"] == 1
+    assert foot["body"]["samples"] >= 50 and foot["body"]["link_drops"] == 0
+    assert not list(Path("/tmp").glob(f"marabunta-ebot-*/{os.getpid()}"))
