@@ -160,9 +160,9 @@ def test_options_are_validated() -> None:
         schema.build(EbotOptions, {"keepalive": 0.5})
     with pytest.raises(schema.Invalid, match="unknown key"):
         schema.build(EbotOptions, {"baud": 9600})
-    with pytest.raises(schema.Invalid, match="localiser.wheel_base"):
+    with pytest.raises(schema.Invalid, match=r"localiser\.wheel_base"):
         schema.build(EbotOptions, {"wheel_base": 0.12, "localiser": {"wheel_base": 0.2}})
-    with pytest.raises(schema.Invalid, match="localiser.q_xy"):
+    with pytest.raises(schema.Invalid, match=r"localiser\.q_xy"):
         schema.build(EbotOptions, {"localiser": {"q_xy": -1}})
 
 

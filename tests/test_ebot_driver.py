@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import random
@@ -81,7 +82,7 @@ def test_stream_is_parsed_at_the_real_rate(host, drivers, tmp_path: Path) -> Non
     assert wait_for(lambda: len(d.samples) >= 40)
     got = d.drain()
     stamps = [s.t_ms for s, _ in got]
-    steps = sorted(b - a for a, b in zip(stamps, stamps[1:], strict=False))
+    steps = sorted(b - a for a, b in itertools.pairwise(stamps))
     assert steps[len(steps) // 2] == 50  # the firmware's 50 ms period, none lost or doubled
     assert sum(d.stats[f"rejected_{r}"] for r in protocol.REASONS) == 0
     assert bot.stats["lines"] >= d.stats["samples"] > 0
@@ -172,7 +173,8 @@ def test_hostile_stream_is_counted_and_never_delivered(host, drivers, tmp_path: 
     ]
     for _ in range(60):
         assert bot.master is not None
-        burst = rng.choice(junk) if rng.random() < 0.6 else bytes(rng.randbytes(rng.randint(1, 300)))
+        noise = rng.randbytes(rng.randint(1, 300))
+        burst = rng.choice(junk) if rng.random() < 0.6 else noise
         with bot.lock:  # between two of the firmware's own lines
             os.write(bot.master, burst)
         time.sleep(0.005)

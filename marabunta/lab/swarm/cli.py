@@ -42,6 +42,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
     s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument(
+        "--body",
+        choices=["sim", "ebot"],
+        default="sim",
+        help="sim: simulated heading response; ebot: the real eBot driver, Kalman localiser "
+        "and PID against emulated eBot firmware on ptys (see README)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -80,6 +87,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         settle=args.settle,
         speedup=args.speedup,
         seed=args.seed,
+        body=args.body,
     )
     spec.check()
     return spec
@@ -92,7 +100,8 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     spec = _swarm_spec(args, out, k, frequency)
     if not args.json:
         print(
-            f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
+            f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}), ring k = {spec.k}, "
+            "leader "
             f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
             f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
             file=sys.stderr,

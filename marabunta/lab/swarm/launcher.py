@@ -4,12 +4,15 @@ Robot 0 is the leader.  The launcher writes one YAML config per robot and a
 fresh swarm key into the output folder, starts every robot as its own OS
 process on the ``marabunta run`` code path with a shared clock origin and
 speed-up, shows progress, and afterwards reads the logs back for the
-collective response.  Only the body is simulated.
+collective response.  Only the body is simulated: with ``body="sim"`` inside each
+robot process; with ``body="ebot"`` every robot runs the real eBot driver, Kalman
+localiser and heading PID against its own emulated eBot firmware on a pty, all
+hosted by one selector loop in this process on the swarm's accelerated clock.
 
 Layout of ``out``::
 
     swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.jsonl
-    logs/<run_id>/robot-<id>.stderr  response.json  headings.png
+    logs/<run_id>/robot-<id>.stderr  response.json  headings.png  ptys/ebot-<id> (ebot)
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from marabunta import config as config_mod
 from marabunta.comms import keys
@@ -55,6 +58,8 @@ class SwarmSpec:
     body_settings: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     run_id: str = ""
+    body: Literal["sim", "ebot"] = "sim"
+    arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
 
     def check(self) -> None:
         n = self.robots
@@ -70,6 +75,8 @@ class SwarmSpec:
             raise UsageError(f"--speedup must be in (0, 1000], got {self.speedup}")
         if self.settle < 0:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
+        if self.body not in ("sim", "ebot"):
+            raise UsageError(f"--body must be sim or ebot, got {self.body!r}")
 
     @property
     def duration(self) -> float:
@@ -77,10 +84,35 @@ class SwarmSpec:
         return self.settle + self.periods / self.frequency
 
 
+def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
+    """Robot ``rid``'s seeded start (x, y in m; heading in degrees) for an eBot swarm.
+
+    The robots start inside the middle of the emulated arena (2·arena wide) so its
+    walls are seen but never reached in a run."""
+    rng = random.Random(spec.seed * 1000 + rid)
+    margin = spec.arena / 2
+    return (
+        margin + rng.uniform(0.0, spec.arena),
+        margin + rng.uniform(0.0, spec.arena),
+        rng.uniform(-180.0, 180.0),
+    )
+
+
+def pty_link(out: Path, rid: int) -> Path:
+    """Where the launcher links robot ``rid``'s emulated eBot."""
+    return Path(out).resolve() / "ptys" / f"ebot-{rid}"
+
+
 def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     """The YAML mapping of robot ``rid`` of a mock swarm."""
     comms = {"backend": spec.backend, "settings": dict(spec.comms_settings)}
-    body = {"backend": "sim", "settings": {"seed": spec.seed * 1000 + rid, **spec.body_settings}}
+    seed = spec.seed * 1000 + rid
+    if spec.body == "ebot":
+        x, y, heading = initial_pose(spec, rid)
+        settings = {"port": str(pty_link(spec.out, rid)), "x": x, "y": y, "heading": heading}
+        body = {"backend": "ebot", "settings": {**settings, **spec.body_settings}}
+    else:
+        body = {"backend": "sim", "settings": {"seed": seed, **spec.body_settings}}
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
@@ -104,6 +136,7 @@ class Swarm:
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
+        self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
 
     @property
     def log_dir(self) -> Path:
@@ -138,6 +171,8 @@ class Swarm:
         spec = self.spec
         if not self.config_paths:
             self.prepare()
+        if spec.body == "ebot":
+            self._start_firmware()
         for rid, path in self.config_paths.items():
             cmd = [
                 sys.executable,
@@ -166,13 +201,46 @@ class Swarm:
             if line.strip() != b"ready":
                 self.terminate()
                 raise SwarmError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
-        # a moment for every robot to open its bus and body before the origin
-        self.start_at = time.time() + 0.5
+        # a moment for every robot to open its bus and body before the origin (an eBot
+        # needs its handshake, 0.6 s of clock time, and 1 s of stationary gyro samples)
+        lead = 0.5 if spec.body == "sim" else 1.0 + 3.0 / spec.speedup
+        self.start_at = time.time() + lead
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
             proc.stdin.close()
         log.info("started %d robots, run %s, origin %.3f", spec.robots, self.run_id, self.start_at)
+
+    def _start_firmware(self) -> None:
+        """One emulated eBot per robot on its own pty, served from a thread of this process."""
+        from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+        from marabunta.runtime.clock import Clock
+
+        spec = self.spec
+        host = FirmwareHost(clock=Clock(spec.speedup))
+        settings = spec.body_settings
+        for rid in self.config_paths:
+            x, y, heading = initial_pose(spec, rid)
+            link = pty_link(self.out, rid)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            opts = FirmwareOptions(
+                x=x,
+                y=y,
+                heading=heading,
+                seed=spec.seed * 1000 + rid,
+                robot_id=rid,
+                arena_width=2 * spec.arena,
+                arena_height=2 * spec.arena,
+                wheel_base=settings.get("wheel_base", FirmwareOptions.wheel_base),
+                top_speed=settings.get("top_speed", FirmwareOptions.top_speed),
+            )
+            host.add(opts, link)
+        self.firmware = host.start()
+
+    def _stop_firmware(self) -> None:
+        if self.firmware is not None:
+            self.firmware.stop()
+            self.firmware = None
 
     def _stderr_tail(self, rid: int) -> str:
         path = self.log_dir / f"robot-{rid}.stderr"
@@ -206,6 +274,7 @@ class Swarm:
                 self.terminate()
                 raise SwarmError("robots did not finish in time; terminated them")
             time.sleep(poll)
+        self._stop_firmware()
         if progress is not None:
             progress(1.0, 0)
         failed = {
@@ -231,6 +300,7 @@ class Swarm:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        self._stop_firmware()
 
     def write_manifest(self) -> Path:
         """``run.json`` beside the logs: the run's parameters and its measured window."""
@@ -246,6 +316,7 @@ class Swarm:
             "settle": spec.settle,
             "speedup": spec.speedup,
             "seed": spec.seed,
+            "body": spec.body,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
         }
