@@ -146,6 +146,7 @@ def test_motors_are_told_to_stop_when_the_stream_dies(host, drivers, tmp_path: P
     t_quiet = bot.now()
     bot.drop_link("quiet", 3.0)  # it still hears us, but says nothing
     assert wait_for(lambda: d.stats["link_drops"] == 1)
+    assert wait_for(lambda: bot.firmware().halts)
     fw = bot.firmware()
     # stale_timeout after the last line, which came at most one stream period before t_quiet
     assert len(fw.halts) == 1 and fw.halts[0] - t_quiet >= 0.5 - 0.05

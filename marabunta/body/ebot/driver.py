@@ -12,6 +12,11 @@ state) survives a drop.
 
 Timing is on the injected clock (the mock swarm's accelerated one), with real-time
 waits of at most ``poll`` seconds, so the driver keeps step with an accelerated firmware.
+Bytes go through the port's file descriptor where it has one (a device, a pty,
+``socket://``): one ``select`` per read and a bare ``write`` per command, where
+pyserial's own ``write`` would ``select`` again after every write, which costs
+milliseconds on a loaded machine.  ``loop://`` and other handlers without one use
+pyserial's read and write.
 ``serial.SerialException`` never leaves this module: opening failures become
 :class:`~marabunta.errors.DeviceUnavailable`, later ones a dropped link.
 """
@@ -19,7 +24,10 @@ waits of at most ``poll`` seconds, so the driver keeps step with an accelerated 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
+import os
+import select
 import threading
 import time
 from collections import deque
@@ -52,7 +60,7 @@ class DriverConfig:
     reconnect_max: float = 5.0  # s, backoff cap
     max_line: int = 256  # bytes
     queue: int = 2048  # samples kept for the consumer (oldest dropped)
-    poll: float = 0.01  # real s, longest blocking read
+    poll: float = 0.02  # real s, longest blocking read
     write_timeout: float = 0.5  # real s
 
     @property
@@ -63,6 +71,45 @@ class DriverConfig:
 
 class HandshakeError(DeviceUnavailable):
     """The device did not answer the eBot handshake."""
+
+
+class _Link:
+    """An open port's bytes: its file descriptor if it has one, else pyserial's calls."""
+
+    def __init__(self, ser: serial.SerialBase) -> None:
+        self.ser = ser
+        try:
+            self.fd: int | None = ser.fileno()
+        except (AttributeError, NotImplementedError, serial.SerialException, OSError):
+            self.fd = None
+
+    def read(self, timeout: float) -> bytes:
+        """What arrives within ``timeout`` real seconds (b"" if nothing); OSError when the
+        device is gone."""
+        fd = self.fd
+        if fd is None:
+            data = self.ser.read(1)
+            waiting = self.ser.in_waiting if data else 0
+            return data + self.ser.read(waiting) if waiting else data
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if not ready:
+            return b""
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return b""
+        if not data:  # readable but empty: the other end is gone
+            raise OSError(errno.EIO, "device disconnected")
+        return data
+
+    def write(self, data: bytes) -> None:
+        if self.fd is None:
+            self.ser.write(data)
+        elif os.write(self.fd, data) != len(data):
+            raise OSError(errno.EAGAIN, "short write: the device is not reading")
+
+    def close(self) -> None:
+        self.ser.close()
 
 
 class EbotDriver:
@@ -91,7 +138,7 @@ class EbotDriver:
             "reconnects": 0,
             "handshakes": 0,
         }
-        self._ser: serial.SerialBase | None = None
+        self._link: _Link | None = None
         self._write_lock = threading.Lock()
         self._splitter = LineSplitter(config.max_line)
         self._wheels = protocol.STOP
@@ -123,24 +170,25 @@ class EbotDriver:
         return ser
 
     def _read_until(
-        self, ser: serial.SerialBase, deadline: float, want: Callable[[bytes], bool]
+        self, link: _Link, deadline: float, want: Callable[[bytes], bool]
     ) -> bytes | None:
         """Read lines until one satisfies ``want`` or the clock passes ``deadline``."""
         splitter = LineSplitter(self.config.max_line)
         while self.clock() < deadline and not self._closing.is_set():
-            data = ser.read(max(1, ser.in_waiting))
+            data = link.read(self.config.poll)
             for line in splitter.feed(data):
                 if isinstance(line, bytes) and want(line):
                     return line
         return None
 
-    def _handshake(self, ser: serial.SerialBase) -> str:
+    def _handshake(self, link: _Link) -> str:
         """The eBot API's handshake; returns the robot's identity line."""
         c = self.config
         ident = None
         for _ in range(c.handshake_attempts):
-            ser.write(protocol.QUERY)
-            ident = self._read_until(ser, self.clock() + c.handshake_interval, protocol.is_identity)
+            link.write(protocol.QUERY)
+            deadline = self.clock() + c.handshake_interval
+            ident = self._read_until(link, deadline, protocol.is_identity)
             if ident is not None or self._closing.is_set():
                 break
         if ident is None:
@@ -148,39 +196,39 @@ class EbotDriver:
                 f"eBot on {c.port} did not answer the handshake within "
                 f"{c.handshake_limit:g} s ({c.handshake_attempts} queries)"
             )
-        ser.write(protocol.ENABLE)
-        if self._read_until(ser, self.clock() + c.enable_wait, protocol.is_enable_reply) is None:
+        link.write(protocol.ENABLE)
+        if self._read_until(link, self.clock() + c.enable_wait, protocol.is_enable_reply) is None:
             raise HandshakeError(f"eBot on {c.port} did not confirm <<1E within {c.enable_wait} s")
-        ser.write(protocol.OPEN)
+        link.write(protocol.OPEN)
         self._sleep(c.open_wait)
-        ser.write(protocol.FLUSH)
+        link.write(protocol.FLUSH)
         self._sleep(c.flush_wait)
-        ser.reset_input_buffer()
-        ser.reset_output_buffer()
+        link.ser.reset_input_buffer()
+        link.ser.reset_output_buffer()
         self.stats["handshakes"] += 1
         return ident.decode("ascii", "replace").strip()
 
     def connect(self) -> str:
         """Open the port and do the handshake; raise DeviceUnavailable (one line) if not."""
-        ser = self._open()
+        link = _Link(self._open())
         try:
-            ident = self._handshake(ser)
+            ident = self._handshake(link)
         except DeviceUnavailable:
-            ser.close()
+            link.close()
             raise
         except (serial.SerialException, OSError) as err:
-            ser.close()
+            link.close()
             raise DeviceUnavailable(f"eBot on {self.config.port}: link failed: {err}") from err
-        self._attach(ser)
+        self._attach(link)
         log.info("eBot on %s: %s", self.config.port, ident)
         return ident
 
-    def _attach(self, ser: serial.SerialBase) -> None:
+    def _attach(self, link: _Link) -> None:
         self._splitter.reset()
         self._broken = ""
         self._last_valid = self.clock()
         with self._write_lock:
-            self._ser = ser
+            self._link = link
         self.connected.set()
         self._send(self._wheels, wheels=True)
         if self._led is not None:
@@ -190,14 +238,14 @@ class EbotDriver:
         """Stop the motors if the link still takes it, close the port, count the drop."""
         self.connected.clear()
         with self._write_lock:
-            ser, self._ser = self._ser, None
-        if ser is None:
+            link, self._link = self._link, None
+        if link is None:
             return
         with contextlib.suppress(serial.SerialException, OSError):
-            ser.write(protocol.HALT + protocol.STOP)
-            ser.flush()
+            link.write(protocol.HALT + protocol.STOP)
+            link.ser.flush()
         with contextlib.suppress(serial.SerialException, OSError):
-            ser.close()
+            link.close()
         self.stats["link_drops"] += 1
         log.warning("eBot on %s: link down (%s); reconnecting", self.config.port, reason)
 
@@ -206,17 +254,17 @@ class EbotDriver:
         delay = self.config.reconnect_min
         while not self._closing.is_set():
             try:
-                ser = self._open()
+                link = _Link(self._open())
             except DeviceUnavailable as err:
                 log.debug("%s", err)
             else:
                 try:
-                    self._handshake(ser)
+                    self._handshake(link)
                 except (DeviceUnavailable, serial.SerialException, OSError) as err:
                     log.debug("eBot on %s: %s", self.config.port, err)
-                    ser.close()
+                    link.close()
                 else:
-                    self._attach(ser)
+                    self._attach(link)
                     self.stats["reconnects"] += 1
                     log.warning("eBot on %s: reconnected", self.config.port)
                     return
@@ -232,14 +280,12 @@ class EbotDriver:
     def _run(self) -> None:
         c = self.config
         while not self._closing.is_set():
-            ser = self._ser
-            if ser is None:
+            link = self._link
+            if link is None:
                 self._reconnect()
                 continue
             try:
-                data = ser.read(1)
-                if data and ser.in_waiting:
-                    data += ser.read(ser.in_waiting)
+                data = link.read(c.poll)
             except (serial.SerialException, OSError) as err:
                 if not self._closing.is_set():
                     self._link_down(f"read failed: {err}")
@@ -273,13 +319,13 @@ class EbotDriver:
     # -- commands ------------------------------------------------------------------
     def _send(self, data: bytes, *, wheels: bool = False) -> bool:
         with self._write_lock:
-            ser = self._ser
-            if ser is None:
+            link = self._link
+            if link is None:
                 if wheels:
                     self.stats["commands_dropped"] += 1
                 return False
             try:
-                ser.write(data)
+                link.write(data)
             except (serial.SerialException, OSError) as err:
                 self._broken = f"write failed: {err}"
                 return False
@@ -331,9 +377,9 @@ class EbotDriver:
         if self._thread is not None:
             self._thread.join(2.0)
         with self._write_lock:
-            ser, self._ser = self._ser, None
-        if ser is not None:
+            link, self._link = self._link, None
+        if link is not None:
             with contextlib.suppress(serial.SerialException, OSError):
-                ser.flush()
-                ser.close()
+                link.ser.flush()
+                link.close()
         self.connected.clear()
