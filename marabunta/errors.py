@@ -16,6 +16,7 @@ need to catch these::
     ├── CodecError                 base of wire-format problems
     │   └── DecodeError            one received frame was rejected (carries ``reason``)
     ├── BodyError                  the robot body (simulated or real driver) failed
+    ├── TuningError                the relay experiment saw no steady oscillation
     ├── LogWriteError              a run log cannot be written (the runtime names log.dir)
     ├── SwarmError                 a mock-swarm robot process failed to start or finish
     ├── LogFormatError             a run log cannot be read by the analysis tools
@@ -90,6 +91,10 @@ class DecodeError(CodecError):
 
 class BodyError(MarabuntaError):
     """The robot body (simulator or hardware driver) failed."""
+
+
+class TuningError(MarabuntaError):
+    """The relay-feedback experiment did not yield a steady oscillation to measure."""
 
 
 class LogWriteError(MarabuntaError):

@@ -1,0 +1,240 @@
+"""Relay-feedback auto-tuning (Åström–Hägglund) with the classic Ziegler–Nichols PID rule.
+
+The experiment closes the heading loop through a relay instead of a controller::
+
+    e = wrap(r − y),   u = +d if e > ε,  −d if e < −ε,  else the previous u   (hysteresis ε)
+
+A plant with enough phase lag (here: an integrator, the wheels' lag and the delay of
+the link and the stream) then settles into a limit cycle near its phase crossover ω_u,
+the frequency where arg G(jω) = −π.  The describing function of the relay, N(a) = 4d/(πa),
+gives the ultimate gain and period from the steady cycles::
+
+    Ku = 4d/(π a)                  (ε = 0)
+    Ku = 4d/(π √(a² − ε²))         (ε > 0: the relay's point −π√(a²−ε²)/(4d) − jπε/(4d)
+                                    on the Nyquist curve, projected on the negative real axis)
+    Tu = the mean period of the steady cycles
+
+``a`` is the amplitude of the oscillation's fundamental (a least-squares fit of
+c + A sin ωt + B cos ωt over whole steady cycles, ω = 2π/Tu): the describing function
+relates exactly that to the relay's fundamental 4d/π, and a fit is robust to the
+stream's sampling and to noise.  The peak amplitude (half the peak-to-peak of each
+cycle) is reported too; on a near-triangular wave it is up to ~20% larger.
+
+Ziegler–Nichols (frequency response, classic PID): Kp = 0.6·Ku, Ti = Tu/2, Td = Tu/8.
+
+The experiment is pure: it talks to a :class:`Plant` (``apply(u)``, ``measure()`` ->
+(t, y)) and takes time from the plant's own samples, so unit tests drive a simulated
+plant on explicit dt and ``marabunta tune`` drives the robot through its driver.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from marabunta.control.pid import Gains
+from marabunta.errors import TuningError
+from marabunta.geometry import wrap
+
+log = logging.getLogger(__name__)
+
+
+class Plant(Protocol):
+    """What the relay experiment drives: one command per measurement."""
+
+    def apply(self, u: float) -> None:
+        """Command ``u`` (a turn rate, rad/s), held until the next call."""
+
+    def measure(self) -> tuple[float, float]:
+        """Wait for the next sample; return its time t (s) and the measured heading y (rad)."""
+
+
+@dataclass(frozen=True)
+class RelaySettings:
+    """The relay experiment's settings (rad, rad/s, s)."""
+
+    amplitude: float = 1.2  # d (rad/s of turn rate)
+    hysteresis: float = 0.0  # ε (rad)
+    setpoint: float | None = None  # r (rad); None = the first measured heading
+    cycles: int = 10  # steady cycles measured
+    settle_cycles: int = 3  # cycles discarded first (the transient)
+    max_time: float = 60.0  # plant seconds before giving up
+    tolerance: float = 0.1  # largest relative spread (max−min)/mean of periods and amplitudes
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.amplitude) and self.amplitude > 0):
+            raise ValueError(f"relay amplitude d must be > 0, got {self.amplitude!r}")
+        if not (math.isfinite(self.hysteresis) and self.hysteresis >= 0):
+            raise ValueError(f"relay hysteresis ε must be >= 0 rad, got {self.hysteresis!r}")
+        if self.cycles < 2 or self.settle_cycles < 0:
+            raise ValueError("need cycles >= 2 and settle_cycles >= 0")
+        if not self.max_time > 0 or not self.tolerance > 0:
+            raise ValueError("max_time and tolerance must be > 0")
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """One oscillation cycle, from a relay switch to + to the next."""
+
+    start: float  # s
+    period: float  # s
+    amplitude: float  # half the cycle's peak-to-peak error (rad)
+    centre: float  # mid-point of the cycle's error range (rad)
+
+
+@dataclass(frozen=True)
+class RelayResult:
+    """The measured limit cycle, the ultimate gain and period, and the trace it came from."""
+
+    ku: float  # Ku (u per rad)
+    tu: float  # Tu (s)
+    a: float  # fundamental amplitude of the error over the steady cycles (rad)
+    a_peak: float  # mean peak amplitude of the steady cycles (rad)
+    d: float
+    hysteresis: float
+    cycles: tuple[Cycle, ...]  # every complete cycle, the transient ones first
+    steady: int  # how many of the last cycles were measured
+    t: np.ndarray = field(repr=False)  # the samples' times (s)
+    e: np.ndarray = field(repr=False)  # the error e = wrap(r − y) (rad)
+    u: np.ndarray = field(repr=False)  # the relay output after each sample
+
+    @property
+    def gains(self) -> Gains:
+        return ziegler_nichols(self.ku, self.tu)
+
+    @property
+    def omega_u(self) -> float:
+        return 2.0 * math.pi / self.tu
+
+    def to_dict(self) -> dict[str, float]:
+        g = self.gains
+        return {"Ku": self.ku, "Tu": self.tu, "Kp": g.kp, "Ti": g.ti, "Td": g.td}
+
+
+def ziegler_nichols(ku: float, tu: float) -> Gains:
+    """Classic Ziegler–Nichols PID: Kp = 0.6·Ku, Ti = Tu/2, Td = Tu/8."""
+    if not (ku > 0 and tu > 0 and math.isfinite(ku) and math.isfinite(tu)):
+        raise ValueError(f"Ku and Tu must be positive, got Ku={ku!r}, Tu={tu!r}")
+    return Gains.standard(0.6 * ku, tu / 2.0, tu / 8.0)
+
+
+def ultimate_from_relay(d: float, a: float, hysteresis: float = 0.0) -> float:
+    """Ku = 4d/(π a), or 4d/(π √(a² − ε²)) with hysteresis ε."""
+    if not a > hysteresis:
+        raise TuningError(
+            f"oscillation amplitude {a:.4g} rad is not above the hysteresis {hysteresis:g} rad"
+        )
+    return 4.0 * d / (math.pi * math.sqrt(a * a - hysteresis * hysteresis))
+
+
+def fundamental_amplitude(t: np.ndarray, e: np.ndarray, period: float) -> float:
+    """Amplitude √(A² + B²) of the least-squares fit c + A sin ωt + B cos ωt, ω = 2π/period."""
+    w = 2.0 * math.pi / period
+    basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    (a, b, _c), *_ = np.linalg.lstsq(basis, e, rcond=None)
+    return float(math.hypot(a, b))
+
+
+def analyse(
+    t: np.ndarray,
+    e: np.ndarray,
+    u: np.ndarray,
+    d: float,
+    hysteresis: float = 0.0,
+    steady: int | None = None,
+    tolerance: float = 0.1,
+) -> RelayResult:
+    """Ku, Tu and the cycles from a relay trace (``u[k]`` is the output after sample k).
+
+    Cycles run between relay switches to +d; the last ``steady`` complete cycles (all but
+    the first two when None) are measured and must agree within ``tolerance``.
+    """
+    t, e, u = (np.asarray(v, dtype=float) for v in (t, e, u))
+    up = np.flatnonzero((u[1:] > 0) & (u[:-1] < 0)) + 1  # samples where u switched to +d
+    cycles = []
+    for i0, i1 in itertools.pairwise(up):
+        seg = e[i0:i1]
+        hi, lo = float(seg.max()), float(seg.min())
+        cycles.append(Cycle(float(t[i0]), float(t[i1] - t[i0]), 0.5 * (hi - lo), 0.5 * (hi + lo)))
+    n = len(cycles) - 2 if steady is None else steady
+    if n < 2 or len(cycles) < n:
+        raise TuningError(
+            f"the relay produced {len(cycles)} complete cycles; {max(n, 2)} steady ones are "
+            "needed (is the robot turning? is the relay amplitude large enough?)"
+        )
+    last = cycles[-n:]
+    periods = np.array([c.period for c in last])
+    amps = np.array([c.amplitude for c in last])
+    for name, values in (("period", periods), ("amplitude", amps)):
+        spread = (values.max() - values.min()) / values.mean()
+        if spread > tolerance:
+            raise TuningError(
+                f"no steady oscillation: the last {n} cycles' {name} varies by {spread:.0%} "
+                f"(limit {tolerance:.0%}); try a larger relay amplitude or hysteresis"
+            )
+    i0, i1 = up[-n - 1], up[-1]
+    tu = float(t[i1] - t[i0]) / n
+    a = fundamental_amplitude(t[i0:i1], e[i0:i1], tu)
+    ku = ultimate_from_relay(d, a, hysteresis)
+    return RelayResult(ku, tu, a, float(amps.mean()), d, hysteresis, tuple(cycles), n, t, e, u)
+
+
+def relay_experiment(plant: Plant, settings: RelaySettings = RelaySettings()) -> RelayResult:
+    """Run the relay on ``plant`` until enough steady cycles (or ``max_time``); analyse them.
+
+    The plant is commanded 0 at the end whatever happens.
+    """
+    s = settings
+    d, eps = s.amplitude, s.hysteresis
+    ts: list[float] = []
+    es: list[float] = []
+    us: list[float] = []
+    needed = s.settle_cycles + s.cycles
+    switches_up = 0
+    try:
+        t0, y = plant.measure()
+        r = y if s.setpoint is None else s.setpoint
+        u = d if wrap(r - y) >= 0 else -d
+        t = t0
+        while True:
+            e = wrap(r - y)
+            prev = u
+            if e > eps:
+                u = d
+            elif e < -eps:
+                u = -d
+            plant.apply(u)
+            ts.append(t)
+            es.append(e)
+            us.append(u)
+            if u > 0 > prev:
+                switches_up += 1
+                if switches_up > needed:
+                    break
+            if t - t0 > s.max_time:
+                break
+            t, y = plant.measure()
+            if not (math.isfinite(t) and math.isfinite(y)):
+                raise TuningError(f"the plant returned a non-finite sample (t={t!r}, y={y!r})")
+    finally:
+        plant.apply(0.0)
+    log.info("relay: %d samples over %.2f s, %d switches to +d", len(ts), ts[-1] - t0, switches_up)
+    return analyse(np.array(ts), np.array(es), np.array(us), d, eps, s.cycles, s.tolerance)
+
+
+__all__ = [
+    "Cycle",
+    "Plant",
+    "RelayResult",
+    "RelaySettings",
+    "analyse",
+    "fundamental_amplitude",
+    "relay_experiment",
+    "ultimate_from_relay",
+    "ziegler_nichols",
+]

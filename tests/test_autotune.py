@@ -1,0 +1,236 @@
+"""The relay experiment on a simulated integrator + first-order lag + delay plant.
+
+Plant: G(s) = K e^{−Ls} / (s (τ s + 1)) from the relay output to the heading, stepped
+exactly (piecewise-constant input) on an explicit dt, the relay reading every step.
+
+References, none of them computed by the code under test:
+
+- the exact relay limit cycle of this plant, worked out in closed form below (period
+  and peak amplitude): the measurement must match it;
+- the identity a₁ = |G(jω)|·4d/π between the fundamentals of a linear plant's periodic
+  output and its square-wave input: Ku from the fundamental must equal 1/|G(jω_osc)|;
+- the analytic phase crossover ω_u L + atan(ω_u τ) = π/2, Ku = ω_u √(1 + ω_u²τ²)/K:
+  the describing-function estimate must come within 10% (its approximation error).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from marabunta.control.autotune import (
+    RelaySettings,
+    analyse,
+    relay_experiment,
+    ultimate_from_relay,
+    ziegler_nichols,
+)
+from marabunta.errors import TuningError
+
+
+class IntegratorLagDelay:
+    """ẏ = ρ, ρ̇ = (K·u(t − L) − ρ)/τ, advanced one explicit dt per measure()."""
+
+    def __init__(self, k: float, tau: float, delay: float, dt: float, noise: float = 0.0):
+        self.k, self.tau, self.dt = k, tau, dt
+        self.y = self.rho = self.t = 0.0
+        self.u = 0.0
+        self.fifo = [0.0] * round(delay / dt)
+        self.rng = np.random.default_rng(1)
+        self.noise = noise
+        self.applied: list[float] = []
+
+    def apply(self, u: float) -> None:
+        self.u = u
+        self.applied.append(u)
+
+    def measure(self) -> tuple[float, float]:
+        self.fifo.append(self.u)
+        target = self.k * self.fifo.pop(0)
+        a = math.exp(-self.dt / self.tau)
+        self.y += target * self.dt + (self.rho - target) * self.tau * (1.0 - a)
+        self.rho = target + (self.rho - target) * a
+        self.t += self.dt
+        return self.t, self.y + (self.rng.normal(0.0, self.noise) if self.noise else 0.0)
+
+
+def exact_limit_cycle(k: float, tau: float, delay: float, d: float, eps: float = 0.0):
+    """Period and peak amplitude of the symmetric relay limit cycle of K e^{−Ls}/(s(τs+1)).
+
+    The relay (r = 0, e = −y) switches to −d when y rises through ε at t = 0; the plant
+    sees it at t = L.  With ρ_L, y_L the state then and H the half period, odd symmetry
+    (ρ, y)(L + H) = −(ρ, y)(L) under the constant input −Kd gives
+    ρ_L = Kd·tanh(H/2τ) and 2·y_L = Kd·H − (ρ_L + Kd)·τ·(1 − e^{−H/τ}); running the
+    previous input +Kd back over [0, L] from y(0) = ε gives
+    y_L = ε + Kd·L + (ρ_L − Kd)·τ·(e^{L/τ} − 1).  Solve for H; the peak is where ρ = 0.
+    """
+    kd = k * d
+
+    def rho_l(h: float) -> float:
+        return kd * math.tanh(h / (2 * tau))
+
+    def mismatch(h: float) -> float:
+        r = rho_l(h)
+        y_sym = 0.5 * (kd * h - (r + kd) * tau * (1 - math.exp(-h / tau)))
+        y_back = eps + kd * delay + (r - kd) * tau * math.expm1(delay / tau)
+        return y_sym - y_back
+
+    # the input over [0, L] is the previous half's only if H >= L
+    h = brentq(mismatch, delay * (1 + 1e-9), 100 * (delay + tau))
+    r = rho_l(h)
+    y_l = 0.5 * (kd * h - (r + kd) * tau * (1 - math.exp(-h / tau)))
+    s = tau * math.log((r + kd) / kd)  # time after L when ρ = 0
+    peak = y_l - kd * s + (r + kd) * tau * (1 - math.exp(-s / tau))
+    return 2 * h, peak
+
+
+def phase_crossover(k: float, tau: float, delay: float) -> tuple[float, float]:
+    """(Ku, Tu) from arg G(jω_u) = −π: ω_u L + atan(ω_u τ) = π/2, Ku = 1/|G(jω_u)|."""
+    w = brentq(lambda w: w * delay + math.atan(w * tau) - math.pi / 2, 1e-9, 1e6)
+    return w * math.sqrt(1 + (w * tau) ** 2) / k, 2 * math.pi / w
+
+
+PLANTS = [  # K, τ, L: delay-dominated to lag-dominated, and the eBot-like loop
+    (1.0, 0.1, 0.3),
+    (2.0, 0.3, 0.2),
+    (1.0, 0.05, 0.055),
+]
+
+
+@pytest.mark.parametrize(("k", "tau", "delay"), PLANTS)
+def test_relay_matches_the_exact_limit_cycle(k: float, tau: float, delay: float) -> None:
+    d = 1.0
+    plant = IntegratorLagDelay(k, tau, delay, dt=0.0005)
+    res = relay_experiment(plant, RelaySettings(amplitude=d, setpoint=0.0, max_time=300))
+    period, peak = exact_limit_cycle(k, tau, delay, d)
+    assert res.tu == pytest.approx(period, rel=0.003)
+    assert res.a_peak == pytest.approx(peak, rel=0.003)
+    assert len(res.cycles) == 3 + 10 and res.steady == 10
+    assert plant.applied[-1] == 0.0  # stopped at the end
+
+
+@pytest.mark.parametrize(("k", "tau", "delay"), PLANTS)
+def test_ku_from_the_fundamental_is_one_over_the_gain_at_the_oscillation(
+    k: float, tau: float, delay: float
+) -> None:
+    res = relay_experiment(
+        IntegratorLagDelay(k, tau, delay, dt=0.0005), RelaySettings(setpoint=0.0, max_time=300)
+    )
+    w = res.omega_u
+    gain = k / (w * math.sqrt(1 + (w * tau) ** 2))  # |G(jω)|
+    assert res.ku == pytest.approx(1 / gain, rel=0.003)
+
+
+@pytest.mark.parametrize(("k", "tau", "delay"), PLANTS)
+def test_ku_tu_within_10_percent_of_the_phase_crossover(k: float, tau: float, delay: float):
+    res = relay_experiment(
+        IntegratorLagDelay(k, tau, delay, dt=0.0005), RelaySettings(setpoint=0.0, max_time=300)
+    )
+    ku, tu = phase_crossover(k, tau, delay)
+    assert res.ku == pytest.approx(ku, rel=0.10)
+    assert res.tu == pytest.approx(tu, rel=0.10)
+
+
+def test_hysteresis_against_the_exact_cycle_and_its_correction() -> None:
+    k, tau, delay, d, eps = 1.0, 0.1, 0.3, 1.0, 0.03
+    res = relay_experiment(
+        IntegratorLagDelay(k, tau, delay, dt=0.0005),
+        RelaySettings(amplitude=d, hysteresis=eps, setpoint=0.0, max_time=300),
+    )
+    period, peak = exact_limit_cycle(k, tau, delay, d, eps)
+    assert res.tu == pytest.approx(period, rel=0.003)
+    assert res.a_peak == pytest.approx(peak, rel=0.003)
+    # the corrected Ku = 4d/(π√(a²−ε²)) is the one used, and it stays within 10%
+    assert res.ku == pytest.approx(4 * d / (math.pi * math.sqrt(res.a**2 - eps**2)))
+    ku, _ = phase_crossover(k, tau, delay)
+    assert res.ku == pytest.approx(ku, rel=0.10)
+
+
+def test_noise_with_hysteresis_does_not_chatter() -> None:
+    # σ = 2 mrad of heading noise, ε = 4σ: exactly two switches per cycle, and Ku/Tu
+    # within 3% of the noiseless experiment
+    k, tau, delay = 1.0, 0.05, 0.055
+    clean = relay_experiment(
+        IntegratorLagDelay(k, tau, delay, dt=0.001), RelaySettings(hysteresis=0.008, setpoint=0)
+    )
+    noisy = relay_experiment(
+        IntegratorLagDelay(k, tau, delay, dt=0.001, noise=0.002),
+        RelaySettings(hysteresis=0.008, setpoint=0),
+    )
+    switches = np.count_nonzero(np.diff(noisy.u) != 0)
+    assert switches == 2 * len(noisy.cycles) + 1 or switches == 2 * len(noisy.cycles) + 2
+    assert noisy.ku == pytest.approx(clean.ku, rel=0.03)
+    assert noisy.tu == pytest.approx(clean.tu, rel=0.03)
+
+
+def test_ziegler_nichols_and_ku_formulas_by_hand() -> None:
+    g = ziegler_nichols(10.0, 2.0)  # Kp = 6, Ti = 1, Td = 0.25 -> Ki = 6, Kd = 1.5
+    assert (g.kp, g.ki, g.kd) == pytest.approx((6.0, 6.0, 1.5))
+    assert (g.ti, g.td) == pytest.approx((1.0, 0.25))
+    assert ultimate_from_relay(1.0, 0.5) == pytest.approx(4 / (math.pi * 0.5))
+    assert ultimate_from_relay(1.0, 0.5, 0.3) == pytest.approx(4 / (math.pi * 0.4))
+    with pytest.raises(TuningError, match="not above the hysteresis"):
+        ultimate_from_relay(1.0, 0.2, 0.3)
+    with pytest.raises(ValueError, match="Ku and Tu must be positive"):
+        ziegler_nichols(0.0, 1.0)
+
+
+def test_result_dict_has_the_five_figures() -> None:
+    res = relay_experiment(IntegratorLagDelay(1.0, 0.1, 0.3, dt=0.001), RelaySettings(setpoint=0))
+    out = res.to_dict()
+    assert set(out) == {"Ku", "Tu", "Kp", "Ti", "Td"}
+    assert out["Kp"] == pytest.approx(0.6 * out["Ku"])
+    assert out["Ti"] == pytest.approx(out["Tu"] / 2)
+    assert out["Td"] == pytest.approx(out["Tu"] / 8)
+
+
+class Stuck:
+    """A robot whose wheels do not move: the heading never changes."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.last: float | None = None
+
+    def apply(self, u: float) -> None:
+        self.last = u
+
+    def measure(self) -> tuple[float, float]:
+        self.t += 0.05
+        return self.t, 0.3
+
+
+def test_no_oscillation_is_a_tuning_error_and_stops_the_plant() -> None:
+    plant = Stuck()
+    with pytest.raises(TuningError, match="complete cycles"):
+        relay_experiment(plant, RelaySettings(max_time=5.0))
+    assert plant.last == 0.0
+
+
+def test_unsteady_cycles_are_rejected() -> None:
+    # a trace whose cycles alternate 1 s and 1.5 s long is not a steady oscillation
+    t, u, k = [], [], 0.0
+    for period in [1.0, 1.5] * 4:
+        for j in range(int(period / 0.01)):
+            t.append(k)
+            u.append(1.0 if j < period / 0.02 else -1.0)
+            k += 0.01
+    t_arr, u_arr = np.array(t), np.array(u)
+    e = np.sin(2 * np.pi * t_arr)
+    with pytest.raises(TuningError, match="period varies by"):
+        analyse(t_arr, e, u_arr, 1.0, steady=4)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"amplitude": 0.0}, "relay amplitude d"),
+        ({"hysteresis": -0.1}, "hysteresis"),
+        ({"cycles": 1}, "cycles >= 2"),
+    ],
+)
+def test_bad_settings(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        RelaySettings(**kwargs)
