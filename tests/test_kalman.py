@@ -301,3 +301,33 @@ def test_bad_inputs() -> None:
         ekf.predict(0.0)
     with pytest.raises(ValueError, match="non-finite"):
         ekf.update(math.nan, 0.0, 0.0)
+
+
+def test_prediction_with_the_command_delay_matches_the_emulator_physics() -> None:
+    # The emulated eBot's exact physics (lab side, an independent integrator): wheel
+    # commands sent at each sample reach the motors 0.03 s later; first-order wheels
+    # (τ_w = 0.05 s).  Predicting one sample ahead from the true state with the delay
+    # modelled lands on the true next state; without it, the prior heading is off.
+    from marabunta.lab.swarm.ebot_firmware import DiffDrive, FirmwareOptions
+
+    fw = FirmwareOptions(x=0.0, y=0.0, heading=0.0)
+    rng = np.random.default_rng(2)
+
+    def run(delay: float) -> float:
+        phys = DiffDrive(fw)
+        ekf = DiffDriveEKF(KalmanOptions(wheel_time_constant=fw.wheel_tau, command_delay=delay))
+        worst, t = 0.0, 0.0
+        for _ in range(200):
+            u_l, u_r = rng.uniform(-1, 1, 2).round(2)
+            s = phys.s
+            ekf.kf.x = np.array([s.x, s.y, s.heading, s.v_r, s.v_l])  # start from the truth
+            phys.integrate(t + fw.latency)
+            s.u_l, s.u_r = u_l, u_r
+            phys.integrate(t + DT)
+            t += DT
+            ekf.predict(DT, (u_r * fw.top_speed, u_l * fw.top_speed))
+            worst = max(worst, abs(wrap(ekf.x[2] - s.heading)))
+        return worst
+
+    assert run(fw.latency) < 1e-9  # exact: the same first-order wheels, piece by piece
+    assert run(0.0) > 0.01  # rad: the delay matters at 20 Hz

@@ -18,6 +18,11 @@ Predict (midpoint rule, second order in dt along arcs)::
     With the commanded wheel speeds u and first-order wheels of time constant τ_w the
     wheel step is exact: a = 1 − e^(−dt/τ_w) and the interval's mean speed uses
     b = 1 − (τ_w/dt)·a.  Without a command (or τ_w None) a = b = 0: a random walk.
+    A command sent at the start of an interval reaches the motors ``command_delay`` s
+    later (the link and motor driver; the emulator's 0.03 s by default): f runs over
+    that piece with the previous command, then over the rest with the new one, and F
+    is the product of the two pieces' Jacobians.  The defaults (τ_w = 0.05 s, delay
+    0.03 s) are the emulated eBot's documented dynamics; set them for a real robot.
     F = ∂f/∂x   (the Jacobian below, evaluated at the prior state)
     P⁻ = F P Fᵀ + Q,   Q = diag(q_xy, q_xy, q_θ, q_w, q_w)·dt    (Q scales with dt)
 
@@ -64,7 +69,9 @@ class KalmanOptions:
     """Noise model and geometry of the localiser (SI units: m, s, rad)."""
 
     wheel_base: float = 0.1  # L (m)
-    wheel_time_constant: float | None = 0.1  # τ_w (s) of the wheels' response; None = unknown
+    # τ_w (s) of the wheels' first-order response to a command; None = unknown (random walk)
+    wheel_time_constant: float | None = 0.05
+    command_delay: float = 0.03  # s from sending a wheel command to the motors applying it
     q_xy: float = 1e-6  # process noise of x and y per second (m²/s): wheel slip
     q_heading: float = 1e-5  # process noise of θ per second (rad²/s)
     q_wheel: float = 0.01  # process noise of each wheel speed per second ((m/s)²/s)
@@ -83,6 +90,8 @@ class KalmanOptions:
                 raise Invalid(name, f"must be a positive number, got {value!r}")
         if self.wheel_time_constant is not None and not self.wheel_time_constant > 0:
             raise Invalid("wheel_time_constant", "must be a positive number of seconds or null")
+        if not (math.isfinite(self.command_delay) and self.command_delay >= 0):
+            raise Invalid("command_delay", f"must be >= 0 s, got {self.command_delay!r}")
         if self.bias_samples < 1:
             raise Invalid("bias_samples", f"must be at least 1, got {self.bias_samples}")
         if not self.stationary_speed >= 0:
@@ -122,6 +131,7 @@ class DiffDriveEKF:
         self._q = np.array([o.q_xy, o.q_xy, o.q_heading, o.q_wheel, o.q_wheel])
         self.kf = kf
         self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
+        self._active: tuple[float, float] = (0.0, 0.0)  # wheel command in force (m/s)
         self.stats = {"predicts": 0, "updates": 0, "heading_fixes": 0}
 
     # -- state -------------------------------------------------------------------
@@ -147,11 +157,41 @@ class DiffDriveEKF:
 
     # -- filter ------------------------------------------------------------------
     def predict(self, dt: float, command: tuple[float, float] | None = None) -> None:
-        """Propagate by ``dt`` s; ``command`` = commanded wheel speeds (u_R, u_L) in m/s."""
+        """Propagate by ``dt`` s; ``command`` = the wheel speeds (u_R, u_L) in m/s sent at
+        the start of the interval.  It takes effect ``command_delay`` s later; until then
+        the previous command drives the wheels (f is applied over the two pieces, F is
+        the product of their Jacobians)."""
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
-        kf, o = self.kf, self.options
-        px, py, th, vr, vl = kf.x
+        kf = self.kf
+        delay = self.options.command_delay
+        if command is None or self.options.wheel_time_constant is None:
+            x, F = self._transition(kf.x, dt, None)
+        elif delay <= 0.0:
+            x, F = self._transition(kf.x, dt, command)
+        else:
+            h1 = min(delay, dt)
+            x, F1 = self._transition(kf.x, h1, self._active)
+            if dt > h1:
+                x, F2 = self._transition(x, dt - h1, command)
+                F = F2 @ F1
+            else:
+                F = F1
+        if command is not None:
+            self._active = (float(command[0]), float(command[1]))
+        kf.f_x = x
+        kf.F = F
+        kf.Q = np.diag(self._q * dt)  # Q = diag(q)·dt
+        kf.predict()  # x = f(x); P = F P Fᵀ + Q
+        self._symmetrise()
+        self.stats["predicts"] += 1
+
+    def _transition(
+        self, x: np.ndarray, dt: float, command: tuple[float, float] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """f(x) over ``dt`` with the wheel targets ``command`` (None: random walk) and F."""
+        o = self.options
+        px, py, th, vr, vl = x
         inv_l = 1.0 / o.wheel_base
         tau = o.wheel_time_constant
         if command is None or tau is None:
@@ -169,7 +209,7 @@ class DiffDriveEKF:
         w = (mr - ml) * inv_l
         phi = th + 0.5 * w * dt
         c, s = math.cos(phi), math.sin(phi)
-        kf.f_x = np.array(
+        fx = np.array(
             [
                 px + v * dt * c,
                 py + v * dt * s,
@@ -178,12 +218,12 @@ class DiffDriveEKF:
                 vl + a * (ul - vl),
             ]
         )
-        # F = ∂f/∂x at the prior: ∂v̄/∂v = 1 − b, ∂φ/∂v̄_R = dt/(2L), ∂φ/∂v̄_L = −dt/(2L)
+        # F = ∂f/∂x: ∂v̄/∂v = 1 − b, ∂φ/∂v̄_R = dt/(2L), ∂φ/∂v̄_L = −dt/(2L)
         g = 1.0 - b
         dphi = 0.5 * dt * inv_l
         vdt = v * dt
         hc, hs = 0.5 * dt * c, 0.5 * dt * s
-        kf.F = np.array(
+        F = np.array(
             [
                 [1.0, 0.0, -vdt * s, g * (hc - vdt * s * dphi), g * (hc + vdt * s * dphi)],
                 [0.0, 1.0, vdt * c, g * (hs + vdt * c * dphi), g * (hs - vdt * c * dphi)],
@@ -192,10 +232,7 @@ class DiffDriveEKF:
                 [0.0, 0.0, 0.0, 0.0, 1.0 - a],
             ]
         )
-        kf.Q = np.diag(self._q * dt)  # Q = diag(q)·dt
-        kf.predict()  # x = f(x); P = F P Fᵀ + Q
-        self._symmetrise()
-        self.stats["predicts"] += 1
+        return fx, F
 
     def update(self, gyro_rate: float, v_right: float, v_left: float) -> None:
         """Fuse one sample: gyro yaw rate (rad/s, bias included) and encoder speeds (m/s)."""
