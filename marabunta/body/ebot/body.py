@@ -1,11 +1,17 @@
 """The ``ebot`` body: the serial driver, the Kalman localiser and the heading PID, composed.
 
-Per control tick::
+Per stream sample (every ~50 ms, in the driver's reader thread)::
 
-    pose():     every stream sample since the last tick -> localiser (predict over the
-                sample's dt from the robot's t_ms, update from gyro z and the encoders)
-    command(θ*, v):  ω = PID(wrap(θ* − θ̂)) limited to ±max_turn_rate,
+    localiser:  predict over the sample's dt from the robot's t_ms (with the wheel
+                command in force), update from gyro z and the encoders
+    heading loop (once command() has set a target θ*, v):
+                ω = PID(wrap(θ* − θ̂), dt) limited to ±max_turn_rate,
                 (u_L, u_R) = wheel_fractions(v, ω) (rotation first), sent as ``8w``
+
+The runtime's tick only reads :meth:`pose` and sets the target with :meth:`command`: the
+heading loop runs at the stream's rate, the loop ``marabunta tune`` tunes (it drives
+the same body through :meth:`turn` and :meth:`wait_sample`), so tuned gains hold
+whatever the runtime's control period.
 
 Start-up: open the port (or start the emulated firmware first, ``emulate: true``), do
 the handshake, then hold the wheels still until the localiser has the gyro bias.
@@ -23,6 +29,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -34,7 +41,7 @@ import yaml
 from marabunta.body.base import Body
 from marabunta.body.ebot import protocol
 from marabunta.body.ebot.driver import DriverConfig, EbotDriver
-from marabunta.body.ebot.protocol import StreamFormat
+from marabunta.body.ebot.protocol import Sample, StreamFormat
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.errors import BodyError, DeviceUnavailable
 from marabunta.geometry import Pose
@@ -234,7 +241,11 @@ class EbotBody(Body):
             self._last_t_ms: int | None = None
             self._wheel_speeds: tuple[float, float] = (0.0, 0.0)  # commanded (v_R, v_L) m/s
             self._pose = start
+            self._target: tuple[float, float] | None = None  # (θ*, v) of the heading loop
             self._counts = {"samples_used": 0, "time_resyncs": 0, "wheel_commands": 0}
+            self._lock = threading.Lock()
+            self._sampled = threading.Condition(self._lock)
+            self.driver.on_sample = self._on_sample
             self.driver.start()
             self._calibrate()
         except BaseException:
@@ -248,22 +259,22 @@ class EbotBody(Body):
         """Hold still until the localiser has averaged the stationary gyro (its bias)."""
         timeout = self.options.calibration_timeout
         end = self.clock() + timeout
-        while not self.localiser.calibrated:
-            self._consume()
-            if self.clock() > end:
-                got = self._counts["samples_used"]
-                raise DeviceUnavailable(
-                    f"eBot on {self.driver.config.port}: no gyro bias after {timeout:g} s "
-                    f"({got} stationary samples; is the robot standing still and streaming?)"
-                )
-            time.sleep(self.driver.config.poll)
+        with self._sampled:
+            while not self.localiser.calibrated:
+                if self.clock() > end:
+                    got = self._counts["samples_used"]
+                    raise DeviceUnavailable(
+                        f"eBot on {self.driver.config.port}: no gyro bias after {timeout:g} s "
+                        f"({got} stationary samples; is the robot standing still and streaming?)"
+                    )
+                self._sampled.wait(self.driver.config.poll)
         log.info("robot %d: %s, gyro bias %.4f rad/s", self.robot_id, self.identity,
                  self.localiser.ekf.bias)  # fmt: skip
 
-    def _consume(self) -> None:
-        """Feed every sample received since the last call to the localiser."""
-        loc, gyro, speeds = self.localiser, self._gyro, self._wheel_speeds
-        for sample, _t_rx in self.driver.drain():
+    def _on_sample(self, sample: Sample, _t_rx: float) -> None:
+        """One stream sample (reader thread): localise, then one step of the heading loop."""
+        with self._sampled:
+            loc = self.localiser
             t_ms = sample.t_ms
             last, self._last_t_ms = self._last_t_ms, t_ms
             dt = 0.0 if last is None else (t_ms - last) * 1e-3
@@ -271,16 +282,30 @@ class EbotBody(Body):
                 if last is not None:
                     self._counts["time_resyncs"] += 1  # robot rebooted or a long outage
                 if loc.calibrated:
-                    continue
+                    self.pid.reset()  # no derivative or integral across the gap
+                    return
                 dt = 1e-3
             self._pose = loc.step(
                 dt,
-                sample.gyro[2] * gyro,
+                sample.gyro[2] * self._gyro,
                 sample.enc_right * 1e-3,
                 sample.enc_left * 1e-3,
-                command=speeds,
+                command=self._wheel_speeds,
             )
             self._counts["samples_used"] += 1
+            if self._target is not None and loc.calibrated:
+                heading, speed = self._target
+                omega = self.pid.update(heading, self._pose.heading, dt=dt)
+                self._drive(speed, omega)
+            self._sampled.notify_all()
+
+    def _drive(self, speed: float, omega: float) -> None:
+        """Send (v, ω) as wheel fractions (rotation first); the caller holds the lock."""
+        o = self.options
+        u_l, u_r = protocol.wheel_fractions(speed, omega, o.wheel_base, o.top_speed)
+        self._wheel_speeds = (u_r * o.top_speed, u_l * o.top_speed)
+        self.driver.wheels(u_l, u_r)
+        self._counts["wheel_commands"] += 1
 
     def _refresh_stats(self) -> None:
         self.stats = {
@@ -293,26 +318,49 @@ class EbotBody(Body):
     # -- Body interface --------------------------------------------------------
     def pose(self) -> Pose:
         self._check_open()
-        self._consume()
-        return self._pose
+        with self._lock:
+            return self._pose
 
     def command(self, heading: float, speed: float) -> None:
+        """Set the heading loop's target; the next stream sample acts on it."""
         self._check_open()
-        self._consume()
-        o = self.options
-        omega = self.pid.update(heading, self._pose.heading)
-        u_l, u_r = protocol.wheel_fractions(speed, omega, o.wheel_base, o.top_speed)
-        self._wheel_speeds = (u_r * o.top_speed, u_l * o.top_speed)
-        self.driver.wheels(u_l, u_r)
-        self._counts["wheel_commands"] += 1
+        with self._lock:
+            self._target = (heading, speed)
 
     def stop(self) -> None:
         if self._closed:
             return
-        self.driver.halt()
-        self._wheel_speeds = (0.0, 0.0)
-        self.pid.reset()
+        with self._lock:
+            self._target = None
+            self.driver.halt()
+            self._wheel_speeds = (0.0, 0.0)
+            self.pid.reset()
         self._refresh_stats()
+
+    # -- tuning: the heading loop opened -------------------------------------------
+    def turn(self, omega: float, speed: float = 0.0) -> None:
+        """Drive at turn rate ``omega`` (rad/s) and ``speed`` directly, with no heading loop
+        (until the next :meth:`command`): what the relay experiment of ``tune`` does."""
+        self._check_open()
+        with self._lock:
+            self._target = None
+            self.pid.reset()
+            self._drive(speed, omega)
+
+    def wait_sample(self, timeout: float) -> tuple[float, Pose] | None:
+        """Wait up to ``timeout`` clock seconds for the next localised stream sample;
+        return its robot time (s) and the pose estimate after it, or None."""
+        self._check_open()
+        end = self.clock() + timeout
+        with self._sampled:
+            seen = self._counts["samples_used"]
+            while self._counts["samples_used"] == seen:
+                left = end - self.clock()
+                if left <= 0:
+                    return None
+                self._sampled.wait(min(left, self.driver.config.poll))
+            assert self._last_t_ms is not None
+            return self._last_t_ms * 1e-3, self._pose
 
     # -- the eBot's extras -------------------------------------------------------
     def light(self) -> tuple[float, float] | None:

@@ -84,6 +84,7 @@ class EbotDriver:
             "samples": 0,
             **{f"rejected_{r}": 0 for r in protocol.REASONS},
             "samples_overflowed": 0,
+            "on_sample_errors": 0,
             "wheel_commands": 0,
             "keepalives": 0,
             "commands_dropped": 0,
@@ -102,6 +103,9 @@ class EbotDriver:
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self.connected = threading.Event()
+        #: called in the reader thread with every valid sample and its clock time, instead
+        #: of queueing it for drain() (the body's per-sample localiser and heading loop)
+        self.on_sample: Callable[[Sample, float], None] | None = None
 
     # -- link --------------------------------------------------------------------
     def _sleep(self, seconds: float) -> None:
@@ -264,11 +268,19 @@ class EbotDriver:
                 stats["rejected_" + got.reason] += 1
                 continue
             stats["samples"] += 1
+            self.latest = got
+            self._last_valid = now
+            hook = self.on_sample
+            if hook is not None:
+                try:
+                    hook(got, now)
+                except Exception:  # a consumer's bug must not stop the reader
+                    stats["on_sample_errors"] += 1
+                    log.exception("eBot on %s: sample handler failed", self.config.port)
+                continue
             if len(self.samples) == self.samples.maxlen:
                 stats["samples_overflowed"] += 1
             self.samples.append((got, now))
-            self.latest = got
-            self._last_valid = now
 
     # -- commands ------------------------------------------------------------------
     def _send(self, data: bytes, *, wheels: bool = False) -> bool:
