@@ -71,13 +71,13 @@ def test_steers_to_the_commanded_heading_and_drives(body, host) -> None:
     target = wrap(math.radians(30.0) + 2.5)  # a turn across +π
     drive(b, host.clock, target, 0.05, 6.0)
     truth = bot.truth()
-    assert abs(wrap(truth.heading - target)) < 0.1  # the PID got there
+    b.stop()
+    assert abs(wrap(truth.heading - target)) < 0.1, b.stats  # the PID got there
     est = b.pose()
     assert abs(wrap(est.heading - truth.heading)) < 0.05  # and the localiser knows it
     assert math.hypot(est.x - truth.x, est.y - truth.y) < 0.05
     moved = math.hypot(truth.x - 5.0, truth.y - 5.0)
     assert 0.15 < moved < 0.35  # about 6 s at 0.05 m/s, less the turn
-    b.stop()
     # every sample after the 20 stationary ones (and any rejected as moving) was fused
     calibrating = 20 + b.localiser.calibration.rejected
     assert b.stats["kalman_updates"] == b.stats["samples_used"] - calibrating

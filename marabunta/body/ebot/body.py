@@ -51,7 +51,10 @@ from marabunta.schema import Invalid
 log = logging.getLogger(__name__)
 
 EMULATOR_MODULE = "marabunta.lab.swarm.ebot_firmware"  # started as a process, never imported
-MAX_GAP = 1.0  # s between samples beyond which the localiser re-synchronises its time
+# s between samples beyond which the localiser re-synchronises its time (the robot
+# rebooted, or a long outage): shorter gaps (samples a busy link or host dropped) are
+# predicted through with the wheel command in force
+MAX_GAP = 5.0
 
 
 @dataclass(frozen=True)

@@ -92,7 +92,9 @@ def wheel_fractions(
     turn = min(top_speed, max(-top_speed, omega * half))
     room = top_speed - abs(turn)
     v = min(room, max(-room, v))
-    return (v - turn) / top_speed, (v + turn) / top_speed
+    u_l = min(1.0, max(-1.0, (v - turn) / top_speed))  # (rounding may overshoot by an ulp)
+    u_r = min(1.0, max(-1.0, (v + turn) / top_speed))
+    return u_l, u_r
 
 
 @dataclass(frozen=True)
