@@ -167,17 +167,23 @@ def test_options_are_validated() -> None:
 
 
 def test_gains_file_is_relative_to_the_config_and_checked(write_config, tmp_path) -> None:
-    cfg = base_config(body={"backend": "ebot", "settings": {"gains_file": "tuned.yaml"}})
-    path = write_config(cfg)
-    with pytest.raises(ConfigError, match=r"body\.settings\.gains_file: cannot read .*tuned"):
-        config.load(path)
+    settings = {"gains_file": "tuned.yaml", "kp": 2.0, "ti": 9.0, "td": 0.0}
+    path = write_config(base_config(body={"backend": "ebot", "settings": settings}))
+    # not tuned yet: the settings' gains
+    assert config.load(path).body_options.gains() == (2.0, 9.0, 0.0)
     (tmp_path / "tuned.yaml").write_text("kp: 2.5\nti: 3.0\ntd: 0.4\n")
     loaded = config.load(path)
+    assert loaded.body_options.gains_file == str(tmp_path / "tuned.yaml")
     assert loaded.body_options.gains() == (2.5, 3.0, 0.4)
     (tmp_path / "tuned.yaml").write_text("kp: -1\nti: 3.0\ntd: 0.4\n")
+    with pytest.raises(ConfigError, match=r"body\.settings\.gains_file: .*kp must be a positive"):
+        config.load(path)
     proc = run_cli("check", "--config", str(path))
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "gains_file" in proc.stderr and "kp" in proc.stderr
+    (tmp_path / "tuned.yaml").write_text("kp: [1\n")
+    with pytest.raises(ConfigError, match=r"gains_file: .*tuned.yaml is not valid YAML"):
+        config.load(path)
 
 
 def _ebot_config(write_config, **settings) -> Path:
@@ -228,3 +234,15 @@ def test_run_with_the_emulated_firmware_logs_ticks(write_config, tmp_path) -> No
     assert foot["type"] == "footer" and foot["body"]["handshakes"] == 1
     assert foot["body"]["samples"] >= 50 and foot["body"]["link_drops"] == 0
     assert not list(Path("/tmp").glob(f"marabunta-ebot-*/{os.getpid()}"))
+
+
+def test_the_shipped_example_checks(tmp_path: Path) -> None:
+    example = Path(__file__).resolve().parent.parent / "marabunta/examples/ebot-emulated.yaml"
+    cfg = tmp_path / "ebot-emulated.yaml"
+    cfg.write_text(example.read_text())
+    assert run_cli("keygen", str(tmp_path / "swarm.key")).returncode == 0
+    proc = run_cli("check", "--config", str(cfg))
+    assert proc.returncode == 0, proc.stderr
+    assert "body ebot" in proc.stdout
+    opts = config.load(cfg).body_options
+    assert opts.emulate and opts.gains() == (3.0, 11.0, 0.01)  # not tuned yet

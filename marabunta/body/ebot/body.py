@@ -16,7 +16,8 @@ whatever the runtime's control period.
 Start-up: open the port (or start the emulated firmware first, ``emulate: true``), do
 the handshake, then hold the wheels still until the localiser has the gyro bias.
 filterpy is imported here and nowhere else on the robot side.  PID gains are
-``kp``, ``ti``, ``td`` of ``body.settings``, or the file ``gains_file`` names (YAML
+``kp``, ``ti``, ``td`` of ``body.settings``, or the file ``gains_file`` names once it
+exists (YAML
 written by ``marabunta tune``: a mapping with at least kp, ti, td).
 """
 
@@ -86,7 +87,7 @@ class EbotOptions:
     kp: float = 3.0  # PID, standard form Kp (e + ∫e/Ti + Td de/dt); the original eBot's
     ti: float = 11.0
     td: float = 0.01
-    gains_file: str | None = None  # YAML from `marabunta tune`; overrides kp, ti, td
+    gains_file: str | None = None  # YAML from `marabunta tune`; overrides kp, ti, td if there
     localiser: KalmanOptions = field(default_factory=KalmanOptions)
     calibration_timeout: float = 10.0  # s to collect the stationary gyro samples
     x: float = 0.0  # initial pose (m, m, degrees)
@@ -128,9 +129,13 @@ class EbotOptions:
         return resolved
 
     def gains(self) -> tuple[float, float, float]:
-        """(Kp, Ti, Td): the gains file's if one is named, else the settings'."""
+        """(Kp, Ti, Td): the gains file's if one is named and exists, else the settings'."""
         if self.gains_file is not None:
-            return read_gains(Path(self.gains_file))
+            tuned = read_gains(Path(self.gains_file))
+            if tuned is not None:
+                return tuned
+            log.warning("gains file %s not found (not tuned yet?): using kp %g, ti %g, td %g",
+                        self.gains_file, self.kp, self.ti, self.td)  # fmt: skip
         return self.kp, self.ti, self.td
 
     def driver_config(self, port: str) -> DriverConfig:
@@ -158,10 +163,13 @@ class EbotOptions:
         )
 
 
-def read_gains(path: Path) -> tuple[float, float, float]:
-    """(Kp, Ti, Td) from a gains file; Invalid("gains_file", ...) when it is unusable."""
+def read_gains(path: Path) -> tuple[float, float, float] | None:
+    """(Kp, Ti, Td) from a gains file, None if it does not exist (yet: ``marabunta tune``
+    writes it); Invalid("gains_file", ...) when it exists but is unusable."""
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
     except OSError as err:
         raise Invalid("gains_file", f"cannot read {path} ({err.strerror or err})") from err
     except yaml.YAMLError as err:
