@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -246,3 +248,18 @@ def test_the_shipped_example_checks(tmp_path: Path) -> None:
     assert "body ebot" in proc.stdout
     opts = config.load(cfg).body_options
     assert opts.emulate and opts.gains() == (3.0, 11.0, 0.01)  # not tuned yet
+
+
+def test_filterpy_loads_only_with_the_ebot_body() -> None:
+    code = (
+        "import sys, marabunta.body.ebot.driver, marabunta.body.ebot.protocol\n"
+        "from marabunta.body import get_body\n"
+        "get_body('sim')\n"
+        "bad = [m for m in ('filterpy', 'scipy') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+        "get_body('ebot')\n"
+        "assert 'filterpy' in sys.modules\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
