@@ -10,13 +10,17 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import tempfile
+import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
 from marabunta.body import Body, registry
 from marabunta.errors import BodyError, ConfigError
 from marabunta.geometry import wrap
+from marabunta.runtime.clock import Clock
 
 
 class ManualClock:
@@ -44,7 +48,50 @@ def sim_body() -> Iterator[tuple[Body, Callable[[float], None]]]:
         yield body, advance
 
 
-BODIES: dict[str, BodyCase] = {"sim": sim_body}
+class SteppedClock(Clock):
+    """Runs ``speedup`` times fast until :meth:`freeze`, then only moves when advanced:
+    the eBot opens (handshake, gyro calibration) on moving time, then the contract runs
+    the body, its driver and the emulated firmware in lock-step on explicit time."""
+
+    def __init__(self, speedup: float) -> None:
+        super().__init__(speedup)
+        self.frozen: float | None = None
+
+    def monotonic(self) -> float:
+        return super().monotonic() if self.frozen is None else self.frozen
+
+    def freeze(self) -> None:
+        self.frozen = super().monotonic()
+
+
+@contextlib.contextmanager
+def ebot_body() -> Iterator[tuple[Body, Callable[[float], None]]]:
+    """The real driver, localiser and PID against the emulated firmware on a pty."""
+    from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+
+    clock = SteppedClock(speedup=10.0)
+    with tempfile.TemporaryDirectory() as tmp, FirmwareHost(clock=clock) as host:
+        bot = host.add(FirmwareOptions(x=5.0, y=5.0, heading=20.0, encoder_noise=1.0),
+                       Path(tmp) / "ebot")  # fmt: skip
+        settings = {"port": bot.port, "x": 5.0, "y": 5.0, "heading": 20.0, "stale_timeout": 30}
+        body = registry.open_body("ebot", 3, settings, clock=clock.monotonic)
+        clock.freeze()
+
+        def advance(dt: float) -> None:
+            assert clock.frozen is not None
+            clock.frozen += dt
+            host.wake()  # the firmware sends the line now due; the body acts on it
+            due = int((clock.frozen - bot.boot) * 1000) - 1  # the line's t_ms
+            end = time.monotonic() + 30.0
+            while (body._last_t_ms or 0) < due:  # type: ignore[attr-defined]
+                assert time.monotonic() < end, "no sample from the emulated eBot"
+                time.sleep(0.001)
+
+        with body:
+            yield body, advance
+
+
+BODIES: dict[str, BodyCase] = {"sim": sim_body, "ebot": ebot_body}
 """Body name -> a context manager yielding (an open body, advance(dt))."""
 
 

@@ -194,16 +194,19 @@ def _ebot_config(write_config, **settings) -> Path:
 
 
 @pytest.mark.slow
-def test_run_on_a_missing_port_is_one_line_exit_75(write_config, tmp_path) -> None:
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_a_missing_port_is_one_line_exit_75(write_config, tmp_path, command: str) -> None:
     path = _ebot_config(write_config, port=str(tmp_path / "rfcomm0"))
-    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    extra = ["--duration", "1"] if command == "run" else []
+    proc = run_cli(command, "--config", str(path), *extra)
     assert proc.returncode == 75, proc.stderr
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert "rfcomm0 cannot be opened: No such file or directory" in proc.stderr
 
 
 @pytest.mark.slow
-def test_run_on_a_silent_emulator_fails_within_the_handshake_limit(write_config) -> None:
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_a_silent_emulator_fails_within_the_handshake_limit(write_config, command: str) -> None:
     path = _ebot_config(
         write_config,
         emulate=True,
@@ -211,8 +214,9 @@ def test_run_on_a_silent_emulator_fails_within_the_handshake_limit(write_config)
         handshake_interval=0.5,
         handshake_attempts=4,
     )
+    extra = ["--duration", "1"] if command == "run" else []
     t0 = time.monotonic()
-    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    proc = run_cli(command, "--config", str(path), *extra)
     elapsed = time.monotonic() - t0
     assert proc.returncode == 75, proc.stderr
     assert proc.stderr.count("\n") == 1
