@@ -109,7 +109,14 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     seed = spec.seed * 1000 + rid
     if spec.body == "ebot":
         x, y, heading = initial_pose(spec, rid)
-        settings = {"port": str(pty_link(spec.out, rid)), "x": x, "y": y, "heading": heading}
+        settings = {
+            "port": str(pty_link(spec.out, rid)),
+            "x": x,
+            "y": y,
+            "heading": heading,
+            # a stall of this busy machine is not a dropped link: at least 0.5 s of real time
+            "stale_timeout": max(1.0, 0.5 * spec.speedup),
+        }
         body = {"backend": "ebot", "settings": {**settings, **spec.body_settings}}
     else:
         body = {"backend": "sim", "settings": {"seed": seed, **spec.body_settings}}
