@@ -16,6 +16,7 @@ need to catch these::
     ├── CodecError                 base of wire-format problems
     │   └── DecodeError            one received frame was rejected (carries ``reason``)
     ├── BodyError                  the robot body (simulated or real driver) failed
+    ├── TuningError                the relay experiment saw no steady oscillation
     ├── LogWriteError              a run log cannot be written (the runtime names log.dir)
     ├── SwarmError                 a mock-swarm robot process failed to start or finish
     ├── LogFormatError             a run log cannot be read by the analysis tools
@@ -106,6 +107,10 @@ class BodyError(MarabuntaError):
     def __init__(self, message: str = "", *, key: str = "") -> None:
         self.key = key
         super().__init__(message)
+
+
+class TuningError(MarabuntaError):
+    """The relay-feedback experiment did not yield a steady oscillation to measure."""
 
 
 class LogWriteError(MarabuntaError):
