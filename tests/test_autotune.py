@@ -209,18 +209,40 @@ def test_no_oscillation_is_a_tuning_error_and_stops_the_plant() -> None:
     assert plant.last == 0.0
 
 
-def test_unsteady_cycles_are_rejected() -> None:
-    # a trace whose cycles alternate 1 s and 1.5 s long is not a steady oscillation
+def relay_trace(periods: list[float], dt: float = 0.01):
+    """A square relay output with the given cycle periods and, for the error, its integral
+    (the triangle an integrating plant would make)."""
     t, u, k = [], [], 0.0
-    for period in [1.0, 1.5] * 4:
-        for j in range(int(period / 0.01)):
+    for period in periods:
+        n = round(period / dt)
+        for j in range(n):
             t.append(k)
-            u.append(1.0 if j < period / 0.02 else -1.0)
-            k += 0.01
-    t_arr, u_arr = np.array(t), np.array(u)
-    e = np.sin(2 * np.pi * t_arr)
-    with pytest.raises(TuningError, match="period varies by"):
-        analyse(t_arr, e, u_arr, 1.0, steady=4)
+            u.append(1.0 if j < n // 2 else -1.0)
+            k += dt
+    u_arr = np.array(u)
+    e = np.cumsum(u_arr) * dt
+    return np.array(t), e - 0.5 * (e.max() + e.min()), u_arr
+
+
+def test_drifting_or_wild_cycles_are_rejected() -> None:
+    # periods growing 10% a cycle: the halves' medians differ by far more than 10%
+    t, e, u = relay_trace([1.0 * 1.1**i for i in range(9)])
+    with pytest.raises(TuningError, match=r"period drifts by \d+%"):
+        analyse(t, e, u, 1.0, steady=6)
+    # cycles alternating 1 s and 2 s: none within 20% of the median (1.5 s)
+    t, e, u = relay_trace([1.0, 2.0] * 5)
+    with pytest.raises(TuningError, match=r"0% of the cycles are within 20%"):
+        analyse(t, e, u, 1.0, steady=8)
+    # one cycle twice as long (a stall): steady all the same, and the medians ignore it
+    t, e, u = relay_trace([1.0, 1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 1.0])
+    res = analyse(t, e, u, 1.0, steady=6)
+    assert res.tu == pytest.approx(1.0)
+    assert res.a_peak == pytest.approx(0.25, rel=0.02)  # the triangle of ±d over 0.5 s
+    # a sampled relay's occasional one-sample jitter (a cycle of 9 samples among 8s) is
+    # steady enough, and the median period ignores it
+    t, e, u = relay_trace([0.40, 0.40, 0.45, 0.40, 0.40, 0.40, 0.40, 0.40], dt=0.05)
+    res = analyse(t, e, u, 1.0, steady=6)
+    assert res.tu == pytest.approx(0.40)
 
 
 @pytest.mark.parametrize(
@@ -229,8 +251,45 @@ def test_unsteady_cycles_are_rejected() -> None:
         ({"amplitude": 0.0}, "relay amplitude d"),
         ({"hysteresis": -0.1}, "hysteresis"),
         ({"cycles": 1}, "cycles >= 2"),
+        ({"consistent": 0.0}, "consistent in"),
     ],
 )
 def test_bad_settings(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         RelaySettings(**kwargs)
+
+
+def test_step_metrics_of_a_second_order_response() -> None:
+    # y = 1 − e^{−ζωt}(cos ω_d t + ζ/√(1−ζ²) sin ω_d t): overshoot e^{−πζ/√(1−ζ²)}; the 2%
+    # settling time is the last root of |y − 1| = 0.02, found here on the formula itself
+    from marabunta.control.autotune import step_metrics
+
+    zeta, wn = 0.3, 5.0
+    wd = wn * math.sqrt(1 - zeta**2)
+
+    def y(t: float) -> float:
+        return 1 - math.exp(-zeta * wn * t) * (
+            math.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * math.sin(wd * t)
+        )
+
+    t = np.arange(0, 6, 0.0005)
+    m = step_metrics(t, np.array([y(v) for v in t]), target=1.0, y0=0.0)
+    assert m.overshoot == pytest.approx(math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2)), 1e-4)
+    # last crossing of the band: scan the formula backwards from the end for a sign change
+    g = [abs(y(v) - 1) - 0.02 for v in t]
+    last = max(i for i in range(1, len(t)) if (g[i - 1] > 0) != (g[i] > 0))
+    t_s = brentq(lambda v: abs(y(v) - 1) - 0.02, t[last - 1], t[last])
+    assert m.settled and m.settling_time == pytest.approx(t_s, abs=0.001)
+    # the same response as headings stepping across ±π, from 3.0 to 3.0 + 0.4 (wrapped)
+    y0, target = 3.0, wrap_angle(3.4)
+    heads = np.array([wrap_angle(y0 + 0.4 * y(v)) for v in t])
+    m2 = step_metrics(t, heads, target=target, y0=y0)
+    assert m2.overshoot == pytest.approx(m.overshoot, rel=1e-6)
+    assert m2.settling_time == pytest.approx(m.settling_time, abs=0.001)
+    # a response still outside the band at the end has not settled
+    m3 = step_metrics(t[:1000], np.array([y(v) for v in t[:1000]]), 1.0, 0.0)
+    assert not m3.settled and math.isinf(m3.settling_time)
+
+
+def wrap_angle(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -14,11 +14,13 @@ gives the ultimate gain and period from the steady cycles::
                                     on the Nyquist curve, projected on the negative real axis)
     Tu = the mean period of the steady cycles
 
-``a`` is the amplitude of the oscillation's fundamental (a least-squares fit of
-c + A sin ωt + B cos ωt over whole steady cycles, ω = 2π/Tu): the describing function
+``a`` is the amplitude of the oscillation's fundamental (per cycle, a least-squares fit
+of c + A sin ωt + B cos ωt over the cycle, ω = 2π/period): the describing function
 relates exactly that to the relay's fundamental 4d/π, and a fit is robust to the
 stream's sampling and to noise.  The peak amplitude (half the peak-to-peak of each
-cycle) is reported too; on a near-triangular wave it is up to ~20% larger.
+cycle) is reported too; on a near-triangular wave it is up to ~20% larger.  Tu and a
+are the medians over the steady cycles, so that a late sample now and then (a busy
+computer, a jittery link) does not bias them.
 
 Ziegler–Nichols (frequency response, classic PID): Kp = 0.6·Ku, Ti = Tu/2, Td = Tu/8.
 
@@ -64,7 +66,8 @@ class RelaySettings:
     cycles: int = 10  # steady cycles measured
     settle_cycles: int = 3  # cycles discarded first (the transient)
     max_time: float = 60.0  # plant seconds before giving up
-    tolerance: float = 0.1  # largest relative spread (max−min)/mean of periods and amplitudes
+    tolerance: float = 0.1  # largest drift of period and amplitude between the halves
+    consistent: float = 0.7  # least share of cycles within 2·tolerance of the median
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.amplitude) and self.amplitude > 0):
@@ -73,8 +76,8 @@ class RelaySettings:
             raise ValueError(f"relay hysteresis ε must be >= 0 rad, got {self.hysteresis!r}")
         if self.cycles < 2 or self.settle_cycles < 0:
             raise ValueError("need cycles >= 2 and settle_cycles >= 0")
-        if not self.max_time > 0 or not self.tolerance > 0:
-            raise ValueError("max_time and tolerance must be > 0")
+        if not (self.max_time > 0 and self.tolerance > 0 and 0 < self.consistent <= 1):
+            raise ValueError("max_time and tolerance must be > 0, consistent in (0, 1]")
 
 
 @dataclass(frozen=True)
@@ -93,8 +96,8 @@ class RelayResult:
 
     ku: float  # Ku (u per rad)
     tu: float  # Tu (s)
-    a: float  # fundamental amplitude of the error over the steady cycles (rad)
-    a_peak: float  # mean peak amplitude of the steady cycles (rad)
+    a: float  # median fundamental amplitude of the error over the steady cycles (rad)
+    a_peak: float  # median peak amplitude of the steady cycles (rad)
     d: float
     hysteresis: float
     cycles: tuple[Cycle, ...]  # every complete cycle, the transient ones first
@@ -148,19 +151,26 @@ def analyse(
     hysteresis: float = 0.0,
     steady: int | None = None,
     tolerance: float = 0.1,
+    consistent: float = 0.7,
 ) -> RelayResult:
     """Ku, Tu and the cycles from a relay trace (``u[k]`` is the output after sample k).
 
-    Cycles run between relay switches to +d; the last ``steady`` complete cycles (all but
-    the first two when None) are measured and must agree within ``tolerance``.
+    Cycles run between relay switches to +d.  The last ``steady`` complete cycles (all
+    but the first two when None) are measured, each by its period and the amplitude of
+    its fundamental.  They are steady when, for both, the medians of the window's two
+    halves agree within ``tolerance`` (no growth, decay or drift) and at least a share
+    ``consistent`` of the cycles lie within 2·``tolerance`` of the median (an odd cycle,
+    e.g. after a late sample, is allowed); Tu and a are the medians of those cycles.
     """
     t, e, u = (np.asarray(v, dtype=float) for v in (t, e, u))
     up = np.flatnonzero((u[1:] > 0) & (u[:-1] < 0)) + 1  # samples where u switched to +d
-    cycles = []
+    cycles, fundamentals = [], []
     for i0, i1 in itertools.pairwise(up):
         seg = e[i0:i1]
         hi, lo = float(seg.max()), float(seg.min())
-        cycles.append(Cycle(float(t[i0]), float(t[i1] - t[i0]), 0.5 * (hi - lo), 0.5 * (hi + lo)))
+        period = float(t[i1] - t[i0])
+        cycles.append(Cycle(float(t[i0]), period, 0.5 * (hi - lo), 0.5 * (hi + lo)))
+        fundamentals.append(fundamental_amplitude(t[i0:i1], seg, period))
     n = len(cycles) - 2 if steady is None else steady
     if n < 2 or len(cycles) < n:
         raise TuningError(
@@ -168,24 +178,34 @@ def analyse(
             "needed (is the robot turning? is the relay amplitude large enough?)"
         )
     last = cycles[-n:]
-    periods = np.array([c.period for c in last])
-    amps = np.array([c.amplitude for c in last])
-    for name, values in (("period", periods), ("amplitude", amps)):
-        spread = (values.max() - values.min()) / values.mean()
-        if spread > tolerance:
+    measures = {
+        "period": np.array([c.period for c in last]),
+        "amplitude": np.array(fundamentals[-n:]),
+    }
+    good = np.ones(n, dtype=bool)
+    for name, values in measures.items():
+        median = float(np.median(values))
+        half = n // 2
+        drift = abs(float(np.median(values[half:]) - np.median(values[:half]))) / median
+        near = np.abs(values - median) <= 2 * tolerance * median
+        if drift > tolerance or near.mean() < consistent:
             raise TuningError(
-                f"no steady oscillation: the last {n} cycles' {name} varies by {spread:.0%} "
-                f"(limit {tolerance:.0%}); try a larger relay amplitude or hysteresis"
+                f"no steady oscillation: over the last {n} cycles the {name} drifts by "
+                f"{drift:.0%} (limit {tolerance:.0%}) and {near.mean():.0%} of the cycles are "
+                f"within {2 * tolerance:.0%} of the median (need {consistent:.0%}); try a "
+                "larger relay amplitude or some hysteresis"
             )
-    i0, i1 = up[-n - 1], up[-1]
-    tu = float(t[i1] - t[i0]) / n
-    a = fundamental_amplitude(t[i0:i1], e[i0:i1], tu)
+        good &= near
+    tu = float(np.median(measures["period"][good]))
+    a = float(np.median(measures["amplitude"][good]))
     ku = ultimate_from_relay(d, a, hysteresis)
-    return RelayResult(ku, tu, a, float(amps.mean()), d, hysteresis, tuple(cycles), n, t, e, u)
+    a_peak = float(np.median([c.amplitude for c, g in zip(last, good, strict=True) if g]))
+    return RelayResult(ku, tu, a, a_peak, d, hysteresis, tuple(cycles), n, t, e, u)
 
 
 def relay_experiment(plant: Plant, settings: RelaySettings = RelaySettings()) -> RelayResult:
-    """Run the relay on ``plant`` until enough steady cycles (or ``max_time``); analyse them.
+    """Run the relay on ``plant`` until the last ``cycles`` cycles are steady (after at
+    least ``settle_cycles`` + ``cycles``) or ``max_time`` passes; analyse them.
 
     The plant is commanded 0 at the end whatever happens.
     """
@@ -196,6 +216,8 @@ def relay_experiment(plant: Plant, settings: RelaySettings = RelaySettings()) ->
     us: list[float] = []
     needed = s.settle_cycles + s.cycles
     switches_up = 0
+    result: RelayResult | None = None
+    last_error: TuningError | None = None
     try:
         t0, y = plant.measure()
         r = y if s.setpoint is None else s.setpoint
@@ -214,8 +236,15 @@ def relay_experiment(plant: Plant, settings: RelaySettings = RelaySettings()) ->
             us.append(u)
             if u > 0 > prev:
                 switches_up += 1
-                if switches_up > needed:
-                    break
+                if switches_up > needed:  # switches_up − 1 complete cycles so far
+                    try:
+                        result = analyse(
+                            np.array(ts), np.array(es), np.array(us), d, eps, s.cycles,
+                            s.tolerance, s.consistent,
+                        )  # fmt: skip
+                        break
+                    except TuningError as err:
+                        last_error = err  # not steady yet: run on
             if t - t0 > s.max_time:
                 break
             t, y = plant.measure()
@@ -224,17 +253,42 @@ def relay_experiment(plant: Plant, settings: RelaySettings = RelaySettings()) ->
     finally:
         plant.apply(0.0)
     log.info("relay: %d samples over %.2f s, %d switches to +d", len(ts), ts[-1] - t0, switches_up)
-    return analyse(np.array(ts), np.array(es), np.array(us), d, eps, s.cycles, s.tolerance)
+    if result is None:
+        if last_error is not None:
+            raise TuningError(f"{last_error} (after {s.max_time:g} s)")
+        return analyse(np.array(ts), np.array(es), np.array(us), d, eps, s.cycles, s.tolerance)
+    return result
 
 
-__all__ = [
-    "Cycle",
-    "Plant",
-    "RelayResult",
-    "RelaySettings",
-    "analyse",
-    "fundamental_amplitude",
-    "relay_experiment",
-    "ultimate_from_relay",
-    "ziegler_nichols",
-]
+@dataclass(frozen=True)
+class StepMetrics:
+    """Overshoot and settling of a step response (from y0 to the target)."""
+
+    overshoot: float  # peak beyond the target, as a fraction of the step (0.25 = 25%)
+    settling_time: float  # s after the step until |y − target| stays within band·|step|
+    band: float
+    settled: bool  # whether it was within the band at the end of the record
+
+
+def step_metrics(
+    t: np.ndarray, y: np.ndarray, target: float, y0: float, band: float = 0.02
+) -> StepMetrics:
+    """Overshoot and ``band`` settling time of ``y`` (angles, wrapped differences) for a
+    step from ``y0`` to ``target`` made at ``t[0]``."""
+    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
+    step = wrap(target - y0)
+    if step == 0:
+        raise ValueError("a step response needs a non-zero step")
+    # progress along the step: 0 at y0, 1 at the target (angles wrapped about the target)
+    err = np.array([wrap(v - target) for v in y])
+    progress = 1.0 + err / step
+    overshoot = max(0.0, float(progress.max()) - 1.0)
+    outside = np.flatnonzero(np.abs(err) > band * abs(step))
+    settled = not (len(outside) and outside[-1] == len(t) - 1)
+    if not len(outside):
+        settling = 0.0
+    elif settled:
+        settling = float(t[outside[-1] + 1] - t[0])
+    else:
+        settling = math.inf
+    return StepMetrics(overshoot, settling, band, settled)
