@@ -58,41 +58,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def load_for_tuning(path: str) -> tuple[Any, Path]:
-    """The robot config, and the gains file it names (resolved); the file may not exist yet.
-
-    A config whose gains file is missing cannot be loaded as such (the body insists on
-    reading it), so it is validated without ``gains_file`` and the path kept aside.
-    """
-    import yaml
-
+    """The robot config and the gains file it names (resolved; it need not exist yet)."""
     from marabunta import config
 
-    p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError):
-        config.load(path)  # the loader's one-line error for an unreadable file or bad YAML
-        raise
-    body = data.get("body") if isinstance(data, dict) else None
-    settings = body.get("settings") if isinstance(body, dict) else None
-    if not isinstance(body, dict) or body.get("backend") != "ebot":
-        cfg = config.from_mapping(data, source=path, base_dir=p.resolve().parent)
-        raise ConfigError(
-            path, "body.backend", f"tune drives an ebot body, got {cfg.body.backend!r}"
-        )
-    gains = settings.get("gains_file") if isinstance(settings, dict) else None
-    if not isinstance(gains, str) or not gains:
-        config.from_mapping(data, source=path, base_dir=p.resolve().parent)  # other errors first
+    cfg = config.load(path)
+    if cfg.body.backend != "ebot":
+        raise ConfigError(path, "body.backend", f"tune drives an ebot body, got {cfg.body.backend!r}")
+    gains = cfg.body_options.gains_file
+    if not gains:
         raise ConfigError(
             path, GAINS_KEY, "must name the file tune writes the gains to (e.g. gains.yaml)"
         )
-    gains_path = Path(gains).expanduser()
-    if not gains_path.is_absolute():
-        gains_path = p.resolve().parent / gains_path
-    if not gains_path.exists():
-        settings = {k: v for k, v in settings.items() if k != "gains_file"}
-        data = {**data, "body": {**body, "settings": settings}}
-    return config.from_mapping(data, source=path, base_dir=p.resolve().parent), gains_path
+    return cfg, Path(gains)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:

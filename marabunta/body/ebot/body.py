@@ -314,7 +314,10 @@ class EbotBody(Body):
         """Send (v, ω) as wheel fractions (rotation first); the caller holds the lock."""
         o = self.options
         u_l, u_r = protocol.wheel_fractions(speed, omega, o.wheel_base, o.top_speed)
-        self._wheel_speeds = (u_r * o.top_speed, u_l * o.top_speed)
+        # the localiser predicts with what the firmware applies: the command's whole codes
+        code_l, code_r = (int(c) for c in protocol.wheels(u_l, u_r)[2:].split(b";"))
+        q_l, q_r = protocol.decode_wheels(code_l), protocol.decode_wheels(code_r)
+        self._wheel_speeds = (q_r * o.top_speed, q_l * o.top_speed)
         self.driver.wheels(u_l, u_r)
         self._counts["wheel_commands"] += 1
 
