@@ -63,7 +63,8 @@ def load_for_tuning(path: str) -> tuple[Any, Path]:
 
     cfg = config.load(path)
     if cfg.body.backend != "ebot":
-        raise ConfigError(path, "body.backend", f"tune drives an ebot body, got {cfg.body.backend!r}")
+        got = cfg.body.backend
+        raise ConfigError(path, "body.backend", f"tune drives an ebot body, got {got!r}")
     gains = cfg.body_options.gains_file
     if not gains:
         raise ConfigError(
