@@ -1,0 +1,104 @@
+"""``marabunta tune`` as a user runs it: on the shipped example config, which starts the
+emulated firmware itself (``emulate: true``), through the real driver over a pty."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import base_config, run_cli
+from heading_model import discrete_crossover
+
+from marabunta import config
+from marabunta.lab.swarm.ebot_firmware import FirmwareOptions
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "marabunta" / "examples" / "ebot-emulated.yaml"
+
+
+def _relay_bounds() -> tuple[tuple[float, float], tuple[float, float]]:
+    """Ku and Tu of the emulator's loop (its documented d, T_s, τ_w), for a link delay of
+    0 to 10 ms on top, widened by the relay method's 10%."""
+    fw = FirmwareOptions()
+    fast = discrete_crossover(fw.wheel_tau, fw.stream_period, fw.latency)
+    slow = discrete_crossover(fw.wheel_tau, fw.stream_period, fw.latency + 0.01)
+    ku = (0.9 * slow[0], 1.1 * fast[0])
+    tu = (0.9 * fast[1], 1.1 * slow[1])
+    return ku, tu
+
+
+@pytest.mark.slow
+def test_tune_the_example_twice_json_gains_file_backup(tmp_path: Path) -> None:
+    cfg_path = tmp_path / "ebot-emulated.yaml"
+    shutil.copy(EXAMPLE, cfg_path)
+    original = cfg_path.read_bytes()
+    gains = tmp_path / "ebot-gains.yaml"
+    assert not gains.exists()
+
+    proc = run_cli("tune", "--config", str(cfg_path), "--json", cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 1
+    first = json.loads(lines[0])
+    assert set(first) == {"Ku", "Tu", "Kp", "Ti", "Td"}
+    (ku_lo, ku_hi), (tu_lo, tu_hi) = _relay_bounds()
+    assert ku_lo < first["Ku"] < ku_hi
+    assert tu_lo < first["Tu"] < tu_hi
+    assert first["Kp"] == pytest.approx(0.6 * first["Ku"])
+    assert first["Ti"] == pytest.approx(first["Tu"] / 2)
+    assert first["Td"] == pytest.approx(first["Tu"] / 8)
+    written = yaml.safe_load(gains.read_text())
+    assert written["kp"] == pytest.approx(first["Kp"], abs=1e-5)
+    assert written["ti"] == pytest.approx(first["Ti"], abs=1e-5)
+    assert written["td"] == pytest.approx(first["Td"], abs=1e-5)
+    assert cfg_path.read_bytes() == original  # the user's commented config is untouched
+
+    # the runtime's body reads these gains: the loader's options give them to EbotBody
+    loaded = config.load(cfg_path)
+    assert loaded.body_options.gains() == pytest.approx(
+        (written["kp"], written["ti"], written["td"])
+    )
+
+    # a second run keeps the first gains file as .bak and prints the human report
+    proc = run_cli("tune", "--config", str(cfg_path), cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    backup = tmp_path / "ebot-gains.yaml.bak"
+    assert yaml.safe_load(backup.read_text()) == written
+    out = proc.stdout
+    assert "Ku = " in out and "Tu = " in out and "Ziegler–Nichols PID: Kp = " in out
+    assert "relay |" in out  # the sketch of the last cycles
+    assert f"wrote {gains}" in out and "previous kept as ebot-gains.yaml.bak" in out
+    second = yaml.safe_load(gains.read_text())
+    assert second["Ku"] == pytest.approx(first["Ku"], rel=0.1)
+    assert cfg_path.read_bytes() == original
+
+
+def test_tune_needs_an_ebot_body_and_a_gains_file(write_config) -> None:
+    sim = write_config(base_config(), "sim.yaml")
+    proc = run_cli("tune", "--config", str(sim))
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert "sim.yaml: body.backend: tune drives an ebot body, got 'sim'" in proc.stderr
+    bare = write_config(
+        base_config(body={"backend": "ebot", "settings": {"emulate": True}}), "bare.yaml"
+    )
+    proc = run_cli("tune", "--config", str(bare))
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+    assert "bare.yaml: body.settings.gains_file: must name the file tune writes" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["--amplitude", "0"], "--amplitude must be a positive turn rate"),
+        (["--hysteresis", "-1"], "--hysteresis must be >= 0 degrees"),
+        (["--cycles", "1"], "--cycles must be at least 2"),
+        (["--max-time", "nan"], "--max-time must be positive"),
+    ],
+)
+def test_bad_arguments_are_one_line(args: list[str], match: str) -> None:
+    proc = run_cli("tune", "--config", str(EXAMPLE), *args)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and match in proc.stderr
