@@ -26,7 +26,7 @@ pytestmark = pytest.mark.slow
 SPEEDUP = 1.0  # real time: a stall of the test process cannot trip the 0.5 s dead-man
 # The heading error is dominated by the start-up bias estimate: 20 stationary samples of
 # the gyro's 0.3 °/s noise leave σ_b = 0.067 °/s, a drift of 0.07 rad a minute at 1σ
-# (measured: RMSE 0.01–0.03 rad, final position error 1.5–3 cm over 4.8 m).  Bounds at
+# (measured: RMSE 0.013–0.032 rad, final position error 2.3–2.8 cm over 4.8 m).  Bounds at
 # about 2.5σ of that drift:
 HEADING_RMSE = 0.08  # rad
 HEADING_MAX = 0.15  # rad

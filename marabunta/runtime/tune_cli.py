@@ -70,7 +70,15 @@ def load_for_tuning(path: str) -> tuple[Any, Path]:
         raise ConfigError(
             path, GAINS_KEY, "must name the file tune writes the gains to (e.g. gains.yaml)"
         )
-    return cfg, Path(gains)
+    gains_path = Path(gains).resolve()
+    if config.PACKAGE_DIR in gains_path.parents:
+        raise ConfigError(
+            path,
+            GAINS_KEY,
+            f"resolves to {gains_path}, inside the marabunta package; copy the example out "
+            f"first (cp {path} robot.yaml)",
+        )
+    return cfg, gains_path
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
