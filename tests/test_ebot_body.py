@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -192,16 +194,19 @@ def _ebot_config(write_config, **settings) -> Path:
 
 
 @pytest.mark.slow
-def test_run_on_a_missing_port_is_one_line_exit_75(write_config, tmp_path) -> None:
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_a_missing_port_is_one_line_exit_75(write_config, tmp_path, command: str) -> None:
     path = _ebot_config(write_config, port=str(tmp_path / "rfcomm0"))
-    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    extra = ["--duration", "1"] if command == "run" else []
+    proc = run_cli(command, "--config", str(path), *extra)
     assert proc.returncode == 75, proc.stderr
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert "rfcomm0 cannot be opened: No such file or directory" in proc.stderr
 
 
 @pytest.mark.slow
-def test_run_on_a_silent_emulator_fails_within_the_handshake_limit(write_config) -> None:
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_a_silent_emulator_fails_within_the_handshake_limit(write_config, command: str) -> None:
     path = _ebot_config(
         write_config,
         emulate=True,
@@ -209,8 +214,9 @@ def test_run_on_a_silent_emulator_fails_within_the_handshake_limit(write_config)
         handshake_interval=0.5,
         handshake_attempts=4,
     )
+    extra = ["--duration", "1"] if command == "run" else []
     t0 = time.monotonic()
-    proc = run_cli("run", "--config", str(path), "--duration", "1")
+    proc = run_cli(command, "--config", str(path), *extra)
     elapsed = time.monotonic() - t0
     assert proc.returncode == 75, proc.stderr
     assert proc.stderr.count("\n") == 1
@@ -246,3 +252,18 @@ def test_the_shipped_example_checks(tmp_path: Path) -> None:
     assert "body ebot" in proc.stdout
     opts = config.load(cfg).body_options
     assert opts.emulate and opts.gains() == (3.0, 11.0, 0.01)  # not tuned yet
+
+
+def test_filterpy_loads_only_with_the_ebot_body() -> None:
+    code = (
+        "import sys, marabunta.body.ebot.driver, marabunta.body.ebot.protocol\n"
+        "from marabunta.body import get_body\n"
+        "get_body('sim')\n"
+        "bad = [m for m in ('filterpy', 'scipy') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+        "get_body('ebot')\n"
+        "assert 'filterpy' in sys.modules\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
