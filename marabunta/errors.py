@@ -9,7 +9,9 @@ need to catch these::
     ├── UserError                  a mistake the user can fix; the CLI exits 2, no traceback
     │   ├── ConfigError            a robot/swarm config file is wrong (names file and key path)
     │   ├── UsageError             a command-line argument is wrong
-    │   └── DependencyError        an optional dependency needed by a chosen backend is missing
+    │   ├── DependencyError        an optional dependency needed by a chosen backend is missing
+    │   └── DeviceMismatch         a device answers but cannot serve as configured (radio payload
+    │                              too small, wrong API mode or firmware)
     ├── RetryableError             a start-up failure a restart may fix; the CLI exits 75
     │   └── DeviceUnavailable      a port in use, a serial device or radio not there (yet)
     ├── CommsError                 a comms backend failed to open, send or receive
@@ -62,6 +64,10 @@ class UsageError(UserError):
 
 class DependencyError(UserError):
     """An optional dependency required by the selected backend is not installed."""
+
+
+class DeviceMismatch(UserError):
+    """A device is there and answers, but cannot work as configured (restarting cannot help)."""
 
 
 class RetryableError(MarabuntaError):

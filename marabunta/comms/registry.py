@@ -22,6 +22,7 @@ COMMS: Registry[Bus] = Registry(
     {
         "udp": "marabunta.comms.udp:UdpBus",
         "virtual": "marabunta.comms.virtual:VirtualBus",
+        "xbee": "marabunta.comms.xbee:XBeeBus",
     },
     OPTIONS_PATH,
 )

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "swarm",
-        help="run a mock swarm of robot processes over loopback UDP",
+        help="run a mock swarm of robot processes over loopback UDP or emulated XBee radios",
         description="Start N robot processes (robot 0 leads), then print the collective response.",
     )
     s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
@@ -42,6 +42,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
     s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument(
+        "--comms",
+        choices=["udp", "xbee"],
+        default="udp",
+        help="udp: loopback multicast; xbee: digi-xbee over emulated radio modules on ptys",
+    )
+    s.add_argument(
+        "--xbee-baud",
+        type=int,
+        default=None,
+        metavar="BAUD",
+        help="xbee: serial rate of every module (default 115200)",
+    )
+    s.add_argument(
+        "--xbee-loss",
+        type=float,
+        default=None,
+        metavar="P",
+        help="xbee: probability that a receiver misses a frame (seeded; default 0)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -80,9 +100,25 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         settle=args.settle,
         speedup=args.speedup,
         seed=args.seed,
+        backend=args.comms,
+        radio=_radio_settings(args),
     )
     spec.check()
     return spec
+
+
+def _radio_settings(args: argparse.Namespace) -> dict[str, float]:
+    """The emulator settings the command line asks for (xbee only)."""
+    radio: dict[str, float] = {}
+    if args.xbee_baud is not None:
+        radio["baud"] = args.xbee_baud
+    if args.xbee_loss is not None:
+        radio["loss"] = args.xbee_loss
+    if radio and args.comms != "xbee":
+        from marabunta.errors import UsageError
+
+        raise UsageError("--xbee-baud and --xbee-loss need --comms xbee")
+    return radio
 
 
 def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
@@ -92,7 +128,8 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     spec = _swarm_spec(args, out, k, frequency)
     if not args.json:
         print(
-            f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
+            f"mock swarm: {spec.robots} robots (leader 0) over {spec.backend}, ring k = {spec.k}, "
+            f"leader "
             f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
             f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
             file=sys.stderr,

@@ -1,4 +1,4 @@
-"""The mock swarm: N ``marabunta run`` processes on one machine, talking over loopback UDP.
+"""The mock swarm: N ``marabunta run`` processes on one machine, over loopback UDP or radios.
 
 Robot 0 is the leader.  The launcher writes one YAML config per robot and a
 fresh swarm key into the output folder, starts every robot as its own OS
@@ -6,14 +6,22 @@ process on the ``marabunta run`` code path with a shared clock origin and
 speed-up, shows progress, and afterwards reads the logs back for the
 collective response.  Only the body is simulated.
 
+With ``backend="xbee"`` the launcher also hosts an XBee emulator
+(:mod:`marabunta.lab.swarm.xbee_radio`): one virtual module per robot on its own
+pty, and each robot process opens its port with the real digi-xbee code.  The
+emulated links run on the swarm's clock (``time_scale`` = speed-up), so an
+accelerated run sees the serial and air capacity of a real-time one.
+
 Layout of ``out``::
 
     swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.jsonl
-    logs/<run_id>/robot-<id>.stderr  response.json  headings.png
+    logs/<run_id>/robot-<id>.stderr  logs/<run_id>/radio.json  radio/xbee<id>
+    response.json  headings.png
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -35,6 +43,14 @@ from marabunta.errors import SwarmError, UsageError
 
 log = logging.getLogger(__name__)
 
+XBEE_BAUD = 115200
+"""Serial rate of the emulated radios unless ``radio["baud"]`` says otherwise."""
+_MODULE_KEYS = frozenset(
+    ("protocol", "api_mode", "baud", "max_payload", "multi_transmit", "status_delay",
+     "answer_delay", "serial_buffer", "tx_buffer")
+)  # fmt: skip
+_CHANNEL_KEYS = frozenset(("loss", "latency", "seed"))
+
 
 @dataclass
 class SwarmSpec:
@@ -53,6 +69,9 @@ class SwarmSpec:
     backend: str = "udp"
     comms_settings: dict[str, Any] = field(default_factory=dict)
     body_settings: dict[str, Any] = field(default_factory=dict)
+    radio: dict[str, Any] = field(default_factory=dict)
+    """xbee only: emulator settings, ``ModuleConfig`` and ``ChannelConfig`` fields
+    (``baud``, ``loss``, ``latency``, ``status_delay``, ...)."""
     seed: int = 0
     run_id: str = ""
 
@@ -70,6 +89,14 @@ class SwarmSpec:
             raise UsageError(f"--speedup must be in (0, 1000], got {self.speedup}")
         if self.settle < 0:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
+        if self.backend not in ("udp", "xbee"):
+            raise UsageError(f"--comms must be udp or xbee, got {self.backend!r}")
+        loss = self.radio.get("loss", 0.0)
+        if not 0.0 <= loss <= 1.0:
+            raise UsageError(f"--xbee-loss must be in [0, 1], got {loss}")
+        baud = self.radio.get("baud", XBEE_BAUD)
+        if not 1200 <= baud <= 1_000_000:
+            raise UsageError(f"--xbee-baud must be from 1200 to 1000000, got {baud}")
 
     @property
     def duration(self) -> float:
@@ -104,6 +131,7 @@ class Swarm:
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
+        self.radios: Any = None  # the XBee emulator of an xbee run
 
     @property
     def log_dir(self) -> Path:
@@ -122,11 +150,62 @@ class Swarm:
             spec.comms_settings.setdefault(
                 "group", f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
             )
+        elif spec.backend == "xbee" and self.radios is None:
+            self._start_radios()
         for rid in range(spec.robots):
             path = self.out / "configs" / f"robot-{rid}.yaml"
-            config_mod.dump(robot_config(spec, rid), path)
+            cfg = robot_config(spec, rid)
+            if self.radios is not None:
+                cfg["comms"]["settings"].setdefault("port", self.radios.path(rid))
+            config_mod.dump(cfg, path)
             config_mod.load(path)  # fail here, with the file named, not in 11 processes
             self.config_paths[rid] = path
+
+    def _start_radios(self) -> None:
+        """Host one emulated XBee module per robot, on the swarm's clock."""
+        from marabunta.lab.swarm.xbee_radio import ChannelConfig, ModuleConfig, XBeeEmulator
+
+        spec = self.spec
+        unknown = set(spec.radio) - _MODULE_KEYS - _CHANNEL_KEYS
+        if unknown:
+            raise UsageError(f"unknown radio setting(s): {', '.join(sorted(unknown))}")
+        module = ModuleConfig(
+            **{"baud": XBEE_BAUD, **{k: v for k, v in spec.radio.items() if k in _MODULE_KEYS}}
+        )
+        channel = ChannelConfig(
+            time_scale=spec.speedup,
+            **{"seed": spec.seed, **{k: v for k, v in spec.radio.items() if k in _CHANNEL_KEYS}},
+        )
+        settings = spec.comms_settings
+        settings.setdefault("baud", module.baud)
+        settings.setdefault("api_mode", module.api_mode)
+        settings.setdefault("protocol", module.protocol)
+        settings.setdefault("swarm_size", spec.robots)
+        settings.setdefault("send_rate", 1.0 / spec.period)  # on the swarm's clock, as the links
+        self.radios = XBeeEmulator(
+            spec.robots, module, channel, directory=self.out / "radio"
+        ).start()
+
+    def close(self) -> None:
+        """Stop the emulated radios (after the robots have closed their ports)."""
+        if self.radios is not None:
+            self.radios.stop()
+            self.radios = None
+
+    def radio_report(self) -> dict[str, Any]:
+        """Counters of every emulated module and the channel's air time."""
+        radios = self.radios
+        if radios is None:
+            return {}
+        modules = {str(i): radios.stats(i) for i in range(len(radios.modules))}
+        protocol = radios.modules[0].config.protocol if radios.modules else "digimesh"
+        return {
+            "modules": modules,
+            "air_time_s": radios.air_time_used(protocol),
+            "transmissions": radios.air_stats["transmissions"],
+            "config": dataclasses.asdict(radios.modules[0].config) if radios.modules else {},
+            "channel": dataclasses.asdict(radios.channel),
+        }
 
     def start(self, ready_timeout: float = 120.0) -> None:
         """Start every robot process, wait until all are ready, then give them one clock origin.
@@ -166,8 +245,9 @@ class Swarm:
             if line.strip() != b"ready":
                 self.terminate()
                 raise SwarmError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
-        # a moment for every robot to open its bus and body before the origin
-        self.start_at = time.time() + 0.5
+        # a moment for every robot to open its bus and body before the origin (a radio
+        # answers about ten AT queries first)
+        self.start_at = time.time() + (0.5 if spec.backend == "udp" else 2.0 + 0.1 * spec.robots)
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
@@ -246,11 +326,15 @@ class Swarm:
             "settle": spec.settle,
             "speedup": spec.speedup,
             "seed": spec.seed,
+            "comms": spec.backend,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
         }
         path = self.log_dir / "run.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
+        if self.radios is not None:
+            report = self.radio_report()
+            (self.log_dir / "radio.json").write_text(json.dumps(report, indent=2) + "\n")
         return path
 
     def window(self) -> tuple[float, float]:
@@ -266,14 +350,17 @@ def run_swarm(
     from marabunta.lab.analysis.experiment import load_run, response
 
     swarm = Swarm(spec)
-    swarm.prepare()
-    swarm.start()
     try:
-        swarm.wait(progress)
-    except BaseException:
-        swarm.terminate()
-        raise
-    t0, t1 = swarm.window()
-    swarm.write_manifest()
+        swarm.prepare()
+        swarm.start()
+        try:
+            swarm.wait(progress)
+        except BaseException:
+            swarm.terminate()
+            raise
+        t0, t1 = swarm.window()
+        swarm.write_manifest()
+    finally:
+        swarm.close()
     run = load_run(swarm.log_dir)
     return swarm, run, response(run, t0, t1)
