@@ -505,6 +505,10 @@ class XBeeBus(Bus):
             try:
                 device.open()
             except exc.InvalidOperatingModeException as err:
+                if device.operating_mode == lib.OperatingMode.UNKNOWN:  # silent in every mode
+                    raise DeviceUnavailable(
+                        f"{where}: no answer at {opts.baud} baud; check power, BD and AP ({err})"
+                    ) from err
                 raise DeviceMismatch(
                     f"{where} is not in API mode ({err}); set AP={opts.api_mode}"
                 ) from err
