@@ -57,7 +57,7 @@ def test_importing_comms_imports_no_backend_or_optional_library() -> None:
 
 
 def test_builtin_backends() -> None:
-    assert names() == ["udp", "virtual"]
+    assert names() == ["udp", "virtual", "xbee"]
     assert BACKENDS["udp"] == "marabunta.comms.udp:UdpBus"
     from marabunta.comms.udp import UdpBus, UdpOptions
     from marabunta.comms.virtual import VirtualBus, VirtualOptions
@@ -69,7 +69,7 @@ def test_builtin_backends() -> None:
 def test_unknown_backend_message() -> None:
     with pytest.raises(UsageError) as info:
         get_backend("x")
-    assert str(info.value) == "unknown comms backend 'x' (known: udp, virtual)"
+    assert str(info.value) == "unknown comms backend 'x' (known: udp, virtual, xbee)"
     with pytest.raises(UsageError, match="unknown comms backend 'x'"):
         open_bus("x", 1)
 

@@ -248,7 +248,7 @@ def test_payload_above_np_raises_and_oversized_module_limit_is_refused(lab: Lab)
     bus = lab.bus(1, emu.path(0))
     with pytest.raises(CommsError, match="74 bytes exceed the radio's maximum payload NP=73"):
         bus.send(bytes(74))
-    with pytest.raises(DeviceMismatch, match="carries at most 39 bytes per frame .NP., a state"):
+    with pytest.raises(DeviceMismatch, match=r"carries at most 39 bytes per frame \(NP\), a state"):
         lab.bus(2, emu.path(1))
     # the refused start-up closed the port: another process can open it
     probe = lab.device(emu.path(1))
@@ -257,9 +257,7 @@ def test_payload_above_np_raises_and_oversized_module_limit_is_refused(lab: Lab)
 
 def test_np_too_small_stops_marabunta_run_with_one_line(lab: Lab, write_config) -> None:
     emu = lab.radios(1, ModuleConfig(max_payload=32))
-    path = write_config(
-        base_config(comms={"backend": "xbee", "settings": {"port": emu.path(0)}})
-    )
+    path = write_config(base_config(comms={"backend": "xbee", "settings": {"port": emu.path(0)}}))
     proc = run_cli("run", "--config", str(path), "--duration", "1", cwd=path.parent)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -278,7 +276,7 @@ def test_missing_port_exits_75_with_one_line(write_config, tmp_path: Path) -> No
 
 def test_wrong_api_mode_or_a_silent_module_is_refused_and_the_port_stays_usable(lab: Lab) -> None:
     emu = lab.radios(modules=[ModuleConfig(api_mode=1), ModuleConfig(mute=True)])
-    with pytest.raises(DeviceMismatch, match="is in API mode 1, comms.settings.api_mode is 2"):
+    with pytest.raises(DeviceMismatch, match=r"is in API mode 1, comms\.settings\.api_mode is 2"):
         lab.bus(1, emu.path(0))
     assert lab.bus(1, emu.path(0), api_mode=1).info.api_mode == 1  # not left locked
     with pytest.raises(DeviceUnavailable, match="no answer at 115200 baud"):
@@ -411,7 +409,7 @@ def _run_swarm_in_process(lab: Lab, baud: int, caplog) -> tuple[list[XBeeBus], o
         ]
     senders = [StateSender(KEY, rid, epoch=1) for rid in range(11)]
     for tick in range(30):
-        for bus, sender in zip(buses, senders):
+        for bus, sender in zip(buses, senders, strict=True):
             bus.send(sender.next(0.0, 0.0, 0.0, tick))
         time.sleep(0.1)
     time.sleep(1.0)

@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import pytest
 import serial
 from digi.xbee.devices import DigiMeshDevice, Raw802Device, RemoteXBeeDevice
-from digi.xbee.exception import TimeoutException, TransmitException
+from digi.xbee.exception import TimeoutException, TransmitException, XBeeException
 from digi.xbee.models.address import XBee64BitAddress
 from digi.xbee.models.protocol import XBeeProtocol
 from digi.xbee.models.status import TransmitStatus
@@ -27,7 +27,9 @@ from marabunta.lab.swarm.xbee_radio import (
 )
 
 # Frames printed in Digi's XBee user guides (start delimiter to checksum).
-DIGI_TX_BROADCAST = "7E 00 19 10 01 00 00 00 00 00 00 FF FF FF FE 00 00 48 65 6C 6C 6F 20 58 42 65 65 21 5A"
+DIGI_TX_BROADCAST = (
+    "7E 00 19 10 01 00 00 00 00 00 00 FF FF FF FE 00 00 48 65 6C 6C 6F 20 58 42 65 65 21 5A"
+)
 DIGI_RX_UNICAST = "7E 00 12 90 00 13 A2 00 41 AE B5 4E FF FE C1 54 78 44 61 74 61 C4"
 DIGI_TX_STATUS = "7E 00 07 8B 47 FF FE 00 00 02 2E"
 DIGI_ESCAPE_RAW = "7E 00 02 23 11 CB"  # the guides' escaping example: 0x11 becomes 7D 31
@@ -121,7 +123,7 @@ def test_digi_xbee_opens_and_reads_address_node_id_and_payload_limit(lab: Lab) -
 def test_a_wrong_protocol_is_refused_by_the_library(lab: Lab) -> None:
     emu = lab.radios(1, ModuleConfig(protocol="802.15.4"))
     device = DigiMeshDevice(emu.path(0), 115200)
-    with pytest.raises(Exception, match="(?i)protocol"):
+    with pytest.raises(XBeeException, match=r"(?i)protocol"):
         device.open()
     device.close()
 
@@ -141,7 +143,9 @@ def test_broadcast_reaches_every_other_module_with_the_right_source(lab: Lab) ->
     assert wait_for(lambda: all(len(h) == 3 for h in heard.values()))
     for i, got in heard.items():
         expected = {
-            (f"{emu.modules[j].address:016X}", f"from {j}".encode(), True) for j in range(4) if j != i
+            (f"{emu.modules[j].address:016X}", f"from {j}".encode(), True)
+            for j in range(4)
+            if j != i
         }
         assert set(got) == expected
 
@@ -154,9 +158,7 @@ def test_unicast_reaches_only_its_destination(lab: Lab) -> None:
         devices[i].add_data_received_callback(
             lambda m, i=i: heard[i].append((bytes(m.data), m.is_broadcast))
         )
-    dest = RemoteXBeeDevice(
-        devices[0], XBee64BitAddress(emu.modules[2].address.to_bytes(8, "big"))
-    )
+    dest = RemoteXBeeDevice(devices[0], XBee64BitAddress(emu.modules[2].address.to_bytes(8, "big")))
     devices[0].send_data(dest, b"just for 2")  # raises unless the status is Success
     assert wait_for(lambda: heard[2] == [(b"just for 2", False)])
     time.sleep(0.2)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import contextlib
 import dataclasses
 import errno
 import logging
@@ -224,7 +225,8 @@ class XBeeOptions:
             )
         if not 0 <= self.broadcast_radius <= 32:
             raise Invalid(
-                "broadcast_radius", f"must be 0..32 (1 = no re-flood), got {self.broadcast_radius!r}"
+                "broadcast_radius",
+                f"must be 0..32 (1 = no re-flood), got {self.broadcast_radius!r}",
             )
         if self.protocol == "802.15.4" and self.broadcast_radius not in (0, 1):
             raise Invalid("broadcast_radius", "802.15.4 has no mesh: leave it at 1")
@@ -497,7 +499,8 @@ class XBeeBus(Bus):
             stats=self.stats,
             on_lost=self._mark_lost,
         )
-        kind = lib.devices.DigiMeshDevice if opts.protocol == "digimesh" else lib.devices.Raw802Device
+        devices = lib.devices
+        kind = devices.DigiMeshDevice if opts.protocol == "digimesh" else devices.Raw802Device
         device = kind(comm_iface=port, _sync_ops_timeout=opts.timeout)
         where = f"radio on {opts.port}"
         exc = lib.exception
@@ -576,7 +579,7 @@ class XBeeBus(Bus):
     def _check_load(self) -> LinkLoad | None:
         opts, info = self.options, self.info
         if opts.swarm_size is None or opts.send_rate is None:
-            log.info("robot %d: radio load check skipped (set swarm_size and send_rate)", self.robot_id)
+            log.info("robot %d: no radio load check (set swarm_size, send_rate)", self.robot_id)
             return None
         load = link_load(
             opts.swarm_size,
@@ -699,7 +702,9 @@ class XBeeBus(Bus):
                 self._device, self._port, self.info = device, port, info
                 self._lost = None
             self.stats["reconnects"] += 1
-            log.warning("robot %d: radio on %s is back (%s)", self.robot_id, opts.port, info.address)
+            log.warning(
+                "robot %d: radio on %s is back (%s)", self.robot_id, opts.port, info.address
+            )
             return
 
     # -- receiving -----------------------------------------------------------------------------
@@ -763,10 +768,8 @@ class XBeeBus(Bus):
             self._tx_cond.notify_all()
         port = self._port
         if port is not None:  # a write blocked on a full serial line returns at once
-            try:
+            with contextlib.suppress(OSError, AttributeError, TypeError, ValueError):
                 port.cancel_write()
-            except (OSError, AttributeError, TypeError, ValueError):
-                pass
         self._sender.join(timeout=self.options.timeout + 5.0)
         with self._tx_cond:
             device = self._device

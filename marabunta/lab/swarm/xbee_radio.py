@@ -600,7 +600,14 @@ class XBeeEmulator:
     # -- the air ------------------------------------------------------------------------------
 
     def _transmit(
-        self, m: Module, fid: int, dest: int, radius: int, payload: bytes, status_type: int, now: float
+        self,
+        m: Module,
+        fid: int,
+        dest: int,
+        radius: int,
+        payload: bytes,
+        status_type: int,
+        now: float,
     ) -> None:
         cfg, scale = m.config, self.channel.time_scale
         m.stats["tx_requests"] += 1
@@ -632,7 +639,14 @@ class XBeeEmulator:
             return self._air_busy[protocol] * self.channel.time_scale
 
     def _deliver(
-        self, m: Module, fid: int, dest: int, radius: int, payload: bytes, status_type: int, t: float
+        self,
+        m: Module,
+        fid: int,
+        dest: int,
+        radius: int,
+        payload: bytes,
+        status_type: int,
+        t: float,
     ) -> None:
         ch, proto = self.channel, m.config.protocol
         peers = [p for p in self.modules if p is not m and p.plugged and p.config.protocol == proto]

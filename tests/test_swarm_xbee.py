@@ -1,0 +1,95 @@
+"""The mock swarm over emulated XBee radios: every robot process runs digi-xbee on its own pty."""
+
+from __future__ import annotations
+
+import collections
+import json
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from marabunta.lab.swarm.launcher import SwarmSpec, run_swarm
+from marabunta.logs.jsonl import read_records
+
+pytestmark = pytest.mark.slow
+
+
+def radio_report(swarm) -> dict:
+    return json.loads((swarm.log_dir / "radio.json").read_text())
+
+
+def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: Path) -> None:
+    runs = {}
+    for name, frequency, periods in (("slow", 0.02, 1), ("fast", 0.1, 2)):
+        spec = SwarmSpec(
+            out=tmp_path / name,
+            robots=11,
+            k=10,
+            frequency=frequency,
+            periods=periods,
+            settle=10,
+            speedup=3,
+            backend="xbee",
+        )
+        runs[name] = run_swarm(spec)
+    for swarm, run, _resp in runs.values():
+        assert sorted(run.tracks) == list(range(11))
+        report = radio_report(swarm)
+        modules = report["modules"]
+        assert len(modules) == 11 and report["config"]["baud"] == 115200
+        for rid, tr in run.tracks.items():
+            assert tr.header["config"]["comms"]["backend"] == "xbee"
+            bus = tr.footer["bus"]
+            # what this robot's module put on its serial line reached the runtime (but for
+            # frames arriving as it shut down)
+            delivered = modules[str(rid)]["delivered"]
+            assert 0.99 * delivered <= bus["received"] <= delivered
+            assert modules[str(rid)].get("serial_overflow", 0) == 0
+            assert bus["rx_bad_frames"] == 0 and bus["tx_failed"] == 0
+    slow, fast = runs["slow"][2], runs["fast"][2]
+    print(f"H2/N over xbee: slow {slow.H2_over_N:.3f}, fast {fast.H2_over_N:.3f}")
+    assert slow.H2_over_N > 0.8, slow.H_i
+    assert fast.H2_over_N < 0.3
+    assert fast.H2_over_N < slow.H2_over_N / 3
+
+
+def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -> None:
+    spec = SwarmSpec(
+        out=tmp_path,
+        robots=5,
+        k=4,
+        frequency=0.05,
+        periods=1,
+        settle=2,
+        speedup=4,
+        backend="xbee",
+        radio={"loss": 0.2},
+    )
+    swarm, run, _resp = run_swarm(spec)
+    assert all(tr.footer["stop_reason"] == "duration reached" for tr in run.tracks.values())
+    missing = collections.Counter()
+    expected = collections.Counter()
+    for rid in run.tracks:
+        seqs = collections.defaultdict(set)
+        for r in read_records(swarm.log_dir / f"robot-{rid}.jsonl"):
+            if r["type"] == "rx":
+                seqs[r["from"]].add(r["seq"])
+        assert sorted(seqs) == sorted(set(run.tracks) - {rid})
+        for sender, got in seqs.items():
+            span = max(got) - min(got) + 1
+            expected[sender] += span
+            missing[sender] += span - len(got)
+    for sender in run.tracks:
+        # about 4 receivers x 220 frames per sender: the rate is 0.2 within a few percent
+        assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)
+    # the gaps are the frames the emulator dropped on the air (counted there, per receiver)
+    lost = sum(m.get("lost", 0) for m in radio_report(swarm)["modules"].values())
+    gaps = sum(missing.values())
+    assert gaps <= lost <= gaps + 2 * 20  # frames lost before the first or after the last
+
+
+def test_xbee_options_without_xbee_comms_are_a_usage_error(tmp_path: Path) -> None:
+    proc = run_cli("swarm", "--xbee-loss", "0.2", "--out", str(tmp_path))
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "marabunta: error: --xbee-baud and --xbee-loss need --comms xbee"
