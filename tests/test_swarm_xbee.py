@@ -19,9 +19,18 @@ def radio_report(swarm) -> dict:
     return json.loads((swarm.log_dir / "radio.json").read_text())
 
 
+def sequence_gaps(swarm, rid: int) -> dict[int, int]:
+    """Frames missing from each sender between the first and the last heard by ``rid``."""
+    seqs = collections.defaultdict(set)
+    for r in read_records(swarm.log_dir / f"robot-{rid}.jsonl"):
+        if r["type"] == "rx":
+            seqs[r["from"]].add(r["seq"])
+    return {s: max(got) - min(got) + 1 - len(got) for s, got in seqs.items()}
+
+
 def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: Path) -> None:
     runs = {}
-    for name, frequency, periods in (("slow", 0.02, 1), ("fast", 0.1, 2)):
+    for name, frequency, periods in (("slow", 0.01, 1), ("fast", 0.1, 2)):
         spec = SwarmSpec(
             out=tmp_path / name,
             robots=11,
@@ -38,18 +47,21 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
         report = radio_report(swarm)
         modules = report["modules"]
         assert len(modules) == 11 and report["config"]["baud"] == 115200
+        dropped = {rid: tr.footer["bus"]["tx_dropped"] for rid, tr in run.tracks.items()}
         for rid, tr in run.tracks.items():
             assert tr.header["config"]["comms"]["backend"] == "xbee"
             bus = tr.footer["bus"]
-            # what this robot's module put on its serial line reached the runtime (but for
-            # frames arriving as it shut down)
-            delivered = modules[str(rid)]["delivered"]
-            assert 0.99 * delivered <= bus["received"] <= delivered
             assert modules[str(rid)].get("serial_overflow", 0) == 0
             assert bus["rx_bad_frames"] == 0 and bus["tx_failed"] == 0
+            assert bus["tx_confirmed"] > 0.9 * bus["sent"]
+            # every frame sent reached every robot, but those a starved robot's own queue
+            # dropped (the radio at 115200 baud lost none)
+            gaps = sequence_gaps(swarm, rid)
+            assert sorted(gaps) == sorted(set(run.tracks) - {rid})
+            assert all(gaps[s] <= dropped[s] for s in gaps), (gaps, dropped)
     slow, fast = runs["slow"][2], runs["fast"][2]
     print(f"H2/N over xbee: slow {slow.H2_over_N:.3f}, fast {fast.H2_over_N:.3f}")
-    assert slow.H2_over_N > 0.8, slow.H_i
+    assert slow.H2_over_N > 0.85, slow.H_i  # over UDP (tests/test_swarm.py): > 0.9
     assert fast.H2_over_N < 0.3
     assert fast.H2_over_N < slow.H2_over_N / 3
 
@@ -80,6 +92,7 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
             span = max(got) - min(got) + 1
             expected[sender] += span
             missing[sender] += span - len(got)
+    assert all(tr.footer["bus"]["tx_dropped"] == 0 for tr in run.tracks.values())
     for sender in run.tracks:
         # about 4 receivers x 220 frames per sender: the rate is 0.2 within a few percent
         assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)

@@ -17,7 +17,7 @@ Threads, so that a slow radio never stalls the control loop:
   A sender thread writes Transmit Requests to the serial port, inside the TDMA
   slot if one is set, and never waits for the Transmit Status.  (digi-xbee's
   ``send_data_broadcast`` blocks until that status arrives.)  Statuses are
-  counted as they come (``tx_confirmed``, ``tx_failed``).
+  counted as they pass through the framer (``tx_confirmed``, ``tx_failed``).
 * Received frames come through the library's data-received callback into a
   locked queue, stamped with the library's arrival time; ``recv`` takes them.
 
@@ -358,7 +358,7 @@ class _Library:
 
     def __init__(self) -> None:
         from digi.xbee import devices, exception, serial
-        from digi.xbee.models import address, mode, status
+        from digi.xbee.models import address, mode
         from digi.xbee.packets import common, raw
 
         self.devices = devices
@@ -369,7 +369,6 @@ class _Library:
         self.TX64Packet = raw.TX64Packet
         self.BROADCAST_64 = address.XBee64BitAddress.BROADCAST_ADDRESS
         self.UNKNOWN_16 = address.XBee16BitAddress.UNKNOWN_ADDRESS
-        self.SUCCESS = status.TransmitStatus.SUCCESS.code
         self.RadioPort = _make_port_class(serial.XBeeSerialPort, mode.OperatingMode)
 
 
@@ -390,6 +389,19 @@ def _library() -> _Library:
                     f"{missing!r}); install it with: pip install digi-xbee"
                 ) from err
         return _LIBRARY
+
+
+def _count_status(frame: bytes, stats: dict[str, int]) -> None:
+    """Count a Transmit Status (0x8B or 0x89) as it passes: cheaper than a library callback,
+    which costs a thread hand-off for every frame received."""
+    kind = frame[3]
+    if kind == 0x8B and len(frame) >= 11:
+        status = frame[8]
+    elif kind == 0x89 and len(frame) >= 7:
+        status = frame[5]
+    else:
+        return
+    stats["tx_confirmed" if status == 0 else "tx_failed"] += 1
 
 
 def _make_port_class(base: type, operating_mode: Any) -> type:
@@ -420,6 +432,7 @@ def _make_port_class(base: type, operating_mode: Any) -> type:
                 while self._is_reading:
                     frame = framer.pop()
                     if frame is not None:
+                        _count_status(frame, framer.stats)
                         return bytearray(frame)
                     data = self.read(self.in_waiting or 1)
                     if not data:
@@ -465,7 +478,6 @@ class XBeeBus(Bus):
         )
         self._wall = wall
         self._lib = _library()
-        self._stats_lock = threading.Lock()
         self._tx: collections.deque[bytes] = collections.deque()
         self._tx_cond = threading.Condition()
         self._rx: collections.deque[tuple[float, bytes]] = collections.deque()
@@ -532,7 +544,6 @@ class XBeeBus(Bus):
             _close_quietly(device)
             raise
         device.add_data_received_callback(self._on_data)
-        device.add_packet_received_callback(self._on_packet)
         log.info(
             "robot %d: %s: %s NI %r, NP %d, API mode %d",
             self.robot_id,
@@ -724,17 +735,6 @@ class XBeeBus(Bus):
             else:
                 self._rx.append(item)
             self._rx_cond.notify()
-
-    def _on_packet(self, packet: Any) -> None:
-        """digi-xbee's packet callback: count the Transmit Statuses."""
-        status = getattr(packet, "transmit_status", None)
-        if status is None:
-            return
-        key = "tx_confirmed" if status.code == self._lib.SUCCESS else "tx_failed"
-        with self._stats_lock:
-            self.stats[key] += 1
-        if key == "tx_failed":
-            log.debug("robot %d: transmit failed: %s", self.robot_id, status.description)
 
     def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
