@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -305,6 +306,22 @@ def test_garbage_on_the_serial_line_is_counted_and_dropped(lab: Lab) -> None:
     assert rx.stats["rx_bad_frames"] >= 3  # bad checksum, cut short, impossible length
     assert rx.stats["rx_garbage_bytes"] >= 9
     assert rx.connected
+
+
+def test_frames_reach_recv_in_serial_order_whatever_order_callbacks_run(lab: Lab) -> None:
+    # digi-xbee runs data callbacks on a thread pool: simulate the later frame's running first
+    emu = lab.radios(1)
+    bus = lab.bus(1, emu.path(0))
+    p1, p2, p3, p4 = (bytes((i,)) * 40 for i in range(1, 5))
+    for p in (p1, p2, p3, p4):
+        bus._on_serial_data(p)  # what the framer does as each frame comes off the line
+    bus._on_data(SimpleNamespace(data=bytearray(p2), timestamp=2.0))
+    assert bus.recv(0.0) is None  # held: p1 came first on the line
+    bus._on_data(SimpleNamespace(data=bytearray(p1), timestamp=1.0))
+    assert [bus.recv(0.0), bus.recv(0.0)] == [p1, p2]
+    bus._on_data(SimpleNamespace(data=bytearray(p4), timestamp=4.0))  # p3's never comes
+    assert bus.recv_timed(5.0) == (p4, 4.0)  # given up on p3 after RELEASE_HOLD
+    assert bus.stats["rx_unclaimed"] == 1 and bus.recv(0.0) is None
 
 
 def test_a_slow_radio_never_makes_send_wait(lab: Lab) -> None:

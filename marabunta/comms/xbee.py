@@ -20,6 +20,12 @@ Threads, so that a slow radio never stalls the control loop:
   counted as they pass through the framer (``tx_confirmed``, ``tx_failed``).
 * Received frames come through the library's data-received callback into a
   locked queue, stamped with the library's arrival time; ``recv`` takes them.
+  digi-xbee runs callbacks on a pool of 50 threads, so on a busy machine a
+  frame's callback can run after the next frame's: the decoder would then
+  reject the older one as a replay.  The framer therefore notes the order in
+  which data frames came off the serial line, and frames are released to
+  ``recv`` in that order (a frame whose callback never comes is given up after
+  ``RELEASE_HOLD`` seconds and counted in ``rx_unclaimed``).
 
 The radio's addresses are never used for identity: the sender is whoever the
 authenticated frame says it is (see ``codec``).
@@ -37,7 +43,6 @@ unplugged), the bus reports it (a warning and ``disconnects``), drops sends
 
 from __future__ import annotations
 
-import bisect
 import collections
 import contextlib
 import dataclasses
@@ -92,6 +97,11 @@ BITS_PER_SERIAL_BYTE = 10
 """8N1 framing: start bit, 8 data bits, stop bit."""
 MAX_API_FRAME = 512
 """Longest API frame accepted from the module (a payload of NP ≤ 255 plus headers)."""
+RELEASE_HOLD = 0.25
+"""s a received frame may wait for an earlier one whose library callback is late."""
+DATA_OFFSET = {0x90: 15, 0x80: 14, 0x81: 8}
+"""Where the payload starts in a received-data frame (delimiter and length included):
+Receive Packet, RX 64-bit, RX 16-bit."""
 
 
 def air_time(payload: int, protocol: Protocol = "digimesh") -> float:
@@ -391,6 +401,14 @@ def _library() -> _Library:
         return _LIBRARY
 
 
+def data_payload(frame: bytes) -> bytes | None:
+    """The payload of a received-data API frame (as :meth:`ApiFramer.pop` returns it)."""
+    offset = DATA_OFFSET.get(frame[3])
+    if offset is None or len(frame) <= offset + 1:
+        return None
+    return bytes(frame[offset:-1])
+
+
 def _count_status(frame: bytes, stats: dict[str, int]) -> None:
     """Count a Transmit Status (0x8B or 0x89) as it passes: cheaper than a library callback,
     which costs a thread hand-off for every frame received."""
@@ -413,11 +431,13 @@ def _make_port_class(base: type, operating_mode: Any) -> type:
             *args: Any,
             stats: dict[str, int],
             on_lost: Callable[[BaseException], None],
+            on_data: Callable[[bytes], None],
             **kwargs: Any,
         ) -> None:
             super().__init__(*args, **kwargs)
             self._framer = ApiFramer(True, stats)
             self._on_lost = on_lost
+            self._on_data = on_data
             self._failed = threading.Event()
 
         def wait_for_frame(self, mode: Any) -> bytearray | None:
@@ -432,7 +452,11 @@ def _make_port_class(base: type, operating_mode: Any) -> type:
                 while self._is_reading:
                     frame = framer.pop()
                     if frame is not None:
-                        _count_status(frame, framer.stats)
+                        payload = data_payload(frame)
+                        if payload is not None:
+                            self._on_data(payload)  # the order frames came in
+                        else:
+                            _count_status(frame, framer.stats)
                         return bytearray(frame)
                     data = self.read(self.in_waiting or 1)
                     if not data:
@@ -471,6 +495,7 @@ class XBeeBus(Bus):
             tx_confirmed=0,
             tx_failed=0,
             rx_overflow=0,
+            rx_unclaimed=0,
             rx_bad_frames=0,
             rx_garbage_bytes=0,
             disconnects=0,
@@ -480,7 +505,9 @@ class XBeeBus(Bus):
         self._lib = _library()
         self._tx: collections.deque[bytes] = collections.deque()
         self._tx_cond = threading.Condition()
-        self._rx: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._rx: collections.deque[tuple[bytes, float]] = collections.deque()
+        self._expected: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._arrived: dict[bytes, collections.deque[float]] = {}
         self._rx_cond = threading.Condition()
         self._stop = threading.Event()
         self._lost: BaseException | None = None
@@ -510,6 +537,7 @@ class XBeeBus(Bus):
             timeout=0.2,
             stats=self.stats,
             on_lost=self._mark_lost,
+            on_data=self._on_serial_data,
         )
         devices = lib.devices
         kind = devices.DigiMeshDevice if opts.protocol == "digimesh" else devices.Raw802Device
@@ -712,6 +740,8 @@ class XBeeBus(Bus):
                     return
                 self._device, self._port, self.info = device, port, info
                 self._lost = None
+            with self._rx_cond:  # frames of the old port will never be claimed
+                self._release()
             self.stats["reconnects"] += 1
             log.warning(
                 "robot %d: radio on %s is back (%s)", self.robot_id, opts.port, info.address
@@ -720,41 +750,71 @@ class XBeeBus(Bus):
 
     # -- receiving -----------------------------------------------------------------------------
 
+    def _on_serial_data(self, payload: bytes) -> None:
+        """The reader thread saw a data frame: remember its place in the order."""
+        with self._rx_cond:
+            if len(self._expected) >= self.options.rx_queue:
+                self._expected.popleft()
+            self._expected.append((time.monotonic(), payload))
+
     def _on_data(self, message: Any) -> None:
         """digi-xbee's data callback (one of its worker threads): queue the payload."""
-        item = (float(message.timestamp), bytes(message.data))
+        data, stamp = bytes(message.data), float(message.timestamp)
         with self._rx_cond:
             if self._stop.is_set():
                 return
-            if len(self._rx) >= self.options.rx_queue:
-                self._rx.popleft()
-                self.stats["rx_overflow"] += 1
-            # callbacks run on a thread pool and may finish out of order: keep arrival order
-            if self._rx and self._rx[-1][0] > item[0]:
-                bisect.insort(self._rx, item, key=lambda x: x[0])
-            else:
-                self._rx.append(item)
+            if any(p == data for _, p in self._expected):
+                self._arrived.setdefault(data, collections.deque()).append(stamp)
+            else:  # came by a path the framer does not order (or given up on): as it is
+                self._ready(data, stamp)
+            self._release()
             self._rx_cond.notify()
+
+    def _ready(self, data: bytes, stamp: float) -> None:
+        if len(self._rx) >= self.options.rx_queue:
+            self._rx.popleft()
+            self.stats["rx_overflow"] += 1
+        self._rx.append((data, stamp))
+
+    def _release(self) -> None:
+        """Move frames whose callbacks came to the ready queue, in serial-line order."""
+        expected, arrived = self._expected, self._arrived
+        now = time.monotonic()
+        while expected:
+            seen, payload = expected[0]
+            stamps = arrived.get(payload)
+            if stamps:
+                stamp = stamps.popleft()
+                if not stamps:
+                    del arrived[payload]
+                self._ready(payload, stamp)
+            elif now - seen > RELEASE_HOLD:  # the library dropped it: stop waiting
+                self.stats["rx_unclaimed"] += 1
+            else:
+                break
+            expected.popleft()
 
     def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
         with self._rx_cond:
             while True:
                 self._require_open()
+                if self._expected:
+                    self._release()
                 if self._rx:
-                    stamp, data = self._rx.popleft()
-                    return data, stamp
+                    return self._rx.popleft()
                 if deadline is None:
-                    self._rx_cond.wait()
+                    self._rx_cond.wait(RELEASE_HOLD if self._expected else None)
                     continue
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
-                self._rx_cond.wait(remaining)
+                self._rx_cond.wait(min(remaining, RELEASE_HOLD) if self._expected else remaining)
 
     def pending(self) -> int:
-        """Frames waiting for :meth:`recv`."""
+        """Frames ready for :meth:`recv`."""
         with self._rx_cond:
+            self._release()
             return len(self._rx)
 
     @property
