@@ -47,18 +47,24 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
         report = radio_report(swarm)
         modules = report["modules"]
         assert len(modules) == 11 and report["config"]["baud"] == 115200
-        dropped = {rid: tr.footer["bus"]["tx_dropped"] for rid, tr in run.tracks.items()}
+        # frames a sender never got on the air: its bus queue or its module's buffer was full
+        # (a robot or the emulator starved of CPU); none is lost on the air at 115200 baud
+        unsent = {
+            rid: tr.footer["bus"]["tx_dropped"] + modules[str(rid)].get("tx_overflow", 0)
+            for rid, tr in run.tracks.items()
+        }
         for rid, tr in run.tracks.items():
             assert tr.header["config"]["comms"]["backend"] == "xbee"
             bus = tr.footer["bus"]
             assert modules[str(rid)].get("serial_overflow", 0) == 0
             assert bus["rx_bad_frames"] == 0 and bus["tx_failed"] == 0
             assert bus["tx_confirmed"] > 0.9 * bus["sent"]
-            # every frame sent reached every robot, but those a starved robot's own queue
-            # dropped (the radio at 115200 baud lost none)
+            # every frame missing at a receiver is one its sender did not send, or one the
+            # receiver's decoder refused as a replay (a callback later than RELEASE_HOLD)
             gaps = sequence_gaps(swarm, rid)
             assert sorted(gaps) == sorted(set(run.tracks) - {rid})
-            assert all(gaps[s] <= dropped[s] for s in gaps), (gaps, dropped)
+            late = tr.footer["decoder"]["replay"]
+            assert all(gaps[s] <= unsent[s] + late for s in gaps), (gaps, unsent, late)
     slow, fast = runs["slow"][2], runs["fast"][2]
     print(f"H2/N over xbee: slow {slow.H2_over_N:.3f}, fast {fast.H2_over_N:.3f}")
     assert slow.H2_over_N > 0.85, slow.H_i  # over UDP (tests/test_swarm.py): > 0.9

@@ -97,7 +97,7 @@ BITS_PER_SERIAL_BYTE = 10
 """8N1 framing: start bit, 8 data bits, stop bit."""
 MAX_API_FRAME = 512
 """Longest API frame accepted from the module (a payload of NP ≤ 255 plus headers)."""
-RELEASE_HOLD = 0.25
+RELEASE_HOLD = 1.0
 """s a received frame may wait for an earlier one whose library callback is late."""
 DATA_OFFSET = {0x90: 15, 0x80: 14, 0x81: 8}
 """Where the payload starts in a received-data frame (delimiter and length included):

@@ -486,9 +486,12 @@ class XBeeEmulator:
     # -- host -> module -----------------------------------------------------------------------
 
     def _read(self, m: Module, now: float) -> None:
+        """Take the host's bytes at the line rate: byte k of a read arrives one byte time
+        after byte k-1.  Bytes that waited in the pty (the emulator ran late on a busy
+        machine) are dated back to when they could have arrived, not to now: otherwise
+        a late read would bunch many robots' frames onto the air at once."""
         bt = m.byte_time(self.channel.time_scale)
-        m.in_clock = max(m.in_clock, now)
-        allowed = int((now + LOOKAHEAD - m.in_clock) / bt)
+        allowed = 4096 if m.in_clock <= now else int((now + LOOKAHEAD - m.in_clock) / bt)
         if allowed > 0:
             try:
                 data = os.read(m.master, min(allowed, 4096))
@@ -497,6 +500,7 @@ class XBeeEmulator:
             except OSError:  # EIO: nobody holds the slave end (cannot happen while plugged)
                 data = b""
             m.stats["bytes_in"] += len(data)
+            m.in_clock = max(m.in_clock, now - len(data) * bt)
             if not m.config.mute:
                 for b in data:
                     m.in_clock += bt
