@@ -50,6 +50,7 @@ import itertools
 import logging
 import os
 import random
+import re
 import selectors
 import tempfile
 import threading
@@ -65,6 +66,7 @@ log = logging.getLogger(__name__)
 
 START, ESCAPE, XON, XOFF = 0x7E, 0x7D, 0x11, 0x13
 SPECIAL = frozenset((START, ESCAPE, XON, XOFF))
+_SPECIAL_RE = re.compile(b"[\x7e\x7d\x11\x13]")
 BROADCAST = 0x000000000000FFFF
 OUI = 0x0013A200  # Digi's SH
 LOOKAHEAD = 0.01  # s of host bytes read ahead of the serial clock
@@ -92,13 +94,7 @@ def encode_frame(data: bytes, api_mode: int = 2) -> bytes:
     """One API frame around ``data`` (type byte first), escaped in API mode 2."""
     body = len(data).to_bytes(2, "big") + bytes(data) + bytes((checksum(data),))
     if api_mode == 2:
-        out = bytearray()
-        for b in body:
-            if b in SPECIAL:
-                out += bytes((ESCAPE, b ^ 0x20))
-            else:
-                out.append(b)
-        body = bytes(out)
+        body = _SPECIAL_RE.sub(lambda m: bytes((ESCAPE, m[0][0] ^ 0x20)), body)
     return bytes((START,)) + body
 
 
