@@ -48,9 +48,27 @@ def udp_pair() -> Iterator[tuple[Bus, Bus]]:
         yield a, b
 
 
+@contextlib.contextmanager
+def xbee_pair() -> Iterator[tuple[Bus, Bus]]:
+    """digi-xbee on two emulated modules (real ptys); buses close before the emulator stops.
+
+    Room for a burst: the contract sends 50 frames at once, more than a real module's
+    buffers (and the bus's default queue) hold; the radio's limits are tested elsewhere.
+    """
+    from marabunta.lab.swarm.xbee_radio import ModuleConfig, XBeeEmulator
+
+    with (
+        XBeeEmulator(2, ModuleConfig(tx_buffer=8192, serial_buffer=8192)) as emu,
+        registry.open_bus("xbee", 1, {"port": emu.path(0), "queue_depth": 64}) as a,
+        registry.open_bus("xbee", 2, {"port": emu.path(1), "queue_depth": 64}) as b,
+    ):
+        yield a, b
+
+
 PAIRS: dict[str, Callable[[], contextlib.AbstractContextManager[tuple[Bus, Bus]]]] = {
     "virtual": virtual_pair,
     "udp": udp_pair,
+    "xbee": xbee_pair,
 }
 """Backend name -> a context manager yielding two buses of one swarm."""
 

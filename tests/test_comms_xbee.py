@@ -266,6 +266,18 @@ def test_np_too_small_stops_marabunta_run_with_one_line(lab: Lab, write_config) 
     assert "carries at most 32 bytes per frame (NP), a state frame needs 40" in lines[0]
 
 
+def test_marabunta_check_opens_the_radio_and_runs_the_load_check(lab: Lab, write_config) -> None:
+    emu = lab.radios(modules=[ModuleConfig(baud=9600), ModuleConfig(baud=115200)])
+    for port, baud, warns in ((emu.path(0), 9600, True), (emu.path(1), 115200, False)):
+        settings = {"port": port, "baud": baud, "swarm_size": 11, "send_rate": 10}
+        path = write_config(base_config(comms={"backend": "xbee", "settings": settings}))
+        proc = run_cli("check", "--config", str(path), cwd=path.parent)
+        assert proc.returncode == 0, proc.stderr
+        assert ("radio link overloaded, the serial out link needs 604%" in proc.stderr) is warns
+        assert ("overloaded" in proc.stderr) is warns
+    assert emu.stats(0)["at_commands"] >= 10 and emu.stats(1)["at_commands"] >= 10
+
+
 def test_missing_port_exits_75_with_one_line(write_config, tmp_path: Path) -> None:
     port = str(tmp_path / "no-such-radio")
     path = write_config(base_config(comms={"backend": "xbee", "settings": {"port": port}}))
