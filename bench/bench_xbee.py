@@ -62,22 +62,21 @@ def model_latency(baud: int) -> float:
 
 
 def throughput(baud: int, seconds: float) -> float:
+    """Frames whose arrival stamp falls in a window of ``seconds``, after 1 s of warm-up."""
     with XBeeEmulator(2, ModuleConfig(baud=baud)) as emu:
         tx = XBeeBus(1, XBeeOptions(port=emu.path(0), baud=baud, queue_depth=64))
         rx = XBeeBus(2, XBeeOptions(port=emu.path(1), baud=baud, rx_queue=100_000))
         try:
             sender = StateSender(KEY, 1, epoch=1)
-            end = time.monotonic() + 1.0 + seconds
-            counted, t_start = 0, None
-            while (now := time.monotonic()) < end:
+            t0 = time.time() + 1.0
+            t1 = t0 + seconds
+            stamps = []
+            while time.time() < t1 + 0.5:
                 tx.send(sender.next(0.0, 0.0, 0.0, 0))
                 time.sleep(0.001)  # ~1000 frames/s offered: above every link's capacity
-                while rx.recv(0.0) is not None:
-                    if t_start is None and now > end - seconds:
-                        t_start = now
-                    if t_start is not None:
-                        counted += 1
-            return counted / (time.monotonic() - (t_start or end))
+                while (got := rx.recv_timed(0.0)) is not None:
+                    stamps.append(got[1])
+            return sum(t0 <= t < t1 for t in stamps) / seconds
         finally:
             tx.close()
             rx.close()

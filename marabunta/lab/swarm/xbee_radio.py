@@ -70,6 +70,7 @@ _SPECIAL_RE = re.compile(b"[\x7e\x7d\x11\x13]")
 BROADCAST = 0x000000000000FFFF
 OUI = 0x0013A200  # Digi's SH
 LOOKAHEAD = 0.01  # s of host bytes read ahead of the serial clock
+MAX_WAIT = 0.02  # s the loop sleeps at most (it measures its own lateness by waking)
 MAX_FRAME = 1024
 MAX_PENDING = 65536  # bytes kept for a host that does not read
 
@@ -292,6 +293,7 @@ class XBeeEmulator:
         self._selector.register(self._wake_r, selectors.EVENT_READ, None)
         self._thread: threading.Thread | None = None
         self._stopping = False
+        self._lag = 0.0
         for config in [*(module or ModuleConfig() for _ in range(count)), *modules]:
             self.add(config)
 
@@ -450,22 +452,34 @@ class XBeeEmulator:
         while not self._stopping:
             with self._lock:
                 now = time.monotonic()
+                overdue = 0.0
                 while self._timers and self._timers[0][0] <= now:
                     when, _, fn = heapq.heappop(self._timers)
+                    overdue = max(overdue, now - when)
                     try:
                         fn(when)
                     except Exception:  # one bad event must not stop every module
                         log.exception("xbee emulator event failed")
                     now = time.monotonic()
-                timeout = 0.5 if not self._timers else max(0.0, self._timers[0][0] - now)
+                timeout = MAX_WAIT
+                if self._timers:
+                    timeout = min(timeout, max(0.0, self._timers[0][0] - now))
+            called = time.monotonic()
             try:
-                events = self._selector.select(min(timeout, 0.5))
+                events = self._selector.select(timeout)
             except (OSError, ValueError):
                 if self._stopping:
                     return
                 continue
             with self._lock:
                 now = time.monotonic()
+                # how late this thread runs (a busy machine): timers fired late, or a
+                # select that overslept its timeout
+                woke_late = 0.0 if events else max(0.0, now - called - timeout)
+                self._lag = max(overdue, woke_late)
+                self.air_stats["max_lag_ms"] = max(
+                    self.air_stats["max_lag_ms"], round(self._lag * 1e3)
+                )
                 for key, mask in events:
                     m = key.data
                     if m is None:
@@ -483,11 +497,13 @@ class XBeeEmulator:
 
     def _read(self, m: Module, now: float) -> None:
         """Take the host's bytes at the line rate: byte k of a read arrives one byte time
-        after byte k-1.  Bytes that waited in the pty (the emulator ran late on a busy
-        machine) are dated back to when they could have arrived, not to now: otherwise
-        a late read would bunch many robots' frames onto the air at once."""
+        after byte k-1, the first when the line is free.  If this thread itself ran late
+        (``_lag``, on a busy machine), bytes may have waited in the pty that long: they
+        are dated back as far, else one late read would bunch many robots' frames onto
+        the air at once.  (A pty has no line rate: a host's write lands at once.)"""
         bt = m.byte_time(self.channel.time_scale)
-        allowed = 4096 if m.in_clock <= now else int((now + LOOKAHEAD - m.in_clock) / bt)
+        m.in_clock = max(m.in_clock, now - self._lag)
+        allowed = int((now + LOOKAHEAD - m.in_clock) / bt)
         if allowed > 0:
             try:
                 data = os.read(m.master, min(allowed, 4096))
@@ -496,7 +512,6 @@ class XBeeEmulator:
             except OSError:  # EIO: nobody holds the slave end (cannot happen while plugged)
                 data = b""
             m.stats["bytes_in"] += len(data)
-            m.in_clock = max(m.in_clock, now - len(data) * bt)
             if not m.config.mute:
                 for b in data:
                     m.in_clock += bt
