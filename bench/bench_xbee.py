@@ -11,6 +11,8 @@ and assert nothing.
    whose radio confirms each transmit after 100 ms, against the same loop with an
    instant radio, and against the named alternative: the same bus calling digi-xbee's
    blocking ``send_data_broadcast`` from the loop.
+4. The load check against the emulator: 11 robots at 10 Hz for 3 s at each baud rate,
+   the fraction of frames delivered beside 1 / (the check's busiest-link utilisation).
 
     python3 bench/bench_xbee.py [--seconds 5] [--ticks 50]
 """
@@ -157,6 +159,35 @@ def loop_lateness(tmp: Path, status_delay: float, ticks: int, blocking: bool) ->
             bus.close()
 
 
+def swarm_delivery(baud: int, robots: int = 11, ticks: int = 30) -> tuple[float, float]:
+    """(fraction of frames delivered, fraction the load check predicts) in-process."""
+    import logging
+
+    logging.getLogger("marabunta.comms.xbee").setLevel(logging.ERROR)  # the warning itself
+    with XBeeEmulator(robots, ModuleConfig(baud=baud)) as emu:
+        buses = [
+            XBeeBus(r, XBeeOptions(port=emu.path(r), baud=baud, swarm_size=robots, send_rate=10))
+            for r in range(robots)
+        ]
+        try:
+            senders = [StateSender(KEY, r, epoch=1) for r in range(robots)]
+            for tick in range(ticks):
+                for bus, sender in zip(buses, senders, strict=True):
+                    bus.send(sender.next(0.0, 0.0, 0.0, tick))
+                time.sleep(0.1)
+            time.sleep(1.0)
+            got = 0
+            for bus in buses:
+                while bus.recv(0.0) is not None:
+                    got += 1
+            load = buses[0].load
+            assert load is not None
+            return got / (robots * (robots - 1) * ticks), min(1.0, 1.0 / load.worst[1])
+        finally:
+            for bus in buses:
+                bus.close()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="throughput window per baud rate")
@@ -192,6 +223,12 @@ def main() -> int:
                 f"   {name:<44} {r['p50']:>6.1f} {r['p99']:>6.1f} {r['max']:>6.1f}  "
                 f"{r['overruns']} of {r['ticks'] + r['overruns']}"
             )
+
+    print("4. 11 robots at 10 Hz: fraction of frames delivered vs the load check")
+    print(f"   {'baud':>7}  {'delivered':>9}  {'1/load':>7}")
+    for baud in (9600, 19200, 38400, 57600, 115200):
+        got, predicted = swarm_delivery(baud)
+        print(f"   {baud:>7}  {got:>9.3f}  {predicted:>7.3f}")
     return 0
 
 
