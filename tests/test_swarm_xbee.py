@@ -76,39 +76,42 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
 
 
 def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -> None:
-    spec = SwarmSpec(
-        out=tmp_path,
-        robots=5,
-        k=4,
-        frequency=0.05,
-        periods=1,
-        settle=2,
-        speedup=4,
-        backend="xbee",
-        radio={"loss": 0.2},
-    )
-    swarm, run, _resp = run_swarm(spec)
-    assert all(tr.footer["stop_reason"] == "duration reached" for tr in run.tracks.values())
+    proc = run_cli(
+        "swarm", "--comms", "xbee", "--xbee-loss", "0.2", "--robots", "5", "--k", "4",
+        "--frequency", "0.05", "--periods", "1", "--settle", "2", "--speedup", "4",
+        "--out", str(tmp_path), "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    log_dir = Path(json.loads(proc.stdout)["logs"])
+    robots = range(5)
     missing = collections.Counter()
     expected = collections.Counter()
-    for rid in run.tracks:
+    dropped = 0
+    for rid in robots:
+        records = list(read_records(log_dir / f"robot-{rid}.jsonl"))
+        footer = records[-1]
+        assert footer["type"] == "footer" and footer["stop_reason"] == "duration reached"
+        dropped += footer["bus"]["tx_dropped"]
         seqs = collections.defaultdict(set)
-        for r in read_records(swarm.log_dir / f"robot-{rid}.jsonl"):
+        for r in records:
             if r["type"] == "rx":
                 seqs[r["from"]].add(r["seq"])
-        assert sorted(seqs) == sorted(set(run.tracks) - {rid})
+        assert sorted(seqs) == sorted(set(robots) - {rid})
         for sender, got in seqs.items():
             span = max(got) - min(got) + 1
             expected[sender] += span
             missing[sender] += span - len(got)
-    assert all(tr.footer["bus"]["tx_dropped"] == 0 for tr in run.tracks.values())
-    for sender in run.tracks:
-        # about 4 receivers x 220 frames per sender: the rate is 0.2 within a few percent
+    for sender in robots:
+        # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent
         assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)
-    # the gaps are the frames the emulator dropped on the air (counted there, per receiver)
-    lost = sum(m.get("lost", 0) for m in radio_report(swarm)["modules"].values())
+    # the gaps are the frames the emulator dropped on the air (it counts them per receiver),
+    # plus any a starved sender dropped from its own queue (missed by all 4 receivers)
+    report = json.loads((log_dir / "radio.json").read_text())
+    assert report["channel"]["loss"] == 0.2
+    lost = sum(m.get("lost", 0) for m in report["modules"].values())
     gaps = sum(missing.values())
-    assert gaps <= lost <= gaps + 2 * 20  # frames lost before the first or after the last
+    assert gaps <= lost + 4 * dropped
+    assert lost <= gaps + 2 * 20  # lost before the first or after the last frame heard
 
 
 def test_xbee_options_without_xbee_comms_are_a_usage_error(tmp_path: Path) -> None:

@@ -14,6 +14,10 @@ if TYPE_CHECKING:
     from marabunta.lab.swarm.launcher import SwarmSpec
 
 
+SPEEDUP = {"udp": 10.0, "xbee": 2.0}
+"""Default time acceleration per comms backend."""
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "swarm",
@@ -40,7 +44,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
     )
     s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
-    s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
+    s.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        metavar="S",
+        help="time acceleration (default 10; 2 with --comms xbee, whose library costs a robot "
+        "~0.5 ms of CPU per frame)",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
     s.add_argument(
         "--comms",
@@ -98,7 +109,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         frequency=frequency,
         periods=args.periods,
         settle=args.settle,
-        speedup=args.speedup,
+        speedup=args.speedup if args.speedup is not None else SPEEDUP[args.comms],
         seed=args.seed,
         backend=args.comms,
         radio=_radio_settings(args),
