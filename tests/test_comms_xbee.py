@@ -56,8 +56,12 @@ def lab() -> Iterator[Lab]:
         yield lab
 
 
+FRAME_T0_NS = 1_700_000_000_000_000_000
+"""Wire timestamp of the test frames; decoders here take it as their own clock's now."""
+
+
 def frames(sender: StateSender, n: int) -> list[bytes]:
-    return [sender.next(0.1 * i, 1.0, 2.0, 1_700_000_000_000_000_000 + i) for i in range(n)]
+    return [sender.next(0.1 * i, 1.0, 2.0, FRAME_T0_NS + i) for i in range(n)]
 
 
 # -- options ------------------------------------------------------------------------------
@@ -239,7 +243,9 @@ def test_broadcast_frames_reach_every_other_robot(lab: Lab, protocol: str) -> No
         assert sorted(data for data, _ in got) == sorted(f for r in others for f in sent[r])
         assert all(t0 - 1 < stamp < time.time() + 1 for _, stamp in got)  # wall-clock arrival
         # identity from the authenticated frame: the decoder names the senders
-        decoder = Decoder(KEY, known_ids={1, 2, 3}, own_id=bus.robot_id)
+        decoder = Decoder(
+            KEY, known_ids={1, 2, 3}, own_id=bus.robot_id, wall_ns=lambda: FRAME_T0_NS
+        )
         assert {decoder.decode(data).sender for data, _ in got} == others
     assert all(b.stats["tx_confirmed"] == 3 and b.stats["tx_failed"] == 0 for b in buses)
 
