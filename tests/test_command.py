@@ -35,7 +35,7 @@ def test_layout_is_the_documented_64_bytes() -> None:
     assert len(frame) == CMD_FRAME_SIZE == 64
     # independent reference: the table in codec.py / docs/wire-format.md, packed by hand
     body = (
-        bytes([1, 2])
+        bytes([codec.VERSION, 2])
         + struct.pack("<H", 65534)
         + struct.pack("<I", 7)
         + struct.pack("<q", T_ISSUE)
@@ -135,7 +135,7 @@ def test_fuzzed_bytes_never_raise(data: bytes) -> None:
 @settings(max_examples=200, deadline=None)
 @given(st.binary(min_size=56, max_size=56))
 def test_authenticated_garbage_is_checked_after_the_tag(body: bytes) -> None:
-    body = bytes([1, 2]) + body[2:]
+    body = bytes([codec.VERSION, 2]) + body[2:]
     frame = body + hashlib.blake2s(body, key=KEY, digest_size=8).digest()
     dec = CommandDecoder(KEY, max_age=math.inf)
     got = dec.decode(frame)

@@ -133,9 +133,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     start = clock.origin_mono if start_at is not None else None
     summary = runtime.run(args.duration, start=start)
     late = summary.lateness_stats(clock.speedup)
+    drops = "" if summary.kernel_drops is None else f", {summary.kernel_drops} kernel drops"
     print(
         f"robot {cfg.robot.id}: {summary.ticks} ticks, {summary.overruns} overruns, "
-        f"p99 lateness {late['p99'] * 1e3:.2f} ms, {summary.stop_reason}; log {summary.log_path}"
+        f"p99 lateness {late['p99'] * 1e3:.2f} ms, {summary.rejected} frames rejected{drops}, "
+        f"{summary.stop_reason}; log {summary.log_path}"
     )
     return 0
 
@@ -232,8 +234,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def _device_paths(cfg: object) -> set[str]:
-    """Every ``/dev/...`` string in the comms and body settings (the installer orders the
-    unit after these devices)."""
+    """Every ``/dev/...`` path in the comms and body options (the installer orders the unit
+    after these devices)."""
     found: set[str] = set()
 
     def walk(value: object) -> None:
@@ -246,6 +248,10 @@ def _device_paths(cfg: object) -> set[str]:
             for v in value:
                 walk(v)
 
-    for section in ("comms", "body"):
-        walk(getattr(cfg, section).settings)
+    import dataclasses
+
+    for options in (getattr(cfg, "comms_options", None), getattr(cfg, "body_options", None)):
+        # the resolved options: defaults included (e.g. xbee's port when the file omits it)
+        if dataclasses.is_dataclass(options) and not isinstance(options, type):
+            walk(dataclasses.asdict(options))
     return found

@@ -40,7 +40,6 @@ from marabunta.comms.codec import (
     CommandDecoder,
     CommandOp,
     Decoder,
-    StateSender,
     is_command_frame,
 )
 from marabunta.config import RobotConfig
@@ -79,9 +78,9 @@ class RobotService:
         self.key = key
         self.notifier = notifier or Notifier(None)
         self.commands = CommandDecoder(key, max_age=max_age, wall=clock.wall)
-        # shared by every run: replay state and (epoch, seq) continue across runs
+        # idle: state frames heard are checked and counted (each run has its own decoder and
+        # sender: a new incarnation with a new random epoch, as after a restart)
         self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
-        self.sender = StateSender(key, cfg.robot.id, epoch=int(clock.wall()))
         self.stats: dict[str, int] = dict.fromkeys(
             ("scheduled", "stopped", "duplicate", "busy", "exists", "late", "invalid", "failed"),
             0,
@@ -243,7 +242,6 @@ class RobotService:
             self.last_run = {"run_id": cmd.run_id, "error": str(err)}
             self._set_state("idle")
             return
-        rt.decoder, rt.sender = self.decoder, self.sender
         self.runtime, self.active = rt, cmd
         self._set_state("running")
         log.info("robot %d: run %s starting", self.cfg.robot.id, cmd.run_id)

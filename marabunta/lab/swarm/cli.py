@@ -14,10 +14,14 @@ if TYPE_CHECKING:
     from marabunta.lab.swarm.launcher import SwarmSpec
 
 
+SPEEDUP = {"udp": 10.0, "xbee": 2.0}
+"""Default time acceleration per comms backend."""
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "swarm",
-        help="run a mock swarm of robot processes over loopback UDP",
+        help="run a mock swarm of robot processes over loopback UDP or emulated XBee radios",
         description="Start N robot processes (robot 0 leads), then print the collective response.",
     )
     s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
@@ -40,8 +44,42 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
     )
     s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
-    s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
+    s.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        metavar="S",
+        help="time acceleration (default 10; 2 with --comms xbee, whose library costs a robot "
+        "~0.5 ms of CPU per frame)",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument(
+        "--body",
+        choices=["sim", "ebot"],
+        default="sim",
+        help="sim: simulated heading response; ebot: the real eBot driver, Kalman localiser "
+        "and PID against emulated eBot firmware on ptys (see README)",
+    )
+    s.add_argument(
+        "--comms",
+        choices=["udp", "xbee"],
+        default="udp",
+        help="udp: loopback multicast; xbee: digi-xbee over emulated radio modules on ptys",
+    )
+    s.add_argument(
+        "--xbee-baud",
+        type=int,
+        default=None,
+        metavar="BAUD",
+        help="xbee: serial rate of every module (default 115200)",
+    )
+    s.add_argument(
+        "--xbee-loss",
+        type=float,
+        default=None,
+        metavar="P",
+        help="xbee: probability that a receiver misses a frame (seeded; default 0)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -78,11 +116,42 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         frequency=frequency,
         periods=args.periods,
         settle=args.settle,
-        speedup=args.speedup,
+        speedup=args.speedup if args.speedup is not None else SPEEDUP[args.comms],
         seed=args.seed,
+        body=args.body,
+        backend=args.comms,
+        radio=_radio_settings(args),
     )
     spec.check()
     return spec
+
+
+def _receive_summary(run: object) -> dict[str, int]:
+    """Frames rejected and kernel receive drops over every robot's footer."""
+    from marabunta.comms.codec import REASONS
+
+    total = {"rejected": 0, "kernel_drops": 0, "overruns": 0}
+    for track in getattr(run, "tracks", {}).values():
+        footer = track.footer or {}
+        decoder = footer.get("decoder", {})
+        total["rejected"] += sum(decoder.get(r, 0) for r in REASONS if r != "own")
+        total["kernel_drops"] += footer.get("bus", {}).get("kernel_drops", 0)
+        total["overruns"] += footer.get("overruns", 0)
+    return total
+
+
+def _radio_settings(args: argparse.Namespace) -> dict[str, float]:
+    """The emulator settings the command line asks for (xbee only)."""
+    radio: dict[str, float] = {}
+    if args.xbee_baud is not None:
+        radio["baud"] = args.xbee_baud
+    if args.xbee_loss is not None:
+        radio["loss"] = args.xbee_loss
+    if radio and args.comms != "xbee":
+        from marabunta.errors import UsageError
+
+        raise UsageError("--xbee-baud and --xbee-loss need --comms xbee")
+    return radio
 
 
 def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
@@ -92,7 +161,8 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     spec = _swarm_spec(args, out, k, frequency)
     if not args.json:
         print(
-            f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
+            f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}) over {spec.backend}, "
+            f"ring k = {spec.k}, leader "
             f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
             f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
             file=sys.stderr,
@@ -107,6 +177,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         "periods": spec.periods,
         "speedup": spec.speedup,
         **resp.to_json(),
+        "receive": _receive_summary(run),
         "logs": str(swarm.log_dir),
         "plot": str(png),
     }
@@ -132,6 +203,11 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         print(
             f"H^2 = {result['H2']:.3f}   H^2/N = {result['H2_over_N']:.3f}   "
             f"(N = {result['N']} followers)"
+        )
+        rx = result["receive"]
+        print(
+            f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
+            f"{rx['overruns']} overruns over {result['robots']} robots"
         )
         print(f"plot: {result['plot']}")
         return 0

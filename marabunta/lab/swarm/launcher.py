@@ -1,19 +1,30 @@
-"""The mock swarm: N ``marabunta run`` processes on one machine, talking over loopback UDP.
+"""The mock swarm: N ``marabunta run`` processes on one machine, over loopback UDP or radios.
 
 Robot 0 is the leader.  The launcher writes one YAML config per robot and a
 fresh swarm key into the output folder, starts every robot as its own OS
 process on the ``marabunta run`` code path with a shared clock origin and
 speed-up, shows progress, and afterwards reads the logs back for the
-collective response.  Only the body is simulated.
+collective response.  Only the body is simulated: with ``body="sim"`` inside each
+robot process; with ``body="ebot"`` every robot runs the real eBot driver, Kalman
+localiser and heading PID against its own emulated eBot firmware on a pty, all
+hosted by one selector loop in this process on the swarm's accelerated clock.
+
+With ``backend="xbee"`` the launcher also hosts an XBee emulator
+(:mod:`marabunta.lab.swarm.xbee_radio`): one virtual module per robot on its own
+pty, and each robot process opens its port with the real digi-xbee code.  The
+emulated links run on the swarm's clock (``time_scale`` = speed-up), so an
+accelerated run sees the serial and air capacity of a real-time one.
 
 Layout of ``out``::
 
     swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.jsonl
-    logs/<run_id>/robot-<id>.stderr  response.json  headings.png
+    logs/<run_id>/robot-<id>.stderr  logs/<run_id>/radio.json (xbee)  radio/xbee<id> (xbee)
+    response.json  headings.png  ptys/ebot-<id> (ebot)
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -27,13 +38,21 @@ import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from marabunta import config as config_mod
 from marabunta.comms import keys
 from marabunta.errors import SwarmError, UsageError
 
 log = logging.getLogger(__name__)
+
+XBEE_BAUD = 115200
+"""Serial rate of the emulated radios unless ``radio["baud"]`` says otherwise."""
+_MODULE_KEYS = frozenset(
+    ("protocol", "api_mode", "baud", "max_payload", "multi_transmit", "status_delay",
+     "answer_delay", "serial_buffer", "tx_buffer")
+)  # fmt: skip
+_CHANNEL_KEYS = frozenset(("loss", "latency", "seed"))
 
 
 @dataclass
@@ -53,8 +72,13 @@ class SwarmSpec:
     backend: str = "udp"
     comms_settings: dict[str, Any] = field(default_factory=dict)
     body_settings: dict[str, Any] = field(default_factory=dict)
+    radio: dict[str, Any] = field(default_factory=dict)
+    """xbee only: emulator settings, ``ModuleConfig`` and ``ChannelConfig`` fields
+    (``baud``, ``loss``, ``latency``, ``status_delay``, ...)."""
     seed: int = 0
     run_id: str = ""
+    body: Literal["sim", "ebot"] = "sim"
+    arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
 
     def check(self) -> None:
         n = self.robots
@@ -70,6 +94,16 @@ class SwarmSpec:
             raise UsageError(f"--speedup must be in (0, 1000], got {self.speedup}")
         if self.settle < 0:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
+        if self.body not in ("sim", "ebot"):
+            raise UsageError(f"--body must be sim or ebot, got {self.body!r}")
+        if self.backend not in ("udp", "xbee"):
+            raise UsageError(f"--comms must be udp or xbee, got {self.backend!r}")
+        loss = self.radio.get("loss", 0.0)
+        if not 0.0 <= loss <= 1.0:
+            raise UsageError(f"--xbee-loss must be in [0, 1], got {loss}")
+        baud = self.radio.get("baud", XBEE_BAUD)
+        if not 1200 <= baud <= 1_000_000:
+            raise UsageError(f"--xbee-baud must be from 1200 to 1000000, got {baud}")
 
     @property
     def duration(self) -> float:
@@ -77,10 +111,42 @@ class SwarmSpec:
         return self.settle + self.periods / self.frequency
 
 
+def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
+    """Robot ``rid``'s seeded start (x, y in m; heading in degrees) for an eBot swarm.
+
+    The robots start inside the middle of the emulated arena (2·arena wide) so its
+    walls are seen but never reached in a run."""
+    rng = random.Random(spec.seed * 1000 + rid)
+    margin = spec.arena / 2
+    return (
+        margin + rng.uniform(0.0, spec.arena),
+        margin + rng.uniform(0.0, spec.arena),
+        rng.uniform(-180.0, 180.0),
+    )
+
+
+def pty_link(out: Path, rid: int) -> Path:
+    """Where the launcher links robot ``rid``'s emulated eBot."""
+    return Path(out).resolve() / "ptys" / f"ebot-{rid}"
+
+
 def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     """The YAML mapping of robot ``rid`` of a mock swarm."""
     comms = {"backend": spec.backend, "settings": dict(spec.comms_settings)}
-    body = {"backend": "sim", "settings": {"seed": spec.seed * 1000 + rid, **spec.body_settings}}
+    seed = spec.seed * 1000 + rid
+    if spec.body == "ebot":
+        x, y, heading = initial_pose(spec, rid)
+        settings = {
+            "port": str(pty_link(spec.out, rid)),
+            "x": x,
+            "y": y,
+            "heading": heading,
+            # a stall of this busy machine is not a dropped link: at least 0.5 s of real time
+            "stale_timeout": max(1.0, 0.5 * spec.speedup),
+        }
+        body = {"backend": "ebot", "settings": {**settings, **spec.body_settings}}
+    else:
+        body = {"backend": "sim", "settings": {"seed": seed, **spec.body_settings}}
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
@@ -104,6 +170,8 @@ class Swarm:
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
+        self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
+        self.radios: Any = None  # the XBee emulator of an xbee run
 
     @property
     def log_dir(self) -> Path:
@@ -122,11 +190,63 @@ class Swarm:
             spec.comms_settings.setdefault(
                 "group", f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
             )
+        elif spec.backend == "xbee" and self.radios is None:
+            self._start_radios()
         for rid in range(spec.robots):
             path = self.out / "configs" / f"robot-{rid}.yaml"
-            config_mod.dump(robot_config(spec, rid), path)
+            cfg = robot_config(spec, rid)
+            if self.radios is not None:
+                cfg["comms"]["settings"].setdefault("port", self.radios.path(rid))
+            config_mod.dump(cfg, path)
             config_mod.load(path)  # fail here, with the file named, not in 11 processes
             self.config_paths[rid] = path
+
+    def _start_radios(self) -> None:
+        """Host one emulated XBee module per robot, on the swarm's clock."""
+        from marabunta.lab.swarm.xbee_radio import ChannelConfig, ModuleConfig, XBeeEmulator
+
+        spec = self.spec
+        unknown = set(spec.radio) - _MODULE_KEYS - _CHANNEL_KEYS
+        if unknown:
+            raise UsageError(f"unknown radio setting(s): {', '.join(sorted(unknown))}")
+        module = ModuleConfig(
+            **{"baud": XBEE_BAUD, **{k: v for k, v in spec.radio.items() if k in _MODULE_KEYS}}
+        )
+        channel = ChannelConfig(
+            time_scale=spec.speedup,
+            **{"seed": spec.seed, **{k: v for k, v in spec.radio.items() if k in _CHANNEL_KEYS}},
+        )
+        settings = spec.comms_settings
+        settings.setdefault("baud", module.baud)
+        settings.setdefault("api_mode", module.api_mode)
+        settings.setdefault("protocol", module.protocol)
+        settings.setdefault("swarm_size", spec.robots)
+        settings.setdefault("send_rate", 1.0 / spec.period)  # on the swarm's clock, as the links
+        self.radios = XBeeEmulator(
+            spec.robots, module, channel, directory=self.out / "radio"
+        ).start()
+
+    def close(self) -> None:
+        """Stop the emulated hardware (after the robots have closed their ports)."""
+        self._stop_firmware()
+        if self.radios is not None:
+            self.radios.stop()
+            self.radios = None
+
+    def radio_report(self) -> dict[str, Any]:
+        """Counters of every emulated module and the channel's air time."""
+        radios = self.radios
+        if radios is None:
+            return {}
+        modules = {str(i): radios.stats(i) for i in range(len(radios.modules))}
+        protocol = radios.modules[0].config.protocol if radios.modules else "digimesh"
+        return {
+            "modules": modules,
+            "air_time_s": radios.air_time_used(protocol),
+            "transmissions": radios.air_stats["transmissions"],
+            "config": dataclasses.asdict(radios.modules[0].config) if radios.modules else {},
+            "channel": dataclasses.asdict(radios.channel),
+        }
 
     def start(self, ready_timeout: float = 120.0) -> None:
         """Start every robot process, wait until all are ready, then give them one clock origin.
@@ -138,6 +258,8 @@ class Swarm:
         spec = self.spec
         if not self.config_paths:
             self.prepare()
+        if spec.body == "ebot":
+            self._start_firmware()
         for rid, path in self.config_paths.items():
             cmd = [
                 sys.executable,
@@ -166,13 +288,49 @@ class Swarm:
             if line.strip() != b"ready":
                 self.terminate()
                 raise SwarmError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
-        # a moment for every robot to open its bus and body before the origin
-        self.start_at = time.time() + 0.5
+        # a moment for every robot to open its bus and body before the origin (an eBot
+        # needs its handshake, 0.6 s of clock time, and 1 s of stationary gyro samples; a
+        # radio answers about ten AT queries first)
+        lead = 0.5 if spec.body == "sim" else 1.0 + 3.0 / spec.speedup
+        if spec.backend == "xbee":
+            lead = max(lead, 2.0 + 0.1 * spec.robots)
+        self.start_at = time.time() + lead
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
             proc.stdin.close()
         log.info("started %d robots, run %s, origin %.3f", spec.robots, self.run_id, self.start_at)
+
+    def _start_firmware(self) -> None:
+        """One emulated eBot per robot on its own pty, served from a thread of this process."""
+        from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+        from marabunta.runtime.clock import Clock
+
+        spec = self.spec
+        host = FirmwareHost(clock=Clock(spec.speedup))
+        settings = spec.body_settings
+        for rid in self.config_paths:
+            x, y, heading = initial_pose(spec, rid)
+            link = pty_link(self.out, rid)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            opts = FirmwareOptions(
+                x=x,
+                y=y,
+                heading=heading,
+                seed=spec.seed * 1000 + rid,
+                robot_id=rid,
+                arena_width=2 * spec.arena,
+                arena_height=2 * spec.arena,
+                wheel_base=settings.get("wheel_base", FirmwareOptions.wheel_base),
+                top_speed=settings.get("top_speed", FirmwareOptions.top_speed),
+            )
+            host.add(opts, link)
+        self.firmware = host.start()
+
+    def _stop_firmware(self) -> None:
+        if self.firmware is not None:
+            self.firmware.stop()
+            self.firmware = None
 
     def _stderr_tail(self, rid: int) -> str:
         path = self.log_dir / f"robot-{rid}.stderr"
@@ -206,6 +364,7 @@ class Swarm:
                 self.terminate()
                 raise SwarmError("robots did not finish in time; terminated them")
             time.sleep(poll)
+        self._stop_firmware()
         if progress is not None:
             progress(1.0, 0)
         failed = {
@@ -231,6 +390,7 @@ class Swarm:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        self._stop_firmware()
 
     def write_manifest(self) -> Path:
         """``run.json`` beside the logs: the run's parameters and its measured window."""
@@ -246,11 +406,16 @@ class Swarm:
             "settle": spec.settle,
             "speedup": spec.speedup,
             "seed": spec.seed,
+            "body": spec.body,
+            "comms": spec.backend,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
         }
         path = self.log_dir / "run.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
+        if self.radios is not None:
+            report = self.radio_report()
+            (self.log_dir / "radio.json").write_text(json.dumps(report, indent=2) + "\n")
         return path
 
     def window(self) -> tuple[float, float]:
@@ -266,14 +431,17 @@ def run_swarm(
     from marabunta.lab.analysis.experiment import load_run, response
 
     swarm = Swarm(spec)
-    swarm.prepare()
-    swarm.start()
     try:
-        swarm.wait(progress)
-    except BaseException:
-        swarm.terminate()
-        raise
-    t0, t1 = swarm.window()
-    swarm.write_manifest()
+        swarm.prepare()
+        swarm.start()
+        try:
+            swarm.wait(progress)
+        except BaseException:
+            swarm.terminate()
+            raise
+        t0, t1 = swarm.window()
+        swarm.write_manifest()
+    finally:
+        swarm.close()
     run = load_run(swarm.log_dir)
     return swarm, run, response(run, t0, t1)
