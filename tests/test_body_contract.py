@@ -81,7 +81,11 @@ def ebot_body() -> Iterator[tuple[Body, Callable[[float], None]]]:
             assert clock.frozen is not None
             clock.frozen += dt
             host.wake()  # the firmware sends the line now due; the body acts on it
-            due = int((clock.frozen - bot.boot) * 1000) - 1  # the line's t_ms
+            # the firmware's lines are due every T_s from its stream's start: wait for the
+            # last one due by now
+            now, period = clock.frozen - bot.boot, bot.o.stream_period
+            last = bot.stream_start + math.floor((now - bot.stream_start) / period + 1e-9) * period
+            due = int(last * 1000) - 1
             end = time.monotonic() + 30.0
             while (body._last_t_ms or 0) < due:  # type: ignore[attr-defined]
                 assert time.monotonic() < end, "no sample from the emulated eBot"

@@ -235,3 +235,22 @@ def test_process_mode_serves_several_ptys_and_drops_links_on_signal(tmp_path: Pa
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
     assert not any(link.is_symlink() for link in links)
+
+
+def test_a_late_host_sends_the_lines_it_owes_at_their_own_times(make_bot) -> None:
+    bot, _ = make_bot(**QUIET)
+    bot.feed(b"<<1E<<1O", 0.0)
+    bot.feed(b"8w300;300", 0.0)
+    bot.feed(b"F", 0.0)
+    read_output(bot)
+    bot.service(0.32)  # the host woke late: lines were due at 0, 0.05, ..., 0.30
+    lines = read_output(bot).splitlines()
+    assert [int(line.split(b";")[0]) for line in lines] == [0, 50, 100, 150, 200, 250, 300]
+    # each carries the state at its own time: v(t) = v_max (1 - e^{-(t - d)/τ}) for t > d
+    for line in lines:
+        t = int(line.split(b";")[0]) / 1000
+        v = 0.0 if t < 0.03 else 0.3 * (1 - math.exp(-(t - 0.03) / 0.05))
+        assert int(line.split(b";")[13]) == round(v * 1000)
+    bot.service(10.0)  # far behind: at most 20 lines, the rest skipped and counted
+    assert len(read_output(bot).splitlines()) == 20
+    assert bot.stats["lines_skipped"] == 200 - 6 - 20

@@ -18,7 +18,9 @@ Protocol (what the eBot Python API speaks; commands carry no terminator):
   Framing as this firmware reads it: ``<<1x`` is 4 bytes, ``F`` is 1, a leading
   ``2`` is followed by one command letter, any other leading byte c with
   1 <= ord(c) - 48 <= 64 by ord(c) - 48 bytes; any other byte is skipped (counted).
-- every T_s = ``stream_period`` (firmware time) once started, one line
+- every T_s = ``stream_period`` (firmware time) once started, one line (a host that
+  ran late sends the lines it owes, each sampled at its own time, up to 20; it skips
+  and counts older ones)
   ``t_ms;Ax;Ay;Az;Gx;Gy;Gz;US_rr;US_r;US_f;US_l;US_rl;US_b;enc_R;enc_L;LDR_top;LDR_front;
   temp;V;I\\n`` (see :meth:`EmulatedEbot.stream_line`).
 
@@ -98,6 +100,7 @@ INT16 = 32767
 RANGE_ANGLES = tuple(math.radians(a) for a in (-135.0, -90.0, 0.0, 90.0, 135.0, 180.0))
 MAX_INPUT = 4096  # bytes of unframed input kept (a flood of garbage cannot grow memory)
 MAX_OUTPUT = 8192  # bytes queued towards the pty before lines are dropped
+MAX_BACKLOG = 20  # stream lines a late host still sends (older ones are skipped)
 
 Fault = Literal["hangup", "mute", "quiet"]
 
@@ -258,7 +261,8 @@ class EmulatedEbot:
         self.drive = DiffDrive(options)
         self.fw = FirmwareState()
         self.pending: deque[tuple[float, float, float]] = deque()  # (t_apply, u_l, u_r)
-        self.next_stream = 0.0
+        self.stream_start = 0.0  # firmware time of F; line k is due at start + k·T_s
+        self.stream_k = 0
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.stats = {
@@ -268,6 +272,7 @@ class EmulatedEbot:
             "bad_commands": 0,
             "skipped_bytes": 0,
             "lines": 0,
+            "lines_skipped": 0,
             "tx_dropped_bytes": 0,
             "hangups": 0,
         }
@@ -327,6 +332,7 @@ class EmulatedEbot:
 
     def _drop_link(self, kind: Fault, duration: float) -> None:
         t = self.now()
+        self._catch_up(t)
         self.advance(t)
         self.fault = kind
         self.fault_until = t + duration
@@ -344,6 +350,9 @@ class EmulatedEbot:
 
     def _end_fault(self) -> None:
         self.outbuf.clear()
+        if self.fault == "quiet":  # the stream resumes now: what was lost stays lost
+            t = self.now()
+            self.stream_k = math.floor((t - self.stream_start) / self.o.stream_period) + 1
         if self.fault == "hangup":
             self.open_pty()
             if self._host is not None:
@@ -377,13 +386,17 @@ class EmulatedEbot:
     def truth(self) -> Truth:
         """A copy of the true state now (from any thread)."""
         with self.lock:
-            self.advance(self.now())
+            t = self.now()
+            self._catch_up(t)
+            self.advance(t)
             return replace(self.drive.s)
 
     def firmware(self) -> FirmwareState:
         """A copy of the protocol state (from any thread)."""
         with self.lock:
-            self.advance(self.now())
+            t = self.now()
+            self._catch_up(t)
+            self.advance(t)
             fw = self.fw
             return replace(fw, deadman_fired=list(fw.deadman_fired), halts=list(fw.halts))
 
@@ -409,7 +422,7 @@ class EmulatedEbot:
                 self.stats["commands"] += 1
                 if self.fw.opened:
                     self.fw.streaming = True
-                    self.next_stream = t
+                    self.stream_start, self.stream_k = t, 0
                 i += 1
             elif c == 0x32:  # '2' + one command letter
                 if n - i < 2:
@@ -554,7 +567,25 @@ class EmulatedEbot:
             self.feed(data, self.now())
             self.outbuf.clear()
             return
-        self.feed(data, self.now())
+        t = self.now()
+        self._catch_up(t)
+        self.feed(data, t)
+
+    def _catch_up(self, t: float) -> None:
+        """Send the stream lines due by firmware time ``t``, each sampled at its own time
+        (so a line never carries a later state), before anything advances the state to t."""
+        if not self.fw.streaming or self.o.silent or self.fault in ("hangup", "mute", "quiet"):
+            return
+        period = self.o.stream_period
+        due = math.floor((t - self.stream_start) / period + 1e-9)  # index of the last due line
+        if due - self.stream_k >= MAX_BACKLOG:  # a host far behind skips, and counts it
+            skip = due - self.stream_k - MAX_BACKLOG + 1
+            self.stream_k += skip
+            self.stats["lines_skipped"] += skip
+        while self.stream_k <= due:
+            self.send(self.stream_line(self.stream_start + self.stream_k * period))
+            self.stats["lines"] += 1
+            self.stream_k += 1
 
     def service(self, t: float) -> float:
         """Do what is due at firmware time ``t``; return the next firmware time to wake."""
@@ -564,14 +595,9 @@ class EmulatedEbot:
                 return self.fault_until
             self._end_fault()
         if self.fw.streaming and not self.o.silent:
-            if t >= self.next_stream:
-                # one line per wake-up: a late host skips samples rather than bursting
-                self.send(self.stream_line(t))
-                self.stats["lines"] += 1
-                periods = math.floor((t - self.next_stream) / self.o.stream_period) + 1
-                self.next_stream += periods * self.o.stream_period
+            self._catch_up(t)
             self.flush()
-            return self.next_stream
+            return self.stream_start + self.stream_k * self.o.stream_period
         self.advance(t)
         self.flush()
         return t + self.o.stream_period
