@@ -56,11 +56,6 @@ EMULATOR_MODULE = "marabunta.lab.swarm.ebot_firmware"  # started as a process, n
 # rebooted, or a long outage): shorter gaps (samples a busy link or host dropped) are
 # predicted through with the wheel command in force
 MAX_GAP = 5.0
-# s (clock) a sample may arrive later than the least-delayed one did before the heading loop
-# skips it: after a stall of this process the queued samples are localised, but only a
-# fresh one is acted on, so no command goes out late (the localiser assumes each command
-# reaches the motors a fixed delay after the sample it answers)
-STALE_SAMPLE = 0.02
 
 
 @dataclass(frozen=True)
@@ -262,9 +257,8 @@ class EbotBody(Body):
                 "samples_used": 0,
                 "time_resyncs": 0,
                 "wheel_commands": 0,
-                "stale_samples": 0,
+                "backlog_samples": 0,
             }
-            self._link_delay = math.inf  # least (clock receipt − robot time) seen, s
             self._pid_dt = 0.0  # robot time since the heading loop last acted
             self._lock = threading.Lock()
             self._sampled = threading.Condition(self._lock)
@@ -294,8 +288,13 @@ class EbotBody(Body):
         log.info("robot %d: %s, gyro bias %.4f rad/s", self.robot_id, self.identity,
                  self.localiser.ekf.bias)  # fmt: skip
 
-    def _on_sample(self, sample: Sample, t_rx: float) -> None:
-        """One stream sample (reader thread): localise, then one step of the heading loop."""
+    def _on_sample(self, sample: Sample, _t_rx: float, newest: bool = True) -> None:
+        """One stream sample (reader thread): localise, then one step of the heading loop.
+
+        After a stall of this process the queued samples arrive together: each is
+        localised, but only the newest drives the heading loop, so no command goes out
+        late (the localiser assumes a command reaches the motors a fixed delay after the
+        sample it answers)."""
         with self._sampled:
             loc = self.localiser
             t_ms = sample.t_ms
@@ -304,7 +303,6 @@ class EbotBody(Body):
             if not 0.0 < dt <= MAX_GAP:
                 if last is not None:
                     self._counts["time_resyncs"] += 1  # robot rebooted or a long outage
-                    self._link_delay = math.inf
                 if loc.calibrated:
                     self.pid.reset()  # no derivative or integral across the gap
                     self._pid_dt = 0.0
@@ -318,20 +316,15 @@ class EbotBody(Body):
                 command=self._wheel_speeds,
             )
             self._counts["samples_used"] += 1
-            # how late this sample is, beside the least-delayed one so far (the clocks run
-            # at one rate; the floor creeps up 0.1% of the time so a slow drift is followed)
-            delay = t_rx - t_ms * 1e-3
-            self._link_delay = min(delay, self._link_delay + 1e-3 * dt)
-            fresh = delay - self._link_delay <= STALE_SAMPLE
             self._pid_dt += dt
             if self._target is not None and loc.calibrated:
-                if fresh:
+                if newest:
                     heading, speed = self._target
                     omega = self.pid.update(heading, self._pose.heading, dt=self._pid_dt)
                     self._pid_dt = 0.0
                     self._drive(speed, omega)
                 else:
-                    self._counts["stale_samples"] += 1
+                    self._counts["backlog_samples"] += 1
             else:
                 self._pid_dt = 0.0
             self._sampled.notify_all()

@@ -150,9 +150,11 @@ class EbotDriver:
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self.connected = threading.Event()
-        #: called in the reader thread with every valid sample and its clock time, instead
-        #: of queueing it for drain() (the body's per-sample localiser and heading loop)
-        self.on_sample: Callable[[Sample, float], None] | None = None
+        #: called in the reader thread with every valid sample, its clock time and whether
+        #: it is the newest of the bytes read at once (False: more samples queued behind
+        #: it, after a stall), instead of queueing it for drain() (the body's per-sample
+        #: localiser and heading loop)
+        self.on_sample: Callable[[Sample, float, bool], None] | None = None
 
     # -- link --------------------------------------------------------------------
     def _sleep(self, seconds: float) -> None:
@@ -307,6 +309,7 @@ class EbotDriver:
 
     def _on_data(self, data: bytes, now: float) -> None:
         stats, fmt = self.stats, self.fmt
+        valid = []
         for item in self._splitter.feed(data):
             stats["lines"] += 1
             got = item if isinstance(item, Rejected) else protocol.parse_line(item, fmt)
@@ -316,17 +319,21 @@ class EbotDriver:
             stats["samples"] += 1
             self.latest = got
             self._last_valid = now
-            hook = self.on_sample
-            if hook is not None:
-                try:
-                    hook(got, now)
-                except Exception:  # a consumer's bug must not stop the reader
-                    stats["on_sample_errors"] += 1
-                    log.exception("eBot on %s: sample handler failed", self.config.port)
-                continue
-            if len(self.samples) == self.samples.maxlen:
-                stats["samples_overflowed"] += 1
-            self.samples.append((got, now))
+            valid.append(got)
+        hook = self.on_sample
+        if hook is None:
+            for got in valid:
+                if len(self.samples) == self.samples.maxlen:
+                    stats["samples_overflowed"] += 1
+                self.samples.append((got, now))
+            return
+        last = len(valid) - 1
+        for i, got in enumerate(valid):
+            try:
+                hook(got, now, i == last)  # the newest of what was read at once?
+            except Exception:  # a consumer's bug must not stop the reader
+                stats["on_sample_errors"] += 1
+                log.exception("eBot on %s: sample handler failed", self.config.port)
 
     # -- commands ------------------------------------------------------------------
     def _send(self, data: bytes, *, wheels: bool = False) -> bool:
