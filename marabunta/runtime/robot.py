@@ -287,6 +287,8 @@ class RobotRuntime:
         queue = self.bus.rx_queue()
         recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
         n = 0
+        # after a read cut short, the queue holds leftovers: its fill says nothing of the rate
+        measured = not self._backlog
         self._backlog = False
         while (data := recv()) is not None:
             self._times = None
@@ -301,13 +303,13 @@ class RobotRuntime:
         self.rx_stats["reads"] += 1
         end = mono()
         if queue is not None and self._drained_at is not None:
-            self._adapt(queue, start - self._drained_at)
+            self._adapt(queue, start - self._drained_at if measured else 0.0)
         self._drained_at = end
         return n
 
     def _adapt(self, queue: RxQueue, idle: float) -> None:
         """Choose the gap to the next read from the last one, which found the queue
-        ``queue.fill`` full after ``idle`` s.
+        ``queue.fill`` full after ``idle`` s (0: not a measure of the rate).
 
         The fill rate is fill / idle, so a read finds the queue at most TARGET_FILL
         full if  gap <= TARGET_FILL · idle / fill,  within [MIN_GAP·ΔT, ΔT], growing
