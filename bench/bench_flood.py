@@ -51,7 +51,7 @@ from marabunta.comms import keys
 from marabunta.logs.jsonl import read_records
 
 HERE = Path(__file__).resolve()
-DEFAULT_CASES = ("none:0", "random:2600", "badtag:20000", "random:100000")
+DEFAULT_CASES = ("none:0", "badtag:20000", "random:100000")
 
 
 def free_ports(n: int) -> list[int]:
