@@ -9,13 +9,16 @@ need to catch these::
     ├── UserError                  a mistake the user can fix; the CLI exits 2, no traceback
     │   ├── ConfigError            a robot/swarm config file is wrong (names file and key path)
     │   ├── UsageError             a command-line argument is wrong
-    │   └── DependencyError        an optional dependency needed by a chosen backend is missing
+    │   ├── DependencyError        an optional dependency needed by a chosen backend is missing
+    │   └── DeviceMismatch         a device answers but cannot serve as configured (radio payload
+    │                              too small, wrong API mode or firmware)
     ├── RetryableError             a start-up failure a restart may fix; the CLI exits 75
     │   └── DeviceUnavailable      a port in use, a serial device or radio not there (yet)
     ├── CommsError                 a comms backend failed to open, send or receive
     ├── CodecError                 base of wire-format problems
     │   └── DecodeError            one received frame was rejected (carries ``reason``)
     ├── BodyError                  the robot body (simulated or real driver) failed
+    ├── TuningError                the relay experiment saw no steady oscillation
     ├── LogWriteError              a run log cannot be written (the runtime names log.dir)
     ├── SwarmError                 a mock-swarm robot process failed to start or finish
     ├── LogFormatError             a run log cannot be read by the analysis tools
@@ -64,6 +67,10 @@ class DependencyError(UserError):
     """An optional dependency required by the selected backend is not installed."""
 
 
+class DeviceMismatch(UserError):
+    """A device is there and answers, but cannot work as configured (restarting cannot help)."""
+
+
 class RetryableError(MarabuntaError):
     """A start-up failure that a later restart may fix; the CLI exits with :data:`EXIT_RETRY`.
 
@@ -106,6 +113,10 @@ class BodyError(MarabuntaError):
     def __init__(self, message: str = "", *, key: str = "") -> None:
         self.key = key
         super().__init__(message)
+
+
+class TuningError(MarabuntaError):
+    """The relay-feedback experiment did not yield a steady oscillation to measure."""
 
 
 class LogWriteError(MarabuntaError):
