@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 import yaml
 
-from marabunta import schema
+from marabunta import defaults, schema
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
 
@@ -44,7 +44,7 @@ class RobotSection:
 
 @dataclass(frozen=True)
 class SwarmSection:
-    size: int = 11
+    size: int = defaults.SWARM_SIZE
     ids: list[int] | None = None  # default: 0 .. size-1
     key_file: str = "swarm.key"
 
@@ -78,8 +78,8 @@ class LeaderSection:
 
 @dataclass(frozen=True)
 class ControlSection:
-    period: float = 0.1  # ΔT (s)
-    cruise_speed: float = 0.05  # m/s
+    period: float = defaults.PERIOD  # ΔT (s)
+    cruise_speed: float = defaults.CRUISE_SPEED  # m/s
 
     def check(self) -> None:
         if not 0.001 <= self.period <= 10:
@@ -95,10 +95,10 @@ class ControlSection:
 @dataclass(frozen=True)
 class NetworkSection:
     kind: Literal["ring", "all", "explicit"] = "ring"
-    k: int | Literal["auto"] = 2
+    k: int | Literal["auto"] = defaults.RING_K
     neighbours: list[int] | None = None
-    ttl: float = 1.5  # s without news before a neighbour leaves the consensus
-    omega0: float | None = None  # effective agent frequency (rad/s), for k: auto
+    ttl: float = defaults.TTL  # s without news before a neighbour leaves the consensus
+    omega0: float | None = None  # the agents' response rate (rad/s), for k: auto
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
@@ -127,7 +127,8 @@ def _body_default() -> BackendSection:
 @dataclass(frozen=True)
 class LogSection:
     dir: str = "logs"
-    fsync_interval: float = 1.0  # s between fsyncs (0 = never); flushes happen every tick
+    # s between fsyncs (0 = never); flushes happen every tick
+    fsync_interval: float = defaults.FSYNC_INTERVAL
     # rx records for every accepted frame ("all": clock offsets between every pair of
     # robots) or only for the configured neighbours' frames (smaller logs in big swarms)
     rx: Literal["all", "neighbours"] = "all"
@@ -229,16 +230,21 @@ def _check_network(cfg: RobotConfig) -> frozenset[int]:
 
 
 def _auto_k(cfg: RobotConfig) -> int:
-    """k*(ω) for the configured leader frequency, swarm size and ω0 (paper's conclusion)."""
+    """k*(ω) for the configured leader frequency, swarm size, ω0 and ΔT (paper's conclusion).
+
+    Robot side and numpy only (:mod:`marabunta.behaviour.autok`): no scipy at start-up.
+    """
     if cfg.leader is None:
         raise Invalid("leader.frequency", "is required when network.k is auto")
-    from marabunta.lab.analysis.choose import choose_ring_k
+    from marabunta.behaviour.autok import choose_ring_k
+    from marabunta.behaviour.phase_lock import information_age
 
     choice = choose_ring_k(
         n_followers=len(cfg.ids) - 1,
         frequency_hz=cfg.leader.frequency,
         omega0=cfg.network.omega0,
         metric=cfg.network.auto_metric,
+        latency=information_age(cfg.control.period),
     )
     _set(cfg, "k_auto", choice)
     return int(choice["k"])

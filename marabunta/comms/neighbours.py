@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from marabunta import defaults
 from marabunta.comms.codec import StateMessage
 
 
@@ -32,7 +33,9 @@ class Entry:
 class NeighbourTable:
     """Newest :class:`Entry` per sender; thread-safe (a receive thread may update it)."""
 
-    def __init__(self, ttl: float = 1.5, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, ttl: float = defaults.TTL, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         if not (isinstance(ttl, (int, float)) and math.isfinite(ttl) and ttl > 0):
             raise ValueError(f"ttl must be a positive number of seconds, got {ttl!r}")
         self.ttl = float(ttl)

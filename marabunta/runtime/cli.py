@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
+from marabunta import defaults
 from marabunta.errors import UsageError
 
 
@@ -22,7 +23,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-id", help="run id (default: UTC start time)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (clock time)")
     p.add_argument(
-        "--speedup", type=float, default=1.0, help="time acceleration (mock robots only)"
+        "--speedup",
+        type=float,
+        default=defaults.RUN_SPEEDUP,
+        help="time acceleration (mock robots only)",
     )
     p.add_argument(
         "--start-at", type=float, metavar="WALL", help="common clock origin, unix time (swarm use)"

@@ -17,8 +17,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="H_i and H² of logged runs, beside the theory, with omega0 fitted",
         description=(
             "Read the logs of one or more runs (mock or real robots), compute H_i, H² and H²/N "
-            "for each, fit the agents' effective frequency omega0 by least squares and plot "
-            "H²/N against k for each leader frequency beside the prediction."
+            "for each, fit the agents' response rate omega0 by least squares (each run's "
+            "control period ΔT, read from its logs, sets the age of the information the "
+            "robots act on) and plot H²/N against k for each leader frequency beside the "
+            "prediction."
         ),
     )
     p.add_argument("paths", nargs="+", type=Path, help="run folders, or folders holding runs")
@@ -71,8 +73,9 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     png = compare.plot_comparison(results, fit, out / "compare.png")
     runs = []
     for r in results:
-        pred = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, fit.mapping)
-        lti = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, "lti")
+        tau = r.latency
+        pred = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, fit.mapping, tau)
+        lti = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, "lti", tau)
         runs.append(
             {
                 "path": str(r.path),
@@ -80,6 +83,10 @@ def cmd_analyse(args: argparse.Namespace) -> int:
                 "k": r.k,
                 "frequency_hz": r.frequency,
                 "N": r.n_followers,
+                "period": r.period,
+                "speedup": r.speedup,
+                "latency": tau,
+                "omega0_eff": fit.omega0 / (1.0 + fit.omega0 * tau),
                 **r.response.to_json(),
                 "predicted_H2_over_N": pred,
                 "lti_H2_over_N": lti,
@@ -93,17 +100,22 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{'run':<28} {'k':>3} {'f (Hz)':>8} {'H^2':>7} {'H^2/N':>7} {'pred':>7} {'LTI':>7}")
+    print(
+        f"{'run':<28} {'k':>3} {'f (Hz)':>8} {'ΔT (s)':>7} {'H^2':>7} {'H^2/N':>7} "
+        f"{'pred':>7} {'LTI':>7}"
+    )
     for row in runs:
         print(
             f"{row['run_id'][:28]:<28} {row['k']:>3} {row['frequency_hz']:>8g} "
+            f"{row['period']:>7g} "
             f"{row['H2']:>7.3f} {row['H2_over_N']:>7.3f} {row['predicted_H2_over_N']:>7.3f} "
             f"{row['lti_H2_over_N']:>7.3f}"
         )
     if args.omega0 is None:
         print(
             f"fitted omega0 = {fit.omega0:.4g} ± {fit.sigma:.2g} rad/s "
-            f"({fit.mapping} mapping, {fit.n_runs} runs, RSS {fit.rss:.3g})"
+            f"({fit.mapping} mapping, {fit.n_runs} runs, RSS {fit.rss:.3g}; information "
+            "age τ = ΔT of each run)"
         )
     print(f"plot: {png}", file=sys.stdout)
     return 0

@@ -5,7 +5,10 @@ continuously rotating leader: the phase lag of a unit phasor, not the gain
 |h_i| of a sinusoid.  The prediction therefore maps the LTI response through
 :func:`marabunta.lab.theory.simulate.predicted_H_i` (see
 docs/experiment-vs-theory.md), with the experiment's f in Hz mapped to the
-model's ω = 2πf/ω0.  ω0, the agents' effective response frequency (rad/s), is
+model's ω = 2πf (1/ω0 + τ).  τ is the mean age of the information the robots act
+on, :func:`marabunta.behaviour.phase_lock.information_age` of the control period
+ΔT that each run's log headers record (never an assumed 0.1 s), so runs at
+different periods share one ω0.  ω0, the agents' own response rate (rad/s), is
 the one free parameter, fitted by least squares on log ω0; its 1σ uncertainty
 comes from the Jacobian at the optimum, σ² = s²/(JᵀJ), s² = RSS/(n − 1).
 """
@@ -22,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from marabunta.behaviour.autok import model_frequency
+from marabunta.behaviour.phase_lock import information_age
 from marabunta.errors import AnalysisError, LogFormatError
-from marabunta.lab.analysis.choose import model_frequency
 from marabunta.lab.analysis.experiment import Response, load_run, response
 
 log = logging.getLogger(__name__)
@@ -44,10 +48,17 @@ class RunResult:
     n_followers: int
     response: Response
     clock_offsets: dict[int, float] | None = None  # s, removed before measuring
+    period: float = math.nan  # ΔT (s) from the log headers
+    speedup: float = 1.0  # clock acceleration from the log headers
 
     @property
     def h2n(self) -> float:
         return self.response.H2_over_N
+
+    @property
+    def latency(self) -> float:
+        """τ (s), the mean age of the information the followers act on."""
+        return information_age(self.period)
 
 
 @dataclass
@@ -99,6 +110,11 @@ def analyse_runs(
         if not run.frequency > 0:
             log.warning("%s: leader frequency is %r; skipped", d, run.frequency)
             continue
+        if run.period is None:
+            raise LogFormatError(
+                f"{d}: the follower logs' headers give no control period (period or "
+                "config.control.period); the prediction needs each run's ΔT"
+            )
         out.append(
             RunResult(
                 d,
@@ -108,6 +124,8 @@ def analyse_runs(
                 run.n_followers,
                 response(run, transient=transient),
                 None if run.offsets is None else run.offsets.offsets,
+                run.period,
+                1.0 if run.speedup is None else run.speedup,
             )
         )
     if not out:
@@ -117,12 +135,18 @@ def analyse_runs(
 
 @functools.lru_cache(maxsize=4096)
 def predict_h2n(
-    n_followers: int, k: int, frequency_hz: float, omega0: float, mapping: str = "phase"
+    n_followers: int,
+    k: int,
+    frequency_hz: float,
+    omega0: float,
+    mapping: str = "phase",
+    latency: float = 0.0,
 ) -> float:
     """Predicted experimental H²/N of a ring of N followers with degree k.
 
-    Memoised: the ω0 fit, the plot and the report ask for the same points, and
-    repeated runs of one (k, f) share them.
+    ``latency`` τ (s): the agents respond at ω0 to information τ old, i.e. at the
+    effective rate ω0 / (1 + ω0 τ).  Memoised: the ω0 fit, the plot and the report
+    ask for the same points, and repeated runs of one (k, f) share them.
     """
     from marabunta.lab.theory import graphs
     from marabunta.lab.theory import response as lti
@@ -130,11 +154,13 @@ def predict_h2n(
     if mapping not in MAPPINGS:
         raise AnalysisError(f"unknown mapping {mapping!r} (known: {', '.join(MAPPINGS)})")
     if mapping == "lti":
-        w = model_frequency(frequency_hz, omega0)
+        w = model_frequency(frequency_hz, omega0, latency)
         return float(lti.h2_ring(n_followers, k, np.array([w]))[0]) / n_followers
     from marabunta.lab.theory.simulate import predicted_H_i
 
-    h = np.asarray(predicted_H_i(graphs.ring(n_followers, k), frequency_hz, omega0, mapping))
+    h = np.asarray(
+        predicted_H_i(graphs.ring(n_followers, k), frequency_hz, omega0, mapping, latency=latency)
+    )
     return float(np.sum(h * h)) / n_followers
 
 
@@ -158,7 +184,9 @@ def fit_omega0(
 
     def residuals(log_w0: float) -> np.ndarray:
         w0 = math.exp(log_w0)
-        pred = [predict_h2n(r.n_followers, r.k, r.frequency, w0, mapping) for r in results]
+        pred = [
+            predict_h2n(r.n_followers, r.k, r.frequency, w0, mapping, r.latency) for r in results
+        ]
         return np.asarray(pred) - measured
 
     def cost(log_w0: float) -> float:
@@ -189,24 +217,29 @@ def plot_comparison(results: Sequence[RunResult], fit: Fit | None, path: str | P
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 5), constrained_layout=True)
-    freqs = sorted({r.frequency for r in results})
+    groups = sorted({(r.frequency, r.period) for r in results})
+    several_periods = len({p for _, p in groups}) > 1
     cmap = plt.get_cmap("plasma")
-    for j, f in enumerate(freqs):
-        colour = cmap(j / max(1, len(freqs) - 1) * 0.85)
-        runs = sorted((r for r in results if r.frequency == f), key=lambda r: r.k)
+    for j, (f, period) in enumerate(groups):
+        colour = cmap(j / max(1, len(groups) - 1) * 0.85)
+        runs = sorted(
+            (r for r in results if (r.frequency, r.period) == (f, period)), key=lambda r: r.k
+        )
+        dt = f", ΔT {period:g} s" if several_periods else ""
         ax.plot(
             [r.k for r in runs],
             [r.h2n for r in runs],
             "o",
             color=colour,
             ms=7,
-            label=f"{f:g} Hz measured",
+            label=f"{f:g} Hz{dt} measured",
         )
         if fit is not None:
             n = runs[0].n_followers
+            tau = runs[0].latency
             ks = np.arange(2, n + 1, 2)
-            pred = [predict_h2n(n, int(k), f, fit.omega0, fit.mapping) for k in ks]
-            lti = [predict_h2n(n, int(k), f, fit.omega0, "lti") for k in ks]
+            pred = [predict_h2n(n, int(k), f, fit.omega0, fit.mapping, tau) for k in ks]
+            lti = [predict_h2n(n, int(k), f, fit.omega0, "lti", tau) for k in ks]
             ax.plot(ks, pred, "-", color=colour, lw=1.5)
             ax.plot(ks, lti, ":", color=colour, lw=1.2)
     ax.set_xlabel("k (ring neighbours)")

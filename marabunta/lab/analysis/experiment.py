@@ -62,6 +62,9 @@ class RunData:
     manifest: dict[str, Any] = field(default_factory=dict)
     #: clock offsets removed from the tracks (None: the logs' wall clocks were used as is)
     offsets: Offsets | None = None
+    #: the followers' control period ΔT (s) and the clock's speed-up, from their headers
+    period: float | None = None
+    speedup: float | None = None
 
     @property
     def window(self) -> tuple[float, float] | None:
@@ -203,7 +206,10 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
         log.info(
             "clock offsets removed: %s (rms residual %.2g s)", offsets.offsets, offsets.rms_residual
         )
+    period, speedup = _timing(tracks, leaders[0])
     return RunData(
+        period=period,
+        speedup=speedup,
         offsets=offsets,
         manifest=manifest,
         tracks=tracks,
@@ -213,6 +219,30 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
         k=follower_hdr.get("k"),
         network=str(net.get("kind", "")),
     )
+
+
+def _header_period(header: dict[str, Any]) -> float | None:
+    """ΔT of one log: the header's ``period``, else its config's ``control.period``."""
+    value = header.get("period")
+    if value is None:
+        value = ((header.get("config") or {}).get("control") or {}).get("period")
+    return None if value is None else float(value)
+
+
+def _timing(tracks: dict[int, RobotTrack], leader: int) -> tuple[float | None, float | None]:
+    """The followers' common ΔT and speed-up, read from their log headers.
+
+    A run whose followers logged different periods gets their median, with a warning
+    (the linear model assumes one ΔT); a log without either gives None.
+    """
+    followers = [tr for i, tr in tracks.items() if i != leader] or list(tracks.values())
+    periods = [p for tr in followers if (p := _header_period(tr.header)) is not None]
+    speedups = [float(s) for tr in followers if (s := tr.header.get("speedup")) is not None]
+    period = float(np.median(periods)) if len(periods) == len(followers) else None
+    if period is not None and max(periods) - min(periods) > 1e-9 * period:
+        log.warning("followers logged different control periods %s; using %g s", periods, period)
+    speedup = float(np.median(speedups)) if speedups else None
+    return period, speedup
 
 
 def default_window(run: RunData, transient: float = 0.0) -> tuple[float, float]:

@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from marabunta import defaults
+
 if TYPE_CHECKING:
     from marabunta.lab.swarm.launcher import SwarmSpec
 
@@ -20,7 +22,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run a mock swarm of robot processes over loopback UDP",
         description="Start N robot processes (robot 0 leads), then print the collective response.",
     )
-    s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
+    s.add_argument(
+        "--robots",
+        type=int,
+        default=defaults.SWARM_SIZE,
+        metavar="N",
+        help="robots incl. the leader",
+    )
     s.add_argument(
         "--k",
         type=int,
@@ -32,15 +40,34 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--frequency",
         type=float,
         nargs="+",
-        default=[0.04],
+        default=[defaults.FREQUENCY],
         metavar="HZ",
         help="leader frequency; several k and frequencies run the whole grid",
     )
     s.add_argument(
-        "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
+        "--periods",
+        type=float,
+        default=defaults.PERIODS,
+        metavar="P",
+        help="leader periods measured",
     )
-    s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
-    s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
+    s.add_argument(
+        "--settle", type=float, default=defaults.SETTLE, metavar="S", help="s run before measuring"
+    )
+    s.add_argument(
+        "--speedup",
+        type=float,
+        default=defaults.SWARM_SPEEDUP,
+        metavar="S",
+        help="time acceleration",
+    )
+    s.add_argument(
+        "--period",
+        type=float,
+        default=defaults.PERIOD,
+        metavar="DT",
+        help="control period ΔT of every robot (s)",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -79,6 +106,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         periods=args.periods,
         settle=args.settle,
         speedup=args.speedup,
+        period=args.period,
         seed=args.seed,
     )
     spec.check()
@@ -106,6 +134,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         "frequency_hz": spec.frequency,
         "periods": spec.periods,
         "speedup": spec.speedup,
+        "period": spec.period,
         **resp.to_json(),
         "logs": str(swarm.log_dir),
         "plot": str(png),

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from marabunta import config as config_mod
+from marabunta import defaults
 from marabunta.comms import keys
 from marabunta.errors import SwarmError, UsageError
 
@@ -41,15 +42,15 @@ class SwarmSpec:
     """Parameters of one mock-swarm run."""
 
     out: Path
-    robots: int = 11
-    k: int = 10
-    frequency: float = 0.04  # Hz
-    periods: float = 4.0  # measured leader periods
-    settle: float = 20.0  # s (clock time) run before the measured window
-    speedup: float = 10.0
-    period: float = 0.1  # ΔT
-    cruise_speed: float = 0.05
-    ttl: float = 1.5
+    robots: int = defaults.SWARM_SIZE
+    k: int = defaults.SWARM_SIZE - 1
+    frequency: float = defaults.FREQUENCY  # Hz
+    periods: float = defaults.PERIODS  # measured leader periods
+    settle: float = defaults.SETTLE  # s (clock time) run before the measured window
+    speedup: float = defaults.SWARM_SPEEDUP
+    period: float = defaults.PERIOD  # ΔT
+    cruise_speed: float = defaults.CRUISE_SPEED
+    ttl: float = defaults.TTL
     backend: str = "udp"
     comms_settings: dict[str, Any] = field(default_factory=dict)
     body_settings: dict[str, Any] = field(default_factory=dict)
@@ -70,6 +71,10 @@ class SwarmSpec:
             raise UsageError(f"--speedup must be in (0, 1000], got {self.speedup}")
         if self.settle < 0:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
+        if not 0.001 <= self.period < self.ttl:
+            raise UsageError(
+                f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
+            )
 
     @property
     def duration(self) -> float:
@@ -245,6 +250,7 @@ class Swarm:
             "periods": spec.periods,
             "settle": spec.settle,
             "speedup": spec.speedup,
+            "period": spec.period,
             "seed": spec.seed,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from marabunta.behaviour import ring_response
 from marabunta.errors import AnalysisError
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,7 @@ __all__ = [
     "from_networkx",
     "mesh",
     "mesh_eigenvalues",
+    "mesh_mu_blocks",
     "mesh_orbits",
     "mesh_side",
     "model_adjacency",
@@ -74,23 +76,7 @@ __all__ = [
 # --------------------------------------------------------------------------- helpers
 
 
-def _int_param(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, (float, np.floating)) and float(value).is_integer():
-            value = int(value)
-        else:
-            raise AnalysisError(f"{name} must be an integer, got {value!r}")
-    value = int(value)
-    if value < minimum:
-        raise AnalysisError(f"{name} must be >= {minimum}, got {value}")
-    return value
-
-
-def _circulant(first_row: FloatArray) -> FloatArray:
-    """``A[i, j] = c[(j − i) mod M]``."""
-    m = first_row.size
-    idx = (np.arange(m)[None, :] - np.arange(m)[:, None]) % m
-    return np.ascontiguousarray(first_row[idx])
+_int_param = ring_response.int_param
 
 
 def as_adjacency(graph: Any) -> FloatArray:
@@ -127,27 +113,12 @@ def from_networkx(graph: Any) -> FloatArray:
 # --------------------------------------------------------------------------- ring
 
 
-def _check_ring(n_followers: int, k: int) -> tuple[int, int]:
-    n = _int_param("n_followers", n_followers, 1)
-    k = _int_param("k", k, 1)
-    if k > n:
-        raise AnalysisError(f"k must be <= N = {n} (k = N is all-to-all), got k = {k}")
-    if k != n and k % 2:
-        raise AnalysisError(f"ring degree k must be even (or k = N = {n}), got k = {k}")
-    return n, k
+_check_ring = ring_response.check_ring
 
 
 def ring(n_followers: int, k: int) -> FloatArray:
     """Ring of ``N + 1`` agents, each linked to its ``k/2`` closest neighbours per side."""
-    n, k = _check_ring(n_followers, k)
-    if k == n:
-        return all_to_all(n)
-    m = n + 1
-    c = np.zeros(m)
-    d = np.arange(1, k // 2 + 1)
-    c[d] = 1.0
-    c[m - d] = 1.0
-    return _circulant(c)
+    return ring_response.ring_adjacency(n_followers, k)
 
 
 def all_to_all(n_followers: int) -> FloatArray:
@@ -165,17 +136,10 @@ def ring_eigenvalues(n_followers: int, k: int) -> tuple[FloatArray, FloatArray]:
 
         μ_m = (2/k) Σ_{d=1}^{k/2} cos(dθ) − 1 = −(4/k) Σ_{d=1}^{k/2} sin²(dθ/2)
 
-    The sum of positive terms keeps relative accuracy for the slow modes.
+    in closed form, O(M) time and memory: the robot side's
+    :func:`marabunta.behaviour.ring_response.ring_eigenvalues`, the one implementation.
     """
-    n, k = _check_ring(n_followers, k)
-    m_agents = n + 1
-    modes = np.arange(1, m_agents // 2 + 1)
-    mult = np.where(2 * modes == m_agents, 1.0, 2.0)
-    if k == n and n % 2:  # complete graph on an even number of agents
-        return np.full(modes.size, -(1.0 + 1.0 / n)), mult
-    d = np.arange(1, k // 2 + 1)
-    s = np.sin(np.pi * np.outer(modes, d) / m_agents)
-    return -(4.0 / k) * (s * s).sum(axis=1), mult
+    return ring_response.ring_eigenvalues(n_followers, k)
 
 
 # --------------------------------------------------------------------------- mesh
@@ -272,35 +236,64 @@ def mesh(n_agents: int, k: int) -> FloatArray:
     return np.ascontiguousarray(c[dx * side + dy])
 
 
-def mesh_eigenvalues(n_agents: int, ks: Any) -> FloatArray:
-    """Spectrum of ``W = D⁻¹A − I`` (ω0 = 1) of the mesh for each ``k``: shape (len(ks), L²).
+#: memory budget (bytes) of the orbit phases computed at once by :func:`mesh_mu_blocks`
+MESH_BLOCK_BYTES = 16 * 2**20
 
-    Mode ``(m1, m2)`` (flattened ``m1·L + m2``; mode 0 is μ = 0)::
+
+def mesh_mu_blocks(n_agents: int, ks: Any, block: int = 16) -> Any:
+    """Yield ``(indices, mu)`` for the mesh degrees ``ks``, ``block`` degrees at a time.
+
+    ``mu`` is (len(indices), L²): the spectrum of ``W = D⁻¹A − I`` (ω0 = 1) of each
+    ``ks[indices]``; mode ``(m1, m2)`` (flattened ``m1·L + m2``; mode 0 is μ = 0)::
 
         μ(m) = (1/k) Σ_{v ∈ S_k} cos(2π m·v / L) − 1
              = −(2/k) Σ_{v ∈ S_k} sin²(π m·v / L)
 
-    accumulated orbit by orbit, so all ``k`` share one cumulative sum.
+    The degrees are visited in ascending order and the orbit sums are accumulated
+    once, orbit by orbit, in a running sum carried from block to block: the whole
+    sweep over every k costs O(N) per orbit, O(N²) in all, in memory of at most
+    :data:`MESH_BLOCK_BYTES` plus one block of spectra.
     """
     side = mesh_side(n_agents)
     ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
-    checked = [_check_mesh(n_agents, int(k)) for k in ks_arr]
+    complete = np.array([_check_mesh(n_agents, int(k))[2] for k in ks_arr], dtype=bool)
     m1, m2 = np.divmod(np.arange(n_agents), side)
+    orbits = mesh_orbits(side).offsets
+    carry = np.zeros(n_agents)  # Σ over orbits 1 … j_done of Σ_v sin²(π m·v / L)
+    j_done = 0
+    per_orbit = max(1, MESH_BLOCK_BYTES // (8 * 4 * 3 * n_agents))  # phase, s and s² arrays
+    order = np.argsort(ks_arr, kind="stable")
+    for start in range(0, ks_arr.size, block):
+        idx = order[start : start + block]
+        mu = np.empty((idx.size, n_agents))
+        for row, i in enumerate(idx):
+            if complete[i]:
+                mu[row] = -(1.0 + 1.0 / (n_agents - 1))
+                mu[row, 0] = 0.0
+                continue
+            j = int(ks_arr[i]) // 4
+            while j_done < j:
+                hi = min(j, j_done + per_orbit)
+                offs = orbits[j_done:hi]  # (orbits, 4, 2)
+                phase = (
+                    np.outer(offs[..., 0].ravel(), m1) + np.outer(offs[..., 1].ravel(), m2)
+                ) % side
+                s = np.sin(np.pi / side * phase)
+                carry = carry + (s * s).sum(axis=0)
+                j_done = hi
+            mu[row] = -(2.0 / int(ks_arr[i])) * carry
+        yield idx, mu
+
+
+def mesh_eigenvalues(n_agents: int, ks: Any) -> FloatArray:
+    """Spectrum of ``W = D⁻¹A − I`` (ω0 = 1) of the mesh for each ``k``: shape (len(ks), L²).
+
+    See :func:`mesh_mu_blocks` (which this collects).
+    """
+    ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
     out = np.empty((ks_arr.size, n_agents))
-    proper = [i for i, (_, _, complete) in enumerate(checked) if not complete]
-    if proper:
-        j_max = max(int(ks_arr[i]) for i in proper) // 4
-        offs = mesh_orbits(side).offsets[:j_max]  # (j, 4, 2)
-        phase = (np.outer(offs[..., 0].ravel(), m1) + np.outer(offs[..., 1].ravel(), m2)) % side
-        s = np.sin(np.pi * phase / side)
-        cum = np.cumsum((s * s).reshape(j_max, 4, n_agents).sum(axis=1), axis=0)
-        for i in proper:
-            k = int(ks_arr[i])
-            out[i] = -(2.0 / k) * cum[k // 4 - 1]
-    for i, (_, _, complete) in enumerate(checked):
-        if complete:
-            out[i] = -(1.0 + 1.0 / (n_agents - 1))
-            out[i, 0] = 0.0
+    for idx, mu in mesh_mu_blocks(n_agents, ks_arr):
+        out[idx] = mu
     return out
 
 

@@ -29,9 +29,11 @@ spectral / eigen (:func:`h2_eig`, :func:`h2_spectral`)
     ω needs the column ``u = V (V_ℓ ∘ z)``: O(N²) per ω (a GEMM over a block of ω),
     still much cheaper than the O(N³) dense solve.
 ring (:func:`h2_ring`, :func:`h2_ring_sweep`)
-    The ring is circulant: ``p_m = 1/M``, μ_m in closed form for every k
-    (:func:`~marabunta.lab.theory.graphs.ring_eigenvalues`), folded by
-    ``μ_m = μ_{M−m}``; O(N) per (k, ω) in real arithmetic, blocked over k.
+    The ring is circulant: ``p_m = 1/M``, μ_m in closed form for every k, folded by
+    ``μ_m = μ_{M−m}``; O(N) per (k, ω) in real arithmetic and O(N) memory per k,
+    blocked over k.  The ring closed form and the spectral kernel live on the robot
+    side, :mod:`marabunta.behaviour.ring_response` (``k: auto`` needs them without
+    scipy); this module uses them, so there is one implementation.
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import ArrayLike, NDArray
 
+from marabunta.behaviour import phase_lock, ring_response
+from marabunta.behaviour.ring_response import RowSweep, h2_spectral
+from marabunta.behaviour.ring_response import spectral_features as _features
 from marabunta.errors import AnalysisError
 from marabunta.lab.theory import graphs
 
@@ -60,8 +65,6 @@ Progress = Callable[[float, str], None]
 ZERO_MODE_TOL = 1e-12
 #: memory budget (bytes) of one batched block in the dense / eigen paths
 BLOCK_BYTES = 32 * 2**20
-#: size of the q = 1/(ω² + μ²) buffer of the ring sweep (about a core's L2 cache)
-RING_CHUNK_BYTES = 128 * 2**10
 
 METHODS = ("auto", "dense", "eig")
 
@@ -94,16 +97,7 @@ __all__ = [
 
 def _omega(omega: ArrayLike, omega0: float = 1.0) -> tuple[FloatArray, tuple[int, ...]]:
     """Flattened ω/ω0 and the original shape; ω must be finite and >= 0, ω0 > 0."""
-    w0 = float(omega0)
-    if not np.isfinite(w0) or w0 <= 0:
-        raise AnalysisError(f"omega0 must be a positive finite number, got {omega0!r}")
-    try:
-        arr = np.asarray(omega, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise AnalysisError(f"omega must be numeric, got {omega!r}") from err
-    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
-        raise AnalysisError("omega must be finite and >= 0")
-    return arr.ravel() / w0, arr.shape
+    return ring_response.check_omega(omega, omega0)
 
 
 def _leader(leader: int, n_agents: int) -> int:
@@ -130,17 +124,7 @@ def _split(w: FloatArray, leader: int) -> tuple[FloatArray, FloatArray, NDArray[
     return w[np.ix_(followers, followers)], w[followers, leader], followers
 
 
-def _reaches_leader(a: FloatArray, leader: int) -> NDArray[np.bool_]:
-    """Agents with a directed path ``i → … → ℓ`` along ``a_ij > 0`` (ℓ included)."""
-    linked = a > 0
-    seen = np.zeros(a.shape[0], dtype=bool)
-    seen[leader] = True
-    frontier = seen.copy()
-    while frontier.any():
-        new = linked[:, frontier].any(axis=1) & ~seen
-        seen |= new
-        frontier = new
-    return seen
+_reaches_leader = phase_lock.reaches_leader
 
 
 # --------------------------------------------------------------------------- dense
@@ -186,59 +170,6 @@ def h2_dense(adjacency: Any, omega: ArrayLike, leader: int = 0, omega0: float = 
 
 
 # --------------------------------------------------------------------------- spectral kernel
-
-
-def h2_spectral(
-    mu: ArrayLike,
-    weights: ArrayLike,
-    omega: ArrayLike,
-    *,
-    zero_weight: ArrayLike = 0.0,
-    shift: float = -1.0,
-) -> FloatArray:
-    """H² from the leader's spectral measure of a normal ``W`` (units of ω0 = 1).
-
-    ``mu`` (..., K) are the non-zero eigenvalues, ``weights`` (..., K) their weights
-    ``p_m = V_ℓm²`` (times any multiplicity), ``zero_weight`` (...) the total weight of
-    the μ = 0 modes, ``shift`` = ``w_ℓℓ`` (−1 without self-loop).  Returns (..., n_ω).
-
-    With ``z_m = iω g_m = iω/(iω − μ_m) = a_m − i b_m``, ``a = ω²q``, ``b = ωμq``,
-    ``q = 1/(ω² + μ²)`` (bounded, and the zero modes are ``z = 1`` even at ω = 0), and
-    the variance shifted by ``c = 1/(iω − s)``, ``ν = μ − s`` (exact: Σp = 1)::
-
-        H² = [Σ p ν² a − |Σ p ν z|²] / [(ω² + s²) |Σ p z|²]
-
-    All five sums are one GEMM ``q @ [p, pμ, pν, pνμ, pν²]``.  Near ω → ∞ the mean of
-    ``ν z`` vanishes, so the subtraction keeps full relative accuracy where H² → 0.
-    """
-    x = np.asarray(omega, dtype=float)
-    mu = np.asarray(mu, dtype=float)
-    p = np.broadcast_to(np.asarray(weights, dtype=float), mu.shape)
-    s = float(shift)
-    feats = _features(mu, p, s)  # (..., K, 5)
-    q = (x * x)[:, None] + (mu * mu)[..., None, :]  # (..., n_ω, K)
-    np.reciprocal(q, out=q)
-    return _assemble(x, q @ feats, np.asarray(zero_weight, dtype=float)[..., None], s)
-
-
-def _features(mu: FloatArray, p: FloatArray, s: float) -> FloatArray:
-    """Columns ``[p, pμ, pν, pνμ, pν²]`` with ``ν = μ − s``: shape (..., K, 5)."""
-    nu = mu - s
-    return np.stack([p, p * mu, p * nu, p * nu * mu, p * nu * nu], axis=-1)
-
-
-def _assemble(x: FloatArray, r: FloatArray, p0: Any, s: float) -> FloatArray:
-    """H² from the five sums ``r = q @ features`` (last axis), see :func:`h2_spectral`."""
-    x2 = x * x
-    a0 = p0 + x2 * r[..., 0]
-    b0 = x * r[..., 1]
-    a1 = p0 * (-s) + x2 * r[..., 2]
-    b1 = x * r[..., 3]
-    a2 = p0 * s * s + x2 * r[..., 4]
-    num = a2 - a1 * a1 - b1 * b1
-    den = (x2 + s * s) * (a0 * a0 + b0 * b0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.maximum(num, 0.0) / den
 
 
 def _split_zero_modes(mu: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray, float]:
@@ -412,44 +343,8 @@ def h2_circulant(first_row: ArrayLike, omega: ArrayLike, omega0: float = 1.0) ->
 
 
 def h2_ring(n_followers: int, k: int, omega: ArrayLike, omega0: float = 1.0) -> FloatArray:
-    """Closed-form H² of the ring of N followers and degree k (O(N) per ω)."""
-    x, shape = _omega(omega, omega0)
-    mu, mult = graphs.ring_eigenvalues(n_followers, k)
-    m = int(n_followers) + 1
-    return h2_spectral(mu, mult / m, x, zero_weight=1.0 / m).reshape(shape)
-
-
-def _ring_mu_blocks(
-    n: int, ks: NDArray[np.int64], block: int
-) -> Any:  # yields (indices, mu (b, H))
-    """Ring eigenvalues for sorted ``ks``, block by block, from one running sin² sum."""
-    m = n + 1
-    theta = np.pi * np.arange(1, m // 2 + 1) / m  # θ_m / 2
-    carry = np.zeros(theta.size)
-    j_done = 0
-    order = np.argsort(ks, kind="stable")
-    for start in range(0, ks.size, block):
-        idx = order[start : start + block]
-        kb = ks[idx]
-        mu = np.empty((idx.size, theta.size))
-        proper = ~((kb == n) & (n % 2 == 1))
-        mu[~proper] = -(1.0 + 1.0 / n)
-        if proper.any():
-            j_hi = int(kb[proper].max()) // 2
-            if j_hi > j_done:
-                s = np.sin(np.outer(np.arange(j_done + 1, j_hi + 1), theta))
-                cum = np.cumsum(s * s, axis=0)
-                cum += carry
-            else:
-                cum = carry[None, :]
-            for row in np.flatnonzero(proper):
-                j = int(kb[row]) // 2
-                src = carry if j == j_done else cum[j - j_done - 1]
-                mu[row] = -(4.0 / kb[row]) * src
-            if j_hi > j_done:
-                carry = cum[-1].copy()
-                j_done = j_hi
-        yield idx, mu
+    """Closed-form H² of the ring of N followers and degree k (O(N) per ω, O(N) memory)."""
+    return ring_response.h2_ring(n_followers, k, omega, omega0)
 
 
 def h2_ring_sweep(
@@ -458,59 +353,19 @@ def h2_ring_sweep(
     omega: ArrayLike,
     omega0: float = 1.0,
     *,
-    block: int = 16,
     progress: Progress | None = None,
 ) -> FloatArray:
     """H² of the ring for every k in ``ks`` and ω in ``omega``: shape (len(ks), len(ω)).
 
-    The eigenvalues come ``block`` degrees at a time from one running sin² sum; for
-    each k, ``q = 1/(ω² + μ²)`` is formed chunk by chunk of ω in a reused buffer of
-    :data:`RING_CHUNK_BYTES` (in cache) and contracted at once by a small GEMM.
+    :func:`marabunta.behaviour.ring_response.h2_ring_sweep`: the eigenvalues in closed
+    form a block of degrees at a time (bounded memory); for each k, q = 1/(ω² + μ²)
+    is formed chunk by chunk of ω in a reused buffer (in cache) and contracted at once
+    by a small GEMM.
     """
-    x, _ = _omega(omega, omega0)
     ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
-    n = int(n_followers)
     for k in np.unique(ks_arr):
-        graphs.validate_model_k("ring", n, int(k))
-    m = n + 1
-    half = np.arange(1, m // 2 + 1)
-    p = np.where(2 * half == m, 1.0, 2.0) / m
-    out = np.empty((ks_arr.size, x.size))
-    sweep = _RowSweep(x, half.size)
-    done = 0
-    for idx, mu in _ring_mu_blocks(n, ks_arr, block):
-        feats = _features(mu, np.broadcast_to(p, mu.shape), -1.0)
-        for row, i in enumerate(idx):
-            out[i] = sweep.h2(mu[row], feats[row], 1.0 / m, -1.0)
-        done += idx.size
-        if progress is not None:
-            progress(done / ks_arr.size, f"ring N={n}: {done}/{ks_arr.size} degrees")
-    return out
-
-
-class _RowSweep:
-    """H² of many spectra on one ω grid, with q = 1/(ω² + μ²) in a reused buffer.
-
-    The buffer holds one spectrum × a chunk of ω (:data:`RING_CHUNK_BYTES`, about a
-    core's L2 cache); the five spectral sums are one small GEMM per chunk.
-    """
-
-    def __init__(self, x: FloatArray, n_modes: int) -> None:
-        self.x = x
-        self.x2 = x * x
-        self.chunk = int(max(1, min(x.size, RING_CHUNK_BYTES // (8 * max(1, n_modes)))))
-        self.buf = np.empty((self.chunk, n_modes))
-        self.sums = np.empty((x.size, 5))
-
-    def h2(self, mu: FloatArray, feats: FloatArray, p0: float, s: float) -> FloatArray:
-        mu2 = mu * mu
-        for ws in range(0, self.x.size, self.chunk):
-            we = min(ws + self.chunk, self.x.size)
-            q = self.buf[: we - ws]
-            np.add(self.x2[ws:we, None], mu2, out=q)
-            np.reciprocal(q, out=q)
-            np.matmul(q, feats, out=self.sums[ws:we])
-        return _assemble(self.x, self.sums, p0, s)
+        graphs.validate_model_k("ring", n_followers, int(k))
+    return ring_response.h2_ring_sweep(n_followers, ks_arr, omega, omega0, progress=progress)
 
 
 # --------------------------------------------------------------------------- models
@@ -519,18 +374,21 @@ class _RowSweep:
 def h2_mesh_sweep(
     n_followers: int, ks: ArrayLike, omega: ArrayLike, omega0: float = 1.0
 ) -> FloatArray:
-    """H² of the 2D torus (N + 1 = L²) for every k: shape (len(ks), len(ω))."""
+    """H² of the 2D torus (N + 1 = L²) for every k: shape (len(ks), len(ω)).
+
+    The spectra come from one running orbit sum over the degrees in ascending order
+    (:func:`~marabunta.lab.theory.graphs.mesh_mu_blocks`), O(N²) for all k together.
+    """
     x, _ = _omega(omega, omega0)
     m = int(n_followers) + 1
     ks_arr = np.atleast_1d(np.asarray(ks, dtype=np.int64))
     out = np.empty((ks_arr.size, x.size))
-    sweep = _RowSweep(x, m - 1)
+    sweep = RowSweep(x, m - 1)
     p = np.full(m - 1, 1.0 / m)
-    for start in range(0, ks_arr.size, 16):
-        sl = slice(start, start + 16)
-        mu = graphs.mesh_eigenvalues(m, ks_arr[sl])[:, 1:]  # drop the μ = 0 mode (0, 0)
-        for row, i in enumerate(range(ks_arr.size)[sl]):
-            out[i] = sweep.h2(mu[row], _features(mu[row], p, -1.0), 1.0 / m, -1.0)
+    for idx, mu in graphs.mesh_mu_blocks(m, ks_arr):
+        for row, i in enumerate(idx):
+            spec = mu[row, 1:]  # drop the μ = 0 mode (0, 0)
+            out[i] = sweep.h2(spec, _features(spec, p, -1.0), 1.0 / m, -1.0)
     return out
 
 

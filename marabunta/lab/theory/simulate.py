@@ -41,9 +41,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import solve_ivp
-from scipy.optimize import root
 
+from marabunta import defaults
+from marabunta.behaviour import phase_lock
 from marabunta.errors import AnalysisError
 from marabunta.lab.theory import graphs, response
 
@@ -56,7 +56,7 @@ TWO_PI = 2.0 * np.pi
 #: Agent rate (rad/s) used for Figure 4: puts the all-to-all locking threshold of
 #: N = 10 at 0.0514 Hz with the default latency (paper: omega_c ~ 0.05 Hz).
 DEFAULT_OMEGA0 = 4.0
-DEFAULT_DT_UPDATE = 0.1
+DEFAULT_DT_UPDATE = defaults.PERIOD
 DEFAULT_SUBSTEPS = 10
 DEFAULT_NOISE = 0.05
 FIG4_FREQUENCIES_HZ: tuple[float, ...] = (0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1)
@@ -156,27 +156,7 @@ def lock_threshold_hz(n_followers: int, omega0: float, latency: float = 0.0) -> 
     return x_c / (TWO_PI * (1.0 / omega0 + latency))
 
 
-def _reachable(a: FloatArray, leader: int) -> NDArray[np.bool_]:
-    """Agents linked to the leader in either direction (the undirected component)."""
-    return response._reaches_leader(a + a.T, leader)
-
-
-def _lag_profile(a: FloatArray, leader: int) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
-    """tau_hat = (I - P_F)^{-1} 1 on followers that reach the leader, and lambda_min(I - P_F)."""
-    n = a.shape[0]
-    followers = np.delete(np.arange(n), leader)
-    reach = _reachable(a, leader)[followers]
-    deg = a.sum(axis=1)
-    p = a / np.where(deg > 0, deg, 1.0)[:, None]
-    sub = followers[reach]
-    lap = np.eye(sub.size) - p[np.ix_(sub, sub)]
-    tau_hat = np.zeros(followers.size)
-    if sub.size:
-        tau_hat[reach] = np.linalg.solve(lap, np.ones(sub.size))
-        lam = np.linalg.eigvals(lap).real
-    else:
-        lam = np.array([np.inf])
-    return tau_hat, lam, followers[reach]
+_lag_profile = phase_lock.lag_profile
 
 
 def default_transient(
@@ -358,73 +338,6 @@ def sweep(
 # --------------------------------------------------------------------------- linear prediction
 
 
-def _arg_drive(phi: FloatArray, a_fr: FloatArray, cols: NDArray[np.intp], n: int) -> FloatArray:
-    """arg sum_j a_ij e^{i(phi_i - phi_j)} for the followers (the leader's phi = 0)."""
-    full = np.zeros(n)
-    full[cols] = phi
-    z = (a_fr * np.exp(-1j * full)[None, :]).sum(axis=1) * np.exp(1j * phi)
-    return np.angle(z)
-
-
-def _arg_jacobian(phi: FloatArray, a_fr: FloatArray, cols: NDArray[np.intp], n: int) -> FloatArray:
-    full = np.zeros(n)
-    full[cols] = phi
-    e = a_fr * np.exp(1j * (phi[:, None] - full[None, :]))
-    z = e.sum(axis=1)
-    dz = -1j * e[:, cols]
-    dz[np.diag_indices(phi.size)] += 1j * z
-    return np.imag(dz / z[:, None])
-
-
-def _phase_locked(a: FloatArray, leader: int, x: float, s_window: float) -> FloatArray:
-    """H_i of the continuous, noise-free protocol in the leader's rotating frame.
-
-    In s = omega0 t: d phi_i/ds = x - arg(sum_j a_ij e^{i(phi_i - phi_j)}), from phi = 0
-    (everybody aligned, as in the simulation).  After 10 / lambda_min (the slowest
-    linear relaxation) a Newton solve polishes the locked state; if there is none
-    nearby the followers slip and cos phi is averaged over ``s_window`` by
-    integrating d I_i/ds = cos phi_i alongside.
-    """
-    n = a.shape[0]
-    followers = np.delete(np.arange(n), leader)
-    _, lam, sub = _lag_profile(a, leader)
-    h = np.zeros(followers.size)
-    if sub.size == 0:
-        return h
-    pos = np.searchsorted(followers, sub)
-    a_fr = a[sub]
-    m = sub.size
-
-    def rhs(_s: float, phi: FloatArray) -> FloatArray:
-        return x - _arg_drive(phi, a_fr, sub, n)
-
-    s_tr = 10.0 / float(np.min(lam))
-    sol = solve_ivp(rhs, (0.0, s_tr), np.zeros(m), rtol=1e-8, atol=1e-10)
-    phi_t = sol.y[:, -1]
-    fix = root(
-        lambda p: _arg_drive(p, a_fr, sub, n) - x,
-        phi_t,
-        jac=lambda p: _arg_jacobian(p, a_fr, sub, n),
-        method="hybr",
-    )
-    # hybr can report "no progress" on an already-exact root: judge by the residual.
-    residual = np.max(np.abs(_arg_drive(fix.x, a_fr, sub, n) - x))
-    if residual < 1e-9 and np.max(np.abs(fix.x - phi_t)) < 0.05:
-        jac = _arg_jacobian(fix.x, a_fr, sub, n)
-        if np.all(np.linalg.eigvals(jac).real > 0):
-            h[pos] = np.cos(fix.x)
-            return h
-
-    def rhs_avg(_s: float, y: FloatArray) -> FloatArray:
-        return np.concatenate([x - _arg_drive(y[:m], a_fr, sub, n), np.cos(y[:m])])
-
-    sol = solve_ivp(
-        rhs_avg, (0.0, s_window), np.concatenate([phi_t, np.zeros(m)]), rtol=1e-8, atol=1e-10
-    )
-    h[pos] = sol.y[m:, -1] / s_window
-    return h
-
-
 def predicted_H_i(
     A: Any,
     frequency_hz: ArrayLike,
@@ -440,7 +353,9 @@ def predicted_H_i(
     ``mapping``:
 
     * ``"phase"`` (default, best): steady phase lag of the nonlinear protocol,
-      exact phase locking with x = 2 pi f (1/omega0 + latency), slip-averaged beyond it;
+      exact phase locking with x = 2 pi f (1/omega0 + latency), slip-averaged over
+      ``periods`` leader periods beyond it (:func:`marabunta.behaviour.phase_lock.phase_locked`,
+      the robot side's implementation, numpy only);
     * ``"ramp"``: its linearisation, cos(x tau_hat_i), tau_hat = (I - P_F)^{-1} 1;
     * ``"phasor"``: cos(arg h_i(omega)), omega = 2 pi f / omega0_eff;
     * ``"real"``: Re h_i(omega).
@@ -474,7 +389,8 @@ def predicted_H_i(
         elif mapping == "ramp":
             out[i] = np.where(reach, np.cos(x * tau_hat), 0.0)
         else:
-            out[i] = _phase_locked(a, leader, x, omega0 * periods / fi)
+            window = phase_lock.window_in_model_time(periods, fi, omega0, latency)
+            out[i] = phase_lock.phase_locked(a, leader, x, window)
     return out.reshape(*f.shape, n_f)
 
 
