@@ -71,13 +71,13 @@ def test_objective_special_graphs_and_static_limit() -> None:
 
 
 def test_objective_rejects_bad_graphs() -> None:
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="symmetric"):
         an.leader_averaged_h2(np.array([[0, 1], [0, 0]]), 0.1)  # directed
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="self-loops"):
         an.leader_averaged_h2(np.eye(3), 0.1)  # self-loops
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="unweighted"):
         an.leader_averaged_h2(0.5 * (np.ones((3, 3)) - np.eye(3)), 0.1)  # weighted
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="omega > 0"):
         an.anneal(11, 0.0, 10, 0)
 
 
@@ -131,7 +131,7 @@ def test_annealer_beats_the_clique_partition_baseline(
     for om, r in annealed.items():
         _, baseline = an.best_clique_partition(11, om)
         assert r.objective >= baseline * (1 - 1e-12), om
-        assert r.objective == pytest.approx(an.leader_averaged_h2(r.adjacency, om), rel=1e-12)
+        assert r.objective == pytest.approx(_per_leader_reference(r.adjacency, om), rel=1e-9)
 
 
 def test_cluster_structure_at_high_frequency(annealed: dict[float, an.AnnealResult]) -> None:

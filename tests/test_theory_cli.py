@@ -22,13 +22,13 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
 
 
 def test_response_text_and_json(capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["response", "--model", "ring", "--n", "2048", "--k", "30", "--omega", "0.001", "0.1"]
+    argv = ["response", "--model", "ring", "--n", "300", "--k", "30", "--omega", "0.001", "0.1"]
     code, out, _ = run(capsys, *argv)
     assert code == 0 and "H2" in out and len(out.strip().splitlines()) == 4
     code, out, _ = run(capsys, *argv, "--json")
     data = json.loads(out)
     assert data["omega"] == [0.001, 0.1] and data["k"] == 30 and data["model"] == "ring"
-    assert np.allclose(data["H2"], th.h2_ring(2048, 30, [0.001, 0.1]), rtol=1e-12)
+    assert np.allclose(data["H2"], th.h2_dense(th.ring(300, 30), [0.001, 0.1]), rtol=1e-9)
 
 
 def test_response_other_models_and_omega0(capsys: pytest.CaptureFixture[str]) -> None:
@@ -38,7 +38,8 @@ def test_response_other_models_and_omega0(capsys: pytest.CaptureFixture[str]) ->
     )  # fmt: skip
     data = json.loads(out)
     assert code == 0 and data["samples"] == 2 and data["omega0"] == 2.0
-    assert data["H2"][0] == pytest.approx(float(th.h2_model("random", 30, 4, 0.05, samples=2)))
+    dense = [th.h2_dense(th.random_regular(31, 4, seed=s), 0.05) for s in (0, 1)]
+    assert data["H2"][0] == pytest.approx(float(np.mean(dense)), rel=1e-9)
     code, out, _ = run(
         capsys, "response", "--model", "mesh", "--n", "35", "--k", "8", "--omega", "1"
     )
@@ -63,7 +64,8 @@ def test_frequencies_and_fit(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run(capsys, "fit", "--model", "ring", "--n", "512", "--json")
     data = json.loads(out)
     assert code == 0 and {"K0", "gamma", "K0_err", "gamma_err", "omega_jump"} <= set(data)
-    assert 0.5 < data["gamma"] < 0.65
+    assert data["gamma"] == pytest.approx(0.578, abs=1e-3)  # docs/theory.md, N = 512
+    assert data["K0"] == pytest.approx(1.459, abs=1e-3)
 
 
 @pytest.mark.parametrize(

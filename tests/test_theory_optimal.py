@@ -22,12 +22,26 @@ def test_k_star_matches_brute_force_dense() -> None:
     assert optimal.k_star("ring", n, 5.0) == 2  # nearest neighbours at high frequency
 
 
+def _brute_force(model: str, n: int, om: np.ndarray, ks=None, samples: int = 1) -> np.ndarray:
+    """argmax over k of the dense H² (averaged over the seeded samples for random graphs)."""
+    ks = th.model_ks(model, n) if ks is None else np.asarray(ks)
+    h = [
+        np.mean([th.h2_dense(th.model_adjacency(model, n, int(k), seed=s), om)
+                 for s in range(samples)], axis=0)  # fmt: skip
+        for k in ks
+    ]
+    return ks[np.argmax(np.array(h), axis=0)]
+
+
 def test_k_star_other_models() -> None:
     om = np.array([1e-4, 0.03, 3.0])
-    assert optimal.k_star("mesh", 48, om).tolist()[::2] == [48, 4]
+    mesh = optimal.k_star("mesh", 48, om)
+    assert np.array_equal(mesh, _brute_force("mesh", 48, om))
+    assert mesh.tolist()[::2] == [48, 4]  # the paper: abrupt, all-to-all to minimal
     cave = optimal.k_star("caveman", 59, om)
-    assert cave[0] == 59 and cave[-1] <= 3
+    assert np.array_equal(cave, _brute_force("caveman", 59, om))
     rnd = optimal.k_star("random", 30, om, ks=[2, 4, 8, 30], samples=2)
+    assert np.array_equal(rnd, _brute_force("random", 30, om, ks=[2, 4, 8, 30], samples=2))
     assert rnd[0] == 30
     with pytest.raises(AnalysisError, match="omega > 0"):
         optimal.k_star("ring", 10, 0.0)
@@ -43,10 +57,10 @@ def test_default_ks_random_is_a_subset() -> None:
 def test_crossover_is_a_root_and_orients_the_winner() -> None:
     n = 512
     w = optimal.crossover(n, 10, 30)
-    h10, h30 = th.h2_ring(n, 10, w), th.h2_ring(n, 30, w)
-    assert h10 == pytest.approx(h30, rel=1e-10)
-    assert th.h2_ring(n, 10, 1.01 * w) > th.h2_ring(n, 30, 1.01 * w)
-    assert th.h2_ring(n, 10, 0.99 * w) < th.h2_ring(n, 30, 0.99 * w)
+    h10 = th.h2_dense(th.ring(n, 10), [0.99 * w, w, 1.01 * w])  # the dense reference
+    h30 = th.h2_dense(th.ring(n, 30), [0.99 * w, w, 1.01 * w])
+    assert h10[1] == pytest.approx(h30[1], rel=1e-10)
+    assert h10[2] > h30[2] and h10[0] < h30[0]
     assert optimal.crossover(n, 10, 30, omega0=2.0) == pytest.approx(2 * w, rel=1e-9)
     with pytest.raises(AnalysisError, match="does not beat"):
         optimal.crossover(n, 30, 10)
@@ -58,7 +72,7 @@ def test_finite_size_jump_and_floor_frequency() -> None:
     n = 256
     w, k = optimal.finite_size_jump("ring", n, with_k=True)
     assert 2 < k < n
-    assert th.h2_ring(n, k, w) == pytest.approx(th.h2_ring(n, n, w), rel=1e-9)
+    assert th.h2_dense(th.ring(n, k), w) == pytest.approx(n / (1 + (n * w) ** 2), rel=1e-9)
     assert optimal.k_star("ring", n, 0.98 * w) == n
     assert optimal.k_star("ring", n, 1.02 * w) < n
     hi = optimal.floor_frequency("ring", n)
@@ -95,4 +109,8 @@ def test_fit_power_law_recovers_synthetic_law_and_excludes_ends() -> None:
 def test_fit_model_ring_close_to_paper_law() -> None:
     fit, om, kst = optimal.fit_model("ring", 1024)
     assert om.size == kst.size == 200
-    assert 1.3 < fit.K0 < 1.7 and 0.52 < fit.gamma < 0.62
+    # docs/theory.md's per-N fit for N = 1024, quoted to 3 decimals: ±1e-3
+    assert fit.K0 == pytest.approx(1.450, abs=1e-3)
+    assert fit.gamma == pytest.approx(0.580, abs=1e-3)
+    # and the paper's law (K0 = 1.56, γ = 0.56) within the spread of fit rules (docs)
+    assert fit.K0 == pytest.approx(1.56, rel=0.08) and fit.gamma == pytest.approx(0.56, rel=0.04)

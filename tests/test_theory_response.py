@@ -1,4 +1,10 @@
-"""Response engine: fast paths vs the dense reference vs python-control, and sanity."""
+"""Response engine: fast paths vs the dense reference vs python-control, and sanity.
+
+python-control is the independent check: its state space is built here, entry by
+entry, from the paper's definition (Methods, Eq. local-consensus), not from the
+project's ``consensus_matrix``, and evaluated by ``frequency_response`` (one call
+over every ω, python-control's own solver).
+"""
 
 from __future__ import annotations
 
@@ -21,14 +27,39 @@ def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
 
 
+def paper_state_space(adjacency: np.ndarray, leader: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A = W_F and B = W_L of the paper (ω0 = 1), written out from its definition.
+
+    dx_i/dt = (1/k_i) Σ_j a_ij (x_j − x_i), k_i = Σ_j a_ij, for every follower i; the
+    leader's x is the input u.  An agent without neighbours (k_i = 0) does not move.
+    """
+    a = np.asarray(adjacency, dtype=float)
+    followers = [i for i in range(a.shape[0]) if i != leader]
+    n = len(followers)
+    big_a = np.zeros((n, n))
+    big_b = np.zeros((n, 1))
+    for r, i in enumerate(followers):
+        k_i = sum(a[i, j] for j in range(a.shape[0]))
+        if k_i == 0:
+            continue
+        big_a[r, r] -= 1.0  # −(1/k_i) Σ_j a_ij x_i
+        for c, j in enumerate(followers):
+            big_a[r, c] += a[i, j] / k_i
+        big_b[r, 0] = a[i, leader] / k_i
+    return big_a, big_b
+
+
 def h2_control(adjacency: np.ndarray, omega: np.ndarray, leader: int = 0) -> np.ndarray:
-    """Independent LTI computation: python-control state space (A=W_F, B=W_L, C=I, D=0)."""
-    w = th.consensus_matrix(adjacency)
-    f = np.delete(np.arange(w.shape[0]), leader)
-    n = f.size
-    sys = control.ss(w[np.ix_(f, f)], w[f][:, [leader]], np.eye(n), np.zeros((n, 1)))
-    resp = sys(1j * np.asarray(omega))  # (n_out, n_in, n_omega)
-    return (np.abs(resp[:, 0, :]) ** 2).sum(axis=0)
+    """Σ_i |h_i(ω)|² from python-control's frequency response of (A, B, C = I, D = 0)."""
+    big_a, big_b = paper_state_space(adjacency, leader)
+    n = big_a.shape[0]
+    sys = control.ss(big_a, big_b, np.eye(n), np.zeros((n, 1)))
+    om = np.asarray(omega, dtype=float)
+    order = np.argsort(om)
+    resp = control.frequency_response(sys, om[order], squeeze=False)
+    h2 = np.empty(om.size)
+    h2[order] = (resp.magnitude[:, 0, :] ** 2).sum(axis=0)
+    return h2
 
 
 def random_frequencies(rng: np.random.Generator, size: int = 7) -> np.ndarray:
@@ -87,14 +118,30 @@ def test_ring_closed_form_matches_dense_and_control(n: int, k: int) -> None:
     assert rel_err(h2_control(a, om), dense) < RTOL
 
 
-def test_ring_sweep_matches_closed_form_for_every_k() -> None:
+def test_ring_sweep_matches_dense_for_every_k() -> None:
     n = 101
-    ks = th.model_ks("ring", n)[::-1]  # unsorted order is kept in the output
+    ks = np.concatenate([th.model_ks("ring", n)[::-5], [2]])  # unsorted order is kept
     om = np.geomspace(1e-4, 10, 23)
-    sweep = th.h2_ring_sweep(n, ks, om, block=5)
-    ref = np.array([th.h2_ring(n, int(k), om) for k in ks])
+    sweep = th.h2_ring_sweep(n, ks, om)
+    ref = np.array([th.h2_dense(th.ring(n, int(k)), om) for k in ks])
     assert sweep.shape == (ks.size, om.size)
-    assert rel_err(sweep, ref) < 1e-12
+    assert rel_err(sweep, ref) < RTOL
+
+
+def test_large_ring_closed_form_matches_the_eigen_path() -> None:
+    """N = 600: the closed form against LAPACK's tridiagonal eigensolver on the matrix."""
+    n = 600
+    om = np.geomspace(1e-5, 3, 11)
+    for k in (2, 30, 300, n):
+        assert rel_err(th.h2_ring(n, k, om), th.h2_eig(th.ring(n, k), om)) < 1e-8, k
+
+
+def test_huge_all_to_all_ring_is_cheap() -> None:
+    """k = N = 65,536 (issue 6): O(N) memory, and the first-order low-pass N/(1 + (Nω)²)."""
+    n = 65_536
+    om = np.array([1e-6, 1e-4, 1e-2])
+    assert rel_err(th.h2_ring(n, n, om), n / (1 + (n * om) ** 2)) < 1e-9
+    assert rel_err(th.h2_ring_sweep(n, [n], om)[0], n / (1 + (n * om) ** 2)) < 1e-9
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -24,10 +24,14 @@ def _all_to_all_lock_lag(n: int, x: float) -> float:
 
 
 def test_lock_threshold_and_default_omega0() -> None:
+    # the largest lead a follower's target can have over identical followers, numerically:
+    # max over phi of arg((N - 1) + e^{i phi})
+    phi = np.linspace(0, np.pi, 2_000_001)
+    x_c = float(np.max(np.arctan2(np.sin(phi), N - 1 + np.cos(phi))))
     f_c = sm.lock_threshold_hz(N, W0, TAU)
-    assert f_c == pytest.approx(np.arcsin(1 / 9) / (2 * np.pi * (1 / W0 + TAU)))
+    assert f_c == pytest.approx(x_c / (2 * np.pi * (1 / W0 + TAU)), rel=1e-9)
     assert 0.045 < f_c < 0.055  # the paper's omega_c ~ 0.05 Hz
-    assert TAU == pytest.approx(0.095)
+    assert TAU == pytest.approx(0.1 - 0.01 / 2)  # ΔT - dt/2 with 10 sub-steps
 
 
 def test_phase_mapping_is_exact_locking_for_all_to_all() -> None:
@@ -75,9 +79,9 @@ def test_predictions_shapes_and_disconnected_followers() -> None:
     for mapping in sm.MAPPINGS:
         h = sm.predicted_H_i(b, 0.01, W0, mapping)
         assert h[2] == 0.0, mapping  # follower index 2 is agent 3
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="mapping must be one of"):
         sm.predicted_H_i(a, 0.01, W0, "amplitude")
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="need frequencies >= 0"):
         sm.predicted_H_i(a, -0.01, W0)
 
 
@@ -94,9 +98,9 @@ def test_simulation_basic_properties() -> None:
     s = sm.sweep(4, [2], [0.1], seeds=(1, 2), periods=1)
     assert s.h2_per_n[0, 0, 0] == pytest.approx(r.h2_per_n, rel=1e-12)
     assert s.mean.shape == (1, 1) and s.std.shape == (1, 1)
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="ring degree k must be even"):
         sm.simulate_heading_consensus(4, 3, 0.1)
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="frequency_hz must be positive"):
         sm.simulate_heading_consensus(4, 2, 0.0)
 
 
@@ -113,7 +117,8 @@ def test_latency_and_delay_set_the_lag() -> None:
         phi = np.arccos(np.sqrt(res.h2_per_n[0, 0]))  # identical followers: H_i = cos phi
         x = np.arctan2(np.sin(phi), N - 1 + np.cos(phi))
         tau_fit = float(np.mean(x / (2 * np.pi * f) - 1 / W0))
-        assert tau_fit == pytest.approx(sm.effective_latency(delay=delay), abs=dt)
+        # half a refresh interval of age, half an update interval of hold, the extra delay
+        assert tau_fit == pytest.approx(0.1 - dt / 2 + delay, abs=dt)
 
 
 def test_noise_lowers_the_response() -> None:

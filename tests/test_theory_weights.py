@@ -17,6 +17,30 @@ def _dense_h2(W: np.ndarray, omega: float) -> float:
     return float(np.sum(np.abs(h) ** 2))
 
 
+def _distance_ring(c: np.ndarray, n: int) -> np.ndarray:
+    """W of the Methods' linear parametrisation, w_ij = c_{d(i,j)}, w_ii = −Σ_j w_ij, by hand."""
+    m = n + 1
+    W = np.zeros((m, m))
+    for i in range(m):
+        for j in range(m):
+            d = min(abs(i - j), m - abs(i - j))
+            if d:
+                W[i, j] = c[d - 1]
+        W[i, i] = -W[i].sum()
+    return W
+
+
+def _unweighted_ring_h2(n: int, k: int, omega: float) -> float:
+    """H² of the k-ring from the paper's W = D⁻¹A − I, built by hand (k = N: all-to-all)."""
+    m = n + 1
+    A = np.zeros((m, m))
+    for i in range(m):
+        for j in range(m):
+            d = min(abs(i - j), m - abs(i - j))
+            A[i, j] = float(0 < d and (k == n or d <= k // 2))
+    return _dense_h2(A / A.sum(axis=1)[:, None] - np.eye(m), omega)
+
+
 def _random_profile(rng: np.random.Generator, n: int, omega0: float = 1.0) -> np.ndarray:
     nd = wt.distance_multiplicities(n)
     c = rng.random(nd.size)
@@ -46,8 +70,9 @@ def test_circulant_h2_matches_response_engine() -> None:
     assert np.allclose(np.sum(np.abs(h) ** 2, axis=1), ours, rtol=1e-9)
 
 
-def test_circulant_h2_matches_engine_weighted_ring() -> None:
-    """On the constraint (rows sum to zero) the profile is a degree-normalised weighted ring."""
+def test_circulant_h2_matches_a_hand_built_weighted_ring() -> None:
+    """On the constraint (rows sum to zero) the profile is a degree-normalised weighted ring:
+    both circulant paths (weights.h2_circulant, response.h2_circulant) against a dense solve."""
     rng = np.random.default_rng(11)
     for n in (9, 16):
         c = _random_profile(rng, n)
@@ -55,15 +80,17 @@ def test_circulant_h2_matches_engine_weighted_ring() -> None:
         d = np.minimum(np.arange(1, n + 1), n + 1 - np.arange(1, n + 1))
         first_row[1:] = c[d - 1]
         omega = np.array([0.02, 0.5])
-        ours = [wt.h2_circulant(c, n, om) for om in omega]
-        assert np.allclose(response.h2_circulant(first_row, omega), ours, rtol=1e-9)
+        ref = [_dense_h2(_distance_ring(c, n), om) for om in omega]
+        assert np.allclose([wt.h2_circulant(c, n, om) for om in omega], ref, rtol=1e-9)
+        assert np.allclose(response.h2_circulant(first_row, omega), ref, rtol=1e-9)
 
 
-def test_unweighted_k_star_agrees_with_the_fallback() -> None:
-    n, omega = 64, 0.05
+def test_unweighted_k_star_is_the_dense_argmax() -> None:
+    n = 64
     ks = [*range(2, n, 2), n]
-    ours = [wt.h2_circulant(wt.heaviside_profile(n, k), n, omega) for k in ks]
-    assert wt.unweighted_k_star(n, omega) == ks[int(np.argmax(ours))]
+    for omega in (0.005, 0.05, 0.5):
+        dense = [_unweighted_ring_h2(n, k, omega) for k in ks]
+        assert wt.unweighted_k_star(n, omega) == ks[int(np.argmax(dense))], omega
 
 
 def test_heaviside_profile_is_the_unweighted_ring() -> None:
@@ -164,18 +191,19 @@ def test_high_frequency_profile_decreases_and_matches_unweighted_k_star(omega: f
     k_star = wt.unweighted_k_star(n, omega)
     assert abs(r.k_eff - k_star) <= 2
     # Weights can only help: at least the best unweighted ring.
-    best_unweighted = wt.h2_circulant(wt.heaviside_profile(n, k_star), n, omega)
+    best_unweighted = _unweighted_ring_h2(n, k_star, omega)
     assert r.h2 >= best_unweighted * (1 - 1e-9)
+    assert r.h2 == pytest.approx(_dense_h2(_distance_ring(r.c, n), omega), rel=1e-9)
 
 
 def test_errors() -> None:
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="omega must be a finite positive frequency"):
         wt.h2_circulant(np.ones(3), 6, 0.0)
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="c must have length D = 3 for N = 6"):
         wt.h2_circulant(np.ones(2), 6, 0.1)
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="n_followers must be an integer >= 2"):
         wt.optimise_ring_weights(1, 0.1)
-    with pytest.raises(AnalysisError):
+    with pytest.raises(AnalysisError, match="k must be even in"):
         wt.heaviside_profile(10, 3)
 
 
