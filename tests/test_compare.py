@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -10,27 +11,46 @@ import pytest
 from conftest import run_cli
 
 from marabunta.lab.analysis.compare import analyse_runs, fit_omega0, predict_h2n
-from marabunta.lab.theory.simulate import effective_latency, simulate_heading_consensus
+from marabunta.lab.theory.simulate import simulate_heading_consensus
 from marabunta.logs.jsonl import JsonlWriter
 
 OMEGA0 = 4.0
 GRID = [(2, 0.02), (10, 0.02), (2, 0.06), (10, 0.06)]
+#: Margin on the fitted ω0 against the simulation's.  The fit matches the effective rate
+#: ω0_eff = ω0 / (1 + ω0 τ) to within the "phase" mapping's error (docs: 0.02–0.05 in
+#: H²/N), a few per cent; recovering ω0 = ω0_eff / (1 − ω0_eff τ) multiplies that by
+#: 1 + ω0 τ (1.4 at ΔT = 0.1 s, 2 at 0.25 s).  And the simulation, stepped at
+#: dt = 0.01 s, acts on information dt/2 younger than the runtime's τ = ΔT that the
+#: analysis assumes (+2 %).  Measured: +8 % at ΔT = 0.1 s, +13 % at 0.25 s.
+OMEGA0_REL = 0.15
+#: margin on the effective rate (what a fit ignoring ΔT returns); measured 2–6 %
+EFFECTIVE_REL = 0.08
 
 
-def write_sim_logs(folder: Path, k: int, f: float) -> float:
+def write_sim_logs(
+    folder: Path, k: int, f: float, dt_update: float = 0.1, substeps: int = 10
+) -> float:
     """Logs in the runtime's format from the nonlinear simulation; returns its H²/N."""
-    sim = simulate_heading_consensus(10, k, f, omega0=OMEGA0, periods=4, seed=k)
+    sim = simulate_heading_consensus(
+        10, k, f, omega0=OMEGA0, periods=4, seed=k, dt_update=dt_update, substeps=substeps
+    )
     folder.mkdir(parents=True)
     for rid in range(11):
         with JsonlWriter(folder / f"robot-{rid}.jsonl", fsync_interval=0) as w:
             w.write(
                 {
                     "type": "header",
-                    "run_id": f"k{k}-f{f}",
+                    "run_id": f"k{k}-f{f}-dt{dt_update}",
                     "robot_id": rid,
                     "k": k,
                     "role": "leader" if rid == 0 else "follower",
-                    "config": {"leader": {"frequency": f}, "network": {"kind": "ring", "k": k}},
+                    "period": dt_update,  # as the runtime's header records ΔT
+                    "speedup": 1.0,
+                    "config": {
+                        "leader": {"frequency": f},
+                        "network": {"kind": "ring", "k": k},
+                        "control": {"period": dt_update},
+                    },
                 }
             )
             for n, (t, th) in enumerate(zip(sim.t, sim.theta[:, rid], strict=True)):
@@ -50,23 +70,51 @@ def sim_runs(tmp_path_factory):
     return root, truth
 
 
+@pytest.fixture(scope="module")
+def slow_period_runs(tmp_path_factory):
+    """The same agents (ω0 = 4 rad/s) with ΔT = 0.25 s instead of 0.1 s."""
+    root = tmp_path_factory.mktemp("runs-dt025")
+    for k, f in GRID:
+        write_sim_logs(root / f"k{k}-f{f:g}", k, f, dt_update=0.25, substeps=25)
+    return root
+
+
 def test_measured_response_matches_the_simulation(sim_runs) -> None:
     root, truth = sim_runs
     results = analyse_runs([root])
     assert sorted((r.k, r.frequency) for r in results) == sorted(GRID)
     for r in results:
         assert r.n_followers == 10
+        assert r.period == 0.1 and r.speedup == 1.0  # read from the headers
         assert r.h2n == pytest.approx(truth[(r.k, r.frequency)], abs=0.01)
 
 
-def test_fitted_omega0_recovers_the_effective_agent_frequency(sim_runs) -> None:
+def test_fitted_omega0_recovers_the_agent_rate(sim_runs) -> None:
     root, _ = sim_runs
     fit = fit_omega0(analyse_runs([root]))
-    # stale information (mean age τ) slows the agents: ω0_eff = ω0 / (1 + ω0 τ)
-    expected = OMEGA0 / (1 + OMEGA0 * effective_latency())
-    assert fit.omega0 == pytest.approx(expected, rel=0.10)
-    assert 0 < fit.sigma < 0.2 * fit.omega0
-    assert fit.rss < 0.05
+    # ground truth: the simulation's own ω0 (the analysis knows ΔT from the headers)
+    assert fit.omega0 == pytest.approx(OMEGA0, rel=OMEGA0_REL)
+    assert 0 < fit.sigma < 0.03 * fit.omega0  # measured 1.3 %
+    assert fit.rss < 4 * 0.02**2  # 4 runs, each within the mapping's 0.02
+
+
+def test_runs_of_another_period_give_the_same_omega0(sim_runs, slow_period_runs) -> None:
+    fast = analyse_runs([sim_runs[0]])
+    slow = analyse_runs([slow_period_runs])
+    assert {r.period for r in slow} == {0.25}
+    fit_fast, fit_slow = fit_omega0(fast), fit_omega0(slow)
+    assert fit_slow.omega0 == pytest.approx(OMEGA0, rel=OMEGA0_REL)
+    assert fit_slow.omega0 == pytest.approx(fit_fast.omega0, rel=0.10)  # measured 4.5 %
+    # one ω0 explains the runs of both periods together, about as well as each set alone
+    both = fit_omega0(fast + slow)
+    assert both.omega0 == pytest.approx(OMEGA0, rel=OMEGA0_REL)
+    assert both.rss < 1.5 * (fit_fast.rss + fit_slow.rss)
+    # ΔT ignored (τ = 0, the old analysis) each period gets its own "effective" rate,
+    # ω0 / (1 + ω0 ΔT) = 2.86 and 2.0 rad/s: the fitted ω0 silently absorbed ΔT
+    blind = [fit_omega0([dataclasses.replace(r, period=0.0) for r in rs]) for rs in (fast, slow)]
+    assert blind[0].omega0 == pytest.approx(OMEGA0 / (1 + OMEGA0 * 0.1), rel=EFFECTIVE_REL)
+    assert blind[1].omega0 == pytest.approx(OMEGA0 / (1 + OMEGA0 * 0.25), rel=EFFECTIVE_REL)
+    assert blind[0].omega0 > 1.3 * blind[1].omega0
 
 
 def test_mapped_prediction_orders_k_like_the_paper() -> None:
@@ -79,16 +127,24 @@ def test_mapped_prediction_orders_k_like_the_paper() -> None:
 
 def test_analyse_cli(sim_runs, tmp_path: Path) -> None:
     root, truth = sim_runs
-    proc = run_cli("analyse", str(root), "--omega0", "2.9", "--out", str(tmp_path), "--json")
+    proc = run_cli("analyse", str(root), "--out", str(tmp_path), "--json")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert len(result["runs"]) == 4
-    assert result["fit"]["omega0"] == 2.9
+    assert result["fit"]["omega0"] == pytest.approx(OMEGA0, rel=OMEGA0_REL)
     for r in result["runs"]:
         assert r["H2_over_N"] == pytest.approx(truth[(r["k"], r["frequency_hz"])], abs=0.01)
-        assert abs(r["predicted_H2_over_N"] - r["H2_over_N"]) < 0.15
+        # docs/experiment-vs-theory.md: the phase mapping is within 0.02 of the simulation
+        # at these frequencies (measured here: 0.015 at most)
+        assert abs(r["predicted_H2_over_N"] - r["H2_over_N"]) < 0.02
+        assert r["period"] == 0.1 and r["latency"] == 0.1
+        w0 = result["fit"]["omega0"]
+        assert r["omega0_eff"] == pytest.approx(w0 / (1 + w0 * 0.1))
     assert (tmp_path / "compare.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "analysis.json").read_text())["runs"] == result["runs"]
+    proc = run_cli("analyse", str(root), "--omega0", "2.9", "--out", str(tmp_path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["fit"]["omega0"] == 2.9
 
 
 def test_analyse_cli_errors(tmp_path: Path) -> None:
@@ -99,3 +155,14 @@ def test_analyse_cli_errors(tmp_path: Path) -> None:
     empty.mkdir()
     proc = run_cli("analyse", str(empty))
     assert proc.returncode == 1 and "no run logs" in proc.stderr and "Traceback" not in proc.stderr
+    # a run whose headers do not say ΔT is refused rather than assumed to be 0.1 s
+    undated = tmp_path / "undated"
+    write_sim_logs(undated, 2, 0.06)
+    for log in undated.glob("robot-*.jsonl"):
+        lines = log.read_text().splitlines()
+        header = json.loads(lines[0])
+        del header["period"], header["config"]["control"]
+        log.write_text("\n".join([json.dumps(header), *lines[1:]]) + "\n")
+    proc = run_cli("analyse", str(undated))
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "give no control period" in proc.stderr

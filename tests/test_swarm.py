@@ -117,22 +117,40 @@ def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path
     assert all(5 not in r["nbrs"] for r in far)
 
 
+#: the simulated body's heading rate 1/τ (body.settings.time_constant = 0.15 s)
+BODY_OMEGA0 = 1 / 0.15
+#: The analysis models a robot as that first-order body acting on information ΔT old
+#: (docs/experiment-vs-theory.md).  Measured on this 2-core machine (load 7–11) at
+#: speed-up 5: 6.73 rad/s at ΔT = 0.1 s, 6.3–6.4 at ΔT = 0.2 s, within 5 % of 1/τ.
+#: (At speed-up 20 a loaded machine's scheduling delays, 20× longer in robot time, age
+#: the information further: 2.8–6.2 rad/s were seen, so this test runs at 5.)
+BODY_REL = 0.15
+
+
 def test_grid_then_analyse_end_to_end(tmp_path: Path) -> None:
-    out = tmp_path / "grid"
-    proc = run_cli(
-        "swarm", "--robots", "5", "--k", "2", "4", "--frequency", "0.05", "--periods", "1",
-        "--settle", "5", "--speedup", "20", "--out", str(out),
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    assert "k=2" in proc.stdout and "k=4" in proc.stdout
-    summary = json.loads((out / "summary.json").read_text())
-    assert sorted(r["k"] for r in summary["runs"]) == [2, 4]
-    assert all(len(r["H_i"]) == 4 for r in summary["runs"])
-    proc = run_cli("analyse", str(out), "--json")
-    assert proc.returncode == 0, proc.stderr
-    result = json.loads(proc.stdout)
-    measured = {r["k"]: r["H2_over_N"] for r in result["runs"]}
-    # analyse measures the same window the swarm did (the run manifest)
-    assert measured == {r["k"]: pytest.approx(r["H2_over_N"]) for r in summary["runs"]}
-    assert 0.5 < result["fit"]["omega0"] < 50 and result["fit"]["omega0_sigma"] > 0
-    assert (out / "compare.png").exists()
+    fits = {}
+    for period in ("0.1", "0.2"):
+        out = tmp_path / f"grid-{period}"
+        proc = run_cli(
+            "swarm", "--robots", "5", "--k", "2", "4", "--frequency", "0.05", "--periods", "1",
+            "--settle", "5", "--speedup", "5", "--period", period, "--out", str(out),
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        assert "k=2" in proc.stdout and "k=4" in proc.stdout
+        summary = json.loads((out / "summary.json").read_text())
+        assert sorted(r["k"] for r in summary["runs"]) == [2, 4]
+        assert all(len(r["H_i"]) == 4 and r["period"] == float(period) for r in summary["runs"])
+        proc = run_cli("analyse", str(out), "--json")
+        assert proc.returncode == 0, proc.stderr
+        result = json.loads(proc.stdout)
+        measured = {r["k"]: r["H2_over_N"] for r in result["runs"]}
+        # analyse measures the same window the swarm did (the run manifest)
+        assert measured == {r["k"]: pytest.approx(r["H2_over_N"]) for r in summary["runs"]}
+        assert {r["period"] for r in result["runs"]} == {float(period)}  # from the headers
+        fits[period] = result["fit"]
+        assert result["fit"]["omega0"] == pytest.approx(BODY_OMEGA0, rel=BODY_REL)
+        assert 0 < result["fit"]["omega0_sigma"] < 0.1 * result["fit"]["omega0"]
+        assert (out / "compare.png").exists()
+    # the period is read from the logs, so both grids see the same robots (measured: 5 %
+    # apart); ignoring ΔT, their effective rates 1/(1/ω0 + ΔT) would be 4.0 and 2.9 rad/s
+    assert fits["0.2"]["omega0"] == pytest.approx(fits["0.1"]["omega0"], rel=0.10)
