@@ -29,9 +29,11 @@ log = logging.getLogger(__name__)
 METRICS = ("lti", "phase")
 #: leader periods over which a slipping follower's cos φ is averaged (the paper's runs)
 PERIODS = 4
-#: largest swarm (followers) for ``auto_metric: phase``: each degree costs one ODE
-#: integration of N coupled lags and O(N³) linear algebra, about 1 s at this size
-PHASE_MAX_FOLLOWERS = 200
+#: largest swarm (followers) for ``auto_metric: phase``.  Every degree integrates N
+#: coupled lags for 10 slowest relaxation times (∝ N² on a sparse ring), so the cost
+#: grows steeply: on a loaded 2-core machine 0.03–0.1 s at N = 10, 1–1.8 s at N = 32,
+#: 10–33 s at N = 40 (bench/bench_autok.py, docs/experiment-vs-theory.md)
+PHASE_MAX_FOLLOWERS = 32
 
 __all__ = [
     "METRICS",
@@ -101,8 +103,8 @@ def choose_ring_k(
     if metric == "phase" and n_followers > PHASE_MAX_FOLLOWERS:
         raise Invalid(
             "network.auto_metric",
-            f"phase is limited to swarms of at most {PHASE_MAX_FOLLOWERS + 1} robots (its cost "
-            f"grows as N³ per degree), this one has {n_followers + 1}; use lti",
+            f"phase is limited to swarms of at most {PHASE_MAX_FOLLOWERS + 1} robots (its "
+            f"start-up cost grows steeply with N), this one has {n_followers + 1}; use lti",
         )
     ks = np.arange(2, n_followers + 1, 2)
     h2n = predicted_h2n(n_followers, ks, frequency_hz, omega0, metric, latency)

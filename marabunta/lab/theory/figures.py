@@ -192,22 +192,31 @@ def figure_1_right(out: Path, progress: Progress) -> list[Path]:
         fits,
     )
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4))
-    colors = plt.cm.plasma(np.linspace(0, 0.85, len(FIG1_RIGHT_NS)))
-    for (n, kst), c in zip(curves.items(), colors, strict=True):
-        ax.loglog(omega, kst, ".", ms=3, color=c, label=f"N={n}")
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    # the fit as a wide translucent band under the data, the k* staircases as thin step
+    # lines with their own dash patterns: where the sizes agree (the bulk) every one of
+    # them stays visible, and nothing covers the fit
     ax.loglog(
         omega,
         pooled.K0 * omega ** (-pooled.gamma),
-        "k-",
-        lw=1,
-        label=rf"${pooled.K0:.2f}\,\omega^{{-{pooled.gamma:.2f}}}$",
+        "-",
+        color="0.55",
+        lw=5,
+        alpha=0.45,
+        solid_capstyle="butt",
+        label=rf"fit ${pooled.K0:.2f}\,\omega^{{-{pooled.gamma:.2f}}}$",
+        zorder=1,
     )
+    colors = plt.cm.plasma(np.linspace(0, 0.85, len(FIG1_RIGHT_NS)))
+    dashes = ["-", (0, (5, 2)), (0, (3, 1, 1, 1)), (0, (1, 1)), (0, (6, 1, 1, 1, 1, 1))]
+    for j, ((n, kst), c) in enumerate(zip(curves.items(), colors, strict=True)):
+        ax.loglog(omega, kst, drawstyle="steps-mid", ls=dashes[j % len(dashes)], lw=1.1,
+                  color=c, label=f"N={n}", zorder=2)  # fmt: skip
     ax.set_ylim(1, 2 * max(FIG1_RIGHT_NS))
     ax.set_xlabel(r"$\omega / \omega_0$")
     ax.set_ylabel(r"$k^*$")
     ax.set_title("Ring: optimal degree")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
     fig.tight_layout()
     png = out / "figure_1_right.png"
     fig.savefig(png, dpi=150)
@@ -253,15 +262,17 @@ def figure_2_top_left(out: Path, progress: Progress) -> list[Path]:
         rows += [[model, n, f"{w:.8g}", int(k)] for w, k in zip(omega, kst, strict=True)]
     data = _write_csv(out / "figure_2_top_left.csv", ["model", "N", "omega", "k_star"], rows)
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4))
-    styles = [("o", 2.5, True), ("s", 4.5, False), ("^", 3.5, True), ("D", 6.0, False)]
-    for (label, kst), (mk, ms, filled) in zip(results.items(), styles, strict=True):
-        face = None if filled else "none"
-        ax.loglog(omega, kst, mk, ms=ms, mfc=face, mew=0.7, label=label, alpha=0.85)
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    # step lines, each model with its own colour, dash pattern and width (widest drawn
+    # first): where two models share a plateau (all-to-all, the floor) both stay visible
+    colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+    styles = [("-", 2.6), ((0, (5, 2)), 1.8), ((0, (3, 1, 1, 1)), 1.4), ((0, (1, 1)), 1.4)]
+    for (label, kst), c, (ls, lw) in zip(results.items(), colors, styles, strict=True):
+        ax.loglog(omega, kst, drawstyle="steps-mid", ls=ls, lw=lw, color=c, label=label)
     ax.set_xlabel(r"$\omega / \omega_0$")
     ax.set_ylabel(r"$k^*$")
     ax.set_title("Optimal degree by network model")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     png = out / "figure_2_top_left.png"
     fig.savefig(png, dpi=150)

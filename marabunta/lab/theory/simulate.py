@@ -449,10 +449,10 @@ def figure_4c(
                     f"{f:g},{k},{res.mean[i, j]:.6f},{res.std[i, j]:.6f},{len(seeds)},"
                     f"{pred[i, j]:.6f}\n"
                 )
-    fig, ax = plt.subplots(figsize=(6, 4.5))
+    fig, ax = plt.subplots(figsize=(7.2, 4.5))
     cmap = plt.get_cmap("plasma")
     for i, f in enumerate(res.frequencies_hz):
-        color = cmap(i / max(1, len(res.frequencies_hz) - 1))
+        color = cmap(0.85 * i / max(1, len(res.frequencies_hz) - 1))
         ax.errorbar(ks, res.mean[i], yerr=res.std[i], fmt="o-", color=color, label=f"{f:g} Hz")
         ax.plot(ks, pred[i], "--", color=color, lw=0.8)
     ax.set(
@@ -461,7 +461,15 @@ def figure_4c(
         ylim=(0, 1),
         title=f"Heading consensus simulation, N={n_followers}, ω0={omega0:g} rad/s",
     )
-    ax.legend(fontsize=7, ncol=2, title="leader f (dashed: phase mapping)", title_fontsize=7)
+    # outside the axes, on the right: inside it covered the fast-leader curves
+    ax.legend(
+        fontsize=7,
+        title="leader f\n(dashed: phase\nmapping)",
+        title_fontsize=7,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+    )
     fig.tight_layout()
     png = out / "fig4c.png"
     fig.savefig(png, dpi=120)
@@ -513,10 +521,10 @@ def figure_4b(
                     f"{f:g},{k},{TWO_PI * f / w0_eff:.6g},{lti[i, j]:.6f},{ramp[i, j]:.6f},"
                     f"{phase[i, j]:.6f}\n"
                 )
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12.5, 4.5), sharey=True)
     cmap = plt.get_cmap("plasma")
     for i, f in enumerate(freqs):
-        color = cmap(i / max(1, freqs.size - 1))
+        color = cmap(0.85 * i / max(1, freqs.size - 1))
         ax.plot(ks, lti[i], "o-", color=color, label=f"{f:g} Hz")
         ax2.plot(ks, phase[i], "o-", color=color, label=f"{f:g} Hz")
         ax2.plot(ks, ramp[i], ":", color=color, lw=0.9)
@@ -527,7 +535,15 @@ def figure_4b(
         title=f"LTI $\\sum|h_i|^2/N$, ω = 2πf/ω0_eff (ω0_eff={w0_eff:.3g} rad/s)",
     )
     ax2.set(xlabel="k", title="Mapped: $\\sum\\cos^2\\phi_i/N$ (solid phase, dotted ramp)")
-    ax.legend(fontsize=7, ncol=2)
+    # one legend for both panels, outside on the right: inside it covered the 0.1 Hz curve
+    ax2.legend(
+        fontsize=7,
+        title="leader f",
+        title_fontsize=7,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+    )
     fig.tight_layout()
     png = out / "fig4b.png"
     fig.savefig(png, dpi=120)
