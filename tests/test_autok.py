@@ -161,7 +161,7 @@ def test_config_records_the_choice_with_the_control_period(write_config) -> None
     slow = base_config(network=net, leader={"frequency": 0.02}, control={"period": 0.1})
     assert config.load(write_config(slow)).k_resolved == 10
     big = base_config(network=net, swarm={"size": autok.PHASE_MAX_FOLLOWERS + 2})
-    with pytest.raises(ConfigError, match="network.auto_metric: phase is limited to swarms"):
+    with pytest.raises(ConfigError, match=r"network\.auto_metric: phase is limited to swarms"):
         config.load(write_config(big))
 
 

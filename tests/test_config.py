@@ -139,7 +139,9 @@ def test_k_auto_picks_k_star_from_the_theory(write_config) -> None:
     assert cfg.k_resolved == 2 and cfg.neighbours == frozenset({2, 4})
     # the choice is the argmax of the linear response over the even ring degrees
     choice = cfg.k_auto
-    assert choice is not None and choice["omega_model"] == pytest.approx(2 * 3.14159265 * 0.5 / 3)
+    # ω = 2πf (1/ω0 + τ), τ = control.period = 0.1 s (the information age, docs section 5)
+    assert choice is not None
+    assert choice["omega_model"] == pytest.approx(2 * 3.14159265 * 0.5 * (1 / 3 + 0.1))
     import numpy as np
 
     h2 = response.h2_ring_sweep(10, np.arange(2, 11, 2), np.array([choice["omega_model"]]))
@@ -163,7 +165,8 @@ def test_k_auto_needs_omega0_and_a_leader_frequency(write_config) -> None:
 
 
 def test_k_auto_phase_metric_follows_the_heading_experiment(write_config) -> None:
-    data = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 3.7})
+    # ω0 = 5.9 rad/s with ΔT = 0.1 s: the effective rate 1/(1/5.9 + 0.1) = 3.7 rad/s
+    data = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 5.9})
     data["leader"]["frequency"] = 0.08
     assert config.load(write_config(data)).k_resolved == 10  # the paper's linear H²
     data["network"]["auto_metric"] = "phase"

@@ -25,11 +25,10 @@ def test_k_star_matches_brute_force_dense() -> None:
 def _brute_force(model: str, n: int, om: np.ndarray, ks=None, samples: int = 1) -> np.ndarray:
     """argmax over k of the dense H² (averaged over the seeded samples for random graphs)."""
     ks = th.model_ks(model, n) if ks is None else np.asarray(ks)
-    h = [
-        np.mean([th.h2_dense(th.model_adjacency(model, n, int(k), seed=s), om)
-                 for s in range(samples)], axis=0)  # fmt: skip
-        for k in ks
-    ]
+    h = []
+    for k in ks:
+        graphs = [th.model_adjacency(model, n, int(k), seed=s) for s in range(samples)]
+        h.append(np.mean([th.h2_dense(a, om) for a in graphs], axis=0))
     return ks[np.argmax(np.array(h), axis=0)]
 
 

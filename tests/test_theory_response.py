@@ -174,6 +174,19 @@ def test_mesh_spectrum_matches_dense(side: int, k: int) -> None:
     assert rel_err(th.h2_eig(a, om), dense) < RTOL
 
 
+def test_mesh_sweep_in_any_order_matches_dense() -> None:
+    """The running orbit sum over sorted degrees, returned in the caller's order."""
+    side = 7
+    n = side * side - 1
+    ks = th.model_ks("mesh", n)
+    rng = np.random.default_rng(3)
+    ks = rng.permutation(ks)
+    om = np.geomspace(1e-3, 5, 7)
+    sweep = th.h2_mesh_sweep(n, ks, om)
+    ref = np.array([th.h2_dense(th.mesh(side * side, int(k)), om) for k in ks])
+    assert rel_err(sweep, ref) < RTOL
+
+
 @pytest.mark.parametrize(("n_agents", "k"), [(12, 2), (12, 3), (24, 5), (30, 29), (40, 4)])
 def test_caveman_eigen_path_matches_dense_and_control(n_agents: int, k: int) -> None:
     om = random_frequencies(np.random.default_rng(k))

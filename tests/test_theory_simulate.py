@@ -41,9 +41,20 @@ def test_phase_mapping_is_exact_locking_for_all_to_all() -> None:
         x = 2 * np.pi * f * (1 / W0 + TAU)
         h = sm.predicted_H_i(a, f, W0, latency=TAU)
         assert np.allclose(h, np.cos(_all_to_all_lock_lag(N, x)), atol=1e-7)
-    # Above the threshold the followers slip: they hardly follow at all.
-    h = sm.predicted_H_i(a, 1.2 * f_c, W0, latency=TAU)
-    assert np.all(np.abs(h) < 0.15)
+    # Above the threshold the followers slip: they hardly follow at all.  Independent
+    # reference: the cycle average of cos φ along dφ/ds = x − arg((N−1) + e^{iφ}) by
+    # quadrature, ∮cos φ dφ/φ' / ∮dφ/φ'.  The prediction averages over a window of W
+    # (4 leader periods); the unfinished slip cycle (length T_s) moves it by ≤ 2 T_s/W.
+    for fac in (1.2, 2.0):
+        f = fac * f_c
+        x = 2 * np.pi * f * (1 / W0 + TAU)
+        phi = np.linspace(0, 2 * np.pi, 200_001)[:-1]
+        dwell = 1 / (x - np.arctan2(np.sin(phi), N - 1 + np.cos(phi)))
+        cycle_avg = float(np.sum(np.cos(phi) * dwell) / np.sum(dwell))
+        t_slip = float(np.mean(dwell) * 2 * np.pi)
+        window = 4 / f / (1 / W0 + TAU)
+        h = sm.predicted_H_i(a, f, W0, latency=TAU)
+        assert np.all(np.abs(h - cycle_avg) <= 2 * t_slip / window), (fac, h[0], cycle_avg)
 
 
 def test_linear_mappings_closed_forms_for_all_to_all() -> None:
