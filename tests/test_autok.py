@@ -144,7 +144,6 @@ def test_phase_choice_is_the_scipy_argmax() -> None:
     [
         ((10, 0.04, None), "network.omega0", "is required when network.k is auto"),
         ((10, 0.0, 6.5), "leader.frequency", "must be > 0"),
-        ((autok.PHASE_MAX_FOLLOWERS + 2, 0.04, 6.5, "phase"), "network.auto_metric", "use lti"),
     ],
 )
 def test_config_mistakes_name_the_key(args: tuple, key: str, match: str) -> None:
@@ -160,8 +159,8 @@ def test_config_records_the_choice_with_the_control_period(write_config) -> None
     assert cfg.k_auto["latency"] == pytest.approx(0.1)  # τ = ΔT of control.period
     slow = base_config(network=net, leader={"frequency": 0.02}, control={"period": 0.1})
     assert config.load(write_config(slow)).k_resolved == 10
-    big = base_config(network=net, swarm={"size": autok.PHASE_MAX_FOLLOWERS + 2})
-    with pytest.raises(ConfigError, match=r"network\.auto_metric: phase is limited to swarms"):
+    big = base_config(network=net, swarm={"size": config.AUTO_K_MAX_ROBOTS["phase"] + 1})
+    with pytest.raises(ConfigError, match=r"network\.k: auto \(auto_metric phase\) is computed"):
         config.load(write_config(big))
 
 

@@ -29,15 +29,9 @@ log = logging.getLogger(__name__)
 METRICS = ("lti", "phase")
 #: leader periods over which a slipping follower's cos φ is averaged (the paper's runs)
 PERIODS = 4
-#: largest swarm (followers) for ``auto_metric: phase``.  Every degree integrates N
-#: coupled lags for 10 slowest relaxation times (∝ N² on a sparse ring), so the cost
-#: grows steeply: on a loaded 2-core machine 0.03–0.1 s at N = 10, 1–1.8 s at N = 32,
-#: 10–33 s at N = 40 (bench/bench_autok.py, docs/experiment-vs-theory.md)
-PHASE_MAX_FOLLOWERS = 32
 
 __all__ = [
     "METRICS",
-    "PHASE_MAX_FOLLOWERS",
     "choose_ring_k",
     "model_frequency",
     "predicted_h2n",
@@ -91,6 +85,9 @@ def choose_ring_k(
 
     ``latency`` is τ in seconds (the config passes the information age of its control
     period).  Config mistakes raise :class:`~marabunta.schema.Invalid` naming the key.
+    The "phase" metric integrates N coupled lags for every degree, a cost that grows
+    steeply with N (0.03–0.1 s at N = 10, 1–1.8 s at N = 32 on a loaded 2-core
+    machine): the config allows it for small swarms only (``config.AUTO_K_MAX_ROBOTS``).
     """
     if omega0 is None:
         raise Invalid(
@@ -100,12 +97,6 @@ def choose_ring_k(
         )
     if not frequency_hz > 0:
         raise Invalid("leader.frequency", f"must be > 0 when network.k is auto, got {frequency_hz}")
-    if metric == "phase" and n_followers > PHASE_MAX_FOLLOWERS:
-        raise Invalid(
-            "network.auto_metric",
-            f"phase is limited to swarms of at most {PHASE_MAX_FOLLOWERS + 1} robots (its "
-            f"start-up cost grows steeply with N), this one has {n_followers + 1}; use lti",
-        )
     ks = np.arange(2, n_followers + 1, 2)
     h2n = predicted_h2n(n_followers, ks, frequency_hz, omega0, metric, latency)
     best = int(ks[int(np.argmax(h2n))])
