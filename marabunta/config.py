@@ -247,9 +247,9 @@ AUTO_K_MAX_ROBOTS = {"lti": 1024, "phase": 32}
 "phase" prediction integrates the lags of every degree and grows steeply with N
 (numpy only, :mod:`marabunta.behaviour.phase_lock`; measured on a loaded 2-core
 machine: 0.03–0.1 s for 11 robots, 1–1.8 s for 33, 10–33 s for 41); "lti" costs
-O(N²) (0.5 ms for 11 robots, about 10 ms for 1024).  Beyond these sizes a robot would
-hang before its first tick, so the config is refused and k must be given
-(``marabunta theory optimal-k``)."""
+O(N²) (under a millisecond for 11 robots, 0.27 s for 1024, 2.8 s for 4096).  Beyond
+these sizes a robot would hang before its first tick, so the config is refused and k
+must be given (``marabunta theory optimal-k``)."""
 
 
 def _auto_k(cfg: RobotConfig) -> int:
