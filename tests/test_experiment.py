@@ -111,3 +111,25 @@ def test_runs_need_one_leader_and_headers(tmp_path: Path) -> None:
         load_run(bad)
     with pytest.raises(LogFormatError, match="no such"):
         load_run(tmp_path / "missing")
+
+
+def test_period_and_speedup_come_from_the_headers(tmp_path: Path) -> None:
+    run = synthetic_run(tmp_path, {1: 0.2})
+    assert run.period is None and run.speedup is None  # these headers say neither
+    for f in tmp_path.glob("robot-*.jsonl"):
+        lines = f.read_text().splitlines()
+        header = json.loads(lines[0])
+        header.update(period=0.25, speedup=20.0)
+        f.write_text("\n".join([json.dumps(header), *lines[1:]]) + "\n")
+    run = load_run(tmp_path)
+    assert (run.period, run.speedup) == (0.25, 20.0)
+
+
+def test_heading_plot_says_its_time_is_accelerated(tmp_path: Path) -> None:
+    from marabunta.lab.analysis.plots import plot_headings, time_label
+
+    assert time_label(10.0).endswith("run ×10 accelerated")
+    assert time_label(1.0).endswith("real time") and time_label(None).endswith("real time")
+    run = synthetic_run(tmp_path, {i: 0.1 * i for i in range(1, 11)})
+    png = plot_headings(run, response(run), tmp_path / "headings.png")
+    assert png.stat().st_size > 20_000
