@@ -23,13 +23,16 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 
 from marabunta import schema
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
+
+if TYPE_CHECKING:
+    from marabunta.logs.segments import SegmentPolicy
 
 
 @dataclass(frozen=True)
@@ -131,10 +134,47 @@ class LogSection:
     # rx records for every accepted frame ("all": clock offsets between every pair of
     # robots) or only for the configured neighbours' frames (smaller logs in big swarms)
     rx: Literal["all", "neighbours"] = "all"
+    # one rx record per frame ("frames") or one summary per sender every rx_interval s
+    # ("summary": a tenth of the bytes, still all the analysis and clock offsets need)
+    rx_records: Literal["summary", "frames"] = "summary"
+    rx_interval: float = 2.0
+    # rotation, gzip of closed segments and the retention bound (docs/log-format.md):
+    # this robot's logs under log.dir, every run, stay below max_mb + 2 * segment_mb
+    segment_mb: float = 16.0
+    segment_hours: float = 1.0  # 0 = rotate by size only
+    compress: bool = True
+    max_mb: float = 1024.0
+    max_segments: int = 5000
 
     def check(self) -> None:
         if self.fsync_interval < 0:
             raise Invalid("fsync_interval", f"must be >= 0, got {self.fsync_interval}")
+        if not 0.01 <= self.rx_interval <= 3600:
+            raise Invalid("rx_interval", f"must be from 0.01 to 3600 s, got {self.rx_interval}")
+        if not 0.0625 <= self.segment_mb <= 4096:
+            raise Invalid("segment_mb", f"must be from 0.0625 to 4096 MB, got {self.segment_mb}")
+        if self.segment_hours < 0:
+            raise Invalid("segment_hours", f"must be >= 0, got {self.segment_hours}")
+        if not self.max_mb >= 2 * self.segment_mb:
+            raise Invalid(
+                "max_mb",
+                f"must be at least twice segment_mb ({self.segment_mb}), got {self.max_mb}",
+            )
+        if self.max_segments < 1:
+            raise Invalid("max_segments", f"must be at least 1, got {self.max_segments}")
+
+    def segment_policy(self, root: Path) -> SegmentPolicy:
+        """The rotation and retention of this robot's logs under ``root`` (log.dir)."""
+        from marabunta.logs.segments import MiB, SegmentPolicy
+
+        return SegmentPolicy(
+            segment_bytes=int(self.segment_mb * MiB),
+            segment_seconds=self.segment_hours * 3600.0,
+            compress=self.compress,
+            max_bytes=int(self.max_mb * MiB),
+            max_segments=self.max_segments,
+            root=root,
+        )
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,15 @@ from marabunta.runtime.clock import Clock, ManualClock
 from marabunta.runtime.robot import RobotRuntime
 
 
-def make_swarm(tmp_path: Path, n: int, k: int, frequency: float, channel: str, rx: str = "all"):
+def make_swarm(
+    tmp_path: Path,
+    n: int,
+    k: int,
+    frequency: float,
+    channel: str,
+    rx: str = "all",
+    rx_records: str = "summary",
+):
     """n runtimes on one virtual channel sharing a manual clock (lock-step, no sleeps)."""
     clock = ManualClock()
     key = keys.generate_key(tmp_path / "swarm.key", overwrite=True)
@@ -37,7 +45,7 @@ def make_swarm(tmp_path: Path, n: int, k: int, frequency: float, channel: str, r
             leader={"frequency": frequency, "initial_heading": 0.0},
             network={"kind": "ring", "k": k},
             comms={"backend": "virtual", "settings": {"channel": channel}},
-            log={"dir": "logs", "rx": rx},
+            log={"dir": "logs", "rx": rx, "rx_records": rx_records},
         )
         cfg = config.from_mapping(data, source=f"robot{rid}.yaml", base_dir=tmp_path)
         bus = registry.open_bus("virtual", rid, cfg.comms_options)
@@ -73,8 +81,9 @@ def test_lockstep_swarm_follows_a_slow_leader(tmp_path: Path) -> None:
     # the leader listens to nobody and rotates at 0.01 Hz
     assert all(r["nbrs"] == [] for r in leader_ticks)
     t = leader_ticks[-1]["t"]
+    # to the log's resolution: angles to 1 µrad, times to 1 µs (docs/log-format.md)
     assert math.isclose(
-        math.cos(leader_ticks[-1]["target"]), math.cos(2 * math.pi * 0.01 * t), abs_tol=1e-9
+        math.cos(leader_ticks[-1]["target"]), math.cos(2 * math.pi * 0.01 * t), abs_tol=1e-6
     )
 
 
@@ -102,8 +111,20 @@ def test_malformed_frames_are_counted_and_dropped(tmp_path: Path) -> None:
     spy.close()
 
 
-def test_log_records_carry_both_clocks(tmp_path: Path) -> None:
-    clock, rts = make_swarm(tmp_path, n=3, k=2, frequency=0.05, channel=uuid.uuid4().hex)
+def rx_counts(recs) -> dict[int, int]:
+    """Frames logged per sender, from per-frame ``rx`` records or ``rxs`` summaries."""
+    out: dict[int, int] = {}
+    for r in recs:
+        if r["type"] in ("rx", "rxs"):
+            out[r["from"]] = out.get(r["from"], 0) + r.get("n", 1)
+    return out
+
+
+@pytest.mark.parametrize("rx_records", ["frames", "summary"])
+def test_log_records_carry_both_clocks(tmp_path: Path, rx_records: str) -> None:
+    clock, rts = make_swarm(
+        tmp_path, n=3, k=2, frequency=0.05, channel=uuid.uuid4().hex, rx_records=rx_records
+    )
     for rt in rts:
         rt.writer.write(rt._header())
     step_all(clock, rts, 1.0)
@@ -129,13 +150,20 @@ def test_log_records_carry_both_clocks(tmp_path: Path) -> None:
         assert {"t_wall", "t_mono", "heading", "x", "y", "target", "nbrs"} <= set(r)
         assert math.isclose(r["t_wall"] - r["t_mono"], 1.7e9, abs_tol=1e-3)
     assert ticks[-1]["nbrs"] == [0, 2]
-    assert {r["from"] for r in rx} == {0, 2}
-    for r in rx:
-        assert {"seq", "t_sent", "t_wall", "t_mono"} <= set(r)
-        assert r["t_wall"] >= r["t_sent"] - 1e-6  # ns -> s rounding
+    assert rx_counts(recs).keys() == {0, 2}
+    if rx_records == "frames":
+        for r in rx:
+            assert {"seq", "t_sent", "t_wall", "t_mono"} <= set(r)
+            assert r["t_wall"] >= r["t_sent"] - 1e-6  # 1 µs resolution
+    else:
+        assert not rx
+        for r in (r for r in recs if r["type"] == "rxs"):
+            # no loss on this channel: every seq of the window arrived
+            assert r["n"] == r["seq1"] - r["seq0"] + 1 and r["t0"] <= r["t1"]
+            assert r["t_wall"] >= r["t_sent"] - 1e-6
     events = [r for r in recs if r["type"] == "event"]
     assert {e["robot"] for e in events if e["event"] == "neighbour_joined"} == {0, 2}
-    assert recs[-1]["decoder"]["accepted"] == len(rx)
+    assert recs[-1]["decoder"]["accepted"] == sum(rx_counts(recs).values())
 
 
 def test_silent_neighbour_expires_from_the_table(tmp_path: Path) -> None:
@@ -261,7 +289,9 @@ def test_fixed_rate_loop_does_not_drift(write_config) -> None:
     t0 = ticks[0]["t_mono"] - ticks[0]["late"]
     slots = [(r["t_mono"] - r["late"] - t0) / period for r in ticks]
     for j in slots:
-        assert j == pytest.approx(round(j), abs=1e-6)
+        # on the grid to the log's 1 µs resolution (three rounded times), where a drifting
+        # loop would be off by the sum of the earlier latenesses (ms)
+        assert j * period == pytest.approx(round(j) * period, abs=2e-6)
     slots_i = [round(j) for j in slots]
     assert slots_i == sorted(set(slots_i))  # each deadline at most once, in order
     # every deadline of the 1 s run was either ticked or counted as an overrun
@@ -309,10 +339,18 @@ def test_only_configured_neighbours_enter_the_table(tmp_path: Path, rx: str) -> 
     close_all(rts)
     assert set(rts[3].table.fresh(clock.monotonic())) <= {2, 4}
     recs = list(read_records(rts[3].writer.path))
-    senders = {r["from"] for r in recs if r["type"] == "rx"}
-    assert senders == ({0, 1, 2, 4, 5, 6} if rx == "all" else {2, 4})
+    counts = rx_counts(recs)
+    assert counts.keys() == ({0, 1, 2, 4, 5, 6} if rx == "all" else {2, 4})
     footer = recs[-1]
-    from_neighbours = sum(1 for r in recs if r["type"] == "rx" and r["from"] in (2, 4))
+    from_neighbours = counts[2] + counts[4]
     assert from_neighbours >= 18
-    assert footer["rx"]["not_a_neighbour"] == footer["decoder"]["accepted"] - from_neighbours
+    if rx == "all":
+        assert footer["rx"]["not_a_neighbour"] == footer["decoder"]["accepted"] - from_neighbours
+    else:
+        # others' frames are dropped by sender id before any MAC: none was authenticated,
+        # and every one robot 3 read is counted (those of 5 and 6 sent after its last poll
+        # were never read)
+        assert footer["decoder"]["accepted"] == from_neighbours
+        sent = sum(rts[j].bus.stats["sent"] for j in (0, 1, 5, 6))
+        assert footer["rx"]["not_a_neighbour"] == sent - 2
     assert rts[0].table.fresh(clock.monotonic()) == {}  # the leader listens to nobody

@@ -24,6 +24,7 @@ import errno
 import logging
 import threading
 from abc import ABC, abstractmethod
+from collections.abc import Collection
 from types import TracebackType
 from typing import Any, ClassVar
 
@@ -154,6 +155,16 @@ class Bus(ABC):
         if got is not None:
             self.stats["received"] += 1
         return got
+
+    def subscribe(self, senders: Collection[int]) -> bool:
+        """Hint that only frames of ``senders`` are wanted; True if the backend now filters
+        them (e.g. in the kernel), False if it still delivers everything (the default)."""
+        return False
+
+    def filenos(self) -> tuple[int, ...]:
+        """Descriptors that turn readable when a frame is queued, for one ``select`` over
+        many robots' buses; empty if the backend has none (then it is polled at ticks)."""
+        return ()
 
     def close(self) -> None:
         """Close the bus; safe to call twice and from another thread than ``recv``."""

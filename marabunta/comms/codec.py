@@ -335,6 +335,18 @@ class StateSender:
 Encoder = StateSender
 """Alias of :class:`StateSender`."""
 
+
+def sender_of(data: bytes) -> int | None:
+    """The sender id a frame *claims* (bytes 2..3), unauthenticated; ``None`` if too short.
+
+    For filtering by sender before any MAC is computed: a frame from a robot we do
+    not listen to is dropped for the price of a slice, whatever its tag.
+    """
+    if len(data) < 4:
+        return None
+    return data[2] | (data[3] << 8)
+
+
 __all__ = [
     "FLOAT32_REL_ERROR",
     "FRAME_SIZE",
@@ -350,4 +362,5 @@ __all__ = [
     "StateSender",
     "encode",
     "parse",
+    "sender_of",
 ]

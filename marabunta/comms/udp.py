@@ -16,6 +16,17 @@ Modes:
     Send one datagram to each ``peers`` entry ``"a.b.c.d:port"``; each robot
     listens on ``interface:port``.  For networks without multicast.
 
+Per-sender groups (``groups: per_sender``, multicast only): robot *i* sends to
+its own group ``group + i`` (e.g. 239.77.0.0 + 3 = 239.77.0.3), and a robot
+joins only the groups of the robots it was told to hear (:meth:`UdpBus.subscribe`,
+its configured neighbours): the kernel then delivers a robot only its
+neighbours' frames, so a swarm's receive cost grows with N·k instead of N².
+Each subscribed sender gets its own socket bound to ``(group + j, port)``: one
+membership per socket (far below ``net.ipv4.igmp_max_memberships``, 20 by
+default, whatever k is), and the kernel finds a frame's few receivers by address
+instead of testing every socket on the port.  Robots that need every sender
+(all-to-all) are better served by the shared group.
+
 Multicast and broadcast sockets bind the group/broadcast address with
 ``SO_REUSEADDR``/``SO_REUSEPORT`` so many robot processes share one port, and
 hear their own frames looped back (the decoder drops them as ``own``).
@@ -23,6 +34,7 @@ hear their own frames looped back (the decoder drops them as ``own``).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import ipaddress
@@ -33,6 +45,7 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Collection
 from typing import Literal
 
 from marabunta.comms.base import Bus, is_transient
@@ -83,6 +96,7 @@ class UdpOptions:
     broadcast_address: str = "127.255.255.255"
     peers: tuple[str, ...] = ()
     rcvbuf: int = 0
+    groups: Literal["shared", "per_sender"] = "shared"
 
     def check(self) -> None:
         if not 1 <= self.port <= 65535:
@@ -107,6 +121,18 @@ class UdpOptions:
                 raise Invalid(f"peers[{i}]", str(err)) from None
         if self.mode == "unicast" and not self.peers:
             raise Invalid("peers", "must list at least one 'host:port' in unicast mode")
+        if self.groups == "per_sender" and self.mode != "multicast":
+            raise Invalid("groups", f"per_sender needs mode: multicast, not {self.mode}")
+
+    def sender_group(self, robot_id: int) -> str:
+        """The multicast group robot ``robot_id`` sends to with per-sender groups."""
+        address = int(ipaddress.IPv4Address(self.group)) + robot_id
+        if address > int(ipaddress.IPv4Address("239.255.255.255")):
+            raise CommsError(
+                f"udp per_sender groups: group {self.group} + robot id {robot_id} "
+                "is past 239.255.255.255; choose a lower group"
+            )
+        return str(ipaddress.IPv4Address(address))
 
     @property
     def effective_ttl(self) -> int:
@@ -133,6 +159,10 @@ class UdpBus(Bus):
         self._wake_r, self._wake_w = socket.socketpair()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         self._selector = selectors.DefaultSelector()
+        #: receiving sockets: [self._sock], or one per subscribed sender (per-sender groups)
+        self._rx: list[socket.socket] = []
+        self._by_sender: dict[int, socket.socket] = {}
+        self._ready: collections.deque[tuple[bytes, float | None]] = collections.deque()
         try:
             self._setup(opts)
         except OSError as err:
@@ -141,7 +171,11 @@ class UdpBus(Bus):
                 f"udp {opts.mode} bus of robot {robot_id} cannot open port {opts.port} "
                 f"on {opts.interface}: {err}"
             ) from err
-        self._destinations = self._compute_destinations(opts)
+        try:
+            self._destinations = self._compute_destinations(opts)
+        except CommsError:
+            self._release()
+            raise
         log.debug("robot %d: udp %s bus on %s", robot_id, opts.mode, self.address)
 
     def _setup(self, opts: UdpOptions) -> None:
@@ -159,27 +193,85 @@ class UdpBus(Bus):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         if opts.mode == "multicast":
             iface = socket.inet_aton(opts.interface)
-            sock.bind((opts.group, opts.port))
-            mreq = struct.pack("4s4s", socket.inet_aton(opts.group), iface)
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            if opts.groups == "shared":
+                sock.bind((opts.group, opts.port))
+                mreq = struct.pack("4s4s", socket.inet_aton(opts.group), iface)
+                sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            else:  # a send-only socket; receiving sockets come with subscribe()
+                sock.bind((opts.interface, 0))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, opts.effective_ttl)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         elif opts.mode == "broadcast":
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             sock.bind((opts.broadcast_address, opts.port))
-        self._timestamps = False
-        if sys.platform.startswith("linux"):
+        self._timestamps = sys.platform.startswith("linux")
+        if opts.groups == "shared":
+            self._add_rx(sock)
+        self._selector.register(self._wake_r, selectors.EVENT_READ)
+
+    def _add_rx(self, sock: socket.socket) -> None:
+        if self._timestamps:
             # kernel receive timestamps: exact arrival times even when the robot loop
             # drains its socket only once per tick
-            with contextlib.suppress(OSError):
+            try:
                 sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-                self._timestamps = True
+            except OSError:
+                self._timestamps = False
+        self._rx.append(sock)
         self._selector.register(sock, selectors.EVENT_READ)
-        self._selector.register(self._wake_r, selectors.EVENT_READ)
+
+    def _open_sender_socket(self, sender: int) -> socket.socket:
+        """A socket bound to ``sender``'s group that receives only that group."""
+        opts = self.options
+        group = opts.sender_group(sender)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        try:
+            sock.setblocking(False)
+            if opts.rcvbuf:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, opts.rcvbuf)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind((group, opts.port))
+            mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(opts.interface))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def subscribe(self, senders: Collection[int]) -> bool:
+        """Per-sender groups: receive exactly ``senders``' frames (True); shared: no-op (False)."""
+        if self.options.groups != "per_sender":
+            return False
+        with self._state_lock:
+            self._require_open()
+            wanted = set(senders) - {self.robot_id}
+            for sender in sorted(set(self._by_sender) - wanted):
+                sock = self._by_sender.pop(sender)
+                self._selector.unregister(sock)
+                self._rx.remove(sock)
+                sock.close()
+            for sender in sorted(wanted - set(self._by_sender)):
+                try:
+                    sock = self._open_sender_socket(sender)
+                except OSError as err:
+                    raise CommsError(
+                        f"udp bus of robot {self.robot_id}: cannot join the group of robot "
+                        f"{sender} ({self.options.sender_group(sender)}): {err}"
+                    ) from err
+                self._by_sender[sender] = sock
+                self._add_rx(sock)
+        return True
+
+    def filenos(self) -> tuple[int, ...]:
+        return tuple(sock.fileno() for sock in self._rx)
 
     def _compute_destinations(self, opts: UdpOptions) -> list[tuple[str, int]]:
         if opts.mode == "multicast":
+            if opts.groups == "per_sender":
+                return [(opts.sender_group(self.robot_id), opts.port)]
             return [(opts.group, opts.port)]
         if opts.mode == "broadcast":
             return [(opts.broadcast_address, opts.port)]
@@ -223,10 +315,26 @@ class UdpBus(Bus):
                 self._release()
 
     def _read(self) -> tuple[bytes, float | None]:
+        rx = self._rx
+        if len(rx) == 1:
+            return self._read_from(rx[0])
+        # several sockets (per-sender groups): one frame from each ready one, found by one
+        # epoll call instead of a failing read on every socket
+        ready = self._ready
+        if not ready:
+            for key, _events in self._selector.select(0):
+                if key.fileobj is not self._wake_r:
+                    with contextlib.suppress(BlockingIOError, InterruptedError):
+                        ready.append(self._read_from(key.fileobj))  # type: ignore[arg-type]
+            if not ready:
+                raise BlockingIOError
+        return ready.popleft()
+
+    def _read_from(self, sock: socket.socket) -> tuple[bytes, float | None]:
         if not self._timestamps:
-            n = self._sock.recv_into(self._buf)
+            n = sock.recv_into(self._buf)
             return bytes(self._buf[:n]), None
-        n, ancdata, _flags, _addr = self._sock.recvmsg_into([self._buf], _ANC_SIZE)
+        n, ancdata, _flags, _addr = sock.recvmsg_into([self._buf], _ANC_SIZE)
         stamp = None
         for level, kind, data in ancdata:
             if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(data) >= 16:
@@ -264,7 +372,9 @@ class UdpBus(Bus):
             if self._released:
                 return
             self._released = True
-        for closer in (self._selector.close, self._sock.close, self._wake_r.close):
+        closers = [self._selector.close, self._sock.close, self._wake_r.close]
+        closers += [sock.close for sock in self._by_sender.values()]
+        for closer in closers:
             with contextlib.suppress(OSError, ValueError, KeyError):
                 closer()
         self._wake_w.close()

@@ -9,10 +9,14 @@ deadlines instead of bursting):
 3. the behaviour computes the target; the body is commanded;
 4. one ``tick`` record is logged and the tick's records are written.
 
-Between ticks the loop sleeps; at each deadline it drains the frames queued on
-the bus, stamped with their arrival time (the kernel's on UDP), so ``rx``
-records and TTLs are exact with one wake-up per tick.  Malformed frames are
-counted by the decoder and dropped.
+Between ticks the loop waits in :class:`~marabunta.runtime.scheduler.Scheduler`
+(the same code drives one robot in ``marabunta run`` and hundreds in a mock-swarm
+worker); frames are drained when their socket turns readable and at each
+deadline, stamped with their arrival time (the kernel's on UDP), so ``rx``
+records and TTLs are exact however late they are read.  Malformed frames are
+counted by the decoder and dropped; frames of robots outside the configured
+network are dropped by sender id before any MAC when ``log.rx: neighbours``
+(and not even delivered with per-sender multicast groups, see ``comms/udp.py``).
 """
 
 from __future__ import annotations
@@ -35,13 +39,15 @@ from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
 from marabunta.comms.base import Bus
-from marabunta.comms.codec import Decoder, StateSender
+from marabunta.comms.codec import Decoder, StateSender, sender_of
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, LogWriteError, MarabuntaError
 from marabunta.geometry import Pose
-from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter
+from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter, wait_for_compression
+from marabunta.logs.records import RxLog, tick_line
 from marabunta.runtime.clock import Clock
+from marabunta.runtime.scheduler import Scheduler, peak_rss_kb
 
 log = logging.getLogger(__name__)
 
@@ -114,8 +120,11 @@ class RobotRuntime:
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
         path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
+        root = cfg.log_dir if log_path is None else path.parent
         try:
-            self.writer = JsonlWriter(path, fsync_interval=cfg.log.fsync_interval)
+            self.writer = JsonlWriter(
+                path, fsync_interval=cfg.log.fsync_interval, segments=cfg.log.segment_policy(root)
+            )
         except LogWriteError as err:
             key = "log.dir" if log_path is None else ""
             raise ConfigError(cfg.source, key, str(err)) from err
@@ -125,6 +134,17 @@ class RobotRuntime:
         self._t0 = 0.0
         self.log_all_rx = cfg.log.rx == "all"
         self.rx_stats = {"not_a_neighbour": 0}
+        self.rxlog = RxLog(self.writer, cfg.log.rx_records, cfg.log.rx_interval)
+        # the configured network: heard and logged (the leader uses none of it, but its
+        # rx records give the clock-offset estimate its two-way pairs)
+        self.graph = cfg.neighbours
+        self._accept = None if self.log_all_rx else self.graph
+        heard = self.graph if self._accept is not None else set(cfg.ids) - {cfg.robot.id}
+        self.bus_filters = self.bus.subscribe(heard)
+        self._process: dict[str, Any] = {}
+        self._n = 0
+        self._offset = 0.0
+        self._end: float | None = None
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -148,6 +168,7 @@ class RobotRuntime:
             "config": self.cfg.to_dict(),
             "config_file": self.cfg.source,
             "neighbours": sorted(self.cfg.neighbours),
+            "rx_filter": "bus" if self.bus_filters else ("sender" if self._accept else "none"),
             "k": self.cfg.k_resolved,
             "k_auto": self.cfg.k_auto,
             "period": self.period,
@@ -164,6 +185,9 @@ class RobotRuntime:
 
     def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
+        if self._accept is not None and sender_of(data) not in self._accept:
+            self.rx_stats["not_a_neighbour"] += 1  # before any MAC: we do not listen to it
+            return
         msg = self.decoder.decode(data)
         if msg is None:
             return
@@ -171,21 +195,17 @@ class RobotRuntime:
             t_mono, t_wall = self.clock.monotonic(), self.clock.wall()
         else:
             t_mono, t_wall = self.clock.at_real_wall(stamp)
-        listened = msg.sender in self.behaviour.neighbours
-        if listened:
+        if msg.sender in self.behaviour.neighbours:
             joined = msg.sender not in self.table
             self.table.update(msg, t_rx=t_mono)
             if joined:
                 self._event("neighbour_joined", t_mono, robot=msg.sender)
-        else:
+        in_graph = msg.sender in self.graph
+        if not in_graph:
             self.rx_stats["not_a_neighbour"] += 1
-        if listened or self.log_all_rx:
-            # the hot path (one line per frame): formatted directly, same JSON as json.dumps;
-            # every number is an int or a finite float (the decoder rejects non-finite values)
-            self.writer.write_line(
-                f'{{"type":"rx","from":{msg.sender},"seq":{msg.seq},"epoch":{msg.epoch},'
-                f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{t_wall!r},'
-                f'"t_mono":{t_mono!r},"heading":{msg.heading!r}}}'
+        if in_graph or self.log_all_rx:
+            self.rxlog.frame(
+                msg.sender, msg.seq, msg.epoch, msg.t_wall_ns * 1e-9, t_wall, t_mono, msg.heading
             )
 
     def _event(self, name: str, t_mono: float, **fields: Any) -> None:
@@ -208,17 +228,9 @@ class RobotRuntime:
             self._on_frame(*got)
         return MAX_FRAMES_PER_WAIT
 
-    def _wait_until(self, deadline: float) -> None:
-        """Sleep until ``deadline``, then handle every frame that arrived meanwhile.
-
-        One wake-up per tick whatever the swarm size: frames queue in the socket and
-        carry kernel arrival times, so nothing is lost in timing by reading them late,
-        and the consensus uses exactly the frames received before the tick.
-        """
-        remaining = deadline - self.clock.monotonic()
-        if remaining > 0 and not self._stop:
-            self.clock.sleep(remaining)
-        self.poll()
+    def filenos(self) -> tuple[int, ...]:
+        """The bus's descriptors, for the scheduler's one ``select`` over many robots."""
+        return self.bus.filenos()
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
@@ -235,22 +247,13 @@ class RobotRuntime:
         used = self.behaviour.used(fresh)
         cmd = self.behaviour.step(t, pose, fresh)
         self.body.command(cmd.heading, cmd.speed)
-        self.writer.write(
-            {
-                "type": "tick",
-                "n": self.summary.ticks,
-                "t_wall": t_wall,
-                "t_mono": now,
-                "t": t,
-                "heading": pose.heading,
-                "x": pose.x,
-                "y": pose.y,
-                "target": cmd.heading,
-                "speed": cmd.speed,
-                "nbrs": used,
-                "late": lateness,
-            }
-        )
+        self.rxlog.tick(now)
+        self.writer.write_line(
+            tick_line(
+                self.summary.ticks, t_wall, now, t, pose.heading, pose.x, pose.y,
+                cmd.heading, cmd.speed, used, lateness,
+            )
+        )  # fmt: skip
         self.writer.flush()
         self.summary.ticks += 1
         self.summary.lateness.append(lateness)
@@ -265,41 +268,66 @@ class RobotRuntime:
 
         ``start`` (monotonic clock time, default now) is the run's time origin:
         the leader's rotation and every tick deadline count from it, so robots
-        that share it share their schedule even if some started late.
+        that share it share their schedule even if some started late.  The loop is
+        the :class:`Scheduler` driving this one robot.
         """
-        self.writer.write(self._header())
+        scheduler = Scheduler(self.clock)
+        scheduler.add(self, duration, start)
+        try:
+            scheduler.run()
+        finally:
+            wait_for_compression()
+        return self.summary
+
+    # -- the steps the scheduler drives ----------------------------------------------
+    def begin(self, duration: float | None = None, start: float | None = None) -> float:
+        """Write the header and lay out the deadline grid; return the first deadline."""
+        self.writer.write_header(self._header())
         self.writer.flush()
-        cpu0 = time.process_time()  # the loop's CPU, without the one-off header work
         period = self.period
         now = self.clock.monotonic()
         self._t0 = t0 = now if start is None else start
         # Robots sharing an origin tick asynchronously, as in the paper: each at its own
         # phase (golden-ratio spread of the robot id), never all at the same instant.
-        offset = 0.0 if start is None else (self.cfg.robot.id * GOLDEN) % 1.0 * period
-        n = max(0, math.ceil((now - t0 - offset) / period))  # a late starter joins the schedule
-        try:
-            while not self._stop:
-                deadline = t0 + offset + n * period
-                self._wait_until(deadline)
-                if self._stop:
-                    break
-                now = self.clock.monotonic()
-                lateness = now - deadline
-                if lateness > period:  # skip missed deadlines rather than bursting
-                    missed = int(lateness // period)
-                    self.summary.overruns += missed
-                    n += missed
-                    deadline += missed * period
-                    lateness -= missed * period
-                self.tick(now, lateness)
-                n += 1
-                if duration is not None and deadline + period > t0 + duration + 1e-9:
-                    self._stop_reason = self._stop_reason or "duration reached"
-                    break
-        finally:
-            self.summary.cpu_s = time.process_time() - cpu0
-            self.summary.stop_reason = self._stop_reason or "error"
-            self._shutdown()
+        self._offset = 0.0 if start is None else (self.cfg.robot.id * GOLDEN) % 1.0 * period
+        # a late starter joins the schedule
+        self._n = max(0, math.ceil((now - t0 - self._offset) / period))
+        self._end = None if duration is None else t0 + duration
+        return t0 + self._offset + self._n * period
+
+    def due(self, deadline: float, drained: bool = False) -> float | None:
+        """Tick for ``deadline`` (now or past); the next deadline, or None when done.
+
+        The bus is drained first unless the caller just did (``drained``: its
+        ``select`` found nothing more queued).  A tick more than one period late
+        skips the missed deadlines (each counted as an overrun) instead of
+        bursting through them.
+        """
+        if not drained:
+            self.poll()
+        period = self.period
+        now = self.clock.monotonic()
+        lateness = now - deadline
+        if lateness > period:
+            missed = int(lateness // period)
+            self.summary.overruns += missed
+            self._n += missed
+            deadline += missed * period
+            lateness -= missed * period
+        self.tick(now, lateness)
+        self._n += 1
+        if self._end is not None and deadline + period > self._end + 1e-9:
+            self._stop_reason = self._stop_reason or "duration reached"
+            return None
+        return self._t0 + self._offset + self._n * period
+
+    def finish(self, process: dict[str, Any]) -> RunSummary:
+        """Stop the body, write the footer and close; ``process``: the hosting process's
+        robots, CPU time and peak memory (several robots may share it)."""
+        self._process = process
+        self.summary.cpu_s = process["cpu_s"] / max(1, process["robots"])
+        self.summary.stop_reason = self._stop_reason or "error"
+        self._shutdown()
         return self.summary
 
     def _shutdown(self) -> None:
@@ -308,6 +336,7 @@ class RobotRuntime:
         except MarabuntaError as err:
             log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
         s = self.summary
+        self.rxlog.flush()
         self.writer.write(
             {
                 "type": "footer",
@@ -316,7 +345,10 @@ class RobotRuntime:
                 "ticks": s.ticks,
                 "overruns": s.overruns,
                 "cpu_s": s.cpu_s,
+                # ru_maxrss includes the parent's peak (Linux keeps it across fork and exec)
                 "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                "vm_hwm_kb": self._process.get("vm_hwm_kb") or peak_rss_kb(),
+                "process": {"robots": 1, "cpu_s": s.cpu_s, **self._process},
                 "lateness_real_s": s.lateness_stats(self.clock.speedup),
                 "stop_reason": s.stop_reason,
                 "decoder": dict(self.decoder.stats),

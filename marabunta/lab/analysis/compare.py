@@ -25,6 +25,7 @@ import numpy as np
 from marabunta.errors import AnalysisError, LogFormatError
 from marabunta.lab.analysis.choose import model_frequency
 from marabunta.lab.analysis.experiment import Response, load_run, response
+from marabunta.logs.segments import find_logs
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +72,7 @@ class Fit:
 
 
 def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
-    """Every folder below ``paths`` that directly holds robot logs (``*.jsonl``)."""
+    """Every folder below ``paths`` that directly holds robot logs (``*.jsonl[.gz]``)."""
     found: set[Path] = set()
     for item in paths:
         p = Path(item)
@@ -80,9 +81,10 @@ def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
         if p.is_file():
             found.add(p.parent)
             continue
-        found.update(f.parent for f in p.rglob("*.jsonl"))
+        found.update(f.parent for f in find_logs(p))
     if not found:
-        raise LogFormatError("no run logs (*.jsonl) found in " + ", ".join(map(str, paths)))
+        where = ", ".join(map(str, paths))
+        raise LogFormatError(f"no run logs (*.jsonl, *.jsonl.gz) found in {where}")
     return sorted(found)
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from marabunta.errors import LogFormatError
 from marabunta.lab.analysis.clocks import Offsets, estimate_offsets
 from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import family, find_logs
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +121,11 @@ def load_track(path: str | Path) -> RobotTrack:
             sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
+        elif kind == "rxs":  # a summary: its frame of least delay is all the clocks need
+            rx += int(rec["n"])
+            sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
+            sent.append(rec["t_sent"])
+            arrived.append(rec["t_wall"])
         elif kind == "header":
             header = rec
         elif kind == "footer":
@@ -144,13 +150,13 @@ def load_track(path: str | Path) -> RobotTrack:
 
 
 def log_files(paths: Iterable[str | Path]) -> list[Path]:
-    """Expand run directories to their ``*.jsonl`` files."""
+    """Expand run directories to their logs (each once, whatever its segments)."""
     out: list[Path] = []
     for item in paths:
         p = Path(item)
         if p.is_dir():
-            out.extend(sorted(p.rglob("*.jsonl")))
-        elif p.exists():
+            out.extend(find_logs(p))
+        elif p.exists() or family(p):
             out.append(p)
         else:
             raise LogFormatError(f"{p}: no such log file or directory")

@@ -1,15 +1,27 @@
-"""The mock swarm: N ``marabunta run`` processes on one machine, talking over loopback UDP.
+"""The mock swarm: N robots on one machine (or a few), talking over UDP multicast.
 
 Robot 0 is the leader.  The launcher writes one YAML config per robot and a
-fresh swarm key into the output folder, starts every robot as its own OS
-process on the ``marabunta run`` code path with a shared clock origin and
-speed-up, shows progress, and afterwards reads the logs back for the
+fresh swarm key into the output folder, starts the robots with a shared clock
+origin and speed-up, shows progress, and afterwards reads the logs back for the
 collective response.  Only the body is simulated.
+
+How robots map to OS processes (``workers``):
+
+* by default one worker process per core, each hosting a contiguous share of
+  the robots (``python -m marabunta.lab.swarm.worker``): every robot is what
+  ``marabunta run`` builds from its config, and one scheduler (the one
+  ``marabunta run`` uses) drives them all;
+* ``workers=0``: one ``marabunta run`` process per robot, as on real robots.
+
+Robots send to per-sender multicast groups (``comms.settings.groups:
+per_sender``) and join only their neighbours' groups, so nobody receives, let
+alone authenticates, a frame it does not use.  ``hosts`` spreads a swarm over
+several machines (network namespaces in the tests), each with its own workers.
 
 Layout of ``out``::
 
-    swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.jsonl
-    logs/<run_id>/robot-<id>.stderr  response.json  headings.png
+    swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.*jsonl*
+    logs/<run_id>/{worker-<w>,robot-<id>}.stderr  response.json  headings.png
 """
 
 from __future__ import annotations
@@ -36,6 +48,16 @@ from marabunta.errors import SwarmError, UsageError
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class Host:
+    """Where a share of the robots runs: the address their buses use and a command prefix
+    that runs a process there (e.g. ``("ip", "netns", "exec", "a")``)."""
+
+    interface: str = "127.0.0.1"
+    prefix: tuple[str, ...] = ()
+    workers: int | None = None  # worker processes on this host (None: the spec's)
+
+
 @dataclass
 class SwarmSpec:
     """Parameters of one mock-swarm run."""
@@ -55,6 +77,12 @@ class SwarmSpec:
     body_settings: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     run_id: str = ""
+    #: worker processes per host (None: one per core; 0: one ``marabunta run`` per robot)
+    workers: int | None = None
+    hosts: tuple[Host, ...] = (Host(),)
+    #: udp multicast groups: one per sender, joined by its neighbours, or one shared
+    groups: str = "per_sender"
+    log_settings: dict[str, Any] = field(default_factory=dict)
 
     def check(self) -> None:
         n = self.robots
@@ -70,6 +98,33 @@ class SwarmSpec:
             raise UsageError(f"--speedup must be in (0, 1000], got {self.speedup}")
         if self.settle < 0:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
+        if self.workers is not None and not 0 <= self.workers <= n:
+            raise UsageError(f"--workers must be from 0 to {n}, got {self.workers}")
+        if self.groups not in ("per_sender", "shared"):
+            raise UsageError(f"groups must be per_sender or shared, got {self.groups!r}")
+        if not self.hosts:
+            raise UsageError("a swarm needs at least one host")
+
+    def workers_on(self, host: Host) -> int:
+        """Worker processes on ``host`` (0: one process per robot)."""
+        w = host.workers if host.workers is not None else self.workers
+        return os.cpu_count() or 1 if w is None else w
+
+    def placement(self) -> list[tuple[Host, list[int]]]:
+        """(host, robot ids) of every process: contiguous blocks of ids, hosts first."""
+        out: list[tuple[Host, list[int]]] = []
+        ids = list(range(self.robots))
+        per_host = _split(ids, len(self.hosts))
+        for host, share in zip(self.hosts, per_host, strict=True):
+            w = self.workers_on(host)
+            if w == 0:
+                out.extend((host, [rid]) for rid in share)
+            else:
+                out.extend((host, part) for part in _split(share, min(w, len(share))) if part)
+        return out
+
+    def host_of(self, rid: int) -> Host:
+        return _split_owner(list(range(self.robots)), self.hosts, rid)
 
     @property
     def duration(self) -> float:
@@ -77,9 +132,34 @@ class SwarmSpec:
         return self.settle + self.periods / self.frequency
 
 
+def _split(items: list[int], parts: int) -> list[list[int]]:
+    """``items`` in ``parts`` contiguous blocks whose sizes differ by at most one."""
+    parts = max(1, parts)
+    q, r = divmod(len(items), parts)
+    out, i = [], 0
+    for p in range(parts):
+        size = q + (p < r)
+        out.append(items[i : i + size])
+        i += size
+    return out
+
+
+def _split_owner(items: list[int], owners: tuple[Host, ...], rid: int) -> Host:
+    for owner, block in zip(owners, _split(items, len(owners)), strict=True):
+        if rid in block:
+            return owner
+    raise ValueError(f"robot {rid} is not in the swarm")
+
+
 def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     """The YAML mapping of robot ``rid`` of a mock swarm."""
-    comms = {"backend": spec.backend, "settings": dict(spec.comms_settings)}
+    settings = dict(spec.comms_settings)
+    if spec.backend == "udp":
+        host = spec.host_of(rid)
+        settings.setdefault("groups", spec.groups)
+        if host.interface != "127.0.0.1" or "interface" not in settings:
+            settings["interface"] = host.interface
+    comms = {"backend": spec.backend, "settings": settings}
     body = {"backend": "sim", "settings": {"seed": spec.seed * 1000 + rid, **spec.body_settings}}
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
@@ -89,7 +169,8 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         "network": {"kind": "ring", "k": spec.k, "ttl": spec.ttl},
         "comms": comms,
         "body": body,
-        "log": {"dir": "../logs"},
+        # the robots' own network only: what the consensus and the clock offsets use
+        "log": {"dir": "../logs", "rx": "neighbours", **spec.log_settings},
     }
 
 
@@ -101,7 +182,11 @@ class Swarm:
         self.spec = spec
         self.out = Path(spec.out)
         self.run_id = spec.run_id or time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        #: processes by key: the robot id (one process per robot) or the worker index
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
+        #: robot ids each process hosts, and its stderr file
+        self.members: dict[int, list[int]] = {}
+        self.stderr_paths: dict[int, Path] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
 
@@ -119,9 +204,13 @@ class Swarm:
         if spec.backend == "udp":
             rng = random.Random(os.getpid() ^ time.time_ns())
             spec.comms_settings.setdefault("port", rng.randrange(20000, 60000))
-            spec.comms_settings.setdefault(
-                "group", f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
+            # per-sender groups need room for every id after the base address
+            group = (
+                f"239.{rng.randrange(1, 255)}.{rng.randrange(0, 252)}.0"
+                if spec.groups == "per_sender"
+                else f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
             )
+            spec.comms_settings.setdefault("group", group)
         for rid in range(spec.robots):
             path = self.out / "configs" / f"robot-{rid}.yaml"
             config_mod.dump(robot_config(spec, rid), path)
@@ -138,44 +227,52 @@ class Swarm:
         spec = self.spec
         if not self.config_paths:
             self.prepare()
-        for rid, path in self.config_paths.items():
-            cmd = [
-                sys.executable,
-                "-m",
-                "marabunta",
-                "run",
-                "--config",
-                str(path),
-                "--run-id",
-                self.run_id,
-                "--duration",
-                repr(spec.duration),
-                "--speedup",
-                repr(spec.speedup),
-                "--start-from-stdin",
-            ]
-            with open(self.log_dir / f"robot-{rid}.stderr", "wb") as err:
-                self.procs[rid] = subprocess.Popen(
-                    cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.PIPE
+        common = ["--run-id", self.run_id, "--duration", repr(spec.duration)]
+        common += ["--speedup", repr(spec.speedup), "--start-from-stdin"]
+        for w, (host, rids) in enumerate(spec.placement()):
+            if spec.workers_on(host) == 0:  # the robot service's own command
+                key, name = rids[0], f"robot-{rids[0]}"
+                cmd = [sys.executable, "-m", "marabunta", "run"]
+                cmd += ["--config", str(self.config_paths[key])]
+            else:
+                key, name = w, f"worker-{w}"
+                cmd = [sys.executable, "-m", "marabunta.lab.swarm.worker"]
+                for rid in rids:
+                    cmd += ["--config", str(self.config_paths[rid])]
+            self.members[key] = rids
+            self.stderr_paths[key] = self.log_dir / f"{name}.stderr"
+            with open(self.stderr_paths[key], "wb") as err:
+                self.procs[key] = subprocess.Popen(
+                    [*host.prefix, *cmd, *common],
+                    stdout=subprocess.PIPE,
+                    stderr=err,
+                    stdin=subprocess.PIPE,
                 )
         end = time.time() + ready_timeout
-        for rid, proc in self.procs.items():
+        for key, proc in self.procs.items():
             assert proc.stdout is not None
             ready, _, _ = select.select([proc.stdout], [], [], max(0.0, end - time.time()))
             line = proc.stdout.readline() if ready else b""
             if line.strip() != b"ready":
                 self.terminate()
-                raise SwarmError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
-        # a moment for every robot to open its bus and body before the origin
-        self.start_at = time.time() + 0.5
+                raise SwarmError(f"{self._name(key)} did not start: {self._stderr_tail(key)}")
+        # a moment for every process to open its robots' buses, bodies and logs
+        most = max(len(r) for r in self.members.values())
+        self.start_at = time.time() + 0.5 + 0.005 * most
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
             proc.stdin.close()
         log.info("started %d robots, run %s, origin %.3f", spec.robots, self.run_id, self.start_at)
 
-    def _stderr_tail(self, rid: int) -> str:
-        path = self.log_dir / f"robot-{rid}.stderr"
+    def _name(self, key: int) -> str:
+        rids = self.members.get(key, [key])
+        if self.stderr_paths.get(key, Path()).name.startswith("worker"):
+            return f"worker {key} (robots {rids[0]}..{rids[-1]})"
+        return f"robot {key}"
+
+    def _stderr_tail(self, key: int) -> str:
+        path = self.stderr_paths.get(key, self.log_dir / f"robot-{key}.stderr")
         text = path.read_text(errors="replace") if path.exists() else ""
         return text.strip()[-600:] or "(no output)"
 
@@ -194,7 +291,8 @@ class Swarm:
     ) -> None:
         """Wait for every robot to finish; ``progress(fraction, running)`` is called meanwhile.
 
-        A robot that exits non-zero is an error unless its id is in ``expect_dead``.
+        A process that exits non-zero is an error unless every robot it hosts is in
+        ``expect_dead``.
         """
         deadline = (
             time.time() + self.spec.duration / self.spec.speedup + 30.0 + 0.5 * len(self.procs)
@@ -209,14 +307,15 @@ class Swarm:
         if progress is not None:
             progress(1.0, 0)
         failed = {
-            rid: p.returncode
-            for rid, p in self.procs.items()
-            if p.returncode != 0 and rid not in expect_dead
+            key: p.returncode
+            for key, p in self.procs.items()
+            if p.returncode != 0 and not set(self.members.get(key, [key])) <= set(expect_dead)
         }
         if failed:
-            rid, code = next(iter(failed.items()))
+            key, code = next(iter(failed.items()))
             raise SwarmError(
-                f"{len(failed)} robot(s) failed (robot {rid} exit {code}): {self._stderr_tail(rid)}"
+                f"{len(failed)} process(es) failed ({self._name(key)} exit {code}): "
+                f"{self._stderr_tail(key)}"
             )
 
     def terminate(self, grace: float = 5.0) -> None:
@@ -246,6 +345,7 @@ class Swarm:
             "settle": spec.settle,
             "speedup": spec.speedup,
             "seed": spec.seed,
+            "processes": {str(k): v for k, v in self.members.items()},
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
         }
