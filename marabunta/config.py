@@ -139,7 +139,7 @@ class LogSection:
     rx_records: Literal["summary", "frames"] = "summary"
     rx_interval: float = 2.0
     # rotation, gzip of closed segments and the retention bound (docs/log-format.md):
-    # this robot's logs under log.dir, every run, stay below max_mb + 2 * segment_mb
+    # this robot's logs under log.dir, every run, stay below max_mb + 3 * segment_mb
     segment_mb: float = 16.0
     segment_hours: float = 1.0  # 0 = rotate by size only
     compress: bool = True

@@ -1,4 +1,5 @@
-"""The 11-robot mock swarm: separate robot processes over real UDP loopback sockets, accelerated."""
+"""The 11-robot mock swarm over real UDP loopback sockets, accelerated: robots shared by two
+worker processes (the default), or one ``marabunta run`` process per robot."""
 
 from __future__ import annotations
 
@@ -20,7 +21,9 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def slow_all_to_all(tmp_path_factory):
     out = tmp_path_factory.mktemp("slow")
-    spec = SwarmSpec(out=out, robots=11, k=10, frequency=0.01, periods=1, settle=10, speedup=20)
+    spec = SwarmSpec(
+        out=out, robots=11, k=10, frequency=0.01, periods=1, settle=10, speedup=20, workers=2
+    )
     return run_swarm(spec)
 
 
@@ -31,14 +34,16 @@ def test_all_to_all_follows_a_slow_leader(slow_all_to_all) -> None:
     assert len(resp.H_i) == 10
     assert resp.H2_over_N > 0.9, resp.H_i
     assert pytest.approx(sum(h * h for h in resp.H_i.values())) == resp.H2
-    # every robot really is its own process that talked over UDP
+    # two worker processes hosted the robots, which talked over UDP
     pids = {tr.header["pid"] for tr in run.tracks.values()}
-    assert len(pids) == 11
+    assert len(pids) == 2
+    assert sorted(tr.footer["process"]["robots"] for tr in run.tracks.values()) == [5] * 5 + [6] * 6
     for tr in run.tracks.values():
         assert tr.header["config"]["comms"]["backend"] == "udp"
         assert tr.footer is not None and tr.footer["decoder"]["accepted"] > 100
-        if tr.robot_id:
-            assert tr.rx_count > 100
+        # every robot heard exactly its configured neighbours (all 10 others here)
+        assert sorted(tr.rx) == tr.header["neighbours"] == sorted(set(range(11)) - {tr.robot_id})
+        assert tr.rx_count > 100
     # one machine, one clock: the offsets estimated from the frames are ~0
     aligned = load_run(swarm.log_dir, align="clocks")
     assert aligned.offsets is not None and aligned.offsets.pairs == 55
@@ -77,8 +82,17 @@ def test_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path
 
 
 def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path) -> None:
+    # one `marabunta run` process per robot: the robot service's own command
     spec = SwarmSpec(
-        out=tmp_path, robots=11, k=2, frequency=0.05, periods=1.5, settle=0, speedup=10, ttl=1.5
+        out=tmp_path,
+        robots=11,
+        k=2,
+        frequency=0.05,
+        periods=1.5,
+        settle=0,
+        speedup=10,
+        ttl=1.5,
+        workers=0,
     )
     swarm = Swarm(spec)
     swarm.prepare()
@@ -98,7 +112,8 @@ def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path
     assert sum(r["type"] == "tick" for r in victim) > 50
     for nb in (4, 6):
         recs = list(read_records(swarm.log_dir / f"robot-{nb}.jsonl"))
-        last_rx = max(r["t_mono"] for r in recs if r["type"] == "rx" and r["from"] == 5)
+        # the arrival of the last frame from 5: the end of the last rx summary of it
+        last_rx = max(r["t1"] for r in recs if r["type"] == "rxs" and r["from"] == 5)
         ticks = [r for r in recs if r["type"] == "tick"]
         assert any(5 in r["nbrs"] for r in ticks if r["t_mono"] < last_rx)
         after = [r for r in ticks if r["t_mono"] > last_rx + spec.ttl + period]

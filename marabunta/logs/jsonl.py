@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -79,6 +80,7 @@ class JsonlWriter:
         self.bytes_written = 0
         self._header: dict[str, Any] | None = None
         self._syncing = False
+        self._compressing: threading.Event | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._open()
@@ -169,12 +171,15 @@ class JsonlWriter:
         """Close the current segment under its number and queue it for compression (or,
         uncompressed, for its fsync): in the background either way."""
         assert self._fd is not None and self.policy is not None
+        if self._compressing is not None:
+            # back-pressure: never more than one segment of ours waiting (the disk bound)
+            self._compressing.wait()
         closed = segments.segment_path(self.path, self._next_segment)
         self._next_segment += 1
         os.rename(self.path, closed)
         fd, self._fd = self._fd, None
         # the lock goes with the descriptor: held until the segment is compressed
-        COMPRESSOR.submit(closed, self.path, self.policy, locked_fd=fd)
+        self._compressing = COMPRESSOR.submit(closed, self.path, self.policy, locked_fd=fd)
 
     def rotate(self) -> None:
         """Start a new segment now (the header is repeated at its top)."""

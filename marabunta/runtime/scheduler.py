@@ -7,12 +7,16 @@ the deadline arithmetic, so lateness and overruns keep their per-robot meaning);
 the scheduler only decides *which* robot is due next:
 
 * the heap holds every robot's next deadline; the earliest is run when due;
-* until then the scheduler waits in one ``select`` over every robot's sockets
-  (``Bus.filenos``), and a robot whose socket turns readable drains it at once,
-  so no socket overflows however many robots share the process.  Frames carry
-  their kernel arrival time, so reading them early or late changes nothing in
-  what a robot hears.  Buses without a pollable descriptor (the in-process
-  ``virtual`` bus) are drained at their robot's deadlines only.
+* at every deadline one ``select(0)`` over every robot's sockets (``Bus.filenos``)
+  finds what arrived, and each robot with a readable socket drains it: one
+  system call per tick for the whole process, however many robots;
+* between deadlines the scheduler also waits in that ``select``, so a socket is
+  drained soon after it turns readable and never overflows (a flood), but at
+  most once per ``drain_gap`` real seconds: a process hosting hundreds of robots
+  would otherwise wake once per frame.  Frames carry their kernel arrival
+  time, so reading them early or late changes nothing in what a robot hears.
+  Buses without a pollable descriptor (the in-process ``virtual`` bus) are
+  drained at their robot's deadlines only.
 
 Waiting goes through the clock (:meth:`Clock.wait`), so tests on a
 :class:`ManualClock` never sleep.
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+import math
 import os
 import selectors
 import time
@@ -31,6 +36,9 @@ from typing import Any, Protocol
 from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
+
+DRAIN_GAP = 0.002
+"""Real seconds between two drains woken by a readable socket (deadlines drain anyway)."""
 
 
 class Schedulable(Protocol):
@@ -49,8 +57,11 @@ class Schedulable(Protocol):
 class Scheduler:
     """Drive robots sharing one clock, each on its own deadline grid, in one thread."""
 
-    def __init__(self, clock: Clock, robots: Iterable[Schedulable] = ()) -> None:
+    def __init__(
+        self, clock: Clock, robots: Iterable[Schedulable] = (), *, drain_gap: float = DRAIN_GAP
+    ) -> None:
         self.clock = clock
+        self.drain_gap = drain_gap
         self._robots: list[tuple[Schedulable, float | None, float | None]] = []
         for rt in robots:
             self.add(rt)
@@ -99,6 +110,8 @@ class Scheduler:
             polled = bool(selector.get_map())
             cpu0 = time.process_time()  # the loop's CPU, without the one-off headers
             clock = self.clock
+            gap = self.drain_gap * clock.speedup  # in clock seconds
+            quiet_until = -math.inf  # no readiness wake-ups before this (clock time)
             while heap:
                 deadline, i = heap[0]
                 rt = robots[i]
@@ -106,13 +119,17 @@ class Scheduler:
                     heapq.heappop(heap)
                     finish(i)
                     continue
-                wait = deadline - clock.monotonic()
-                if wait > 0:
-                    if polled:
-                        for key, _events in clock.wait(selector, wait):
+                now = clock.monotonic()
+                wait = deadline - now
+                if wait > 1e-9:  # (a float step of an injected clock is not worth a wait)
+                    if polled and now >= quiet_until:
+                        ready = clock.wait(selector, wait)
+                        for key, _events in ready:
                             key.data.poll()
+                        if ready:
+                            quiet_until = clock.monotonic() + gap
                     else:
-                        clock.sleep(wait)
+                        clock.sleep(min(wait, quiet_until - now) if polled else wait)
                     continue
                 if polled:  # what arrived up to now, by one call for all robots
                     for key, _events in selector.select(0):
