@@ -1,4 +1,5 @@
-"""Robots on two hosts: network namespaces joined by a veth link, UDP multicast over the LAN.
+"""Robots on two hosts: network namespaces joined by a veth link, UDP multicast over the LAN,
+one robot per process or many per worker process.
 
 The hosts are this test's own: two namespaces made here with documentation-range
 addresses (192.0.2.0/24, RFC 5737) on a private veth pair; nothing leaves the machine.
@@ -17,6 +18,8 @@ import pytest
 import yaml
 
 from marabunta.comms import keys
+from marabunta.lab.analysis.experiment import load_run
+from marabunta.lab.swarm.launcher import Host, SwarmSpec, run_swarm
 from marabunta.logs.jsonl import read_records
 
 pytestmark = pytest.mark.slow
@@ -94,14 +97,52 @@ def test_robots_on_two_hosts_form_one_swarm(two_hosts: dict[str, str], tmp_path:
         assert p.returncode == 0, err
     for rid, (ns, _addr) in placement.items():
         recs = list(read_records(tmp_path / "logs" / "lan" / f"robot-{rid}.jsonl"))
-        heard = {r["from"] for r in recs if r["type"] == "rx"}
+        rx = [r for r in recs if r["type"] in ("rx", "rxs")]  # frames or their summaries
+        heard = {r["from"] for r in rx}
         assert heard == set(placement) - {rid}, (rid, ns, heard)
         assert recs[0]["host"] and recs[-1]["type"] == "footer"
         # frames from the other host really crossed the link
         other = {i for i, (n, _) in placement.items() if n != ns}
-        assert sum(1 for r in recs if r["type"] == "rx" and r["from"] in other) > 40
+        assert sum(r.get("n", 1) for r in rx if r["from"] in other) > 40
     # followers on host B used the leader on host A
     ticks = [
         r for r in read_records(tmp_path / "logs" / "lan" / "robot-3.jsonl") if r["type"] == "tick"
     ]
     assert any(0 in r["nbrs"] for r in ticks)
+
+
+def test_one_swarm_spans_two_hosts_with_multi_robot_workers(
+    two_hosts: dict[str, str], tmp_path: Path
+) -> None:
+    """12 robots on a ring (k = 4), six per host, each host running two worker processes:
+    per-sender multicast groups cross the link, every robot hears exactly its neighbours
+    (those on the other host included), and the clock offsets resolve over the two-way pairs."""
+    (ns_a, addr_a), (ns_b, addr_b) = two_hosts.items()
+    hosts = (
+        Host(addr_a, ("ip", "netns", "exec", ns_a), workers=2),
+        Host(addr_b, ("ip", "netns", "exec", ns_b), workers=2),
+    )
+    spec = SwarmSpec(
+        out=tmp_path, robots=12, k=4, frequency=0.1, periods=1, settle=4, speedup=5, hosts=hosts
+    )
+    swarm, run, _resp = run_swarm(spec)
+    assert len(swarm.procs) == 4
+    on_a = set(range(6))
+    for rid, tr in run.tracks.items():
+        ring = sorted({(rid + d) % 12 for d in (-2, -1, 1, 2)})
+        assert tr.header["config"]["comms"]["settings"]["interface"] == (
+            addr_a if rid in on_a else addr_b
+        )
+        assert tr.header["config"]["comms"]["settings"]["groups"] == "per_sender"
+        assert sorted(tr.rx) == ring, rid
+        assert tr.footer is not None and tr.footer["rx"]["not_a_neighbour"] == 0
+    # frames crossed the link both ways, and the consensus used them: 5 and 6 are on
+    # different hosts, as are 0 and 11 (the leader's frames reach host B)
+    for rid, other in ((5, 6), (6, 5), (4, 6), (6, 4), (10, 0), (11, 0)):
+        ticks = [
+            r for r in read_records(swarm.log_dir / f"robot-{rid}.jsonl") if r["type"] == "tick"
+        ]
+        assert sum(other in r["nbrs"] for r in ticks) > 0.8 * len(ticks), (rid, other)
+    aligned = load_run(swarm.log_dir, align="clocks")
+    assert aligned.offsets is not None
+    assert aligned.offsets.pairs == 12 * 4 // 2 and aligned.offsets.unresolved == ()
