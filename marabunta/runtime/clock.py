@@ -9,7 +9,6 @@ TTLs stay consistent across robots.  :class:`ManualClock` is for tests.
 
 from __future__ import annotations
 
-import selectors
 import time
 
 
@@ -36,12 +35,6 @@ class Clock:
     def sleep(self, dt: float) -> None:
         if dt > 0:
             time.sleep(dt / self.speedup)
-
-    def wait(
-        self, selector: selectors.BaseSelector, dt: float
-    ) -> list[tuple[selectors.SelectorKey, int]]:
-        """Wait up to ``dt`` clock seconds for ``selector``'s descriptors; the ready ones."""
-        return selector.select(max(0.0, dt) / self.speedup)
 
     def at_real_wall(self, stamp: float) -> tuple[float, float]:
         """(monotonic, wall) clock times of an event stamped ``stamp`` on the real wall clock
@@ -70,13 +63,6 @@ class ManualClock(Clock):
     def sleep(self, dt: float) -> None:
         if dt > 0:
             self.t += dt
-
-    def wait(
-        self, selector: selectors.BaseSelector, dt: float
-    ) -> list[tuple[selectors.SelectorKey, int]]:
-        """Advance ``dt`` (no real waiting), then report what is ready now."""
-        self.sleep(dt)
-        return selector.select(0)
 
     def at_real_wall(self, stamp: float) -> tuple[float, float]:
         return self.t, self.wall()  # no real time here: the event is "now"

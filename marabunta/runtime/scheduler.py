@@ -9,16 +9,15 @@ the scheduler only decides *which* robot is due next:
 * the heap holds every robot's next deadline; the earliest is run when due;
 * at every deadline one ``select(0)`` over every robot's sockets (``Bus.filenos``)
   finds what arrived, and each robot with a readable socket drains it: one
-  system call per tick for the whole process, however many robots;
-* between deadlines the scheduler also waits in that ``select``, so a socket is
-  drained soon after it turns readable and never overflows (a flood), but at
-  most once per ``drain_gap`` real seconds: a process hosting hundreds of robots
-  would otherwise wake once per frame.  Frames carry their kernel arrival
-  time, so reading them early or late changes nothing in what a robot hears.
-  Buses without a pollable descriptor (the in-process ``virtual`` bus) are
-  drained at their robot's deadlines only.
+  system call per deadline for the whole process however many robots, and a
+  process hosting hundreds of robots (a deadline every fraction of a
+  millisecond) keeps every socket drained.  Between deadlines the thread
+  sleeps: one wake-up per deadline, never one per frame.  Frames carry their
+  kernel arrival time, so reading them late changes nothing in what a robot
+  hears.  Buses without a pollable descriptor (the in-process ``virtual`` bus)
+  are drained at their robot's deadlines only.
 
-Waiting goes through the clock (:meth:`Clock.wait`), so tests on a
+Waiting goes through the clock (:meth:`Clock.sleep`), so tests on a
 :class:`ManualClock` never sleep.
 """
 
@@ -26,7 +25,6 @@ from __future__ import annotations
 
 import heapq
 import logging
-import math
 import os
 import selectors
 import time
@@ -36,9 +34,6 @@ from typing import Any, Protocol
 from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
-
-DRAIN_GAP = 0.002
-"""Real seconds between two drains woken by a readable socket (deadlines drain anyway)."""
 
 
 class Schedulable(Protocol):
@@ -57,11 +52,8 @@ class Schedulable(Protocol):
 class Scheduler:
     """Drive robots sharing one clock, each on its own deadline grid, in one thread."""
 
-    def __init__(
-        self, clock: Clock, robots: Iterable[Schedulable] = (), *, drain_gap: float = DRAIN_GAP
-    ) -> None:
+    def __init__(self, clock: Clock, robots: Iterable[Schedulable] = ()) -> None:
         self.clock = clock
-        self.drain_gap = drain_gap
         self._robots: list[tuple[Schedulable, float | None, float | None]] = []
         for rt in robots:
             self.add(rt)
@@ -110,8 +102,6 @@ class Scheduler:
             polled = bool(selector.get_map())
             cpu0 = time.process_time()  # the loop's CPU, without the one-off headers
             clock = self.clock
-            gap = self.drain_gap * clock.speedup  # in clock seconds
-            quiet_until = -math.inf  # no readiness wake-ups before this (clock time)
             while heap:
                 deadline, i = heap[0]
                 rt = robots[i]
@@ -119,17 +109,9 @@ class Scheduler:
                     heapq.heappop(heap)
                     finish(i)
                     continue
-                now = clock.monotonic()
-                wait = deadline - now
+                wait = deadline - clock.monotonic()
                 if wait > 1e-9:  # (a float step of an injected clock is not worth a wait)
-                    if polled and now >= quiet_until:
-                        ready = clock.wait(selector, wait)
-                        for key, _events in ready:
-                            key.data.poll()
-                        if ready:
-                            quiet_until = clock.monotonic() + gap
-                    else:
-                        clock.sleep(min(wait, quiet_until - now) if polled else wait)
+                    clock.sleep(wait)
                     continue
                 if polled:  # what arrived up to now, by one call for all robots
                     for key, _events in selector.select(0):
