@@ -10,6 +10,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import base_config, run_cli
 
 from marabunta.errors import LogFormatError, LogWriteError
 from marabunta.lab.analysis.clocks import min_delays
@@ -269,3 +271,36 @@ def test_writer_without_a_policy_is_one_plain_file(tmp_path: Path) -> None:
     w.close()
     assert os.listdir(tmp_path) == ["plain.jsonl"]
     assert len(list(read_records(tmp_path / "plain.jsonl"))) == 300
+
+
+@pytest.mark.parametrize(
+    ("log", "message"),
+    [
+        ({"max_mb": 10}, r"log\.max_mb: must be at least twice segment_mb \(16\.0\), got 10"),
+        ({"segment_mb": 0.01}, r"log\.segment_mb: must be from 0\.0625 to 4096 MB, got 0\.01"),
+        ({"rx_interval": 0}, r"log\.rx_interval: must be from 0\.01 to 3600 s, got 0"),
+        ({"max_segments": 0}, r"log\.max_segments: must be at least 1, got 0"),
+        ({"rx_records": "some"}, r"log\.rx_records: must be one of"),
+    ],
+)
+def test_bad_log_settings_name_the_file_and_key(write_config, log, message) -> None:
+    path = write_config(base_config(3, log={"dir": "logs", **log}))
+    proc = run_cli("check", "--config", str(path))
+    assert proc.returncode == 2
+    assert re.fullmatch(f"marabunta: error: {re.escape(str(path))}: {message}.*\n", proc.stderr)
+
+
+def test_runtime_logs_rotate_with_the_configured_policy(write_config, tmp_path: Path) -> None:
+    """A robot process with tiny segments: its log rotates and compresses while it runs, the
+    footer is in the last segment, and the whole run reads back in order."""
+    path = write_config(base_config(1, log={"dir": "logs", "segment_mb": 0.0625}))
+    proc = run_cli("run", "--config", str(path), "--run-id", "rot", "--duration", "40",
+                   "--speedup", "20")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    folder = tmp_path / "logs" / "rot"
+    names = sorted(p.name for p in folder.iterdir())
+    assert len(names) >= 2 and all(n.endswith(".jsonl.gz") for n in names), names
+    recs = list(read_records(folder / "robot-1.jsonl"))
+    ticks = [r["n"] for r in recs if r["type"] == "tick"]
+    assert ticks == list(range(len(ticks))) and recs[-1]["type"] == "footer"
+    assert recs[-1]["ticks"] == len(ticks)

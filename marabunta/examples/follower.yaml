@@ -26,4 +26,7 @@ body:
   settings:
     time_constant: 0.15  # s, heading response; agent frequency ω0 = 1/τ
 log:
-  dir: logs              # JSON Lines, one file per robot and run
+  dir: logs              # JSON Lines, one log per robot and run (docs/log-format.md)
+  # rx_records: summary  # one rx summary per sender every rx_interval s (or: frames)
+  # segment_mb: 16       # rotate at this size (MiB) or after segment_hours; gzip closed ones
+  # max_mb: 1024         # retention: this robot's logs under dir stay below max_mb + 3 segments

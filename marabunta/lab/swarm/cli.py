@@ -17,8 +17,9 @@ if TYPE_CHECKING:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "swarm",
-        help="run a mock swarm of robot processes over loopback UDP",
-        description="Start N robot processes (robot 0 leads), then print the collective response.",
+        help="run a mock swarm of robots over loopback UDP",
+        description="Run N robots (robot 0 leads) in worker processes, one per core, on the "
+        "robot runtime's own code, then print the collective response.",
     )
     s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
     s.add_argument(
@@ -42,6 +43,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
     s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="W",
+        help="worker processes sharing the robots (default: one per core; "
+        "0: one `marabunta run` process per robot)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -80,6 +89,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         settle=args.settle,
         speedup=args.speedup,
         seed=args.seed,
+        workers=args.workers,
     )
     spec.check()
     return spec

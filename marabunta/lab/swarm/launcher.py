@@ -15,7 +15,10 @@ How robots map to OS processes (``workers``):
 
 Robots send to per-sender multicast groups (``comms.settings.groups:
 per_sender``) and join only their neighbours' groups, so nobody receives, let
-alone authenticates, a frame it does not use.  ``hosts`` spreads a swarm over
+alone authenticates, a frame it does not use.  That costs a socket per
+neighbour, so beyond :data:`PER_SENDER_MAX_K` neighbours (all-to-all, say) the
+swarm uses one shared group and each robot drops others' frames by sender id
+before any MAC.  ``hosts`` spreads a swarm over
 several machines (network namespaces in the tests), each with its own workers.
 
 Layout of ``out``::
@@ -46,6 +49,10 @@ from marabunta.comms import keys
 from marabunta.errors import SwarmError, UsageError
 
 log = logging.getLogger(__name__)
+
+
+PER_SENDER_MAX_K = 64
+"""Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
 
 @dataclass(frozen=True)
@@ -80,8 +87,9 @@ class SwarmSpec:
     #: worker processes per host (None: one per core; 0: one ``marabunta run`` per robot)
     workers: int | None = None
     hosts: tuple[Host, ...] = (Host(),)
-    #: udp multicast groups: one per sender, joined by its neighbours, or one shared
-    groups: str = "per_sender"
+    #: udp multicast groups: "per_sender" (joined by the sender's neighbours), "shared",
+    #: or "auto": per_sender up to PER_SENDER_MAX_K neighbours, else shared
+    groups: str = "auto"
     log_settings: dict[str, Any] = field(default_factory=dict)
 
     def check(self) -> None:
@@ -100,8 +108,15 @@ class SwarmSpec:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
         if self.workers is not None and not 0 <= self.workers <= n:
             raise UsageError(f"--workers must be from 0 to {n}, got {self.workers}")
-        if self.groups not in ("per_sender", "shared"):
-            raise UsageError(f"groups must be per_sender or shared, got {self.groups!r}")
+        if self.groups not in ("auto", "per_sender", "shared"):
+            raise UsageError(f"groups must be auto, per_sender or shared, got {self.groups!r}")
+
+    @property
+    def group_mode(self) -> str:
+        """The multicast groups the robots use (``auto`` resolved)."""
+        if self.groups != "auto":
+            return self.groups
+        return "per_sender" if self.k <= PER_SENDER_MAX_K else "shared"
         if not self.hosts:
             raise UsageError("a swarm needs at least one host")
 
@@ -156,7 +171,7 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     settings = dict(spec.comms_settings)
     if spec.backend == "udp":
         host = spec.host_of(rid)
-        settings.setdefault("groups", spec.groups)
+        settings.setdefault("groups", spec.group_mode)
         if host.interface != "127.0.0.1" or "interface" not in settings:
             settings["interface"] = host.interface
     comms = {"backend": spec.backend, "settings": settings}
@@ -207,7 +222,7 @@ class Swarm:
             # per-sender groups need room for every id after the base address
             group = (
                 f"239.{rng.randrange(1, 255)}.{rng.randrange(0, 252)}.0"
-                if spec.groups == "per_sender"
+                if spec.group_mode == "per_sender"
                 else f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
             )
             spec.comms_settings.setdefault("group", group)
@@ -258,7 +273,7 @@ class Swarm:
                 raise SwarmError(f"{self._name(key)} did not start: {self._stderr_tail(key)}")
         # a moment for every process to open its robots' buses, bodies and logs
         most = max(len(r) for r in self.members.values())
-        self.start_at = time.time() + 0.5 + 0.005 * most
+        self.start_at = time.time() + 0.5 + 0.01 * most
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
