@@ -2,15 +2,15 @@
 """Robot runtime benchmarks: they print figures and assert nothing.
 
 1. Start-up: time from spawning ``marabunta run`` to its first tick (median of 3).
-2. One robot in an 11-robot real-time swarm at 10 Hz: CPU per tick (sleep excluded,
-   i.e. process CPU time / ticks, including receiving and logging the 10 neighbours'
-   frames) and peak RSS of one robot process.
-3. Capacity: how many loopback robots one machine sustains at 10 Hz in real time
-   with p99 tick lateness under 10 ms (lateness over every tick of every robot).
+2. One robot in an 11-robot real-time swarm at 10 Hz, one ``marabunta run`` process per
+   robot as on real robots: CPU per tick (sleep excluded, i.e. process CPU time / ticks,
+   including receiving and logging the 10 neighbours' frames) and the peak memory of
+   one robot process (its own VmHWM; ``ru_maxrss`` beside it includes the launcher's).
 
-Goals on a 2-core machine: < 1 ms per tick, < 80 MB RSS, >= 50 robots.
+Goals on a 2-core machine: < 1 ms per tick, < 80 MB per robot process.  How many
+robots one machine holds: ``bench/bench_capacity.py``.
 
-    python3 bench/bench_runtime.py [--sizes 25 50 75 100] [--seconds 15]
+    python3 bench/bench_runtime.py [--seconds 15]
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import numpy as np
 
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
 from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 
 
 def startup(tmp: Path, repeats: int = 3) -> list[float]:
@@ -63,11 +64,12 @@ def swarm_run(tmp: Path, robots: int, seconds: float) -> dict[str, float]:
     spec = SwarmSpec(
         out=tmp / f"n{robots}",
         robots=robots,
-        k=2,
+        k=robots - 1,
         frequency=1.0 / seconds,
         periods=1.0,
         settle=0.0,
         speedup=1.0,
+        workers=0,
     )
     swarm = Swarm(spec)
     swarm.prepare()
@@ -75,34 +77,32 @@ def swarm_run(tmp: Path, robots: int, seconds: float) -> dict[str, float]:
     swarm.wait()
     late: list[float] = []
     cpu_per_tick: list[float] = []
+    hwm: list[float] = []
     rss: list[float] = []
-    overruns = 0
-    for f in sorted(swarm.log_dir.glob("robot-*.jsonl")):
+    for f in find_logs(swarm.log_dir):
         recs = list(read_records(f))
         late.extend(r["late"] for r in recs if r["type"] == "tick")
         foot = recs[-1]
         cpu_per_tick.append(foot["cpu_s"] / max(1, foot["ticks"]))
+        hwm.append(foot["vm_hwm_kb"] / 1024)
         rss.append(foot["maxrss_kb"] / 1024)
-        overruns += foot["overruns"]
     lat = np.asarray(late)
     return {
-        "robots": robots,
-        "ticks": len(lat),
-        "p50_ms": float(np.percentile(lat, 50) * 1e3),
         "p99_ms": float(np.percentile(lat, 99) * 1e3),
-        "max_ms": float(lat.max() * 1e3),
-        "overruns": overruns,
         "cpu_ms_per_tick": statistics.median(cpu_per_tick) * 1e3,
+        "hwm_mb": max(hwm),
         "rss_mb": max(rss),
     }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[25, 50, 75, 100])
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
-    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}")
+    print(
+        f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         st = startup(tmp)
@@ -113,23 +113,9 @@ def main() -> None:
         r = swarm_run(tmp, 11, args.seconds)
         print(
             f"11 robots, 10 Hz, real time: CPU per tick {r['cpu_ms_per_tick']:.3f} ms "
-            f"(goal < 1 ms), peak RSS {r['rss_mb']:.1f} MB (goal < 80 MB), "
-            f"p99 lateness {r['p99_ms']:.2f} ms"
-        )
-        print("robots  ticks   p50 ms  p99 ms  max ms  overruns  cpu ms/tick  rss MB")
-        best = 0
-        for n in args.sizes:
-            r = swarm_run(tmp, n, args.seconds)
-            ok = r["p99_ms"] < 10.0
-            best = n if ok else best
-            print(
-                f"{n:>6} {r['ticks']:>6} {r['p50_ms']:>8.2f} {r['p99_ms']:>7.2f} "
-                f"{r['max_ms']:>7.1f} {r['overruns']:>9} {r['cpu_ms_per_tick']:>12.3f} "
-                f"{r['rss_mb']:>7.1f}  {'ok' if ok else 'p99 >= 10 ms'}"
-            )
-        print(
-            f"largest swarm sustained at 10 Hz with p99 lateness < 10 ms: {best} robots "
-            "(goal >= 50)"
+            f"(goal < 1 ms), peak memory of a robot process {r['hwm_mb']:.1f} MB (VmHWM; "
+            f"goal < 80 MB) [ru_maxrss {r['rss_mb']:.1f} MB], p99 lateness {r['p99_ms']:.2f} ms; "
+            f"load average {os.getloadavg()[0]:.2f}"
         )
 
 

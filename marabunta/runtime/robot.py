@@ -9,11 +9,11 @@ deadlines instead of bursting):
 3. the behaviour computes the target; the body is commanded;
 4. one ``tick`` record is logged and the tick's records are written.
 
-Between ticks the loop waits in :class:`~marabunta.runtime.scheduler.Scheduler`
+Between ticks the loop sleeps in :class:`~marabunta.runtime.scheduler.Scheduler`
 (the same code drives one robot in ``marabunta run`` and hundreds in a mock-swarm
-worker); frames are drained when their socket turns readable and at each
-deadline, stamped with their arrival time (the kernel's on UDP), so ``rx``
-records and TTLs are exact however late they are read.  Malformed frames are
+worker); at each deadline the frames queued on the bus are drained, stamped with
+their arrival time (the kernel's on UDP), so ``rx`` records and TTLs are exact
+with one wake-up per tick.  Malformed frames are
 counted by the decoder and dropped; frames of robots outside the configured
 network are dropped by sender id before any MAC when ``log.rx: neighbours``
 (and not even delivered with per-sender multicast groups, see ``comms/udp.py``).
