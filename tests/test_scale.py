@@ -59,8 +59,8 @@ def test_per_sender_groups_deliver_exactly_the_subscribed_senders() -> None:
     try:
         for i, bus in enumerate(buses):
             assert bus.subscribe({(i - 1) % n, (i + 1) % n, i}) is True  # own id ignored
-            assert len(bus.filenos()) == 2
-        assert wide.subscribe(range(25)) is True and len(wide.filenos()) == 25
+            assert len(bus._rx) == 2  # one socket per subscribed sender
+        assert wide.subscribe(range(25)) is True and len(wide._rx) == 25
         senders = [StateSender(KEY, i, epoch=1) for i in range(n)]
         for i, bus in enumerate(buses):
             bus.send(senders[i].next(0.0, 0.0, 0.0, t_wall_ns=1))
@@ -84,7 +84,7 @@ def test_per_sender_groups_deliver_exactly_the_subscribed_senders() -> None:
 def test_shared_group_bus_does_not_filter() -> None:
     bus = UdpBus(1, UdpOptions(port=free_port()))
     try:
-        assert bus.subscribe({2}) is False and len(bus.filenos()) == 1
+        assert bus.subscribe({2}) is False and len(bus._rx) == 1
     finally:
         bus.close()
 

@@ -161,11 +161,6 @@ class Bus(ABC):
         them (e.g. in the kernel), False if it still delivers everything (the default)."""
         return False
 
-    def filenos(self) -> tuple[int, ...]:
-        """Descriptors that turn readable when a frame is queued, for one ``select`` over
-        many robots' buses; empty if the backend has none (then it is polled at ticks)."""
-        return ()
-
     def close(self) -> None:
         """Close the bus; safe to call twice and from another thread than ``recv``."""
         with self._close_lock:

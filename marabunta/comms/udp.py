@@ -265,9 +265,6 @@ class UdpBus(Bus):
                 self._add_rx(sock)
         return True
 
-    def filenos(self) -> tuple[int, ...]:
-        return tuple(sock.fileno() for sock in self._rx)
-
     def _compute_destinations(self, opts: UdpOptions) -> list[tuple[str, int]]:
         if opts.mode == "multicast":
             if opts.groups == "per_sender":

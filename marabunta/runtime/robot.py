@@ -228,10 +228,6 @@ class RobotRuntime:
             self._on_frame(*got)
         return MAX_FRAMES_PER_WAIT
 
-    def filenos(self) -> tuple[int, ...]:
-        """The bus's descriptors, for the scheduler's one ``select`` over many robots."""
-        return self.bus.filenos()
-
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
         t = now - self._t0
@@ -295,16 +291,11 @@ class RobotRuntime:
         self._end = None if duration is None else t0 + duration
         return t0 + self._offset + self._n * period
 
-    def due(self, deadline: float, drained: bool = False) -> float | None:
-        """Tick for ``deadline`` (now or past); the next deadline, or None when done.
-
-        The bus is drained first unless the caller just did (``drained``: its
-        ``select`` found nothing more queued).  A tick more than one period late
-        skips the missed deadlines (each counted as an overrun) instead of
-        bursting through them.
-        """
-        if not drained:
-            self.poll()
+    def due(self, deadline: float) -> float | None:
+        """Drain the bus and tick for ``deadline`` (now or past); the next deadline, or
+        None when done.  A tick more than one period late skips the missed deadlines
+        (each counted as an overrun) instead of bursting through them."""
+        self.poll()
         period = self.period
         now = self.clock.monotonic()
         lateness = now - deadline

@@ -1,21 +1,18 @@
-"""One fixed-rate scheduler for one robot or many: a deadline heap and one selector.
+"""One fixed-rate scheduler for one robot or many: a heap of every robot's next deadline.
 
 ``marabunta run`` drives its single robot with it; the mock swarm's workers drive
 hundreds of robots per OS process with the very same code.  Each robot keeps its
-own deadlines ``t0 + phase + n·ΔT`` (:meth:`RobotRuntime.due` does the tick and
-the deadline arithmetic, so lateness and overruns keep their per-robot meaning);
-the scheduler only decides *which* robot is due next:
+own deadlines ``t0 + phase + n·ΔT`` (:meth:`RobotRuntime.due` drains its bus, does
+the deadline arithmetic and the tick, so lateness and overruns keep their
+per-robot meaning); the scheduler only decides *which* robot is due next and
+sleeps until then: one wake-up per deadline, whatever the number of robots.
 
-* the heap holds every robot's next deadline; the earliest is run when due;
-* at every deadline one ``select(0)`` over every robot's sockets (``Bus.filenos``)
-  finds what arrived, and each robot with a readable socket drains it: one
-  system call per deadline for the whole process however many robots, and a
-  process hosting hundreds of robots (a deadline every fraction of a
-  millisecond) keeps every socket drained.  Between deadlines the thread
-  sleeps: one wake-up per deadline, never one per frame.  Frames carry their
-  kernel arrival time, so reading them late changes nothing in what a robot
-  hears.  Buses without a pollable descriptor (the in-process ``virtual`` bus)
-  are drained at their robot's deadlines only.
+Why no ``select`` over the robots' sockets: frames carry their kernel arrival
+time, so a robot that reads its k frames in one go at its deadline hears exactly
+what it would have heard reading each frame on arrival, and a read per frame
+measured about three times dearer per frame (a wake-up, two ``epoll`` calls and
+the bus's bookkeeping each time).  A robot that must read between its deadlines
+(a flood filling its socket) does so in its own ``poll``.
 
 Waiting goes through the clock (:meth:`Clock.sleep`), so tests on a
 :class:`ManualClock` never sleep.
@@ -26,7 +23,6 @@ from __future__ import annotations
 import heapq
 import logging
 import os
-import selectors
 import time
 from collections.abc import Iterable
 from typing import Any, Protocol
@@ -42,11 +38,10 @@ class Schedulable(Protocol):
     stopping: bool
 
     def begin(self, duration: float | None, start: float | None) -> float: ...
-    def due(self, deadline: float, drained: bool = ...) -> float | None: ...
+    def due(self, deadline: float) -> float | None: ...
     def poll(self) -> int: ...
     def finish(self, process: dict[str, Any]) -> Any: ...
     def request_stop(self, reason: str = ...) -> None: ...
-    def filenos(self) -> tuple[int, ...]: ...
 
 
 class Scheduler:
@@ -73,33 +68,23 @@ class Scheduler:
         """Run every robot until each one's duration or stop request; their summaries."""
         robots = [rt for rt, _d, _s in self._robots]
         heap: list[tuple[float, int]] = []
-        selector = selectors.DefaultSelector()
         done: dict[int, Any] = {}
         started: list[int] = []
 
         def finish(i: int) -> None:
-            rt = robots[i]
-            for fd in rt.filenos():
-                selector.unregister(fd)
             process = {
                 "pid": os.getpid(),
                 "robots": len(robots),
                 "cpu_s": time.process_time() - cpu0,
                 "vm_hwm_kb": peak_rss_kb(),
             }
-            done[i] = rt.finish(process)
+            done[i] = robots[i].finish(process)
 
         cpu0 = time.process_time()
-        selectable: list[bool] = []
         try:
             for i, (rt, duration, start) in enumerate(self._robots):
                 heapq.heappush(heap, (rt.begin(duration, start), i))
                 started.append(i)
-                fds = rt.filenos()
-                selectable.append(bool(fds))
-                for fd in fds:
-                    selector.register(fd, selectors.EVENT_READ, rt)
-            polled = bool(selector.get_map())
             cpu0 = time.process_time()  # the loop's CPU, without the one-off headers
             clock = self.clock
             while heap:
@@ -113,11 +98,8 @@ class Scheduler:
                 if wait > 1e-9:  # (a float step of an injected clock is not worth a wait)
                     clock.sleep(wait)
                     continue
-                if polled:  # what arrived up to now, by one call for all robots
-                    for key, _events in selector.select(0):
-                        key.data.poll()
                 heapq.heappop(heap)
-                nxt = rt.due(deadline, drained=selectable[i])
+                nxt = rt.due(deadline)
                 if nxt is None:
                     finish(i)
                 else:
@@ -129,7 +111,6 @@ class Scheduler:
                         finish(i)
                     except Exception:  # keep shutting the others down; the first error wins
                         log.exception("shutting down a robot after an error failed")
-            selector.close()
         return [done[i] for i in range(len(robots)) if i in done]
 
 
