@@ -148,9 +148,8 @@ def test_retention_bound_holds_for_a_month_of_runs(tmp_path: Path) -> None:
             # incompressible padding, so the bound is tested on real bytes
             w.write({"type": "tick", "n": n, "day": day, "pad": rng.randbytes(40).hex()})
             w.flush()
-            if n % 50 == 0:
-                mine = segments.robot_files(w.path, tmp_path)
-                peak = max(peak, sum(p.stat().st_size for p in mine if p.exists()))
+            if n % 10 == 0:
+                peak = max(peak, disk_use(w.path, tmp_path))
         w.close()
         wait_for_compression()
         assert disk_use(w.path, tmp_path) <= cap
