@@ -10,6 +10,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+#: the default k: the paper's all-to-all for 11 robots, and a ring of 10 for big swarms
+#: (all-to-all among hundreds would make every robot handle hundreds of frames a tick)
+DEFAULT_MAX_K = 10
+
 if TYPE_CHECKING:
     from marabunta.lab.swarm.launcher import SwarmSpec
 
@@ -27,7 +31,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         nargs="+",
         default=None,
-        help="ring neighbours (default: the largest even k, all-to-all for odd N; k = N-1 is all)",
+        help="ring neighbours (default: the largest even k up to 10: all-to-all for the "
+        "paper's 11 robots; k = N-1 is all)",
     )
     s.add_argument(
         "--frequency",
@@ -126,7 +131,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
 
 def cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
-    ks = args.k or [max(2, (args.robots - 1) // 2 * 2)]
+    ks = args.k or [max(2, min(DEFAULT_MAX_K, (args.robots - 1) // 2 * 2))]
     grid = [(k, f) for f in args.frequency for k in ks]
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
