@@ -275,10 +275,11 @@ def test_writer_without_a_policy_is_one_plain_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("log", "message"),
     [
-        ({"max_mb": 10}, r"log\.max_mb: must be at least twice segment_mb \(16\.0\), got 10"),
+        ({"max_mb": 10}, r"log\.max_mb: must be from twice segment_mb \(16\.0\) to 1e7 MB, got 10"),
         ({"segment_mb": 0.01}, r"log\.segment_mb: must be from 0\.0625 to 4096 MB, got 0\.01"),
         ({"rx_interval": 0}, r"log\.rx_interval: must be from 0\.01 to 3600 s, got 0"),
-        ({"max_segments": 0}, r"log\.max_segments: must be at least 1, got 0"),
+        ({"max_segments": 0}, r"log\.max_segments: must be from 1 to 10000000, got 0"),
+        ({"segment_hours": -1}, r"log\.segment_hours: must be hours from 0 to 8760, got -1"),
         ({"rx_records": "some"}, r"log\.rx_records: must be one of"),
     ],
 )
