@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import stat
@@ -29,6 +28,8 @@ from conftest import base_config, run_cli
 from marabunta import config
 from marabunta.comms import keys
 from marabunta.errors import EXIT_RETRY, EXIT_USER
+from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 
 
 @pytest.fixture
@@ -120,9 +121,10 @@ def test_check_and_run_agree(tmp_path: Path, name: str) -> None:
     assert _status(check) == _status(run), (check.stderr, run.stderr)
     if name.startswith("valid"):
         assert check.returncode == 0 and "ok: robot 3" in check.stdout
-        logs = list(config.load(path).log_dir.rglob("robot-3.jsonl"))
-        assert len(logs) == 1
-        records = [json.loads(line) for line in logs[0].read_text().splitlines()]
+        # one log (its segments gzipped after the clean stop), read back whole
+        logs = find_logs(config.load(path).log_dir)
+        assert [p.name for p in logs] == ["robot-3.jsonl"]
+        records = list(read_records(logs[0]))
         assert records[0]["type"] == "header" and records[-1]["type"] == "footer"
     else:
         assert check.returncode in (EXIT_USER, EXIT_RETRY)
