@@ -296,7 +296,10 @@ class Swarm:
         return (time.time() - self.start_at) * self.spec.speedup
 
     def running(self) -> int:
-        return sum(p.poll() is None for p in self.procs.values())
+        """Robots whose process is still running."""
+        return sum(
+            len(self.members.get(key, [key])) for key, p in self.procs.items() if p.poll() is None
+        )
 
     def wait(
         self,
@@ -310,7 +313,11 @@ class Swarm:
         ``expect_dead``.
         """
         deadline = (
-            time.time() + self.spec.duration / self.spec.speedup + 30.0 + 0.5 * len(self.procs)
+            time.time()
+            + self.spec.duration / self.spec.speedup
+            + 30.0
+            + 0.5 * len(self.procs)
+            + 0.05 * self.spec.robots  # closing: every robot's last segment is compressed
         )
         while self.running():
             if progress is not None:
