@@ -110,6 +110,8 @@ class SwarmSpec:
             raise UsageError(f"--workers must be from 0 to {n}, got {self.workers}")
         if self.groups not in ("auto", "per_sender", "shared"):
             raise UsageError(f"groups must be auto, per_sender or shared, got {self.groups!r}")
+        if not self.hosts:
+            raise UsageError("a swarm needs at least one host")
 
     @property
     def group_mode(self) -> str:
@@ -117,13 +119,11 @@ class SwarmSpec:
         if self.groups != "auto":
             return self.groups
         return "per_sender" if self.k <= PER_SENDER_MAX_K else "shared"
-        if not self.hosts:
-            raise UsageError("a swarm needs at least one host")
 
     def workers_on(self, host: Host) -> int:
         """Worker processes on ``host`` (0: one process per robot)."""
         w = host.workers if host.workers is not None else self.workers
-        return os.cpu_count() or 1 if w is None else w
+        return (os.cpu_count() or 1) if w is None else w
 
     def placement(self) -> list[tuple[Host, list[int]]]:
         """(host, robot ids) of every process: contiguous blocks of ids, hosts first."""
