@@ -264,3 +264,24 @@ def test_worker_config_error_is_one_line_naming_file_and_key(write_config) -> No
     assert proc.stderr.strip().splitlines() == [
         f"marabunta: error: {bad}: network.k: must be an even integer from 2 to 10, got 3"
     ]
+
+
+def test_placement_and_group_choice(tmp_path: Path) -> None:
+    from marabunta.lab.swarm.launcher import Host
+
+    spec = SwarmSpec(out=tmp_path, robots=11, workers=2)
+    assert [ids for _h, ids in spec.placement()] == [list(range(6)), list(range(6, 11))]
+    assert [ids for _h, ids in SwarmSpec(out=tmp_path, robots=3, workers=0).placement()] == [
+        [0], [1], [2]
+    ]  # fmt: skip
+    a, b = Host("192.0.2.1", workers=2), Host("192.0.2.2", workers=1)
+    two = SwarmSpec(out=tmp_path, robots=10, k=2, hosts=(a, b))
+    assert [(h.interface, ids) for h, ids in two.placement()] == [
+        ("192.0.2.1", [0, 1, 2]), ("192.0.2.1", [3, 4]), ("192.0.2.2", [5, 6, 7, 8, 9])
+    ]  # fmt: skip
+    assert two.host_of(4) is a and two.host_of(5) is b
+    assert SwarmSpec(out=tmp_path, robots=11, k=10).group_mode == "per_sender"
+    assert SwarmSpec(out=tmp_path, robots=101, k=100).group_mode == "shared"
+    assert SwarmSpec(out=tmp_path, robots=101, k=100, groups="per_sender").group_mode == (
+        "per_sender"
+    )
