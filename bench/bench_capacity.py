@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import tempfile
 import threading
@@ -91,13 +92,16 @@ def run_size(
     swarm = Swarm(spec)
     swarm.prepare()
     load0 = os.getloadavg()[0]
-    swarm.start(ready_timeout=600)
     sampler = LoadSampler()
-    sampler.start()
     try:
+        swarm.start(ready_timeout=600)
+        sampler.start()
         swarm.wait()
+    except BaseException:
+        swarm.terminate()
+        raise
     finally:
-        load_mean, load_max = sampler.stop()
+        load_mean, load_max = sampler.stop() if sampler.is_alive() else (load0, load0)
     late: list[np.ndarray] = []
     overruns = ticks = 0
     procs: dict[int, dict] = {}
@@ -154,6 +158,8 @@ def sustained(r: dict[str, float]) -> bool:
 
 
 def main() -> None:
+    # a SIGTERM unwinds like ^C, so the robots' processes are stopped too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 250, 500, 1000])
     ap.add_argument("--seconds", type=float, default=20.0, help="real seconds per run")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -30,6 +31,8 @@ from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
 
 
 def main() -> None:
+    # a SIGTERM unwinds like ^C, so the robots' processes are stopped too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=30.0, help="clock minutes of the run")
     ap.add_argument("--robots", type=int, default=11)
@@ -59,8 +62,12 @@ def main() -> None:
         swarm = Swarm(spec)
         swarm.prepare()
         t0 = time.time()
-        swarm.start(ready_timeout=600)
-        swarm.wait()
+        try:
+            swarm.start(ready_timeout=600)
+            swarm.wait()
+        except BaseException:
+            swarm.terminate()
+            raise
         real = time.time() - t0
         files = sorted(p for p in swarm.log_dir.iterdir() if p.name.startswith("robot-"))
         files = [p for p in files if ".jsonl" in p.name]
