@@ -129,6 +129,7 @@ def run_size(
         "overrun_frac": overruns / max(1, ticks + overruns),
         "cpu_us_per_tick": sum(p["cpu_s"] for p in procs.values()) / max(1, ticks) * 1e6,
         "mem_mb_per_robot": sum(p["vm_hwm_kb"] for p in procs.values()) / robots / 1024,
+        "mem_mb_per_process": max(p["vm_hwm_kb"] for p in procs.values()) / 1024,
         "maxrss_mb": maxrss / 1024,
         "log_bytes_per_robot_s": log_bytes / (robots * spec.duration),
         "load_before": load0,
@@ -139,7 +140,7 @@ def run_size(
 
 HEAD = (
     "robots procs   ticks  p50 ms  p99 ms  max ms  overruns (frac)   CPU µs/tick  "
-    "MB/robot (VmHWM)  [ru_maxrss MB]  log B/robot-s  load mean/max"
+    "MB/robot (VmHWM; per process)  [ru_maxrss MB]  log B/robot-s  load mean/max"
 )
 
 
@@ -147,7 +148,8 @@ def row(r: dict[str, float], verdict: str) -> str:
     return (
         f"{r['robots']:>6} {r['processes']:>5} {r['ticks']:>7} {r['p50_ms']:>7.2f} "
         f"{r['p99_ms']:>7.2f} {r['max_ms']:>7.1f} {r['overruns']:>9} ({r['overrun_frac']:.2%})"
-        f" {r['cpu_us_per_tick']:>11.1f}  {r['mem_mb_per_robot']:>16.2f}  "
+        f" {r['cpu_us_per_tick']:>11.1f}  {r['mem_mb_per_robot']:>12.2f}"
+        f" ({r['mem_mb_per_process']:>6.1f} MB)   "
         f"[{r['maxrss_mb']:>12.1f}]  {r['log_bytes_per_robot_s']:>13.0f}  "
         f"{r['load_mean']:.2f}/{r['load_max']:.2f}  {verdict}"
     )
