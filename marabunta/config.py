@@ -7,6 +7,7 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
     control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
+                                                     # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
     log:     {dir: logs}
@@ -33,6 +34,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import yaml
 
 from marabunta import files, schema, yamlsafe
+from marabunta.comms.freshness import DEFAULT_WINDOW
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
 
@@ -114,10 +116,18 @@ class NetworkSection:
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
+    # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony;
+    # docs/wire-format.md, "Freshness")
+    clock_window: float = DEFAULT_WINDOW
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
             raise Invalid("ttl", f"must be a positive number of seconds, got {self.ttl}")
+        if not 0.001 <= self.clock_window <= 86400:
+            raise Invalid(
+                "clock_window",
+                f"must be a number of seconds from 0.001 to 86400, got {self.clock_window}",
+            )
         if self.omega0 is not None and not 0 < self.omega0 <= 1000:
             raise Invalid("omega0", f"must be a number of rad/s in (0, 1000], got {self.omega0}")
 
@@ -330,7 +340,15 @@ def _resolve_backends(cfg: RobotConfig) -> None:
             opts_cls = reg.options_class(sec.backend)
         except UserError as err:
             raise Invalid(f"{section}.backend", str(err)) from err
-        _set(cfg, attr, schema.build(opts_cls, sec.settings, f"{section}.settings"))
+        path = f"{section}.settings"
+        opts = schema.build(opts_cls, sec.settings, path)
+        resolve = getattr(opts, "resolve", None)  # backend paths relative to the config file
+        if resolve is not None:
+            try:
+                opts = resolve(cfg.base_dir)
+            except Invalid as err:
+                raise Invalid(schema.join(path, err.key), err.message) from None
+        _set(cfg, attr, opts)
 
 
 PACKAGE_DIR = Path(__file__).resolve().parent

@@ -24,12 +24,23 @@ neighbours' frames, so a swarm's receive cost grows with N·k instead of N².
 Each subscribed sender gets its own socket bound to ``(group + j, port)``: one
 membership per socket (far below ``net.ipv4.igmp_max_memberships``, 20 by
 default, whatever k is), and the kernel finds a frame's few receivers by address
-instead of testing every socket on the port.  Robots that need every sender
-(all-to-all) are better served by the shared group.
+instead of testing every socket on the port (``bench/bench_groups.py``).  Robots
+that need every sender (all-to-all) are better served by the shared group.
 
 Multicast and broadcast sockets bind the group/broadcast address with
 ``SO_REUSEADDR``/``SO_REUSEPORT`` so many robot processes share one port, and
 hear their own frames looped back (the decoder drops them as ``own``).
+
+Receive path (Linux): a frame is read with a plain ``recv_into``, about half
+the cost of a ``recvmsg`` that brings the kernel timestamp as ancillary data
+(``bench/bench_flood.py --micro``), so junk costs little under a flood.  The
+arrival time is fetched afterwards, only for frames that pass the decoder's
+header checks, with the ``SIOCGSTAMPNS`` ioctl (the stamp of the last datagram
+read).  ``SO_MEMINFO`` gives the bytes queued, the buffer size and the socket's
+drop counter (the one ``SO_RXQ_OVFL`` would put in ancillary data on every
+read): :meth:`UdpBus.rx_queue` and ``stats["kernel_drops"]``.  The receive
+buffer defaults to 4 MiB asked (``rcvbuf``), which the kernel doubles and caps
+at ``net.core.rmem_max``.
 """
 
 from __future__ import annotations
@@ -38,6 +49,7 @@ import collections
 import contextlib
 import dataclasses
 import errno
+import fcntl
 import ipaddress
 import logging
 import selectors
@@ -49,7 +61,7 @@ import time
 from collections.abc import Collection
 from typing import Literal
 
-from marabunta.comms.base import Bus, is_transient
+from marabunta.comms.base import Bus, RxQueue, is_transient
 from marabunta.errors import CommsError, DeviceUnavailable
 from marabunta.schema import Invalid
 
@@ -59,10 +71,12 @@ DEFAULT_GROUP = "239.255.77.77"
 """Administratively scoped (RFC 2365) group: never routed off a site."""
 DEFAULT_PORT = 47800
 MAX_DATAGRAM = 65535
-_SO_TIMESTAMPNS = 35  # Linux <asm-generic/socket.h>; not exported by Python's socket module
-_SCM_TIMESTAMPNS = _SO_TIMESTAMPNS
-_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
-_ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 64
+DEFAULT_RCVBUF = 4 << 20
+"""Receive buffer asked for by default (bytes); Linux doubles it, capped by rmem_max."""
+_SIOCGSTAMPNS = 0x8907  # Linux SIOCGSTAMPNS_OLD: arrival time of the last datagram read
+_TIMESPEC = struct.Struct("@ll")  # the ioctl's struct timespec (time_t and long are native)
+_SO_MEMINFO = 55  # Linux <asm-generic/socket.h>; not exported by Python's socket module
+_MEMINFO = struct.Struct("9I")  # SK_MEMINFO_*: rmem_alloc, rcvbuf, ..., drops (index 8)
 
 Mode = Literal["multicast", "broadcast", "unicast"]
 
@@ -110,7 +124,7 @@ class UdpOptions:
     ttl: int | None = None
     broadcast_address: str = "127.255.255.255"
     peers: tuple[str, ...] = ()
-    rcvbuf: int = 0
+    rcvbuf: int = DEFAULT_RCVBUF
     groups: Literal["shared", "per_sender"] = "shared"
 
     def check(self) -> None:
@@ -180,7 +194,9 @@ class UdpBus(Bus):
         #: receiving sockets: [self._sock], or one per subscribed sender (per-sender groups)
         self._rx: list[socket.socket] = []
         self._by_sender: dict[int, socket.socket] = {}
-        self._ready: collections.deque[tuple[bytes, float | None]] = collections.deque()
+        #: frames read from several ready sockets at once, with the socket each came from
+        self._ready: collections.deque[tuple[bytes, int]] = collections.deque()
+        self._timestamps = self._meminfo = False
         try:
             self._setup(opts)
         except OSError as err:
@@ -227,21 +243,25 @@ class UdpBus(Bus):
         elif opts.mode == "broadcast":
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             sock.bind((opts.broadcast_address, opts.port))
-        self._timestamps = sys.platform.startswith("linux")
-        if opts.groups == "shared":
-            self._add_rx(sock)
-        self._selector.register(self._wake_r, selectors.EVENT_READ)
-
-    def _add_rx(self, sock: socket.socket) -> None:
-        if self._timestamps:
+        self.rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self._fd = sock.fileno()  # the socket of the frame read last (for its stamp)
+        self._timespec = bytearray(_TIMESPEC.size)
+        if sys.platform.startswith("linux"):
             # kernel receive timestamps: exact arrival times even when the robot loop
-            # drains its socket only once per tick
+            # drains its socket only once per tick.  The first SIOCGSTAMPNS turns them
+            # on (and fails with ENOENT: nothing was received yet).
             try:
-                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-            except OSError:
-                self._timestamps = False
-        self._rx.append(sock)
-        self._selector.register(sock, selectors.EVENT_READ)
+                fcntl.ioctl(sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+            except OSError as err:
+                self._timestamps = err.errno == errno.ENOENT
+            with contextlib.suppress(OSError, struct.error):
+                _MEMINFO.unpack(sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size))
+                self._meminfo = True
+                self.stats["kernel_drops"] = 0
+        if opts.groups == "shared":
+            self._rx.append(sock)
+            self._selector.register(sock, selectors.EVENT_READ)
+        self._selector.register(self._wake_r, selectors.EVENT_READ)
 
     def _open_sender_socket(self, sender: int) -> socket.socket:
         """A socket bound to ``sender``'s group that receives only that group."""
@@ -258,6 +278,9 @@ class UdpBus(Bus):
             sock.bind((group, opts.port))
             mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(opts.interface))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            if self._timestamps:  # (the first SIOCGSTAMPNS turns them on)
+                with contextlib.suppress(OSError):
+                    fcntl.ioctl(sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
         except OSError:
             sock.close()
             raise
@@ -284,7 +307,9 @@ class UdpBus(Bus):
                         f"{sender} ({self.options.sender_group(sender)}): {err}"
                     ) from err
                 self._by_sender[sender] = sock
-                self._add_rx(sock)
+                self._rx.append(sock)
+                self._selector.register(sock, selectors.EVENT_READ)
+            self._ready.clear()
         return True
 
     def _compute_destinations(self, opts: UdpOptions) -> list[tuple[str, int]]:
@@ -334,32 +359,83 @@ class UdpBus(Bus):
                 self._release()
 
     def _read(self) -> tuple[bytes, float | None]:
+        data = self._read_one()
+        return data, self._stamp()
+
+    def _read_one(self) -> bytes:
+        """One queued datagram; ``BlockingIOError`` if none.  Remembers its socket."""
         rx = self._rx
         if len(rx) == 1:
-            return self._read_from(rx[0])
-        # several sockets (per-sender groups): one frame from each ready one, found by one
-        # epoll call instead of a failing read on every socket
+            sock = rx[0]
+            n = sock.recv_into(self._buf)
+            self._fd = sock.fileno()
+            return bytes(self._buf[:n])
+        # several sockets (per-sender groups): one datagram from each ready one, found by
+        # one epoll call instead of a failing read on every socket.  Reading each socket
+        # once per batch keeps its SIOCGSTAMPNS the arrival of the datagram taken from it.
         ready = self._ready
         if not ready:
             for key, _events in self._selector.select(0):
-                if key.fileobj is not self._wake_r:
-                    with contextlib.suppress(BlockingIOError, InterruptedError):
-                        ready.append(self._read_from(key.fileobj))  # type: ignore[arg-type]
+                sock = key.fileobj
+                if sock is self._wake_r:
+                    continue
+                with contextlib.suppress(BlockingIOError, InterruptedError):
+                    n = sock.recv_into(self._buf)  # type: ignore[union-attr]
+                    ready.append((bytes(self._buf[:n]), sock.fileno()))  # type: ignore[union-attr]
             if not ready:
                 raise BlockingIOError
-        return ready.popleft()
+        data, self._fd = ready.popleft()
+        return data
 
-    def _read_from(self, sock: socket.socket) -> tuple[bytes, float | None]:
-        if not self._timestamps:
-            n = sock.recv_into(self._buf)
-            return bytes(self._buf[:n]), None
-        n, ancdata, _flags, _addr = sock.recvmsg_into([self._buf], _ANC_SIZE)
-        stamp = None
-        for level, kind, data in ancdata:
-            if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(data) >= 16:
-                sec, nsec = _TIMESPEC.unpack_from(data)
-                stamp = sec + nsec * 1e-9
-        return bytes(self._buf[:n]), stamp
+    def _stamp(self) -> float | None:
+        """Kernel arrival time of the last datagram read (real wall clock), if known."""
+        if not self._timestamps or self._closed:
+            return None
+        try:  # into a reused buffer: half the cost of a new bytes object per call
+            fcntl.ioctl(self._fd, _SIOCGSTAMPNS, self._timespec, True)
+        except (OSError, ValueError):
+            return None
+        sec, nsec = _TIMESPEC.unpack(self._timespec)
+        return sec + nsec * 1e-9
+
+    def recv_nowait(self) -> bytes | None:
+        """The next queued datagram or ``None``: one ``recv_into`` (see :meth:`Bus.recv_nowait`)."""
+        if self._closed:
+            self._require_open()
+        try:
+            data = self._read_one()
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as err:
+            self._require_open()
+            if not is_transient(err):
+                raise CommsError(f"udp bus of robot {self.robot_id}: recv: {err}") from err
+            self.stats["recv_errors"] += 1
+            return None
+        self.stats["received"] += 1
+        return data
+
+    def arrival(self) -> float | None:
+        """Kernel arrival time of the frame :meth:`recv_nowait` returned last (one ioctl)."""
+        return self._stamp()
+
+    def rx_queue(self) -> RxQueue | None:
+        """Bytes queued / buffer size, and the kernel's drops (SO_MEMINFO); with several
+        receiving sockets the fullest one's fill and the drops of all."""
+        if not self._meminfo or self._closed or not self._rx:
+            return None
+        fill, drops = 0.0, 0
+        try:
+            for sock in self._rx:
+                info = _MEMINFO.unpack(
+                    sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
+                )
+                fill = max(fill, info[0] / max(1, info[1]))
+                drops += info[8]
+        except (OSError, ValueError):
+            return None
+        self.stats["kernel_drops"] = drops
+        return RxQueue(fill, drops)
 
     def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -409,4 +485,12 @@ class UdpBus(Bus):
             self._release()
 
 
-__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "UdpBus", "UdpOptions", "parse_peer"]
+__all__ = [
+    "DEFAULT_GROUP",
+    "DEFAULT_PORT",
+    "DEFAULT_RCVBUF",
+    "MAX_RCVBUF",
+    "UdpBus",
+    "UdpOptions",
+    "parse_peer",
+]

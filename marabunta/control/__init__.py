@@ -1,1 +1,1 @@
-"""Control: the heading PID and its Ziegler-Nichols relay tuning (pure, injected clock)."""
+"""Control: the heading PID and its Ziegler–Nichols relay auto-tuning (robot side)."""

@@ -11,12 +11,26 @@ deadlines instead of bursting):
 
 Between ticks the loop sleeps in :class:`~marabunta.runtime.scheduler.Scheduler`
 (the same code drives one robot in ``marabunta run`` and hundreds in a mock-swarm
-worker); at each deadline the frames queued on the bus are drained, stamped with
+worker); at each deadline it drains the frames queued on the bus, stamped with
 their arrival time (the kernel's on UDP), so ``rx`` records and TTLs are exact
-with one wake-up per tick.  Malformed frames are
-counted by the decoder and dropped; frames of robots outside the configured
-network are dropped by sender id before any MAC when ``log.rx: neighbours``
-(and not even delivered with per-sender multicast groups, see ``comms/udp.py``).
+with one wake-up per tick.  Malformed frames are counted by the decoder and
+dropped; frames of robots outside the configured network are dropped by sender
+id before any MAC when ``log.rx: neighbours`` (and not even delivered with
+per-sender multicast groups, see ``comms/udp.py``).
+
+Under a flood one read per tick is not enough: the socket's buffer fills and the
+kernel drops real frames with the junk.  So before each read the loop looks at
+how full the receive queue is (:meth:`Bus.rx_queue`) and how fast it filled
+since the last read, and wakes that much more often in the next periods, so
+that a read finds the queue at most :data:`TARGET_FILL` full (never more often
+than every :data:`MIN_GAP` of a period; back to one read per tick when the
+flood stops; the scheduler wakes the robot for these reads, :meth:`RobotRuntime.wake`).
+Reads are bounded by time, not by frame count: a read between
+ticks stops at the next deadline, the reads of one period together use at most
+:data:`DRAIN_SHARE` of it in CPU time, and the read just before a tick at most
+:data:`FINAL_SHARE` (under a flood only :data:`CHECK_EVERY` frames: the reads
+between ticks do the work), so ticks stay on time.  A read cut short is counted
+(``rx.cut_short`` in the footer) and the next one follows at once.
 """
 
 from __future__ import annotations
@@ -40,8 +54,8 @@ from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
-from marabunta.comms.base import Bus
-from marabunta.comms.codec import Decoder, StateSender, sender_of
+from marabunta.comms.base import Bus, RxQueue
+from marabunta.comms.codec import REASONS, Decoder, StateMessage, StateSender, sender_of
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import (
@@ -61,8 +75,16 @@ from marabunta.schema import join
 
 log = logging.getLogger(__name__)
 
-#: Most frames handled per tick (a flood cannot stall the loop).
-MAX_FRAMES_PER_WAIT = 4096
+DRAIN_SHARE = 0.5
+"""Most CPU time reads may take, as a share of each period (a flood cannot starve the robot)."""
+FINAL_SHARE = 0.02
+"""Most of a period the read just before a tick may take (so that the tick is on time)."""
+MIN_GAP = 1 / 50
+"""Shortest time between two reads, as a share of the period."""
+TARGET_FILL = 0.1
+"""Read often enough that the receive queue is at most this full when read."""
+CHECK_EVERY = 32
+"""Frames read between two looks at the clock while draining."""
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 
@@ -92,6 +114,9 @@ class RunSummary:
     lateness: deque[float] = field(default_factory=lambda: deque(maxlen=LATENESS_WINDOW))
     stop_reason: str = ""
     log_path: Path | None = None
+    #: frames the decoder rejected, and the receive queue's drops (None: not known)
+    rejected: int = 0
+    kernel_drops: int | None = None
 
     def lateness_stats(self, speedup: float) -> dict[str, float]:
         """Tick lateness in *real* seconds over the last ticks kept: p50, p99, max."""
@@ -125,8 +150,15 @@ class RobotRuntime:
         self.body = body
         self.run_id = run_id
         self.behaviour = make_behaviour(cfg)
-        self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
-        self.sender = StateSender(key, cfg.robot.id, epoch=int(clock.wall()))
+        self.decoder = Decoder(
+            key,
+            known_ids=cfg.ids,
+            own_id=cfg.robot.id,
+            window=cfg.network.clock_window,
+            wall_ns=self._arrival_wall_ns,
+            report=self._on_report,
+        )
+        self.sender = StateSender(key, cfg.robot.id)  # a random epoch: this incarnation
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
         path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
@@ -143,18 +175,31 @@ class RobotRuntime:
         self._stop_reason = ""
         self._t0 = 0.0
         self.log_all_rx = cfg.log.rx == "all"
-        self.rx_stats = {"not_a_neighbour": 0}
+        self.rx_stats: dict[str, float] = {
+            "not_a_neighbour": 0,
+            "reads": 0,
+            "cut_short": 0,
+            "max_fill": 0.0,
+        }
+        self._gap = self.period  # clock seconds between reads (shorter under a flood)
+        self._drained_at: float | None = None  # when the last read emptied the queue
+        self._drops = 0
+        self._backlog = False  # the last read was cut short: frames are waiting
+        self._times: tuple[float, float] | None = None  # the frame being handled: (mono, wall)
         self.rxlog = RxLog(self.writer, cfg.log.rx_records, cfg.log.rx_interval)
         # the configured network: heard and logged (the leader uses none of it, but its
         # rx records give the clock-offset estimate its two-way pairs)
         self.graph = cfg.neighbours
-        self._accept = None if self.log_all_rx else self.graph
-        heard = self.graph if self._accept is not None else set(cfg.ids) - {cfg.robot.id}
+        self._accept_ids = None if self.log_all_rx else self.graph
+        heard = self.graph if self._accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
         self.bus_filters = self.bus.subscribe(heard)
         self._process: dict[str, Any] = {}
+        # the deadline grid t0 + offset + n·ΔT (see begin) and this period's read budget
         self._n = 0
         self._offset = 0.0
         self._end: float | None = None
+        self._deadline = 0.0
+        self._cpu_left = 0.0
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -178,7 +223,7 @@ class RobotRuntime:
             "config": self.cfg.to_dict(),
             "config_file": self.cfg.source,
             "neighbours": sorted(self.cfg.neighbours),
-            "rx_filter": "bus" if self.bus_filters else ("sender" if self._accept else "none"),
+            "rx_filter": "bus" if self.bus_filters else ("sender" if self._accept_ids else "none"),
             "k": self.cfg.k_resolved,
             "k_auto": self.cfg.k_auto,
             "period": self.period,
@@ -193,18 +238,38 @@ class RobotRuntime:
             "python": platform.python_version(),
         }
 
+    def _frame_times(self) -> tuple[float, float]:
+        """(monotonic, wall) clock times of the frame being handled: its arrival if known.
+
+        Asked lazily: the kernel's arrival time costs a system call, which junk that
+        fails the cheap header checks never pays.
+        """
+        times = self._times
+        if times is None:
+            stamp = self.bus.arrival()
+            if stamp is None:
+                times = self.clock.monotonic(), self.clock.wall()
+            else:
+                times = self.clock.at_real_wall(stamp)
+            self._times = times
+        return times
+
+    def _arrival_wall_ns(self) -> int:
+        return int(self._frame_times()[1] * 1e9)
+
     def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
-        if self._accept is not None and sender_of(data) not in self._accept:
+        if self._accept_ids is not None and sender_of(data) not in self._accept_ids:
             self.rx_stats["not_a_neighbour"] += 1  # before any MAC: we do not listen to it
             return
+        self._times = None if stamp is None else self.clock.at_real_wall(stamp)
         msg = self.decoder.decode(data)
-        if msg is None:
-            return
-        if stamp is None:
-            t_mono, t_wall = self.clock.monotonic(), self.clock.wall()
-        else:
-            t_mono, t_wall = self.clock.at_real_wall(stamp)
+        if msg is not None:
+            self._accept(msg)
+
+    def _accept(self, msg: StateMessage) -> None:
+        """An accepted frame: into the neighbour table (if a neighbour) and the log."""
+        t_mono, t_wall = self._frame_times()
         if msg.sender in self.behaviour.neighbours:
             joined = msg.sender not in self.table
             self.table.update(msg, t_rx=t_mono)
@@ -229,21 +294,95 @@ class RobotRuntime:
             }
         )
 
+    def _on_report(self, event: str, fields: dict[str, Any]) -> None:
+        """The decoder noticed something about a sender (a wrong clock, a duplicate id)."""
+        self._event(event, self.clock.monotonic(), **fields)
+
     def poll(self) -> int:
-        """Handle the frames queued on the bus (bounded); return how many."""
-        for n in range(MAX_FRAMES_PER_WAIT):
-            got = self.bus.recv_timed(0.0)
-            if got is None:
-                return n
-            self._on_frame(*got)
-        return MAX_FRAMES_PER_WAIT
+        """Handle the frames queued on the bus, for at most :data:`DRAIN_SHARE` of a period."""
+        share = DRAIN_SHARE * self.period
+        return self._drain(self.clock.monotonic() + share, share / self.clock.speedup)
+
+    def _drain(self, until: float, cpu: float) -> int:
+        """Handle queued frames until the queue is empty, the clock passes ``until`` or
+        ``cpu`` seconds of this thread's CPU time are spent; return how many."""
+        mono, cpu_time = self.clock.monotonic, time.thread_time
+        start, cpu_end = mono(), cpu_time() + cpu
+        queue = self.bus.rx_queue()
+        recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
+        ids = self._accept_ids
+        n = 0
+        self._backlog = False
+        while (data := recv()) is not None:
+            if ids is not None and sender_of(data) not in ids:
+                self.rx_stats["not_a_neighbour"] += 1  # before any MAC: not our network
+            else:
+                self._times = None
+                msg = decode(data)
+                if msg is not None:
+                    accept(msg)
+            n += 1
+            if n % CHECK_EVERY == 0 and (mono() >= until or cpu_time() >= cpu_end):
+                self.rx_stats["cut_short"] += 1
+                self._backlog = True
+                break
+        self.rx_stats["reads"] += 1
+        end = mono()
+        if queue is not None and self._drained_at is not None:
+            self._adapt(queue, start - self._drained_at)
+        self._drained_at = end
+        return n
+
+    def _adapt(self, queue: RxQueue, idle: float) -> None:
+        """Choose the gap to the next read from the last one, which found the queue
+        ``queue.fill`` full after ``idle`` s.
+
+        The fill rate is fill / idle, so a read finds the queue at most TARGET_FILL
+        full if  gap <= TARGET_FILL · idle / fill,  within [MIN_GAP·ΔT, ΔT], growing
+        at most 2× per read.  New kernel drops mean the gap was too long: the
+        shortest gap.
+        """
+        fill = queue.fill
+        if fill > self.rx_stats["max_fill"]:
+            self.rx_stats["max_fill"] = fill
+        low, high = MIN_GAP * self.period, self.period
+        if queue.drops > self._drops:
+            self._drops = queue.drops
+            self._gap = low
+            return
+        if idle <= 0:
+            return
+        wanted = high if fill <= 0 else TARGET_FILL * idle / fill
+        self._gap = min(high, max(low, min(wanted, 2.0 * self._gap)))
+
+    def wake(self) -> float:
+        """When this robot next needs the CPU (clock time): its deadline, or before it a
+        read of the bus when a flood makes one read per tick too few (``_gap``)."""
+        deadline = self._deadline
+        if self._stop or self._cpu_left <= 0:
+            return deadline
+        now = self.clock.monotonic()
+        if self._backlog:  # the last read was cut short: at once
+            return min(now, deadline)
+        nxt = now + self._gap
+        return nxt if nxt < deadline else deadline
+
+    def read(self) -> None:
+        """A read between ticks (the scheduler calls it at :meth:`wake`'s time): it stops
+        at the deadline and, with the others of this period, uses at most
+        :data:`DRAIN_SHARE` of it in CPU time."""
+        start = time.thread_time()
+        self._drain(self._deadline, self._cpu_left)
+        self._cpu_left -= time.thread_time() - start
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
         t = now - self._t0
         pose = self.body.pose()
         t_wall = self.clock.wall()
-        self.bus.send(self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9)))
+        frame = self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9))
+        self.decoder.note_sent(frame)  # so that its echo is ours, not a duplicate id's
+        self.bus.send(frame)
         for lost in self.table.expire(now):
             self._event("neighbour_lost", now, robot=lost)
         fresh: dict[int, Pose] = {
@@ -299,14 +438,26 @@ class RobotRuntime:
         # a late starter joins the schedule
         self._n = max(0, math.ceil((now - t0 - self._offset) / period))
         self._end = None if duration is None else t0 + duration
-        return t0 + self._offset + self._n * period
+        self._deadline = t0 + self._offset + self._n * period
+        self._cpu_left = DRAIN_SHARE * period / self.clock.speedup
+        return self._deadline
 
-    def due(self, deadline: float) -> float | None:
-        """Drain the bus and tick for ``deadline`` (now or past); the next deadline, or
-        None when done.  A tick more than one period late skips the missed deadlines
-        (each counted as an overrun) instead of bursting through them."""
-        self.poll()
-        period = self.period
+    @property
+    def deadline(self) -> float:
+        """The next tick's deadline (monotonic clock)."""
+        return self._deadline
+
+    def due(self) -> float | None:
+        """The tick for the current deadline (now or past): the read before it, then the
+        tick; the next deadline, or None when the run is over.  A tick more than one
+        period late skips the missed deadlines (each counted as an overrun) instead of
+        bursting through them."""
+        period, deadline = self.period, self._deadline
+        # the read before the tick: everything (but at most FINAL_SHARE of a period) when
+        # one read per period suffices; under a flood the reads between ticks did the work,
+        # so only a glance (CHECK_EVERY frames) and the tick is on time
+        final = FINAL_SHARE * period if self._gap >= period else 0.0
+        self._drain(max(self.clock.monotonic(), deadline) + final, final / self.clock.speedup)
         now = self.clock.monotonic()
         lateness = now - deadline
         if lateness > period:
@@ -317,10 +468,12 @@ class RobotRuntime:
             lateness -= missed * period
         self.tick(now, lateness)
         self._n += 1
+        self._cpu_left = DRAIN_SHARE * period / self.clock.speedup
         if self._end is not None and deadline + period > self._end + 1e-9:
             self._stop_reason = self._stop_reason or "duration reached"
             return None
-        return self._t0 + self._offset + self._n * period
+        self._deadline = self._t0 + self._offset + self._n * period
+        return self._deadline
 
     def finish(self, process: dict[str, Any]) -> RunSummary:
         """Stop the body, write the footer and close; ``process``: the hosting process's
@@ -337,6 +490,9 @@ class RobotRuntime:
         except MarabuntaError as err:
             log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
         s = self.summary
+        queue = self.bus.rx_queue() if not self.bus.closed else None
+        s.kernel_drops = None if queue is None else queue.drops
+        s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
         self.rxlog.flush()
         self.writer.write(
             {

@@ -9,10 +9,12 @@ sleeps until then: one wake-up per deadline, whatever the number of robots.
 
 Why no ``select`` over the robots' sockets: frames carry their kernel arrival
 time, so a robot that reads its k frames in one go at its deadline hears exactly
-what it would have heard reading each frame on arrival, and a read per frame
-measured about three times dearer per frame (a wake-up, two ``epoll`` calls and
-the bus's bookkeeping each time).  A robot that must read between its deadlines
-(a flood filling its socket) does so in its own ``poll``.
+what it would have heard reading each frame on arrival, while reading frames as
+they come costs the bus's bookkeeping and two ``epoll`` calls per frame instead of
+per tick (measured: 20 % more CPU per robot-tick in a 200-robot worker, k = 2).  A
+robot that must read between its deadlines (a flood filling its socket) asks for
+it: :meth:`RobotRuntime.wake` gives the heap an earlier time, and the scheduler
+then calls its ``read``.
 
 Waiting goes through the clock (:meth:`Clock.sleep`), so tests on a
 :class:`ManualClock` never sleep.
@@ -36,10 +38,12 @@ class Schedulable(Protocol):
     """What the scheduler needs of a robot (:class:`~marabunta.runtime.robot.RobotRuntime`)."""
 
     stopping: bool
+    deadline: float
 
     def begin(self, duration: float | None, start: float | None) -> float: ...
-    def due(self, deadline: float) -> float | None: ...
-    def poll(self) -> int: ...
+    def due(self) -> float | None: ...
+    def wake(self) -> float: ...
+    def read(self) -> None: ...
     def finish(self, process: dict[str, Any]) -> Any: ...
     def request_stop(self, reason: str = ...) -> None: ...
 
@@ -65,7 +69,11 @@ class Scheduler:
             rt.request_stop(reason)
 
     def run(self) -> list[Any]:
-        """Run every robot until each one's duration or stop request; their summaries."""
+        """Run every robot until each one's duration or stop request; their summaries.
+
+        The heap holds each robot's next wake-up: its deadline, or an earlier read
+        it asked for (:meth:`RobotRuntime.wake`).
+        """
         robots = [rt for rt, _d, _s in self._robots]
         heap: list[tuple[float, int]] = []
         done: dict[int, Any] = {}
@@ -88,22 +96,23 @@ class Scheduler:
             cpu0 = time.process_time()  # the loop's CPU, without the one-off headers
             clock = self.clock
             while heap:
-                deadline, i = heap[0]
+                when, i = heap[0]
                 rt = robots[i]
                 if rt.stopping:
                     heapq.heappop(heap)
                     finish(i)
                     continue
-                wait = deadline - clock.monotonic()
+                wait = when - clock.monotonic()
                 if wait > 1e-9:  # (a float step of an injected clock is not worth a wait)
                     clock.sleep(wait)
                     continue
                 heapq.heappop(heap)
-                nxt = rt.due(deadline)
-                if nxt is None:
+                if when < rt.deadline - 1e-9:  # a read between ticks
+                    rt.read()
+                elif rt.due() is None:
                     finish(i)
-                else:
-                    heapq.heappush(heap, (nxt, i))
+                    continue
+                heapq.heappush(heap, (rt.wake(), i))
         finally:
             for i in started:
                 if i not in done:

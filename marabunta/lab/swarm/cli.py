@@ -56,6 +56,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="worker processes sharing the robots (default: one per core; "
         "0: one `marabunta run` process per robot)",
     )
+    s.add_argument(
+        "--body",
+        choices=["sim", "ebot"],
+        default="sim",
+        help="sim: simulated heading response; ebot: the real eBot driver, Kalman localiser "
+        "and PID against emulated eBot firmware on ptys (see README)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -95,9 +102,24 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         speedup=args.speedup,
         seed=args.seed,
         workers=args.workers,
+        body=args.body,
     )
     spec.check()
     return spec
+
+
+def _receive_summary(run: object) -> dict[str, int]:
+    """Frames rejected and kernel receive drops over every robot's footer."""
+    from marabunta.comms.codec import REASONS
+
+    total = {"rejected": 0, "kernel_drops": 0, "overruns": 0}
+    for track in getattr(run, "tracks", {}).values():
+        footer = track.footer or {}
+        decoder = footer.get("decoder", {})
+        total["rejected"] += sum(decoder.get(r, 0) for r in REASONS if r != "own")
+        total["kernel_drops"] += footer.get("bus", {}).get("kernel_drops", 0)
+        total["overruns"] += footer.get("overruns", 0)
+    return total
 
 
 def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
@@ -107,7 +129,8 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     spec = _swarm_spec(args, out, k, frequency)
     if not args.json:
         print(
-            f"mock swarm: {spec.robots} robots (leader 0), ring k = {spec.k}, leader "
+            f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}), ring k = {spec.k}, "
+            "leader "
             f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
             f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
             file=sys.stderr,
@@ -122,6 +145,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         "periods": spec.periods,
         "speedup": spec.speedup,
         **resp.to_json(),
+        "receive": _receive_summary(run),
         "logs": str(swarm.log_dir),
         "plot": str(png),
     }
@@ -147,6 +171,11 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         print(
             f"H^2 = {result['H2']:.3f}   H^2/N = {result['H2_over_N']:.3f}   "
             f"(N = {result['N']} followers)"
+        )
+        rx = result["receive"]
+        print(
+            f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
+            f"{rx['overruns']} overruns over {result['robots']} robots"
         )
         print(f"plot: {result['plot']}")
         return 0

@@ -3,7 +3,10 @@
 Robot 0 is the leader.  The launcher writes one YAML config per robot and a
 fresh swarm key into the output folder, starts the robots with a shared clock
 origin and speed-up, shows progress, and afterwards reads the logs back for the
-collective response.  Only the body is simulated.
+collective response.  Only the body is simulated: with ``body="sim"`` inside each
+robot; with ``body="ebot"`` every robot runs the real eBot driver, Kalman
+localiser and heading PID against its own emulated eBot firmware on a pty, all
+hosted by one selector loop in this process on the swarm's accelerated clock.
 
 How robots map to OS processes (``workers``):
 
@@ -11,7 +14,8 @@ How robots map to OS processes (``workers``):
   the robots (``python -m marabunta.lab.swarm.worker``): every robot is what
   ``marabunta run`` builds from its config, and one scheduler (the one
   ``marabunta run`` uses) drives them all;
-* ``workers=0``: one ``marabunta run`` process per robot, as on real robots.
+* ``workers=0``: one ``marabunta run`` process per robot, as on real robots (the
+  default with ``body="ebot"``: each robot runs a driver thread and a Kalman filter).
 
 Robots send to per-sender multicast groups (``comms.settings.groups:
 per_sender``) and join only their neighbours' groups, so nobody receives, let
@@ -25,6 +29,7 @@ Layout of ``out``::
 
     swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.*jsonl*
     logs/<run_id>/{worker-<w>,robot-<id>}.stderr  response.json  headings.png
+    ptys/ebot-<id> (ebot)
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from marabunta import config as config_mod
 from marabunta.comms import keys
@@ -91,6 +96,8 @@ class SwarmSpec:
     #: or "auto": per_sender up to PER_SENDER_MAX_K neighbours, else shared
     groups: str = "auto"
     log_settings: dict[str, Any] = field(default_factory=dict)
+    body: Literal["sim", "ebot"] = "sim"
+    arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
 
     def check(self) -> None:
         n = self.robots
@@ -112,6 +119,8 @@ class SwarmSpec:
             raise UsageError(f"groups must be auto, per_sender or shared, got {self.groups!r}")
         if not self.hosts:
             raise UsageError("a swarm needs at least one host")
+        if self.body not in ("sim", "ebot"):
+            raise UsageError(f"--body must be sim or ebot, got {self.body!r}")
 
     @property
     def group_mode(self) -> str:
@@ -123,7 +132,9 @@ class SwarmSpec:
     def workers_on(self, host: Host) -> int:
         """Worker processes on ``host`` (0: one process per robot)."""
         w = host.workers if host.workers is not None else self.workers
-        return (os.cpu_count() or 1) if w is None else w
+        if w is None:
+            return 0 if self.body == "ebot" else (os.cpu_count() or 1)
+        return w
 
     def placement(self) -> list[tuple[Host, list[int]]]:
         """(host, robot ids) of every process: contiguous blocks of ids, hosts first."""
@@ -166,6 +177,25 @@ def _split_owner(items: list[int], owners: tuple[Host, ...], rid: int) -> Host:
     raise ValueError(f"robot {rid} is not in the swarm")
 
 
+def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
+    """Robot ``rid``'s seeded start (x, y in m; heading in degrees) for an eBot swarm.
+
+    The robots start inside the middle of the emulated arena (2·arena wide) so its
+    walls are seen but never reached in a run."""
+    rng = random.Random(spec.seed * 1000 + rid)
+    margin = spec.arena / 2
+    return (
+        margin + rng.uniform(0.0, spec.arena),
+        margin + rng.uniform(0.0, spec.arena),
+        rng.uniform(-180.0, 180.0),
+    )
+
+
+def pty_link(out: Path, rid: int) -> Path:
+    """Where the launcher links robot ``rid``'s emulated eBot."""
+    return Path(out).resolve() / "ptys" / f"ebot-{rid}"
+
+
 def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     """The YAML mapping of robot ``rid`` of a mock swarm."""
     settings = dict(spec.comms_settings)
@@ -175,7 +205,20 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         if host.interface != "127.0.0.1" or "interface" not in settings:
             settings["interface"] = host.interface
     comms = {"backend": spec.backend, "settings": settings}
-    body = {"backend": "sim", "settings": {"seed": spec.seed * 1000 + rid, **spec.body_settings}}
+    seed = spec.seed * 1000 + rid
+    if spec.body == "ebot":
+        x, y, heading = initial_pose(spec, rid)
+        ebot = {
+            "port": str(pty_link(spec.out, rid)),
+            "x": x,
+            "y": y,
+            "heading": heading,
+            # a stall of this busy machine is not a dropped link: at least 0.5 s of real time
+            "stale_timeout": max(1.0, 0.5 * spec.speedup),
+        }
+        body = {"backend": "ebot", "settings": {**ebot, **spec.body_settings}}
+    else:
+        body = {"backend": "sim", "settings": {"seed": seed, **spec.body_settings}}
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
@@ -204,6 +247,7 @@ class Swarm:
         self.stderr_paths: dict[int, Path] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
+        self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
 
     @property
     def log_dir(self) -> Path:
@@ -242,6 +286,8 @@ class Swarm:
         spec = self.spec
         if not self.config_paths:
             self.prepare()
+        if spec.body == "ebot":
+            self._start_firmware()
         common = ["--run-id", self.run_id, "--duration", repr(spec.duration)]
         common += ["--speedup", repr(spec.speedup), "--start-from-stdin"]
         for w, (host, rids) in enumerate(spec.placement()):
@@ -271,14 +317,47 @@ class Swarm:
             if line.strip() != b"ready":
                 self.terminate()
                 raise SwarmError(f"{self._name(key)} did not start: {self._stderr_tail(key)}")
-        # a moment for every process to open its robots' buses, bodies and logs
+        # a moment for every process to open its robots' buses, bodies and logs (an eBot
+        # needs its handshake, 0.6 s of clock time, and 1 s of stationary gyro samples)
         most = max(len(r) for r in self.members.values())
-        self.start_at = time.time() + 0.5 + 0.01 * most
+        lead = 0.5 if spec.body == "sim" else 1.0 + 3.0 / spec.speedup
+        self.start_at = time.time() + lead + 0.01 * most
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
             proc.stdin.close()
         log.info("started %d robots, run %s, origin %.3f", spec.robots, self.run_id, self.start_at)
+
+    def _start_firmware(self) -> None:
+        """One emulated eBot per robot on its own pty, served from a thread of this process."""
+        from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+        from marabunta.runtime.clock import Clock
+
+        spec = self.spec
+        host = FirmwareHost(clock=Clock(spec.speedup))
+        settings = spec.body_settings
+        for rid in self.config_paths:
+            x, y, heading = initial_pose(spec, rid)
+            link = pty_link(self.out, rid)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            opts = FirmwareOptions(
+                x=x,
+                y=y,
+                heading=heading,
+                seed=spec.seed * 1000 + rid,
+                robot_id=rid,
+                arena_width=2 * spec.arena,
+                arena_height=2 * spec.arena,
+                wheel_base=settings.get("wheel_base", FirmwareOptions.wheel_base),
+                top_speed=settings.get("top_speed", FirmwareOptions.top_speed),
+            )
+            host.add(opts, link)
+        self.firmware = host.start()
+
+    def _stop_firmware(self) -> None:
+        if self.firmware is not None:
+            self.firmware.stop()
+            self.firmware = None
 
     def _name(self, key: int) -> str:
         rids = self.members.get(key, [key])
@@ -326,6 +405,7 @@ class Swarm:
                 self.terminate()
                 raise SwarmError("robots did not finish in time; terminated them")
             time.sleep(poll)
+        self._stop_firmware()
         if progress is not None:
             progress(1.0, 0)
         failed = {
@@ -352,6 +432,7 @@ class Swarm:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        self._stop_firmware()
 
     def write_manifest(self) -> Path:
         """``run.json`` beside the logs: the run's parameters and its measured window."""
@@ -367,6 +448,7 @@ class Swarm:
             "settle": spec.settle,
             "speedup": spec.speedup,
             "seed": spec.seed,
+            "body": spec.body,
             "processes": {str(k): v for k, v in self.members.items()},
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
