@@ -17,7 +17,7 @@ from conftest import base_config
 from marabunta import config
 from marabunta.body import open_body
 from marabunta.comms import keys, registry
-from marabunta.comms.codec import Decoder, StateSender
+from marabunta.comms.codec import StateSender, parse
 from marabunta.comms.udp import UdpBus, UdpOptions
 from marabunta.errors import CommsError, ConfigError
 from marabunta.lab.analysis.experiment import load_run
@@ -36,7 +36,7 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def drain(bus: UdpBus, timeout: float = 0.5) -> list[bytes]:
+def drain(bus: UdpBus, timeout: float = 0.3) -> list[bytes]:
     """Every frame that arrives within ``timeout`` s of the last one."""
     out = []
     while (frame := bus.recv(timeout=timeout)) is not None:
@@ -61,21 +61,19 @@ def test_per_sender_groups_deliver_exactly_the_subscribed_senders() -> None:
             assert bus.subscribe({(i - 1) % n, (i + 1) % n, i}) is True  # own id ignored
             assert len(bus._rx) == 2  # one socket per subscribed sender
         assert wide.subscribe(range(25)) is True and len(wide._rx) == 25
-        senders = [StateSender(KEY, i, epoch=1) for i in range(n)]
+        senders = [StateSender(KEY, i) for i in range(n)]  # stamped with the wall clock
         for i, bus in enumerate(buses):
-            bus.send(senders[i].next(0.0, 0.0, 0.0, t_wall_ns=1))
+            bus.send(senders[i].next(0.0, 0.0, 0.0))
         for i, bus in enumerate(buses):
-            dec = Decoder(KEY, known_ids=range(100), own_id=i)
-            heard = sorted(m.sender for f in drain(bus) if (m := dec.decode(f)) is not None)
-            assert heard == sorted({(i - 1) % n, (i + 1) % n}), i
-            assert dec.stats["own"] == 0  # not even our own frame comes back
-        dec = Decoder(KEY, known_ids=range(100), own_id=99)
-        assert sorted(dec.decode(f).sender for f in drain(wide)) == list(range(25))  # type: ignore[union-attr]
+            # parse: authenticated, stateless (the robots' own decoders add freshness)
+            heard = sorted(parse(f, KEY).sender for f in drain(bus))
+            assert heard == sorted({(i - 1) % n, (i + 1) % n}), i  # not even our own frame
+        assert sorted(parse(f, KEY).sender for f in drain(wide)) == list(range(25))
         # subscriptions can change: now only robot 7
         wide.subscribe({7})
         for i in (6, 7, 8):
-            buses[i].send(senders[i].next(0.0, 0.0, 0.0, t_wall_ns=2))
-        assert [dec.decode(f).sender for f in drain(wide)] == [7]  # type: ignore[union-attr]
+            buses[i].send(senders[i].next(0.0, 0.0, 0.0))
+        assert [parse(f, KEY).sender for f in drain(wide)] == [7]
     finally:
         for bus in [*buses, wide]:
             bus.close()
