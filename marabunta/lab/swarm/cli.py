@@ -18,12 +18,16 @@ if TYPE_CHECKING:
     from marabunta.lab.swarm.launcher import SwarmSpec
 
 
+SPEEDUP = {"udp": 10.0, "xbee": 2.0}
+"""Default time acceleration per comms backend."""
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "swarm",
-        help="run a mock swarm of robots over loopback UDP",
-        description="Run N robots (robot 0 leads) in worker processes, one per core, on the "
-        "robot runtime's own code, then print the collective response.",
+        help="run a mock swarm of robots over loopback UDP or emulated XBee radios",
+        description="Run N robots (robot 0 leads), several per worker process (one per core) "
+        "on the robot runtime's own code, then print the collective response.",
     )
     s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
     s.add_argument(
@@ -46,7 +50,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
     )
     s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
-    s.add_argument("--speedup", type=float, default=10.0, metavar="S", help="time acceleration")
+    s.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        metavar="S",
+        help="time acceleration (default 10; 2 with --comms xbee, whose library costs a robot "
+        "~0.5 ms of CPU per frame)",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
     s.add_argument(
         "--workers",
@@ -62,6 +73,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="sim",
         help="sim: simulated heading response; ebot: the real eBot driver, Kalman localiser "
         "and PID against emulated eBot firmware on ptys (see README)",
+    )
+    s.add_argument(
+        "--comms",
+        choices=["udp", "xbee"],
+        default="udp",
+        help="udp: loopback multicast; xbee: digi-xbee over emulated radio modules on ptys",
+    )
+    s.add_argument(
+        "--xbee-baud",
+        type=int,
+        default=None,
+        metavar="BAUD",
+        help="xbee: serial rate of every module (default 115200)",
+    )
+    s.add_argument(
+        "--xbee-loss",
+        type=float,
+        default=None,
+        metavar="P",
+        help="xbee: probability that a receiver misses a frame (seeded; default 0)",
     )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -99,10 +130,12 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         frequency=frequency,
         periods=args.periods,
         settle=args.settle,
-        speedup=args.speedup,
+        speedup=args.speedup if args.speedup is not None else SPEEDUP[args.comms],
         seed=args.seed,
         workers=args.workers,
         body=args.body,
+        backend=args.comms,
+        radio=_radio_settings(args),
     )
     spec.check()
     return spec
@@ -122,6 +155,20 @@ def _receive_summary(run: object) -> dict[str, int]:
     return total
 
 
+def _radio_settings(args: argparse.Namespace) -> dict[str, float]:
+    """The emulator settings the command line asks for (xbee only)."""
+    radio: dict[str, float] = {}
+    if args.xbee_baud is not None:
+        radio["baud"] = args.xbee_baud
+    if args.xbee_loss is not None:
+        radio["loss"] = args.xbee_loss
+    if radio and args.comms != "xbee":
+        from marabunta.errors import UsageError
+
+        raise UsageError("--xbee-baud and --xbee-loss need --comms xbee")
+    return radio
+
+
 def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
     from marabunta.lab.analysis.plots import plot_headings
     from marabunta.lab.swarm.launcher import run_swarm
@@ -129,8 +176,8 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     spec = _swarm_spec(args, out, k, frequency)
     if not args.json:
         print(
-            f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}), ring k = {spec.k}, "
-            "leader "
+            f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}) over {spec.backend}, "
+            f"ring k = {spec.k}, leader "
             f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
             f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
             file=sys.stderr,

@@ -1,0 +1,120 @@
+"""The mock swarm over emulated XBee radios: every robot process runs digi-xbee on its own pty."""
+
+from __future__ import annotations
+
+import collections
+import json
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from marabunta.lab.swarm.launcher import SwarmSpec, run_swarm
+from marabunta.logs.jsonl import read_records
+
+pytestmark = pytest.mark.slow
+
+
+def radio_report(swarm) -> dict:
+    return json.loads((swarm.log_dir / "radio.json").read_text())
+
+
+def sequence_gaps(swarm, rid: int) -> dict[int, int]:
+    """Frames missing from each sender between the first and the last heard by ``rid``."""
+    seqs = collections.defaultdict(set)
+    for r in read_records(swarm.log_dir / f"robot-{rid}.jsonl"):
+        if r["type"] == "rx":
+            seqs[r["from"]].add(r["seq"])
+    return {s: max(got) - min(got) + 1 - len(got) for s, got in seqs.items()}
+
+
+def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: Path) -> None:
+    runs = {}
+    # digi-xbee costs a robot ~0.5 ms of CPU per frame received (10x UDP): at speed-up 1.5
+    # the 11 robots and the emulator need about one core
+    for name, frequency, periods in (("slow", 0.02, 1), ("fast", 0.1, 2)):
+        spec = SwarmSpec(
+            out=tmp_path / name,
+            robots=11,
+            k=10,
+            frequency=frequency,
+            periods=periods,
+            settle=10,
+            speedup=1.5,
+            backend="xbee",
+        )
+        runs[name] = run_swarm(spec)
+    for swarm, run, _resp in runs.values():
+        assert sorted(run.tracks) == list(range(11))
+        report = radio_report(swarm)
+        modules = report["modules"]
+        assert len(modules) == 11 and report["config"]["baud"] == 115200
+        # frames a sender never got on the air: its bus queue or its module's buffer was full
+        # (a robot or the emulator starved of CPU); none is lost on the air at 115200 baud
+        unsent = {
+            rid: tr.footer["bus"]["tx_dropped"] + modules[str(rid)].get("tx_overflow", 0)
+            for rid, tr in run.tracks.items()
+        }
+        for rid, tr in run.tracks.items():
+            assert tr.header["config"]["comms"]["backend"] == "xbee"
+            bus = tr.footer["bus"]
+            assert modules[str(rid)].get("serial_overflow", 0) == 0
+            assert bus["rx_bad_frames"] == 0 and bus["tx_failed"] == 0
+            assert bus["tx_confirmed"] > 0.9 * bus["sent"]
+            # every frame missing at a receiver is one its sender did not send, or one the
+            # receiver's decoder refused as a replay (a callback later than RELEASE_HOLD)
+            gaps = sequence_gaps(swarm, rid)
+            assert sorted(gaps) == sorted(set(run.tracks) - {rid})
+            late = tr.footer["decoder"]["replay"]
+            assert all(gaps[s] <= unsent[s] + late for s in gaps), (gaps, unsent, late)
+    slow, fast = runs["slow"][2], runs["fast"][2]
+    print(f"H2/N over xbee: slow {slow.H2_over_N:.3f}, fast {fast.H2_over_N:.3f}")
+    # README, over UDP: 0.898 at 0.02 Hz with k = 10 (4 periods), 0.188 at 0.06 Hz
+    assert slow.H2_over_N > 0.7, slow.H_i  # measured 0.78 (load average 25) to 0.86
+    assert fast.H2_over_N < 0.3
+    assert fast.H2_over_N < slow.H2_over_N / 3
+
+
+def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -> None:
+    proc = run_cli(
+        "swarm", "--comms", "xbee", "--xbee-loss", "0.2", "--robots", "5", "--k", "4",
+        "--frequency", "0.05", "--periods", "1", "--settle", "2", "--speedup", "4",
+        "--out", str(tmp_path), "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    log_dir = Path(json.loads(proc.stdout)["logs"])
+    robots = range(5)
+    missing = collections.Counter()
+    expected = collections.Counter()
+    dropped = 0
+    for rid in robots:
+        records = list(read_records(log_dir / f"robot-{rid}.jsonl"))
+        footer = records[-1]
+        assert footer["type"] == "footer" and footer["stop_reason"] == "duration reached"
+        dropped += footer["bus"]["tx_dropped"]
+        seqs = collections.defaultdict(set)
+        for r in records:
+            if r["type"] == "rx":
+                seqs[r["from"]].add(r["seq"])
+        assert sorted(seqs) == sorted(set(robots) - {rid})
+        for sender, got in seqs.items():
+            span = max(got) - min(got) + 1
+            expected[sender] += span
+            missing[sender] += span - len(got)
+    for sender in robots:
+        # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent
+        assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)
+    # the gaps are the frames the emulator dropped on the air (it counts them per receiver),
+    # plus any a starved sender dropped from its own queue (missed by all 4 receivers)
+    report = json.loads((log_dir / "radio.json").read_text())
+    assert report["channel"]["loss"] == 0.2
+    lost = sum(m.get("lost", 0) for m in report["modules"].values())
+    gaps = sum(missing.values())
+    assert gaps <= lost + 4 * dropped
+    assert lost <= gaps + 2 * 20  # lost before the first or after the last frame heard
+
+
+def test_xbee_options_without_xbee_comms_are_a_usage_error(tmp_path: Path) -> None:
+    proc = run_cli("swarm", "--xbee-loss", "0.2", "--out", str(tmp_path))
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "marabunta: error: --xbee-baud and --xbee-loss need --comms xbee"
