@@ -30,3 +30,6 @@ log:                     # JSON Lines, one file per robot and run, in log.dir:
   fsync_interval: 1.0    # s between fsyncs (a kill -9 loses nothing written; power loss < 1 s)
   # dir: logs            # default: $LOGS_DIRECTORY (the service's /var/log/marabunta/<id>),
                          # else logs/ beside this file; relative paths are from this file
+  # rx_records: summary  # one rx summary per sender every rx_interval s (or: frames)
+  # segment_mb: 16       # rotate at this size (MiB) or after segment_hours; gzip closed ones
+  # max_mb: 1024         # retention: this robot's logs under dir stay below max_mb + 3 segments

@@ -9,10 +9,14 @@ deadlines instead of bursting):
 3. the behaviour computes the target; the body is commanded;
 4. one ``tick`` record is logged and the tick's records are written.
 
-Between ticks the loop sleeps; at each deadline it drains the frames queued on
-the bus, stamped with their arrival time (the kernel's on UDP), so ``rx``
-records and TTLs are exact with one wake-up per tick.  Malformed frames are
-counted by the decoder and dropped.
+Between ticks the loop sleeps in :class:`~marabunta.runtime.scheduler.Scheduler`
+(the same code drives one robot in ``marabunta run`` and hundreds in a mock-swarm
+worker); at each deadline it drains the frames queued on the bus, stamped with
+their arrival time (the kernel's on UDP), so ``rx`` records and TTLs are exact
+with one wake-up per tick.  Malformed frames are counted by the decoder and
+dropped; frames of robots outside the configured network are dropped by sender
+id before any MAC when ``log.rx: neighbours`` (and not even delivered with
+per-sender multicast groups, see ``comms/udp.py``).
 
 Under a flood one read per tick is not enough: the socket's buffer fills and the
 kernel drops real frames with the junk.  So before each read the loop looks at
@@ -20,7 +24,8 @@ how full the receive queue is (:meth:`Bus.rx_queue`) and how fast it filled
 since the last read, and wakes that much more often in the next periods, so
 that a read finds the queue at most :data:`TARGET_FILL` full (never more often
 than every :data:`MIN_GAP` of a period; back to one read per tick when the
-flood stops).  Reads are bounded by time, not by frame count: a read between
+flood stops; the scheduler wakes the robot for these reads, :meth:`RobotRuntime.wake`).
+Reads are bounded by time, not by frame count: a read between
 ticks stops at the next deadline, the reads of one period together use at most
 :data:`DRAIN_SHARE` of it in CPU time, and the read just before a tick at most
 :data:`FINAL_SHARE` (under a flood only :data:`CHECK_EVERY` frames: the reads
@@ -51,7 +56,14 @@ from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
 from marabunta.comms.base import Bus, RxQueue
-from marabunta.comms.codec import REASONS, Decoder, StateMessage, StateSender, is_command_frame
+from marabunta.comms.codec import (
+    REASONS,
+    Decoder,
+    StateMessage,
+    StateSender,
+    is_command_frame,
+    sender_of,
+)
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import (
@@ -63,10 +75,12 @@ from marabunta.errors import (
     RetryableError,
 )
 from marabunta.geometry import Pose
-from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter
+from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter, wait_for_compression
 from marabunta.logs.manifest import write_manifest
+from marabunta.logs.records import RxLog, tick_line
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
+from marabunta.runtime.scheduler import Scheduler, peak_rss_kb
 from marabunta.schema import join
 
 log = logging.getLogger(__name__)
@@ -166,8 +180,11 @@ class RobotRuntime:
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
         path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
+        root = cfg.log_dir if log_path is None else path.parent
         try:
-            self.writer = JsonlWriter(path, fsync_interval=cfg.log.fsync_interval)
+            self.writer = JsonlWriter(
+                path, fsync_interval=cfg.log.fsync_interval, segments=cfg.log.segment_policy(root)
+            )
         except LogWriteError as err:
             key = "log.dir" if log_path is None else ""
             raise ConfigError(cfg.source, key, str(err)) from err
@@ -191,6 +208,20 @@ class RobotRuntime:
         self.owns_devices = owns_devices
         self.header_extra = dict(header_extra or {})
         self.on_command = on_command
+        self.rxlog = RxLog(self.writer, cfg.log.rx_records, cfg.log.rx_interval)
+        # the configured network: heard and logged (the leader uses none of it, but its
+        # rx records give the clock-offset estimate its two-way pairs)
+        self.graph = cfg.neighbours
+        self._accept_ids = None if self.log_all_rx else self.graph
+        heard = self.graph if self._accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
+        self.bus_filters = self.bus.subscribe(heard)
+        self._process: dict[str, Any] = {}
+        # the deadline grid t0 + offset + n·ΔT (see begin) and this period's read budget
+        self._n = 0
+        self._offset = 0.0
+        self._end: float | None = None
+        self._deadline = 0.0
+        self._cpu_left = 0.0
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -214,6 +245,7 @@ class RobotRuntime:
             "config": self.cfg.to_dict(),
             "config_file": self.cfg.source,
             "neighbours": sorted(self.cfg.neighbours),
+            "rx_filter": "bus" if self.bus_filters else ("sender" if self._accept_ids else "none"),
             "k": self.cfg.k_resolved,
             "k_auto": self.cfg.k_auto,
             "period": self.period,
@@ -253,6 +285,9 @@ class RobotRuntime:
         if self.on_command is not None and is_command_frame(data):
             self.on_command(data, stamp)
             return
+        if self._accept_ids is not None and sender_of(data) not in self._accept_ids:
+            self.rx_stats["not_a_neighbour"] += 1  # before any MAC: we do not listen to it
+            return
         self._times = None if stamp is None else self.clock.at_real_wall(stamp)
         msg = self.decoder.decode(data)
         if msg is not None:
@@ -261,21 +296,17 @@ class RobotRuntime:
     def _accept(self, msg: StateMessage) -> None:
         """An accepted frame: into the neighbour table (if a neighbour) and the log."""
         t_mono, t_wall = self._frame_times()
-        listened = msg.sender in self.behaviour.neighbours
-        if listened:
+        if msg.sender in self.behaviour.neighbours:
             joined = msg.sender not in self.table
             self.table.update(msg, t_rx=t_mono)
             if joined:
                 self._event("neighbour_joined", t_mono, robot=msg.sender)
-        else:
+        in_graph = msg.sender in self.graph
+        if not in_graph:
             self.rx_stats["not_a_neighbour"] += 1
-        if listened or self.log_all_rx:
-            # the hot path (one line per frame): formatted directly, same JSON as json.dumps;
-            # every number is an int or a finite float (the decoder rejects non-finite values)
-            self.writer.write_line(
-                f'{{"type":"rx","from":{msg.sender},"seq":{msg.seq},"epoch":{msg.epoch},'
-                f'"t_sent":{msg.t_wall_ns * 1e-9!r},"t_wall":{t_wall!r},'
-                f'"t_mono":{t_mono!r},"heading":{msg.heading!r}}}'
+        if in_graph or self.log_all_rx:
+            self.rxlog.frame(
+                msg.sender, msg.seq, msg.epoch, msg.t_wall_ns * 1e-9, t_wall, t_mono, msg.heading
             )
 
     def _event(self, name: str, t_mono: float, **fields: Any) -> None:
@@ -305,15 +336,19 @@ class RobotRuntime:
         start, cpu_end = mono(), cpu_time() + cpu
         queue = self.bus.rx_queue()
         recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
+        ids = self._accept_ids
         n = 0
         # after a read cut short, the queue holds leftovers: its fill says nothing of the rate
         measured = not self._backlog
         self._backlog = False
         while (data := recv()) is not None:
-            self._times = None
-            msg = decode(data)
-            if msg is not None:
-                accept(msg)
+            if ids is not None and sender_of(data) not in ids:
+                self.rx_stats["not_a_neighbour"] += 1  # before any MAC: not our network
+            else:
+                self._times = None
+                msg = decode(data)
+                if msg is not None:
+                    accept(msg)
             n += 1
             if n % CHECK_EVERY == 0 and (mono() >= until or cpu_time() >= cpu_end):
                 self.rx_stats["cut_short"] += 1
@@ -348,36 +383,25 @@ class RobotRuntime:
         wanted = high if fill <= 0 else TARGET_FILL * idle / fill
         self._gap = min(high, max(low, min(wanted, 2.0 * self._gap)))
 
-    def _wait_until(self, deadline: float) -> None:
-        """Sleep until ``deadline``, reading the bus meanwhile as often as it needs.
+    def wake(self) -> float:
+        """When this robot next needs the CPU (clock time): its deadline, or before it a
+        read of the bus when a flood makes one read per tick too few (``_gap``)."""
+        deadline = self._deadline
+        if self._stop or self._cpu_left <= 0:
+            return deadline
+        now = self.clock.monotonic()
+        if self._backlog:  # the last read was cut short: at once
+            return min(now, deadline)
+        nxt = now + self._gap
+        return nxt if nxt < deadline else deadline
 
-        With no flood that is one read at the deadline, whatever the swarm size:
-        frames queue in the socket and carry kernel arrival times, so nothing is
-        lost in timing by reading them late, and the consensus uses the frames
-        received before the tick.  Under a flood the reads come every ``_gap``
-        (at once after a read that was cut short), stop at the deadline, and use
-        at most :data:`DRAIN_SHARE` of a CPU; see the module docstring.
-        """
-        mono, cpu_time = self.clock.monotonic, time.thread_time
-        cpu_left = DRAIN_SHARE * self.period / self.clock.speedup
-        while not self._stop and cpu_left > 0:
-            if not self._backlog:
-                if mono() + self._gap >= deadline:
-                    break
-                self.clock.sleep(self._gap)
-            if mono() >= deadline:
-                break
-            start = cpu_time()
-            self._drain(deadline, cpu_left)
-            cpu_left -= cpu_time() - start
-        remaining = deadline - mono()
-        if remaining > 0 and not self._stop:
-            self.clock.sleep(remaining)
-        # the read before the tick: everything (but at most FINAL_SHARE of a period) when
-        # one read per period suffices; under a flood the reads between ticks did the work,
-        # so only a glance (CHECK_EVERY frames) and the tick is on time
-        final = FINAL_SHARE * self.period if self._gap >= self.period else 0.0
-        self._drain(max(mono(), deadline) + final, final / self.clock.speedup)
+    def read(self) -> None:
+        """A read between ticks (the scheduler calls it at :meth:`wake`'s time): it stops
+        at the deadline and, with the others of this period, uses at most
+        :data:`DRAIN_SHARE` of it in CPU time."""
+        start = time.thread_time()
+        self._drain(self._deadline, self._cpu_left)
+        self._cpu_left -= time.thread_time() - start
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
@@ -396,22 +420,13 @@ class RobotRuntime:
         used = self.behaviour.used(fresh)
         cmd = self.behaviour.step(t, pose, fresh)
         self.body.command(cmd.heading, cmd.speed)
-        self.writer.write(
-            {
-                "type": "tick",
-                "n": self.summary.ticks,
-                "t_wall": t_wall,
-                "t_mono": now,
-                "t": t,
-                "heading": pose.heading,
-                "x": pose.x,
-                "y": pose.y,
-                "target": cmd.heading,
-                "speed": cmd.speed,
-                "nbrs": used,
-                "late": lateness,
-            }
-        )
+        self.rxlog.tick(now)
+        self.writer.write_line(
+            tick_line(
+                self.summary.ticks, t_wall, now, t, pose.heading, pose.x, pose.y,
+                cmd.heading, cmd.speed, used, lateness,
+            )
+        )  # fmt: skip
         self.writer.flush()
         self.summary.ticks += 1
         self.summary.lateness.append(lateness)
@@ -440,41 +455,75 @@ class RobotRuntime:
 
         ``start`` (monotonic clock time, default now) is the run's time origin:
         the leader's rotation and every tick deadline count from it, so robots
-        that share it share their schedule even if some started late.
+        that share it share their schedule even if some started late.  The loop is
+        the :class:`Scheduler` driving this one robot.
         """
-        self.writer.write(self._header())
+        scheduler = Scheduler(self.clock)
+        scheduler.add(self, duration, start)
+        try:
+            scheduler.run()
+        finally:
+            wait_for_compression()
+        return self.summary
+
+    # -- the steps the scheduler drives ----------------------------------------------
+    def begin(self, duration: float | None = None, start: float | None = None) -> float:
+        """Write the header and lay out the deadline grid; return the first deadline."""
+        self.writer.write_header(self._header())
         self.writer.flush()
-        cpu0 = time.process_time()  # the loop's CPU, without the one-off header work
         period = self.period
         now = self.clock.monotonic()
         self._t0 = t0 = now if start is None else start
         # Robots sharing an origin tick asynchronously, as in the paper: each at its own
         # phase (golden-ratio spread of the robot id), never all at the same instant.
-        offset = 0.0 if start is None else (self.cfg.robot.id * GOLDEN) % 1.0 * period
-        n = max(0, math.ceil((now - t0 - offset) / period))  # a late starter joins the schedule
-        try:
-            while not self._stop:
-                deadline = t0 + offset + n * period
-                self._wait_until(deadline)
-                if self._stop:
-                    break
-                now = self.clock.monotonic()
-                lateness = now - deadline
-                if lateness > period:  # skip missed deadlines rather than bursting
-                    missed = int(lateness // period)
-                    self.summary.overruns += missed
-                    n += missed
-                    deadline += missed * period
-                    lateness -= missed * period
-                self.tick(now, lateness)
-                n += 1
-                if duration is not None and deadline + period > t0 + duration + 1e-9:
-                    self._stop_reason = self._stop_reason or "duration reached"
-                    break
-        finally:
-            self.summary.cpu_s = time.process_time() - cpu0
-            self.summary.stop_reason = self._stop_reason or "error"
-            self._shutdown()
+        self._offset = 0.0 if start is None else (self.cfg.robot.id * GOLDEN) % 1.0 * period
+        # a late starter joins the schedule
+        self._n = max(0, math.ceil((now - t0 - self._offset) / period))
+        self._end = None if duration is None else t0 + duration
+        self._deadline = t0 + self._offset + self._n * period
+        self._cpu_left = DRAIN_SHARE * period / self.clock.speedup
+        return self._deadline
+
+    @property
+    def deadline(self) -> float:
+        """The next tick's deadline (monotonic clock)."""
+        return self._deadline
+
+    def due(self) -> float | None:
+        """The tick for the current deadline (now or past): the read before it, then the
+        tick; the next deadline, or None when the run is over.  A tick more than one
+        period late skips the missed deadlines (each counted as an overrun) instead of
+        bursting through them."""
+        period, deadline = self.period, self._deadline
+        # the read before the tick: everything (but at most FINAL_SHARE of a period) when
+        # one read per period suffices; under a flood the reads between ticks did the work,
+        # so only a glance (CHECK_EVERY frames) and the tick is on time
+        final = FINAL_SHARE * period if self._gap >= period else 0.0
+        self._drain(max(self.clock.monotonic(), deadline) + final, final / self.clock.speedup)
+        now = self.clock.monotonic()
+        lateness = now - deadline
+        if lateness > period:
+            missed = int(lateness // period)
+            self.summary.overruns += missed
+            self._n += missed
+            deadline += missed * period
+            lateness -= missed * period
+        self.tick(now, lateness)
+        self._n += 1
+        self._cpu_left = DRAIN_SHARE * period / self.clock.speedup
+        if self._end is not None and deadline + period > self._end + 1e-9:
+            self._stop_reason = self._stop_reason or "duration reached"
+            return None
+        self._deadline = self._t0 + self._offset + self._n * period
+        return self._deadline
+
+    def finish(self, process: dict[str, Any]) -> RunSummary:
+        """Stop the body, write the footer and close; ``process``: the hosting process's
+        robots, CPU time and peak memory (several robots may share it)."""
+        self._process = process
+        self.summary.cpu_s = process["cpu_s"] / max(1, process["robots"])
+        self.summary.stop_reason = self._stop_reason or "error"
+        self._shutdown()
         return self.summary
 
     def _shutdown(self) -> None:
@@ -491,6 +540,7 @@ class RobotRuntime:
         queue = self.bus.rx_queue() if not self.bus.closed else None
         s.kernel_drops = None if queue is None else queue.drops
         s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
+        self.rxlog.flush()
         self.writer.write(
             {
                 "type": "footer",
@@ -499,7 +549,10 @@ class RobotRuntime:
                 "ticks": s.ticks,
                 "overruns": s.overruns,
                 "cpu_s": s.cpu_s,
+                # ru_maxrss includes the parent's peak (Linux keeps it across fork and exec)
                 "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                "vm_hwm_kb": self._process.get("vm_hwm_kb") or peak_rss_kb(),
+                "process": {"robots": 1, "cpu_s": s.cpu_s, **self._process},
                 "lateness_real_s": s.lateness_stats(self.clock.speedup),
                 "stop_reason": s.stop_reason,
                 "decoder": dict(self.decoder.stats),
