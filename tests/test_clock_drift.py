@@ -20,7 +20,9 @@ from marabunta.lab.analysis.clocks import estimate_clock_models, estimate_offset
 from marabunta.lab.analysis.experiment import load_run, response
 from marabunta.lab.fleet import collect
 from marabunta.lab.swarm.launcher import SwarmSpec, run_swarm
+from marabunta.logs.jsonl import read_records
 from marabunta.logs.manifest import write_manifest
+from marabunta.logs.segments import find_logs
 
 PERIOD = 0.1  # control period ΔT of the mock robots
 A = {0: 0.2, 1: 0.5, 2: -0.5, 3: 0.5, 4: -0.5}  # s, clock minus true time at t_mid
@@ -33,14 +35,15 @@ def skew(src: Path, dst: Path, t_mid: float) -> None:
     def o(rid: int, t: float) -> float:
         return A[rid] + B[rid] * (t - t_mid)
 
-    for path in sorted(src.glob("robot-*.jsonl")):
+    logs = find_logs(src)  # each robot's log, whatever its (compressed) segments
+    assert len(logs) == len(A)
+    for path in logs:
         rid = int(path.stem.split("-")[1])
         lines = []
-        for line in path.read_text().splitlines():
-            rec = json.loads(line)
+        for rec in read_records(path):
             if "t_wall" in rec:
                 rec["t_wall"] += o(rid, rec["t_wall"])
-            if rec["type"] == "rx":
+            if rec["type"] in ("rx", "rxs"):  # one frame, or a sender's summary
                 rec["t_sent"] += o(int(rec["from"]), rec["t_sent"])
             lines.append(json.dumps(rec))
         out = dst / f"robot-{rid}" / path.name
