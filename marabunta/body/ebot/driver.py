@@ -60,7 +60,9 @@ class DriverConfig:
     reconnect_max: float = 5.0  # s, backoff cap
     max_line: int = 256  # bytes
     queue: int = 2048  # samples kept for the consumer (oldest dropped)
-    poll: float = 0.02  # real s, longest blocking read
+    # real s, longest blocking read: lines wake the reader while the stream flows, so this
+    # only bounds how late a keepalive or a stale-link check can be when it stops
+    poll: float = 0.05
     write_timeout: float = 0.5  # real s
 
     @property
@@ -133,6 +135,7 @@ class EbotDriver:
             "samples_overflowed": 0,
             "on_sample_errors": 0,
             "wheel_commands": 0,
+            "wheel_commands_unchanged": 0,
             "keepalives": 0,
             "commands_dropped": 0,
             "link_drops": 0,
@@ -156,10 +159,11 @@ class EbotDriver:
 
     # -- link --------------------------------------------------------------------
     def _sleep(self, seconds: float) -> None:
-        """Wait ``seconds`` of clock time (in real slices of at most ``poll``)."""
+        """Wait ``seconds`` of clock time (in real slices of at most 5 ms: the clock may be
+        accelerated)."""
         end = self.clock() + seconds
         while not self._closing.is_set() and (left := end - self.clock()) > 0:
-            time.sleep(min(self.config.poll, left))
+            time.sleep(min(0.005, left))
 
     def _open(self) -> serial.SerialBase:
         c = self.config
@@ -347,9 +351,13 @@ class EbotDriver:
 
     def wheels(self, left: float, right: float) -> bool:
         """Command wheel fractions of top speed; returns whether it reached the link."""
-        self._wheels = protocol.wheels(left, right)
+        cmd = protocol.wheels(left, right)
         self.stats["wheel_commands"] += 1
-        return self._send(self._wheels, wheels=True)
+        if cmd == self._wheels and self.clock() - self._last_sent < 0.5 * self.config.keepalive:
+            self.stats["wheel_commands_unchanged"] += 1  # the firmware has it already
+            return self._link is not None
+        self._wheels = cmd
+        return self._send(cmd, wheels=True)
 
     def halt(self) -> bool:
         """Stop the wheels (and the LED, as the firmware's halt does)."""
