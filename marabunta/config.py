@@ -7,9 +7,10 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
     control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
+                                                     # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
-    log:     {dir: logs}
+    log:     {dir: logs}                      # default: $LOGS_DIRECTORY (systemd), else logs
 
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
 key path and what was expected, e.g.
@@ -26,13 +27,15 @@ must also run (no hang from a microscopic step, no crash from a huge one).
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 
-from marabunta import files, schema, yamlsafe
+from marabunta import defaults, files, schema, yamlsafe
+from marabunta.comms.freshness import DEFAULT_WINDOW
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
 
@@ -49,7 +52,7 @@ class RobotSection:
 
 @dataclass(frozen=True)
 class SwarmSection:
-    size: int = 11
+    size: int = defaults.SWARM_SIZE
     ids: list[int] | None = None  # default: 0 .. size-1
     key_file: str = "swarm.key"
 
@@ -87,8 +90,8 @@ class LeaderSection:
 
 @dataclass(frozen=True)
 class ControlSection:
-    period: float = 0.1  # ΔT (s)
-    cruise_speed: float = 0.05  # m/s
+    period: float = defaults.PERIOD  # ΔT (s)
+    cruise_speed: float = defaults.CRUISE_SPEED  # m/s
 
     def check(self) -> None:
         if not 0.001 <= self.period <= 10:
@@ -104,17 +107,25 @@ class ControlSection:
 @dataclass(frozen=True)
 class NetworkSection:
     kind: Literal["ring", "all", "explicit"] = "ring"
-    k: int | Literal["auto"] = 2
+    k: int | Literal["auto"] = defaults.RING_K
     neighbours: list[int] | None = None
-    ttl: float = 1.5  # s without news before a neighbour leaves the consensus
-    omega0: float | None = None  # effective agent frequency (rad/s), for k: auto
+    ttl: float = defaults.TTL  # s without news before a neighbour leaves the consensus
+    omega0: float | None = None  # the agents' response rate (rad/s), for k: auto
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
+    # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony;
+    # docs/wire-format.md, "Freshness")
+    clock_window: float = DEFAULT_WINDOW
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
             raise Invalid("ttl", f"must be a positive number of seconds, got {self.ttl}")
+        if not 0.001 <= self.clock_window <= 86400:
+            raise Invalid(
+                "clock_window",
+                f"must be a number of seconds from 0.001 to 86400, got {self.clock_window}",
+            )
         if self.omega0 is not None and not 0 < self.omega0 <= 1000:
             raise Invalid("omega0", f"must be a number of rad/s in (0, 1000], got {self.omega0}")
 
@@ -133,10 +144,17 @@ def _body_default() -> BackendSection:
     return BackendSection("sim")
 
 
+LOGS_ENV = "LOGS_DIRECTORY"
+"""Set by systemd from the unit's ``LogsDirectory=``; the default ``log.dir`` when present."""
+
+
 @dataclass(frozen=True)
 class LogSection:
-    dir: str = "logs"
-    fsync_interval: float = 1.0  # s between fsyncs (0 = never); flushes happen every tick
+    # None: $LOGS_DIRECTORY (the unit's LogsDirectory, writable under ProtectSystem=strict)
+    # when systemd sets it, else "logs" beside the config file
+    dir: str | None = None
+    # s between fsyncs (0 = never); flushes happen every tick
+    fsync_interval: float = defaults.FSYNC_INTERVAL
     # rx records for every accepted frame ("all": clock offsets between every pair of
     # robots) or only for the configured neighbours' frames (smaller logs in big swarms)
     rx: Literal["all", "neighbours"] = "all"
@@ -146,8 +164,8 @@ class LogSection:
             raise Invalid(
                 "fsync_interval", f"must be seconds from 0 to 3600, got {self.fsync_interval}"
             )
-        if not self.dir:
-            raise Invalid("dir", "must name a folder")
+        if self.dir is not None and not self.dir:
+            raise Invalid("dir", "must name a folder (or be left out: the service's logs folder)")
 
 
 @dataclass(frozen=True)
@@ -190,7 +208,11 @@ class RobotConfig:
 
     @property
     def log_dir(self) -> Path:
-        return self.path(self.log.dir)
+        """``log.dir``; if unset, the service's ``$LOGS_DIRECTORY`` (first entry), else logs/."""
+        if self.log.dir is not None:
+            return self.path(self.log.dir)
+        env = os.environ.get(LOGS_ENV, "").split(":")[0]
+        return Path(env) if env else self.path("logs")
 
     def load_key(self) -> bytes:
         """The swarm key named by ``swarm.key_file``; errors name this config file and key."""
@@ -243,13 +265,19 @@ def _check_network(cfg: RobotConfig) -> frozenset[int]:
 
 AUTO_K_MAX_ROBOTS = {"lti": 1024, "phase": 32}
 """Largest swarm for which ``k: auto`` is computed at start-up, per metric.  The
-"phase" prediction grows about as N³ (measured: 0.9 s for 11 robots, 56 s for 101
-on a loaded 2-core machine); beyond these sizes a robot would hang before its first
-tick, so the config is refused and k must be given (``marabunta theory optimal-k``)."""
+"phase" prediction integrates the lags of every degree and grows steeply with N
+(numpy only, :mod:`marabunta.behaviour.phase_lock`; measured on a loaded 2-core
+machine: 0.03–0.1 s for 11 robots, 1–1.8 s for 33, 10–33 s for 41); "lti" costs
+O(N²) (under a millisecond for 11 robots, 0.27 s for 1024, 2.8 s for 4096).  Beyond
+these sizes a robot would hang before its first tick, so the config is refused and k
+must be given (``marabunta theory optimal-k``)."""
 
 
 def _auto_k(cfg: RobotConfig) -> int:
-    """k*(ω) for the configured leader frequency, swarm size and ω0 (paper's conclusion)."""
+    """k*(ω) for the configured leader frequency, swarm size, ω0 and ΔT (paper's conclusion).
+
+    Robot side and numpy only (:mod:`marabunta.behaviour.autok`): no scipy at start-up.
+    """
     if cfg.leader is None:
         raise Invalid("leader.frequency", "is required when network.k is auto")
     limit = AUTO_K_MAX_ROBOTS[cfg.network.auto_metric]
@@ -260,13 +288,15 @@ def _auto_k(cfg: RobotConfig) -> int:
             f"swarms of at most {limit} robots; set k to an even integer, got {len(cfg.ids)} "
             "robots",
         )
-    from marabunta.lab.analysis.choose import choose_ring_k
+    from marabunta.behaviour.autok import choose_ring_k
+    from marabunta.behaviour.phase_lock import information_age
 
     choice = choose_ring_k(
         n_followers=len(cfg.ids) - 1,
         frequency_hz=cfg.leader.frequency,
         omega0=cfg.network.omega0,
         metric=cfg.network.auto_metric,
+        latency=information_age(cfg.control.period),
     )
     _set(cfg, "k_auto", choice)
     return int(choice["k"])

@@ -253,7 +253,13 @@ class EbotBody(Body):
             self._wheel_speeds: tuple[float, float] = (0.0, 0.0)  # commanded (v_R, v_L) m/s
             self._pose = start
             self._target: tuple[float, float] | None = None  # (θ*, v) of the heading loop
-            self._counts = {"samples_used": 0, "time_resyncs": 0, "wheel_commands": 0}
+            self._counts = {
+                "samples_used": 0,
+                "time_resyncs": 0,
+                "wheel_commands": 0,
+                "backlog_samples": 0,
+            }
+            self._pid_dt = 0.0  # robot time since the heading loop last acted
             self._lock = threading.Lock()
             self._sampled = threading.Condition(self._lock)
             self.driver.on_sample = self._on_sample
@@ -282,8 +288,13 @@ class EbotBody(Body):
         log.info("robot %d: %s, gyro bias %.4f rad/s", self.robot_id, self.identity,
                  self.localiser.ekf.bias)  # fmt: skip
 
-    def _on_sample(self, sample: Sample, _t_rx: float) -> None:
-        """One stream sample (reader thread): localise, then one step of the heading loop."""
+    def _on_sample(self, sample: Sample, _t_rx: float, newest: bool = True) -> None:
+        """One stream sample (reader thread): localise, then one step of the heading loop.
+
+        After a stall of this process the queued samples arrive together: each is
+        localised, but only the newest drives the heading loop, so no command goes out
+        late (the localiser assumes a command reaches the motors a fixed delay after the
+        sample it answers)."""
         with self._sampled:
             loc = self.localiser
             t_ms = sample.t_ms
@@ -294,6 +305,7 @@ class EbotBody(Body):
                     self._counts["time_resyncs"] += 1  # robot rebooted or a long outage
                 if loc.calibrated:
                     self.pid.reset()  # no derivative or integral across the gap
+                    self._pid_dt = 0.0
                     return
                 dt = 1e-3
             self._pose = loc.step(
@@ -304,17 +316,27 @@ class EbotBody(Body):
                 command=self._wheel_speeds,
             )
             self._counts["samples_used"] += 1
+            self._pid_dt += dt
             if self._target is not None and loc.calibrated:
-                heading, speed = self._target
-                omega = self.pid.update(heading, self._pose.heading, dt=dt)
-                self._drive(speed, omega)
+                if newest:
+                    heading, speed = self._target
+                    omega = self.pid.update(heading, self._pose.heading, dt=self._pid_dt)
+                    self._pid_dt = 0.0
+                    self._drive(speed, omega)
+                else:
+                    self._counts["backlog_samples"] += 1
+            else:
+                self._pid_dt = 0.0
             self._sampled.notify_all()
 
     def _drive(self, speed: float, omega: float) -> None:
         """Send (v, ω) as wheel fractions (rotation first); the caller holds the lock."""
         o = self.options
         u_l, u_r = protocol.wheel_fractions(speed, omega, o.wheel_base, o.top_speed)
-        self._wheel_speeds = (u_r * o.top_speed, u_l * o.top_speed)
+        # the localiser predicts with what the firmware applies: the command's whole codes
+        code_l, code_r = (int(c) for c in protocol.wheels(u_l, u_r)[2:].split(b";"))
+        q_l, q_r = protocol.decode_wheels(code_l), protocol.decode_wheels(code_r)
+        self._wheel_speeds = (q_r * o.top_speed, q_l * o.top_speed)
         self.driver.wheels(u_l, u_r)
         self._counts["wheel_commands"] += 1
 
