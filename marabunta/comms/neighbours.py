@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from marabunta import defaults
 from marabunta.comms.codec import StateMessage
 
 
@@ -32,7 +33,9 @@ class Entry:
 class NeighbourTable:
     """Newest :class:`Entry` per sender; thread-safe (a receive thread may update it)."""
 
-    def __init__(self, ttl: float = 1.5, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, ttl: float = defaults.TTL, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         if not (isinstance(ttl, (int, float)) and math.isfinite(ttl) and ttl > 0):
             raise ValueError(f"ttl must be a positive number of seconds, got {ttl!r}")
         self.ttl = float(ttl)
@@ -43,8 +46,9 @@ class NeighbourTable:
     def update(self, msg: StateMessage, t_rx: float | None = None) -> bool:
         """Store ``msg`` received at ``t_rx`` (default: now); False if it is not newer.
 
-        "Newer" is ``(epoch, seq)`` greater than the stored entry's, so a frame
-        delivered out of order never overwrites a fresher one.
+        "Newer" is a later sender timestamp than the stored entry's (the decoder's
+        order, see ``freshness``), so a frame delivered out of order never
+        overwrites a fresher one, and a restarted sender is taken whatever its epoch.
         """
         if t_rx is None:
             t_rx = self._clock()

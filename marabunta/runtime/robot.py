@@ -13,6 +13,19 @@ Between ticks the loop sleeps; at each deadline it drains the frames queued on
 the bus, stamped with their arrival time (the kernel's on UDP), so ``rx``
 records and TTLs are exact with one wake-up per tick.  Malformed frames are
 counted by the decoder and dropped.
+
+Under a flood one read per tick is not enough: the socket's buffer fills and the
+kernel drops real frames with the junk.  So before each read the loop looks at
+how full the receive queue is (:meth:`Bus.rx_queue`) and how fast it filled
+since the last read, and wakes that much more often in the next periods, so
+that a read finds the queue at most :data:`TARGET_FILL` full (never more often
+than every :data:`MIN_GAP` of a period; back to one read per tick when the
+flood stops).  Reads are bounded by time, not by frame count: a read between
+ticks stops at the next deadline, the reads of one period together use at most
+:data:`DRAIN_SHARE` of it in CPU time, and the read just before a tick at most
+:data:`FINAL_SHARE` (under a flood only :data:`CHECK_EVERY` frames: the reads
+between ticks do the work), so ticks stay on time.  A read cut short is counted
+(``rx.cut_short`` in the footer) and the next one follows at once.
 """
 
 from __future__ import annotations
@@ -26,6 +39,7 @@ import resource
 import tempfile
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,8 +50,8 @@ from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
-from marabunta.comms.base import Bus
-from marabunta.comms.codec import Decoder, StateSender
+from marabunta.comms.base import Bus, RxQueue
+from marabunta.comms.codec import REASONS, Decoder, StateMessage, StateSender, is_command_frame
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import (
@@ -50,13 +64,23 @@ from marabunta.errors import (
 )
 from marabunta.geometry import Pose
 from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter
+from marabunta.logs.manifest import write_manifest
 from marabunta.runtime.clock import Clock
+from marabunta.runtime.notify import Notifier
 from marabunta.schema import join
 
 log = logging.getLogger(__name__)
 
-#: Most frames handled per tick (a flood cannot stall the loop).
-MAX_FRAMES_PER_WAIT = 4096
+DRAIN_SHARE = 0.5
+"""Most CPU time reads may take, as a share of each period (a flood cannot starve the robot)."""
+FINAL_SHARE = 0.02
+"""Most of a period the read just before a tick may take (so that the tick is on time)."""
+MIN_GAP = 1 / 50
+"""Shortest time between two reads, as a share of the period."""
+TARGET_FILL = 0.1
+"""Read often enough that the receive queue is at most this full when read."""
+CHECK_EVERY = 32
+"""Frames read between two looks at the clock while draining."""
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 
@@ -86,6 +110,9 @@ class RunSummary:
     lateness: deque[float] = field(default_factory=lambda: deque(maxlen=LATENESS_WINDOW))
     stop_reason: str = ""
     log_path: Path | None = None
+    #: frames the decoder rejected, and the receive queue's drops (None: not known)
+    rejected: int = 0
+    kernel_drops: int | None = None
 
     def lateness_stats(self, speedup: float) -> dict[str, float]:
         """Tick lateness in *real* seconds over the last ticks kept: p50, p99, max."""
@@ -112,15 +139,30 @@ class RobotRuntime:
         key: bytes,
         run_id: str,
         log_path: Path | None = None,
+        notifier: Notifier | None = None,
+        owns_devices: bool = True,
+        header_extra: dict[str, Any] | None = None,
+        on_command: Callable[[bytes, float | None], None] | None = None,
     ) -> None:
+        """``notifier``: systemd's notify socket (watchdog, status, stopping);
+        ``owns_devices``: close bus and body at the end of the run and send STOPPING=1
+        (False when a service keeps them open across runs); ``header_extra``: more
+        header fields (the start command); ``on_command``: receives COMMAND frames."""
         self.cfg = cfg
         self.clock = clock
         self.bus = bus
         self.body = body
         self.run_id = run_id
         self.behaviour = make_behaviour(cfg)
-        self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
-        self.sender = StateSender(key, cfg.robot.id, epoch=int(clock.wall()))
+        self.decoder = Decoder(
+            key,
+            known_ids=cfg.ids,
+            own_id=cfg.robot.id,
+            window=cfg.network.clock_window,
+            wall_ns=self._arrival_wall_ns,
+            report=self._on_report,
+        )
+        self.sender = StateSender(key, cfg.robot.id)  # a random epoch: this incarnation
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
         path = log_path or cfg.log_dir / run_id / f"robot-{cfg.robot.id}.jsonl"
@@ -134,7 +176,21 @@ class RobotRuntime:
         self._stop_reason = ""
         self._t0 = 0.0
         self.log_all_rx = cfg.log.rx == "all"
-        self.rx_stats = {"not_a_neighbour": 0}
+        self.rx_stats: dict[str, float] = {
+            "not_a_neighbour": 0,
+            "reads": 0,
+            "cut_short": 0,
+            "max_fill": 0.0,
+        }
+        self._gap = self.period  # clock seconds between reads (shorter under a flood)
+        self._drained_at: float | None = None  # when the last read emptied the queue
+        self._drops = 0
+        self._backlog = False  # the last read was cut short: frames are waiting
+        self._times: tuple[float, float] | None = None  # the frame being handled: (mono, wall)
+        self.notifier = notifier
+        self.owns_devices = owns_devices
+        self.header_extra = dict(header_extra or {})
+        self.on_command = on_command
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -170,17 +226,41 @@ class RobotRuntime:
             "host": platform.node(),
             "pid": os.getpid(),
             "python": platform.python_version(),
+            **self.header_extra,
         }
+
+    def _frame_times(self) -> tuple[float, float]:
+        """(monotonic, wall) clock times of the frame being handled: its arrival if known.
+
+        Asked lazily: the kernel's arrival time costs a system call, which junk that
+        fails the cheap header checks never pays.
+        """
+        times = self._times
+        if times is None:
+            stamp = self.bus.arrival()
+            if stamp is None:
+                times = self.clock.monotonic(), self.clock.wall()
+            else:
+                times = self.clock.at_real_wall(stamp)
+            self._times = times
+        return times
+
+    def _arrival_wall_ns(self) -> int:
+        return int(self._frame_times()[1] * 1e9)
 
     def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
-        msg = self.decoder.decode(data)
-        if msg is None:
+        if self.on_command is not None and is_command_frame(data):
+            self.on_command(data, stamp)
             return
-        if stamp is None:
-            t_mono, t_wall = self.clock.monotonic(), self.clock.wall()
-        else:
-            t_mono, t_wall = self.clock.at_real_wall(stamp)
+        self._times = None if stamp is None else self.clock.at_real_wall(stamp)
+        msg = self.decoder.decode(data)
+        if msg is not None:
+            self._accept(msg)
+
+    def _accept(self, msg: StateMessage) -> None:
+        """An accepted frame: into the neighbour table (if a neighbour) and the log."""
+        t_mono, t_wall = self._frame_times()
         listened = msg.sender in self.behaviour.neighbours
         if listened:
             joined = msg.sender not in self.table
@@ -209,33 +289,104 @@ class RobotRuntime:
             }
         )
 
+    def _on_report(self, event: str, fields: dict[str, Any]) -> None:
+        """The decoder noticed something about a sender (a wrong clock, a duplicate id)."""
+        self._event(event, self.clock.monotonic(), **fields)
+
     def poll(self) -> int:
-        """Handle the frames queued on the bus (bounded); return how many."""
-        for n in range(MAX_FRAMES_PER_WAIT):
-            got = self.bus.recv_timed(0.0)
-            if got is None:
-                return n
-            self._on_frame(*got)
-        return MAX_FRAMES_PER_WAIT
+        """Handle the frames queued on the bus, for at most :data:`DRAIN_SHARE` of a period."""
+        share = DRAIN_SHARE * self.period
+        return self._drain(self.clock.monotonic() + share, share / self.clock.speedup)
+
+    def _drain(self, until: float, cpu: float) -> int:
+        """Handle queued frames until the queue is empty, the clock passes ``until`` or
+        ``cpu`` seconds of this thread's CPU time are spent; return how many."""
+        mono, cpu_time = self.clock.monotonic, time.thread_time
+        start, cpu_end = mono(), cpu_time() + cpu
+        queue = self.bus.rx_queue()
+        recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
+        n = 0
+        # after a read cut short, the queue holds leftovers: its fill says nothing of the rate
+        measured = not self._backlog
+        self._backlog = False
+        while (data := recv()) is not None:
+            self._times = None
+            msg = decode(data)
+            if msg is not None:
+                accept(msg)
+            n += 1
+            if n % CHECK_EVERY == 0 and (mono() >= until or cpu_time() >= cpu_end):
+                self.rx_stats["cut_short"] += 1
+                self._backlog = True
+                break
+        self.rx_stats["reads"] += 1
+        end = mono()
+        if queue is not None and self._drained_at is not None:
+            self._adapt(queue, start - self._drained_at if measured else 0.0)
+        self._drained_at = end
+        return n
+
+    def _adapt(self, queue: RxQueue, idle: float) -> None:
+        """Choose the gap to the next read from the last one, which found the queue
+        ``queue.fill`` full after ``idle`` s (0: not a measure of the rate).
+
+        The fill rate is fill / idle, so a read finds the queue at most TARGET_FILL
+        full if  gap <= TARGET_FILL · idle / fill,  within [MIN_GAP·ΔT, ΔT], growing
+        at most 2× per read.  New kernel drops mean the gap was too long: the
+        shortest gap.
+        """
+        fill = queue.fill
+        if fill > self.rx_stats["max_fill"]:
+            self.rx_stats["max_fill"] = fill
+        low, high = MIN_GAP * self.period, self.period
+        if queue.drops > self._drops:
+            self._drops = queue.drops
+            self._gap = low
+            return
+        if idle <= 0:
+            return
+        wanted = high if fill <= 0 else TARGET_FILL * idle / fill
+        self._gap = min(high, max(low, min(wanted, 2.0 * self._gap)))
 
     def _wait_until(self, deadline: float) -> None:
-        """Sleep until ``deadline``, then handle every frame that arrived meanwhile.
+        """Sleep until ``deadline``, reading the bus meanwhile as often as it needs.
 
-        One wake-up per tick whatever the swarm size: frames queue in the socket and
-        carry kernel arrival times, so nothing is lost in timing by reading them late,
-        and the consensus uses exactly the frames received before the tick.
+        With no flood that is one read at the deadline, whatever the swarm size:
+        frames queue in the socket and carry kernel arrival times, so nothing is
+        lost in timing by reading them late, and the consensus uses the frames
+        received before the tick.  Under a flood the reads come every ``_gap``
+        (at once after a read that was cut short), stop at the deadline, and use
+        at most :data:`DRAIN_SHARE` of a CPU; see the module docstring.
         """
-        remaining = deadline - self.clock.monotonic()
+        mono, cpu_time = self.clock.monotonic, time.thread_time
+        cpu_left = DRAIN_SHARE * self.period / self.clock.speedup
+        while not self._stop and cpu_left > 0:
+            if not self._backlog:
+                if mono() + self._gap >= deadline:
+                    break
+                self.clock.sleep(self._gap)
+            if mono() >= deadline:
+                break
+            start = cpu_time()
+            self._drain(deadline, cpu_left)
+            cpu_left -= cpu_time() - start
+        remaining = deadline - mono()
         if remaining > 0 and not self._stop:
             self.clock.sleep(remaining)
-        self.poll()
+        # the read before the tick: everything (but at most FINAL_SHARE of a period) when
+        # one read per period suffices; under a flood the reads between ticks did the work,
+        # so only a glance (CHECK_EVERY frames) and the tick is on time
+        final = FINAL_SHARE * self.period if self._gap >= self.period else 0.0
+        self._drain(max(mono(), deadline) + final, final / self.clock.speedup)
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
         t = now - self._t0
         pose = self.body.pose()
         t_wall = self.clock.wall()
-        self.bus.send(self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9)))
+        frame = self.sender.next(pose.heading, pose.x, pose.y, int(t_wall * 1e9))
+        self.decoder.note_sent(frame)  # so that its echo is ours, not a duplicate id's
+        self.bus.send(frame)
         for lost in self.table.expire(now):
             self._event("neighbour_lost", now, robot=lost)
         fresh: dict[int, Pose] = {
@@ -264,6 +415,20 @@ class RobotRuntime:
         self.writer.flush()
         self.summary.ticks += 1
         self.summary.lateness.append(lateness)
+        self._heartbeat(len(fresh))
+
+    def _heartbeat(self, fresh: int) -> None:
+        """Watchdog ping and status line, from the loop itself (a hung loop stops both)."""
+        n = self.notifier
+        if n is None or not n.enabled:
+            return
+        n.watchdog()
+        if n.status_due():
+            rate = n.rate(self.summary.ticks)
+            n.status(
+                f"run {self.run_id}: {rate:.1f} ticks/s, {fresh}/{len(self.behaviour.neighbours)} "
+                f"neighbours fresh, tick {self.summary.ticks}"
+            )
 
     def run(
         self,
@@ -317,7 +482,15 @@ class RobotRuntime:
             self.body.stop()
         except MarabuntaError as err:
             log.error("robot %d: body stop failed: %s", self.cfg.robot.id, err)
+        else:
+            self._event("motors_stopped", self.clock.monotonic())
+            self.writer.flush()
+        if self.owns_devices and self.notifier is not None:
+            self.notifier.stopping(f"stopping: {self._stop_reason or 'error'}")
         s = self.summary
+        queue = self.bus.rx_queue() if not self.bus.closed else None
+        s.kernel_drops = None if queue is None else queue.drops
+        s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
         self.writer.write(
             {
                 "type": "footer",
@@ -336,8 +509,16 @@ class RobotRuntime:
             }
         )
         self.writer.close()
-        self.body.close()
-        self.bus.close()
+        if s.log_path is not None:
+            write_manifest(
+                s.log_path,
+                run_id=self.run_id,
+                robot_id=self.cfg.robot.id,
+                extra={"ticks": s.ticks, "stop_reason": s.stop_reason},
+            )
+        if self.owns_devices:
+            self.body.close()
+            self.bus.close()
 
 
 def _startup_error(cfg: RobotConfig, section: str, err: MarabuntaError) -> MarabuntaError:
@@ -422,6 +603,7 @@ def open_runtime(
     clock: Clock,
     run_id: str | None = None,
     log_path: Path | None = None,
+    notifier: Notifier | None = None,
 ) -> RobotRuntime:
     """Open the key, the bus and the body a config names, and build the runtime."""
     key, bus, body = open_parts(cfg, clock)
@@ -434,6 +616,7 @@ def open_runtime(
             key=key,
             run_id=run_id or default_run_id(clock),
             log_path=log_path,
+            notifier=notifier,
         )
     except BaseException:
         body.close()
