@@ -7,9 +7,10 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
     control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
+                                                     # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
-    log:     {dir: logs}
+    log:     {dir: logs}                      # default: $LOGS_DIRECTORY (systemd), else logs
 
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
 key path and what was expected, e.g.
@@ -26,6 +27,7 @@ must also run (no hang from a microscopic step, no crash from a huge one).
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -33,6 +35,7 @@ from typing import Any, Literal
 import yaml
 
 from marabunta import defaults, files, schema, yamlsafe
+from marabunta.comms.freshness import DEFAULT_WINDOW
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
 
@@ -111,10 +114,18 @@ class NetworkSection:
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
+    # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony;
+    # docs/wire-format.md, "Freshness")
+    clock_window: float = DEFAULT_WINDOW
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
             raise Invalid("ttl", f"must be a positive number of seconds, got {self.ttl}")
+        if not 0.001 <= self.clock_window <= 86400:
+            raise Invalid(
+                "clock_window",
+                f"must be a number of seconds from 0.001 to 86400, got {self.clock_window}",
+            )
         if self.omega0 is not None and not 0 < self.omega0 <= 1000:
             raise Invalid("omega0", f"must be a number of rad/s in (0, 1000], got {self.omega0}")
 
@@ -133,9 +144,15 @@ def _body_default() -> BackendSection:
     return BackendSection("sim")
 
 
+LOGS_ENV = "LOGS_DIRECTORY"
+"""Set by systemd from the unit's ``LogsDirectory=``; the default ``log.dir`` when present."""
+
+
 @dataclass(frozen=True)
 class LogSection:
-    dir: str = "logs"
+    # None: $LOGS_DIRECTORY (the unit's LogsDirectory, writable under ProtectSystem=strict)
+    # when systemd sets it, else "logs" beside the config file
+    dir: str | None = None
     # s between fsyncs (0 = never); flushes happen every tick
     fsync_interval: float = defaults.FSYNC_INTERVAL
     # rx records for every accepted frame ("all": clock offsets between every pair of
@@ -147,8 +164,8 @@ class LogSection:
             raise Invalid(
                 "fsync_interval", f"must be seconds from 0 to 3600, got {self.fsync_interval}"
             )
-        if not self.dir:
-            raise Invalid("dir", "must name a folder")
+        if self.dir is not None and not self.dir:
+            raise Invalid("dir", "must name a folder (or be left out: the service's logs folder)")
 
 
 @dataclass(frozen=True)
@@ -191,7 +208,11 @@ class RobotConfig:
 
     @property
     def log_dir(self) -> Path:
-        return self.path(self.log.dir)
+        """``log.dir``; if unset, the service's ``$LOGS_DIRECTORY`` (first entry), else logs/."""
+        if self.log.dir is not None:
+            return self.path(self.log.dir)
+        env = os.environ.get(LOGS_ENV, "").split(":")[0]
+        return Path(env) if env else self.path("logs")
 
     def load_key(self) -> bytes:
         """The swarm key named by ``swarm.key_file``; errors name this config file and key."""
@@ -297,7 +318,15 @@ def _resolve_backends(cfg: RobotConfig) -> None:
             opts_cls = reg.options_class(sec.backend)
         except UserError as err:
             raise Invalid(f"{section}.backend", str(err)) from err
-        _set(cfg, attr, schema.build(opts_cls, sec.settings, f"{section}.settings"))
+        path = f"{section}.settings"
+        opts = schema.build(opts_cls, sec.settings, path)
+        resolve = getattr(opts, "resolve", None)  # backend paths relative to the config file
+        if resolve is not None:
+            try:
+                opts = resolve(cfg.base_dir)
+            except Invalid as err:
+                raise Invalid(schema.join(path, err.key), err.message) from None
+        _set(cfg, attr, opts)
 
 
 PACKAGE_DIR = Path(__file__).resolve().parent
