@@ -85,8 +85,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="W",
-        help="worker processes sharing the robots (default: one per core; "
-        "0: one `marabunta run` process per robot)",
+        help="worker processes sharing the robots (default: one `marabunta run` process per "
+        "robot up to 32 robots, one worker per core beyond; 0: one process per robot)",
     )
     s.add_argument(
         "--body",

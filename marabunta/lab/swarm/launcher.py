@@ -10,7 +10,10 @@ hosted by one selector loop in this process on the swarm's accelerated clock.
 
 How robots map to OS processes (``workers``):
 
-* by default one worker process per core, each hosting a contiguous share of
+* by default, up to :data:`PROCESS_PER_ROBOT_MAX` robots, one ``marabunta run``
+  process per robot, as on real robots (and on a machine shared with other jobs
+  eleven processes keep eleven shares of the CPU, where two workers get two);
+* by default for larger swarms, one worker process per core, each hosting a contiguous share of
   the robots (``python -m marabunta.lab.swarm.worker``): every robot is what
   ``marabunta run`` builds from its config, and one scheduler (the one
   ``marabunta run`` uses) drives them all;
@@ -72,6 +75,9 @@ _MODULE_KEYS = frozenset(
 )  # fmt: skip
 _CHANNEL_KEYS = frozenset(("loss", "latency", "seed"))
 
+
+PROCESS_PER_ROBOT_MAX = 32
+"""Swarms up to this size run one process per robot by default (``workers=None``)."""
 
 PER_SENDER_MAX_K = 64
 """Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
@@ -166,6 +172,7 @@ class SwarmSpec:
         w = host.workers if host.workers is not None else self.workers
         if w is None:
             one_each = self.body == "ebot" or self.backend == "xbee"
+            one_each = one_each or self.robots <= PROCESS_PER_ROBOT_MAX
             return 0 if one_each else (os.cpu_count() or 1)
         return w
 
