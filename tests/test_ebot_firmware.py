@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -42,14 +43,14 @@ def make_bot():
         b.close()
 
 
-def read_output(bot: EmulatedEbot) -> bytes:
-    """What the firmware sent, read from the far end of its pty."""
+def read_output(bot: EmulatedEbot, quiet: float = 0.2) -> bytes:
+    """What the firmware sent, read from the far end of its pty until it has been quiet
+    for ``quiet`` s (the kernel hands pty bytes over asynchronously)."""
     assert bot.slave is not None
-    os.set_blocking(bot.slave, False)
-    try:
-        return os.read(bot.slave, 65536)
-    except BlockingIOError:
-        return b""
+    out = b""
+    while select.select([bot.slave], [], [], quiet)[0]:
+        out += os.read(bot.slave, 65536)
+    return out
 
 
 def test_straight_run_matches_the_first_order_wheels(make_bot) -> None:
