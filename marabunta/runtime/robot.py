@@ -307,8 +307,13 @@ class RobotRuntime:
         recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
         n = 0
         self._backlog = False
+        on_command = self.on_command
         while (data := recv()) is not None:
             self._times = None
+            if on_command is not None and is_command_frame(data):
+                on_command(data, None)  # a STOP from the lab during the run
+                n += 1
+                continue
             msg = decode(data)
             if msg is not None:
                 accept(msg)
