@@ -1,13 +1,30 @@
-"""The mock swarm: N ``marabunta run`` processes on one machine, over loopback UDP or radios.
+"""The mock swarm: N robots on one machine (or a few), over UDP multicast or radios.
 
 Robot 0 is the leader.  The launcher writes one YAML config per robot and a
-fresh swarm key into the output folder, starts every robot as its own OS
-process on the ``marabunta run`` code path with a shared clock origin and
-speed-up, shows progress, and afterwards reads the logs back for the
+fresh swarm key into the output folder, starts the robots with a shared clock
+origin and speed-up, shows progress, and afterwards reads the logs back for the
 collective response.  Only the body is simulated: with ``body="sim"`` inside each
-robot process; with ``body="ebot"`` every robot runs the real eBot driver, Kalman
+robot; with ``body="ebot"`` every robot runs the real eBot driver, Kalman
 localiser and heading PID against its own emulated eBot firmware on a pty, all
 hosted by one selector loop in this process on the swarm's accelerated clock.
+
+How robots map to OS processes (``workers``):
+
+* by default one worker process per core, each hosting a contiguous share of
+  the robots (``python -m marabunta.lab.swarm.worker``): every robot is what
+  ``marabunta run`` builds from its config, and one scheduler (the one
+  ``marabunta run`` uses) drives them all;
+* ``workers=0``: one ``marabunta run`` process per robot, as on real robots (the
+  default with ``body="ebot"`` or ``backend="xbee"``: each robot runs a driver's or
+  the radio library's threads).
+
+Robots send to per-sender multicast groups (``comms.settings.groups:
+per_sender``) and join only their neighbours' groups, so nobody receives, let
+alone authenticates, a frame it does not use.  That costs a socket per
+neighbour, so beyond :data:`PER_SENDER_MAX_K` neighbours (all-to-all, say) the
+swarm uses one shared group and each robot drops others' frames by sender id
+before any MAC.  ``hosts`` spreads a swarm over
+several machines (network namespaces in the tests), each with its own workers.
 
 With ``backend="xbee"`` the launcher also hosts an XBee emulator
 (:mod:`marabunta.lab.swarm.xbee_radio`): one virtual module per robot on its own
@@ -17,9 +34,9 @@ accelerated run sees the serial and air capacity of a real-time one.
 
 Layout of ``out``::
 
-    swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.jsonl
-    logs/<run_id>/robot-<id>.stderr  logs/<run_id>/radio.json (xbee)  radio/xbee<id> (xbee)
-    response.json  headings.png  ptys/ebot-<id> (ebot)
+    swarm.key  configs/robot-<id>.yaml  logs/<run_id>/robot-<id>.*jsonl*
+    logs/<run_id>/{worker-<w>,robot-<id>}.stderr  logs/<run_id>/radio.json (xbee)
+    radio/xbee<id> (xbee)  response.json  headings.png  ptys/ebot-<id> (ebot)
 """
 
 from __future__ import annotations
@@ -41,6 +58,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from marabunta import config as config_mod
+from marabunta import defaults
 from marabunta.comms import keys
 from marabunta.errors import SwarmError, UsageError
 
@@ -55,20 +73,34 @@ _MODULE_KEYS = frozenset(
 _CHANNEL_KEYS = frozenset(("loss", "latency", "seed"))
 
 
+PER_SENDER_MAX_K = 64
+"""Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
+
+
+@dataclass(frozen=True)
+class Host:
+    """Where a share of the robots runs: the address their buses use and a command prefix
+    that runs a process there (e.g. ``("ip", "netns", "exec", "a")``)."""
+
+    interface: str = "127.0.0.1"
+    prefix: tuple[str, ...] = ()
+    workers: int | None = None  # worker processes on this host (None: the spec's)
+
+
 @dataclass
 class SwarmSpec:
     """Parameters of one mock-swarm run."""
 
     out: Path
-    robots: int = 11
-    k: int = 10
-    frequency: float = 0.04  # Hz
-    periods: float = 4.0  # measured leader periods
-    settle: float = 20.0  # s (clock time) run before the measured window
-    speedup: float = 10.0
-    period: float = 0.1  # ΔT
-    cruise_speed: float = 0.05
-    ttl: float = 1.5
+    robots: int = defaults.SWARM_SIZE
+    k: int = defaults.SWARM_SIZE - 1
+    frequency: float = defaults.FREQUENCY  # Hz
+    periods: float = defaults.PERIODS  # measured leader periods
+    settle: float = defaults.SETTLE  # s (clock time) run before the measured window
+    speedup: float = defaults.SWARM_SPEEDUP
+    period: float = defaults.PERIOD  # ΔT
+    cruise_speed: float = defaults.CRUISE_SPEED
+    ttl: float = defaults.TTL
     backend: str = "udp"
     comms_settings: dict[str, Any] = field(default_factory=dict)
     body_settings: dict[str, Any] = field(default_factory=dict)
@@ -77,6 +109,13 @@ class SwarmSpec:
     (``baud``, ``loss``, ``latency``, ``status_delay``, ...)."""
     seed: int = 0
     run_id: str = ""
+    #: worker processes per host (None: one per core; 0: one ``marabunta run`` per robot)
+    workers: int | None = None
+    hosts: tuple[Host, ...] = (Host(),)
+    #: udp multicast groups: "per_sender" (joined by the sender's neighbours), "shared",
+    #: or "auto": per_sender up to PER_SENDER_MAX_K neighbours, else shared
+    groups: str = "auto"
+    log_settings: dict[str, Any] = field(default_factory=dict)
     body: Literal["sim", "ebot"] = "sim"
     arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
 
@@ -94,6 +133,12 @@ class SwarmSpec:
             raise UsageError(f"--speedup must be in (0, 1000], got {self.speedup}")
         if self.settle < 0:
             raise UsageError(f"--settle must be >= 0, got {self.settle}")
+        if self.workers is not None and not 0 <= self.workers <= n:
+            raise UsageError(f"--workers must be from 0 to {n}, got {self.workers}")
+        if self.groups not in ("auto", "per_sender", "shared"):
+            raise UsageError(f"groups must be auto, per_sender or shared, got {self.groups!r}")
+        if not self.hosts:
+            raise UsageError("a swarm needs at least one host")
         if self.body not in ("sim", "ebot"):
             raise UsageError(f"--body must be sim or ebot, got {self.body!r}")
         if self.backend not in ("udp", "xbee"):
@@ -104,11 +149,65 @@ class SwarmSpec:
         baud = self.radio.get("baud", XBEE_BAUD)
         if not 1200 <= baud <= 1_000_000:
             raise UsageError(f"--xbee-baud must be from 1200 to 1000000, got {baud}")
+        if not 0.001 <= self.period < self.ttl:
+            raise UsageError(
+                f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
+            )
+
+    @property
+    def group_mode(self) -> str:
+        """The multicast groups the robots use (``auto`` resolved)."""
+        if self.groups != "auto":
+            return self.groups
+        return "per_sender" if self.k <= PER_SENDER_MAX_K else "shared"
+
+    def workers_on(self, host: Host) -> int:
+        """Worker processes on ``host`` (0: one process per robot)."""
+        w = host.workers if host.workers is not None else self.workers
+        if w is None:
+            one_each = self.body == "ebot" or self.backend == "xbee"
+            return 0 if one_each else (os.cpu_count() or 1)
+        return w
+
+    def placement(self) -> list[tuple[Host, list[int]]]:
+        """(host, robot ids) of every process: contiguous blocks of ids, hosts first."""
+        out: list[tuple[Host, list[int]]] = []
+        ids = list(range(self.robots))
+        per_host = _split(ids, len(self.hosts))
+        for host, share in zip(self.hosts, per_host, strict=True):
+            w = self.workers_on(host)
+            if w == 0:
+                out.extend((host, [rid]) for rid in share)
+            else:
+                out.extend((host, part) for part in _split(share, min(w, len(share))) if part)
+        return out
+
+    def host_of(self, rid: int) -> Host:
+        return _split_owner(list(range(self.robots)), self.hosts, rid)
 
     @property
     def duration(self) -> float:
         """Clock seconds each robot runs: settle plus the measured periods."""
         return self.settle + self.periods / self.frequency
+
+
+def _split(items: list[int], parts: int) -> list[list[int]]:
+    """``items`` in ``parts`` contiguous blocks whose sizes differ by at most one."""
+    parts = max(1, parts)
+    q, r = divmod(len(items), parts)
+    out, i = [], 0
+    for p in range(parts):
+        size = q + (p < r)
+        out.append(items[i : i + size])
+        i += size
+    return out
+
+
+def _split_owner(items: list[int], owners: tuple[Host, ...], rid: int) -> Host:
+    for owner, block in zip(owners, _split(items, len(owners)), strict=True):
+        if rid in block:
+            return owner
+    raise ValueError(f"robot {rid} is not in the swarm")
 
 
 def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
@@ -132,11 +231,17 @@ def pty_link(out: Path, rid: int) -> Path:
 
 def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     """The YAML mapping of robot ``rid`` of a mock swarm."""
-    comms = {"backend": spec.backend, "settings": dict(spec.comms_settings)}
+    settings = dict(spec.comms_settings)
+    if spec.backend == "udp":
+        host = spec.host_of(rid)
+        settings.setdefault("groups", spec.group_mode)
+        if host.interface != "127.0.0.1" or "interface" not in settings:
+            settings["interface"] = host.interface
+    comms = {"backend": spec.backend, "settings": settings}
     seed = spec.seed * 1000 + rid
     if spec.body == "ebot":
         x, y, heading = initial_pose(spec, rid)
-        settings = {
+        ebot = {
             "port": str(pty_link(spec.out, rid)),
             "x": x,
             "y": y,
@@ -144,7 +249,7 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
             # a stall of this busy machine is not a dropped link: at least 0.5 s of real time
             "stale_timeout": max(1.0, 0.5 * spec.speedup),
         }
-        body = {"backend": "ebot", "settings": {**settings, **spec.body_settings}}
+        body = {"backend": "ebot", "settings": {**ebot, **spec.body_settings}}
     else:
         body = {"backend": "sim", "settings": {"seed": seed, **spec.body_settings}}
     return {
@@ -155,7 +260,8 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         "network": {"kind": "ring", "k": spec.k, "ttl": spec.ttl},
         "comms": comms,
         "body": body,
-        "log": {"dir": "../logs"},
+        # the robots' own network only: what the consensus and the clock offsets use
+        "log": {"dir": "../logs", "rx": "neighbours", **spec.log_settings},
     }
 
 
@@ -167,7 +273,11 @@ class Swarm:
         self.spec = spec
         self.out = Path(spec.out)
         self.run_id = spec.run_id or time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        #: processes by key: the robot id (one process per robot) or the worker index
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
+        #: robot ids each process hosts, and its stderr file
+        self.members: dict[int, list[int]] = {}
+        self.stderr_paths: dict[int, Path] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
         self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
@@ -187,9 +297,13 @@ class Swarm:
         if spec.backend == "udp":
             rng = random.Random(os.getpid() ^ time.time_ns())
             spec.comms_settings.setdefault("port", rng.randrange(20000, 60000))
-            spec.comms_settings.setdefault(
-                "group", f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
+            # per-sender groups need room for every id after the base address
+            group = (
+                f"239.{rng.randrange(1, 255)}.{rng.randrange(0, 252)}.0"
+                if spec.group_mode == "per_sender"
+                else f"239.255.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}"
             )
+            spec.comms_settings.setdefault("group", group)
         elif spec.backend == "xbee" and self.radios is None:
             self._start_radios()
         for rid in range(spec.robots):
@@ -260,41 +374,43 @@ class Swarm:
             self.prepare()
         if spec.body == "ebot":
             self._start_firmware()
-        for rid, path in self.config_paths.items():
-            cmd = [
-                sys.executable,
-                "-m",
-                "marabunta",
-                "run",
-                "--config",
-                str(path),
-                "--run-id",
-                self.run_id,
-                "--duration",
-                repr(spec.duration),
-                "--speedup",
-                repr(spec.speedup),
-                "--start-from-stdin",
-            ]
-            with open(self.log_dir / f"robot-{rid}.stderr", "wb") as err:
-                self.procs[rid] = subprocess.Popen(
-                    cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.PIPE
+        common = ["--run-id", self.run_id, "--duration", repr(spec.duration)]
+        common += ["--speedup", repr(spec.speedup), "--start-from-stdin"]
+        for w, (host, rids) in enumerate(spec.placement()):
+            if spec.workers_on(host) == 0:  # the robot service's own command
+                key, name = rids[0], f"robot-{rids[0]}"
+                cmd = [sys.executable, "-m", "marabunta", "run"]
+                cmd += ["--config", str(self.config_paths[key])]
+            else:
+                key, name = w, f"worker-{w}"
+                cmd = [sys.executable, "-m", "marabunta.lab.swarm.worker"]
+                for rid in rids:
+                    cmd += ["--config", str(self.config_paths[rid])]
+            self.members[key] = rids
+            self.stderr_paths[key] = self.log_dir / f"{name}.stderr"
+            with open(self.stderr_paths[key], "wb") as err:
+                self.procs[key] = subprocess.Popen(
+                    [*host.prefix, *cmd, *common],
+                    stdout=subprocess.PIPE,
+                    stderr=err,
+                    stdin=subprocess.PIPE,
                 )
         end = time.time() + ready_timeout
-        for rid, proc in self.procs.items():
+        for key, proc in self.procs.items():
             assert proc.stdout is not None
             ready, _, _ = select.select([proc.stdout], [], [], max(0.0, end - time.time()))
             line = proc.stdout.readline() if ready else b""
             if line.strip() != b"ready":
                 self.terminate()
-                raise SwarmError(f"robot {rid} did not start: {self._stderr_tail(rid)}")
-        # a moment for every robot to open its bus and body before the origin (an eBot
+                raise SwarmError(f"{self._name(key)} did not start: {self._stderr_tail(key)}")
+        # a moment for every process to open its robots' buses, bodies and logs (an eBot
         # needs its handshake, 0.6 s of clock time, and 1 s of stationary gyro samples; a
         # radio answers about ten AT queries first)
+        most = max(len(r) for r in self.members.values())
         lead = 0.5 if spec.body == "sim" else 1.0 + 3.0 / spec.speedup
         if spec.backend == "xbee":
             lead = max(lead, 2.0 + 0.1 * spec.robots)
-        self.start_at = time.time() + lead
+        self.start_at = time.time() + lead + 0.01 * most
         for proc in self.procs.values():
             assert proc.stdin is not None
             proc.stdin.write(f"{self.start_at!r}\n".encode())
@@ -332,8 +448,14 @@ class Swarm:
             self.firmware.stop()
             self.firmware = None
 
-    def _stderr_tail(self, rid: int) -> str:
-        path = self.log_dir / f"robot-{rid}.stderr"
+    def _name(self, key: int) -> str:
+        rids = self.members.get(key, [key])
+        if self.stderr_paths.get(key, Path()).name.startswith("worker"):
+            return f"worker {key} (robots {rids[0]}..{rids[-1]})"
+        return f"robot {key}"
+
+    def _stderr_tail(self, key: int) -> str:
+        path = self.stderr_paths.get(key, self.log_dir / f"robot-{key}.stderr")
         text = path.read_text(errors="replace") if path.exists() else ""
         return text.strip()[-600:] or "(no output)"
 
@@ -342,7 +464,10 @@ class Swarm:
         return (time.time() - self.start_at) * self.spec.speedup
 
     def running(self) -> int:
-        return sum(p.poll() is None for p in self.procs.values())
+        """Robots whose process is still running."""
+        return sum(
+            len(self.members.get(key, [key])) for key, p in self.procs.items() if p.poll() is None
+        )
 
     def wait(
         self,
@@ -352,10 +477,15 @@ class Swarm:
     ) -> None:
         """Wait for every robot to finish; ``progress(fraction, running)`` is called meanwhile.
 
-        A robot that exits non-zero is an error unless its id is in ``expect_dead``.
+        A process that exits non-zero is an error unless every robot it hosts is in
+        ``expect_dead``.
         """
         deadline = (
-            time.time() + self.spec.duration / self.spec.speedup + 30.0 + 0.5 * len(self.procs)
+            time.time()
+            + self.spec.duration / self.spec.speedup
+            + 30.0
+            + 0.5 * len(self.procs)
+            + 0.05 * self.spec.robots  # closing: every robot's last segment is compressed
         )
         while self.running():
             if progress is not None:
@@ -368,14 +498,15 @@ class Swarm:
         if progress is not None:
             progress(1.0, 0)
         failed = {
-            rid: p.returncode
-            for rid, p in self.procs.items()
-            if p.returncode != 0 and rid not in expect_dead
+            key: p.returncode
+            for key, p in self.procs.items()
+            if p.returncode != 0 and not set(self.members.get(key, [key])) <= set(expect_dead)
         }
         if failed:
-            rid, code = next(iter(failed.items()))
+            key, code = next(iter(failed.items()))
             raise SwarmError(
-                f"{len(failed)} robot(s) failed (robot {rid} exit {code}): {self._stderr_tail(rid)}"
+                f"{len(failed)} process(es) failed ({self._name(key)} exit {code}): "
+                f"{self._stderr_tail(key)}"
             )
 
     def terminate(self, grace: float = 5.0) -> None:
@@ -405,8 +536,10 @@ class Swarm:
             "periods": spec.periods,
             "settle": spec.settle,
             "speedup": spec.speedup,
+            "period": spec.period,
             "seed": spec.seed,
             "body": spec.body,
+            "processes": {str(k): v for k, v in self.members.items()},
             "comms": spec.backend,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
