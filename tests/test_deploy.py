@@ -27,7 +27,7 @@ from marabunta.comms import keys
 from marabunta.comms.codec import Command, CommandOp
 from marabunta.lab.fleet.command import broadcast
 from marabunta.logs.jsonl import read_records
-from marabunta.logs.manifest import verify
+from marabunta.logs.manifest import log_files, verify
 
 EXAMPLE = REPO / "marabunta" / "examples" / "follower.yaml"
 
@@ -149,7 +149,8 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
                   backend=comms["backend"], settings=comms["settings"])  # fmt: skip
         _wait(lambda: (logs / "first" / "robot-3.manifest.json").exists(), what="the manifest")
         assert verify(logs / "first", 3).status == "ok"
-        assert log.stat().st_uid == uid  # written by the service user
+        files = log_files(log)
+        assert files and all(f.stat().st_uid == uid for f in files)  # by the service user
         status = json.loads((logs / "status.json").read_text())
         assert status["state"] == "idle" and status["last_run"]["stop_reason"] == "stop command"
         os.kill(sandboxed_pid(svc.pid), signal.SIGTERM)  # as systemd: the service, not bwrap

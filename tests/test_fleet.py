@@ -19,7 +19,7 @@ from marabunta.comms import keys
 from marabunta.errors import ConfigError
 from marabunta.lab.fleet import inventory
 from marabunta.logs.jsonl import read_records
-from marabunta.logs.manifest import sha256_file
+from marabunta.logs.manifest import log_files, sha256_file
 
 EXAMPLE = REPO / "marabunta" / "examples" / "follower.yaml"
 
@@ -196,14 +196,16 @@ def _run_the_fleet(tmp_path, inv, ids, roots, services, lab) -> None:  # type: i
     proc = fleet("collect", "--inventory", str(inv), "--run", "e2e", "--out", str(out))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "H2 = " in proc.stdout and "problem:" not in proc.stdout
-    for rid in ids:
-        got = out / "e2e" / f"robot-{rid}" / f"robot-{rid}.jsonl"
-        assert sha256_file(got) == sha256_file(logs[rid] / "e2e" / f"robot-{rid}.jsonl")
+    for rid in ids:  # every file of every robot's log, byte for byte
+        theirs = log_files(logs[rid] / "e2e" / f"robot-{rid}.jsonl")
+        ours = log_files(out / "e2e" / f"robot-{rid}" / f"robot-{rid}.jsonl")
+        assert theirs and [f.name for f in ours] == [f.name for f in theirs]
+        assert [sha256_file(f) for f in ours] == [sha256_file(f) for f in theirs]
     report = (out / "e2e" / "report.md").read_text()
     assert "H² = " in report and (out / "e2e" / "headings.png").exists()
 
     # resumable: a half-pulled log is completed in place (appended, then checksummed)
-    part = out / "e2e" / "robot-1" / "robot-1.jsonl"
+    part = max(log_files(out / "e2e" / "robot-1" / "robot-1.jsonl"), key=lambda f: f.stat().st_size)
     full = part.read_bytes()
     part.write_bytes(full[: len(full) // 2])
     inode = part.stat().st_ino

@@ -144,7 +144,7 @@ def test_watchdog_pings_come_from_the_loop_and_stop_when_it_hangs(
     fifo = tmp_path / "robot.jsonl"
     fd = _fifo_reader(fifo)
     data = base_config(3, comms={"backend": "virtual", "settings": {"channel": "solo"}})
-    data["log"] = {"fsync_interval": 0}
+    data["log"] = {"fsync_interval": 0, "compress": False}  # a pipe is no segment to gzip
     cfg = write_config(data)
     env = {**os.environ, "NOTIFY_SOCKET": notify.name, "WATCHDOG_USEC": "400000"}
     proc = subprocess.Popen(

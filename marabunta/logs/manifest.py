@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marabunta.logs import segments
+
 log = logging.getLogger(__name__)
 
 MANIFEST_FORMAT = 1
@@ -44,24 +46,37 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> tuple[str, int]:
     return h.hexdigest(), size
 
 
+def log_files(log_path: Path) -> list[Path]:
+    """The files of the log ``log_path``: its closed segments (plain or gzip) and the current
+    segment, oldest first (:mod:`marabunta.logs.segments`)."""
+    return segments.family(log_path)
+
+
 def write_manifest(
     log_path: Path, *, run_id: str, robot_id: int, extra: dict[str, Any] | None = None
 ) -> Path | None:
-    """Write the manifest of ``log_path`` (a regular file); None if it is not one (a FIFO)."""
+    """Write the manifest of the log ``log_path`` (every segment of it, once the writer is
+    closed and its segments compressed); None if there is nothing to list (a FIFO)."""
+    listed: dict[str, dict[str, Any]] = {}
     try:
-        if not stat.S_ISREG(os.stat(log_path).st_mode):
-            log.warning("%s is not a regular file: no manifest", log_path)
-            return None
-        digest, size = sha256_file(log_path)
+        for f in log_files(log_path):
+            if not stat.S_ISREG(os.stat(f).st_mode):
+                log.warning("%s is not a regular file: no manifest", f)
+                return None
+            digest, size = sha256_file(f)
+            listed[f.name] = {"sha256": digest, "bytes": size}
     except OSError as err:
         log.error("cannot read %s for its manifest: %s", log_path, err)
+        return None
+    if not listed:
+        log.warning("%s: no log file to list: no manifest", log_path)
         return None
     data = {
         "format": MANIFEST_FORMAT,
         "run_id": run_id,
         "robot_id": robot_id,
         "t_wall": time.time(),
-        "files": {log_path.name: {"sha256": digest, "bytes": size}},
+        "files": listed,
         **(extra or {}),
     }
     out = manifest_path(log_path)
@@ -94,8 +109,8 @@ def verify(folder: Path, robot_id: int) -> FileCheck:
     """Check ``robot-<id>.jsonl`` in ``folder`` against its manifest."""
     log_path = folder / f"robot-{robot_id}.jsonl"
     mpath = manifest_path(log_path)
-    if not log_path.exists():
-        return FileCheck("missing", f"no {log_path.name}")
+    if not log_files(log_path):
+        return FileCheck("missing", f"no {log_path.name} (nor a segment of it)")
     if not mpath.exists():
         return FileCheck(
             "truncated", "no manifest: the run did not end cleanly (killed or lost power)"

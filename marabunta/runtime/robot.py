@@ -568,6 +568,7 @@ class RobotRuntime:
         )
         self.writer.close()
         if s.log_path is not None:
+            wait_for_compression()  # the manifest lists the segments as they will stay
             write_manifest(
                 s.log_path,
                 run_id=self.run_id,

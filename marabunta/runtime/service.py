@@ -44,6 +44,7 @@ from marabunta.comms.codec import (
 )
 from marabunta.config import RobotConfig
 from marabunta.errors import MarabuntaError
+from marabunta.logs.manifest import log_files
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
@@ -174,7 +175,7 @@ class RobotService:
         if t_at > now + MAX_LEAD:
             self._refuse("invalid", cmd, f"starts {t_at - now:.0f} s from now")
             return
-        if (self.cfg.log_dir / cmd.run_id / f"robot-{rid}.jsonl").exists():
+        if log_files(self.cfg.log_dir / cmd.run_id / f"robot-{rid}.jsonl"):
             self._refuse("exists", cmd, "this robot already has a log for it")
             return
         try:

@@ -17,7 +17,7 @@ from typing import Any
 
 from marabunta import __version__
 from marabunta.config import RobotConfig
-from marabunta.logs.manifest import manifest_path
+from marabunta.logs.manifest import log_files, manifest_path
 from marabunta.runtime.service import STATUS_FILE
 
 UNIT = "marabunta@{id}.service"
@@ -84,11 +84,12 @@ def runs(log_dir: Path, robot_id: int) -> list[dict[str, Any]]:
         return out
     for d in sorted((p for p in log_dir.iterdir() if p.is_dir()), key=lambda p: p.name)[-MAX_RUNS:]:
         lp = d / f"robot-{robot_id}.jsonl"
-        if lp.exists():
+        files = log_files(lp)
+        if files:
             out.append(
                 {
                     "run_id": d.name,
-                    "bytes": lp.stat().st_size,
+                    "bytes": sum(f.stat().st_size for f in files),
                     "complete": manifest_path(lp).exists(),
                 }
             )

@@ -32,7 +32,8 @@ from marabunta.lab.analysis.experiment import RobotTrack, RunData, load_track, r
 from marabunta.lab.fleet import ssh
 from marabunta.lab.fleet.inventory import Robot
 from marabunta.lab.fleet.runner import Outcome
-from marabunta.logs.manifest import verify
+from marabunta.logs.manifest import log_files, verify
+from marabunta.logs.segments import find_logs
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +62,9 @@ def pull_one(robot: Robot, say: Callable[[str], None], *, run_id: str, out: Path
 
     argv = ssh.rsync_argv(
         robot, "-rt", "--partial", "--append-verify", "--info=progress2", "--no-inc-recursive",
-        "--include", f"robot-{robot.id}.jsonl", "--include", f"robot-{robot.id}.manifest.json",
+        # the log's segments (robot-3.000001.jsonl.gz, ...), its current file and the manifest
+        "--include", f"robot-{robot.id}.jsonl", "--include", f"robot-{robot.id}.*.jsonl",
+        "--include", f"robot-{robot.id}.*.jsonl.gz", "--include", f"robot-{robot.id}.manifest.json",
         "--exclude", "*",
         ssh.rsync_remote(robot, f"{robot.logs_dir}/{run_id}/"), f"{dest}/",
     )  # fmt: skip
@@ -74,7 +77,7 @@ def pull_one(robot: Robot, say: Callable[[str], None], *, run_id: str, out: Path
             status, why = "missing", f"no run {run_id} on this robot"
         else:
             status, why = "failed", f"rsync: {res.why()}"
-        if (dest / f"robot-{robot.id}.jsonl").exists() and status != "missing":
+        if log_files(dest / f"robot-{robot.id}.jsonl") and status != "missing":
             check = verify(dest, robot.id)
             why += f"; an earlier pull is here ({check.status}: {check.detail})"
         return Outcome(robot.id, robot.label(), status, why)
@@ -86,8 +89,9 @@ def check_one(robot_id: int, host: str, folder: Path) -> Outcome:
     check = verify(folder, robot_id)
     data: dict[str, Any] = {}
     lp = folder / f"robot-{robot_id}.jsonl"
-    if lp.exists():
-        data["bytes"] = lp.stat().st_size
+    files = log_files(lp)
+    if files:
+        data["bytes"] = sum(f.stat().st_size for f in files)
         data["log"] = str(lp)
     return Outcome(robot_id, host, check.status, check.detail, data=data)
 
@@ -124,7 +128,7 @@ def analyse(
     tracks: dict[int, RobotTrack] = {}
     for rid, o in sorted(outcomes.items()):
         lp = Path(o.data.get("log") or robot_dir(out, run_id, rid) / f"robot-{rid}.jsonl")
-        if o.status not in ("ok", "truncated") or not lp.exists():
+        if o.status not in ("ok", "truncated") or not log_files(lp):
             an.problems.append(f"robot {rid}: {o.status} ({o.detail}); not in the analysis")
             continue
         try:
@@ -261,7 +265,7 @@ def local_outcomes(out: Path, run_id: str, ids: Iterable[int] | None = None) -> 
     as the mock swarm writes it)."""
     folder = out / run_id
     found: dict[int, Path] = {}
-    for p in sorted(folder.glob("robot-*/robot-*.jsonl")) + sorted(folder.glob("robot-*.jsonl")):
+    for p in find_logs(folder):  # robot-<id>/ folders or flat, segments counted once
         m = re.fullmatch(r"robot-(\d+)\.jsonl", p.name)
         if m:
             found.setdefault(int(m.group(1)), p.parent)
