@@ -341,7 +341,12 @@ class RobotRuntime:
         # after a read cut short, the queue holds leftovers: its fill says nothing of the rate
         measured = not self._backlog
         self._backlog = False
+        on_command = self.on_command
         while (data := recv()) is not None:
+            if on_command is not None and is_command_frame(data):
+                on_command(data, None)  # a STOP from the lab during the run
+                n += 1
+                continue
             if ids is not None and sender_of(data) not in ids:
                 self.rx_stats["not_a_neighbour"] += 1  # before any MAC: not our network
             else:
@@ -563,6 +568,7 @@ class RobotRuntime:
         )
         self.writer.close()
         if s.log_path is not None:
+            wait_for_compression()  # the manifest lists the segments as they will stay
             write_manifest(
                 s.log_path,
                 run_id=self.run_id,
