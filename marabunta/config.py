@@ -10,7 +10,7 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
                                                      # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
-    log:     {dir: logs}
+    log:     {dir: logs}                      # default: $LOGS_DIRECTORY (systemd), else logs
 
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
 key path and what was expected, e.g.
@@ -27,16 +27,20 @@ must also run (no hang from a microscopic step, no crash from a huge one).
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 
-from marabunta import files, schema, yamlsafe
+from marabunta import defaults, files, schema, yamlsafe
 from marabunta.comms.freshness import DEFAULT_WINDOW
 from marabunta.errors import ConfigError, UserError
 from marabunta.schema import Invalid
+
+if TYPE_CHECKING:
+    from marabunta.logs.segments import SegmentPolicy
 
 
 @dataclass(frozen=True)
@@ -51,7 +55,7 @@ class RobotSection:
 
 @dataclass(frozen=True)
 class SwarmSection:
-    size: int = 11
+    size: int = defaults.SWARM_SIZE
     ids: list[int] | None = None  # default: 0 .. size-1
     key_file: str = "swarm.key"
 
@@ -89,8 +93,8 @@ class LeaderSection:
 
 @dataclass(frozen=True)
 class ControlSection:
-    period: float = 0.1  # ΔT (s)
-    cruise_speed: float = 0.05  # m/s
+    period: float = defaults.PERIOD  # ΔT (s)
+    cruise_speed: float = defaults.CRUISE_SPEED  # m/s
 
     def check(self) -> None:
         if not 0.001 <= self.period <= 10:
@@ -106,10 +110,10 @@ class ControlSection:
 @dataclass(frozen=True)
 class NetworkSection:
     kind: Literal["ring", "all", "explicit"] = "ring"
-    k: int | Literal["auto"] = 2
+    k: int | Literal["auto"] = defaults.RING_K
     neighbours: list[int] | None = None
-    ttl: float = 1.5  # s without news before a neighbour leaves the consensus
-    omega0: float | None = None  # effective agent frequency (rad/s), for k: auto
+    ttl: float = defaults.TTL  # s without news before a neighbour leaves the consensus
+    omega0: float | None = None  # the agents' response rate (rad/s), for k: auto
     # what k: auto maximises: the paper's linear H² ("lti") or the predicted heading
     # metric Σ cos²(lag) of the nonlinear protocol ("phase"; docs/experiment-vs-theory.md)
     auto_metric: Literal["lti", "phase"] = "lti"
@@ -143,21 +147,67 @@ def _body_default() -> BackendSection:
     return BackendSection("sim")
 
 
+LOGS_ENV = "LOGS_DIRECTORY"
+"""Set by systemd from the unit's ``LogsDirectory=``; the default ``log.dir`` when present."""
+
+
 @dataclass(frozen=True)
 class LogSection:
-    dir: str = "logs"
-    fsync_interval: float = 1.0  # s between fsyncs (0 = never); flushes happen every tick
+    # None: $LOGS_DIRECTORY (the unit's LogsDirectory, writable under ProtectSystem=strict)
+    # when systemd sets it, else "logs" beside the config file
+    dir: str | None = None
+    # s between fsyncs (0 = never); flushes happen every tick
+    fsync_interval: float = defaults.FSYNC_INTERVAL
     # rx records for every accepted frame ("all": clock offsets between every pair of
     # robots) or only for the configured neighbours' frames (smaller logs in big swarms)
     rx: Literal["all", "neighbours"] = "all"
+    # one rx record per frame ("frames") or one summary per sender every rx_interval s
+    # ("summary": a tenth of the bytes, still all the analysis and clock offsets need)
+    rx_records: Literal["summary", "frames"] = "summary"
+    rx_interval: float = 2.0
+    # rotation, gzip of closed segments and the retention bound (docs/log-format.md):
+    # this robot's logs under log.dir, every run, stay below max_mb + 3 * segment_mb
+    segment_mb: float = 16.0
+    segment_hours: float = 1.0  # 0 = rotate by size only
+    compress: bool = True
+    max_mb: float = 1024.0
+    max_segments: int = 5000
 
     def check(self) -> None:
         if not 0 <= self.fsync_interval <= 3600:
             raise Invalid(
                 "fsync_interval", f"must be seconds from 0 to 3600, got {self.fsync_interval}"
             )
-        if not self.dir:
-            raise Invalid("dir", "must name a folder")
+        if self.dir is not None and not self.dir:
+            raise Invalid("dir", "must name a folder (or be left out: the service's logs folder)")
+        if not 0.01 <= self.rx_interval <= 3600:
+            raise Invalid("rx_interval", f"must be from 0.01 to 3600 s, got {self.rx_interval}")
+        if not 0.0625 <= self.segment_mb <= 4096:
+            raise Invalid("segment_mb", f"must be from 0.0625 to 4096 MB, got {self.segment_mb}")
+        if not 0 <= self.segment_hours <= 8760:
+            raise Invalid(
+                "segment_hours", f"must be hours from 0 to 8760, got {self.segment_hours}"
+            )
+        if not 2 * self.segment_mb <= self.max_mb <= 1e7:
+            raise Invalid(
+                "max_mb",
+                f"must be from twice segment_mb ({self.segment_mb}) to 1e7 MB, got {self.max_mb}",
+            )
+        if not 1 <= self.max_segments <= 10_000_000:
+            raise Invalid("max_segments", f"must be from 1 to 10000000, got {self.max_segments}")
+
+    def segment_policy(self, root: Path) -> SegmentPolicy:
+        """The rotation and retention of this robot's logs under ``root`` (log.dir)."""
+        from marabunta.logs.segments import MiB, SegmentPolicy
+
+        return SegmentPolicy(
+            segment_bytes=int(self.segment_mb * MiB),
+            segment_seconds=self.segment_hours * 3600.0,
+            compress=self.compress,
+            max_bytes=int(self.max_mb * MiB),
+            max_segments=self.max_segments,
+            root=root,
+        )
 
 
 @dataclass(frozen=True)
@@ -200,7 +250,11 @@ class RobotConfig:
 
     @property
     def log_dir(self) -> Path:
-        return self.path(self.log.dir)
+        """``log.dir``; if unset, the service's ``$LOGS_DIRECTORY`` (first entry), else logs/."""
+        if self.log.dir is not None:
+            return self.path(self.log.dir)
+        env = os.environ.get(LOGS_ENV, "").split(":")[0]
+        return Path(env) if env else self.path("logs")
 
     def load_key(self) -> bytes:
         """The swarm key named by ``swarm.key_file``; errors name this config file and key."""
@@ -253,13 +307,19 @@ def _check_network(cfg: RobotConfig) -> frozenset[int]:
 
 AUTO_K_MAX_ROBOTS = {"lti": 1024, "phase": 32}
 """Largest swarm for which ``k: auto`` is computed at start-up, per metric.  The
-"phase" prediction grows about as N³ (measured: 0.9 s for 11 robots, 56 s for 101
-on a loaded 2-core machine); beyond these sizes a robot would hang before its first
-tick, so the config is refused and k must be given (``marabunta theory optimal-k``)."""
+"phase" prediction integrates the lags of every degree and grows steeply with N
+(numpy only, :mod:`marabunta.behaviour.phase_lock`; measured on a loaded 2-core
+machine: 0.03–0.1 s for 11 robots, 1–1.8 s for 33, 10–33 s for 41); "lti" costs
+O(N²) (under a millisecond for 11 robots, 0.27 s for 1024, 2.8 s for 4096).  Beyond
+these sizes a robot would hang before its first tick, so the config is refused and k
+must be given (``marabunta theory optimal-k``)."""
 
 
 def _auto_k(cfg: RobotConfig) -> int:
-    """k*(ω) for the configured leader frequency, swarm size and ω0 (paper's conclusion)."""
+    """k*(ω) for the configured leader frequency, swarm size, ω0 and ΔT (paper's conclusion).
+
+    Robot side and numpy only (:mod:`marabunta.behaviour.autok`): no scipy at start-up.
+    """
     if cfg.leader is None:
         raise Invalid("leader.frequency", "is required when network.k is auto")
     limit = AUTO_K_MAX_ROBOTS[cfg.network.auto_metric]
@@ -270,13 +330,15 @@ def _auto_k(cfg: RobotConfig) -> int:
             f"swarms of at most {limit} robots; set k to an even integer, got {len(cfg.ids)} "
             "robots",
         )
-    from marabunta.lab.analysis.choose import choose_ring_k
+    from marabunta.behaviour.autok import choose_ring_k
+    from marabunta.behaviour.phase_lock import information_age
 
     choice = choose_ring_k(
         n_followers=len(cfg.ids) - 1,
         frequency_hz=cfg.leader.frequency,
         omega0=cfg.network.omega0,
         metric=cfg.network.auto_metric,
+        latency=information_age(cfg.control.period),
     )
     _set(cfg, "k_auto", choice)
     return int(choice["k"])

@@ -13,6 +13,10 @@ import yaml
 
 from marabunta.comms import keys
 
+# fixtures for installing marabunta as on a robot (wheel, wheelhouse, staging roots), and
+# real sshd processes on loopback standing in for the robots' computers
+pytest_plugins = ["robot_install", "sshd_robots"]
+
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:
     """A valid follower config mapping on the virtual backend; ``over`` replaces sections."""

@@ -30,6 +30,7 @@ import errno
 import logging
 import threading
 from abc import ABC, abstractmethod
+from collections.abc import Collection
 from types import TracebackType
 from typing import Any, ClassVar
 
@@ -171,6 +172,11 @@ class Bus(ABC):
         if got is not None:
             self.stats["received"] += 1
         return got
+
+    def subscribe(self, senders: Collection[int]) -> bool:
+        """Hint that only frames of ``senders`` are wanted; True if the backend now filters
+        them (e.g. in the kernel), False if it still delivers everything (the default)."""
+        return False
 
     def recv_nowait(self) -> bytes | None:
         """The next queued frame, or ``None`` at once: the fast path of a drain loop.

@@ -16,6 +16,17 @@ Modes:
     Send one datagram to each ``peers`` entry ``"a.b.c.d:port"``; each robot
     listens on ``interface:port``.  For networks without multicast.
 
+Per-sender groups (``groups: per_sender``, multicast only): robot *i* sends to
+its own group ``group + i`` (e.g. 239.77.0.0 + 3 = 239.77.0.3), and a robot
+joins only the groups of the robots it was told to hear (:meth:`UdpBus.subscribe`,
+its configured neighbours): the kernel then delivers a robot only its
+neighbours' frames, so a swarm's receive cost grows with N·k instead of N².
+Each subscribed sender gets its own socket bound to ``(group + j, port)``: one
+membership per socket (far below ``net.ipv4.igmp_max_memberships``, 20 by
+default, whatever k is), and the kernel finds a frame's few receivers by address
+instead of testing every socket on the port (``bench/bench_groups.py``).  Robots
+that need every sender (all-to-all) are better served by the shared group.
+
 Multicast and broadcast sockets bind the group/broadcast address with
 ``SO_REUSEADDR``/``SO_REUSEPORT`` so many robot processes share one port, and
 hear their own frames looped back (the decoder drops them as ``own``).
@@ -34,6 +45,7 @@ at ``net.core.rmem_max``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import errno
@@ -46,6 +58,7 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Collection
 from typing import Literal
 
 from marabunta.comms.base import Bus, RxQueue, is_transient
@@ -112,6 +125,7 @@ class UdpOptions:
     broadcast_address: str = "127.255.255.255"
     peers: tuple[str, ...] = ()
     rcvbuf: int = DEFAULT_RCVBUF
+    groups: Literal["shared", "per_sender"] = "shared"
 
     def check(self) -> None:
         if not 1 <= self.port <= 65535:
@@ -139,6 +153,18 @@ class UdpOptions:
                 raise Invalid(f"peers[{i}]", str(err)) from None
         if self.mode == "unicast" and not self.peers:
             raise Invalid("peers", "must list at least one 'host:port' in unicast mode")
+        if self.groups == "per_sender" and self.mode != "multicast":
+            raise Invalid("groups", f"per_sender needs mode: multicast, not {self.mode}")
+
+    def sender_group(self, robot_id: int) -> str:
+        """The multicast group robot ``robot_id`` sends to with per-sender groups."""
+        address = int(ipaddress.IPv4Address(self.group)) + robot_id
+        if address > int(ipaddress.IPv4Address("239.255.255.255")):
+            raise CommsError(
+                f"udp per_sender groups: group {self.group} + robot id {robot_id} "
+                "is past 239.255.255.255; choose a lower group"
+            )
+        return str(ipaddress.IPv4Address(address))
 
     @property
     def effective_ttl(self) -> int:
@@ -165,6 +191,12 @@ class UdpBus(Bus):
         self._wake_r, self._wake_w = socket.socketpair()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         self._selector = selectors.DefaultSelector()
+        #: receiving sockets: [self._sock], or one per subscribed sender (per-sender groups)
+        self._rx: list[socket.socket] = []
+        self._by_sender: dict[int, socket.socket] = {}
+        #: frames read from several ready sockets at once, with the socket each came from
+        self._ready: collections.deque[tuple[bytes, int]] = collections.deque()
+        self._timestamps = self._meminfo = False
         try:
             self._setup(opts)
         except OSError as err:
@@ -177,7 +209,11 @@ class UdpBus(Bus):
             if retry is not None:
                 raise DeviceUnavailable(f"{where}; {retry[1]}", key=retry[0]) from err
             raise CommsError(where, key=_OPEN_ERRNO_KEYS.get(err.errno or 0, "")) from err
-        self._destinations = self._compute_destinations(opts)
+        try:
+            self._destinations = self._compute_destinations(opts)
+        except CommsError:
+            self._release()
+            raise
         log.debug("robot %d: udp %s bus on %s", robot_id, opts.mode, self.address)
 
     def _setup(self, opts: UdpOptions) -> None:
@@ -195,9 +231,12 @@ class UdpBus(Bus):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         if opts.mode == "multicast":
             iface = socket.inet_aton(opts.interface)
-            sock.bind((opts.group, opts.port))
-            mreq = struct.pack("4s4s", socket.inet_aton(opts.group), iface)
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            if opts.groups == "shared":
+                sock.bind((opts.group, opts.port))
+                mreq = struct.pack("4s4s", socket.inet_aton(opts.group), iface)
+                sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            else:  # a send-only socket; receiving sockets come with subscribe()
+                sock.bind((opts.interface, 0))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, opts.effective_ttl)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
@@ -205,9 +244,8 @@ class UdpBus(Bus):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             sock.bind((opts.broadcast_address, opts.port))
         self.rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-        self._fd = sock.fileno()
+        self._fd = sock.fileno()  # the socket of the frame read last (for its stamp)
         self._timespec = bytearray(_TIMESPEC.size)
-        self._timestamps = self._meminfo = False
         if sys.platform.startswith("linux"):
             # kernel receive timestamps: exact arrival times even when the robot loop
             # drains its socket only once per tick.  The first SIOCGSTAMPNS turns them
@@ -220,11 +258,64 @@ class UdpBus(Bus):
                 _MEMINFO.unpack(sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size))
                 self._meminfo = True
                 self.stats["kernel_drops"] = 0
-        self._selector.register(sock, selectors.EVENT_READ)
+        if opts.groups == "shared":
+            self._rx.append(sock)
+            self._selector.register(sock, selectors.EVENT_READ)
         self._selector.register(self._wake_r, selectors.EVENT_READ)
+
+    def _open_sender_socket(self, sender: int) -> socket.socket:
+        """A socket bound to ``sender``'s group that receives only that group."""
+        opts = self.options
+        group = opts.sender_group(sender)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        try:
+            sock.setblocking(False)
+            if opts.rcvbuf:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, opts.rcvbuf)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind((group, opts.port))
+            mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(opts.interface))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            if self._timestamps:  # (the first SIOCGSTAMPNS turns them on)
+                with contextlib.suppress(OSError):
+                    fcntl.ioctl(sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def subscribe(self, senders: Collection[int]) -> bool:
+        """Per-sender groups: receive exactly ``senders``' frames (True); shared: no-op (False)."""
+        if self.options.groups != "per_sender":
+            return False
+        with self._state_lock:
+            self._require_open()
+            wanted = set(senders) - {self.robot_id}
+            for sender in sorted(set(self._by_sender) - wanted):
+                sock = self._by_sender.pop(sender)
+                self._selector.unregister(sock)
+                self._rx.remove(sock)
+                sock.close()
+            for sender in sorted(wanted - set(self._by_sender)):
+                try:
+                    sock = self._open_sender_socket(sender)
+                except OSError as err:
+                    raise CommsError(
+                        f"udp bus of robot {self.robot_id}: cannot join the group of robot "
+                        f"{sender} ({self.options.sender_group(sender)}): {err}"
+                    ) from err
+                self._by_sender[sender] = sock
+                self._rx.append(sock)
+                self._selector.register(sock, selectors.EVENT_READ)
+            self._ready.clear()
+        return True
 
     def _compute_destinations(self, opts: UdpOptions) -> list[tuple[str, int]]:
         if opts.mode == "multicast":
+            if opts.groups == "per_sender":
+                return [(opts.sender_group(self.robot_id), opts.port)]
             return [(opts.group, opts.port)]
         if opts.mode == "broadcast":
             return [(opts.broadcast_address, opts.port)]
@@ -268,8 +359,33 @@ class UdpBus(Bus):
                 self._release()
 
     def _read(self) -> tuple[bytes, float | None]:
-        n = self._sock.recv_into(self._buf)
-        return bytes(self._buf[:n]), self._stamp()
+        data = self._read_one()
+        return data, self._stamp()
+
+    def _read_one(self) -> bytes:
+        """One queued datagram; ``BlockingIOError`` if none.  Remembers its socket."""
+        rx = self._rx
+        if len(rx) == 1:
+            sock = rx[0]
+            n = sock.recv_into(self._buf)
+            self._fd = sock.fileno()
+            return bytes(self._buf[:n])
+        # several sockets (per-sender groups): one datagram from each ready one, found by
+        # one epoll call instead of a failing read on every socket.  Reading each socket
+        # once per batch keeps its SIOCGSTAMPNS the arrival of the datagram taken from it.
+        ready = self._ready
+        if not ready:
+            for key, _events in self._selector.select(0):
+                sock = key.fileobj
+                if sock is self._wake_r:
+                    continue
+                with contextlib.suppress(BlockingIOError, InterruptedError):
+                    n = sock.recv_into(self._buf)  # type: ignore[union-attr]
+                    ready.append((bytes(self._buf[:n]), sock.fileno()))  # type: ignore[union-attr]
+            if not ready:
+                raise BlockingIOError
+        data, self._fd = ready.popleft()
+        return data
 
     def _stamp(self) -> float | None:
         """Kernel arrival time of the last datagram read (real wall clock), if known."""
@@ -287,7 +403,7 @@ class UdpBus(Bus):
         if self._closed:
             self._require_open()
         try:
-            n = self._sock.recv_into(self._buf)
+            data = self._read_one()
         except (BlockingIOError, InterruptedError):
             return None
         except OSError as err:
@@ -297,25 +413,29 @@ class UdpBus(Bus):
             self.stats["recv_errors"] += 1
             return None
         self.stats["received"] += 1
-        return bytes(self._buf[:n])
+        return data
 
     def arrival(self) -> float | None:
         """Kernel arrival time of the frame :meth:`recv_nowait` returned last (one ioctl)."""
         return self._stamp()
 
     def rx_queue(self) -> RxQueue | None:
-        """Bytes queued / buffer size, and the kernel's drops on this socket (SO_MEMINFO)."""
-        if not self._meminfo or self._closed:
+        """Bytes queued / buffer size, and the kernel's drops (SO_MEMINFO); with several
+        receiving sockets the fullest one's fill and the drops of all."""
+        if not self._meminfo or self._closed or not self._rx:
             return None
+        fill, drops = 0.0, 0
         try:
-            info = _MEMINFO.unpack(
-                self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
-            )
+            for sock in self._rx:
+                info = _MEMINFO.unpack(
+                    sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size)
+                )
+                fill = max(fill, info[0] / max(1, info[1]))
+                drops += info[8]
         except (OSError, ValueError):
             return None
-        drops = info[8]
         self.stats["kernel_drops"] = drops
-        return RxQueue(info[0] / max(1, info[1]), drops)
+        return RxQueue(fill, drops)
 
     def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
@@ -347,7 +467,9 @@ class UdpBus(Bus):
             if self._released:
                 return
             self._released = True
-        for closer in (self._selector.close, self._sock.close, self._wake_r.close):
+        closers = [self._selector.close, self._sock.close, self._wake_r.close]
+        closers += [sock.close for sock in self._by_sender.values()]
+        for closer in closers:
             with contextlib.suppress(OSError, ValueError, KeyError):
                 closer()
         self._wake_w.close()

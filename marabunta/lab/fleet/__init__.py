@@ -1,1 +1,1 @@
-"""The fleet: deploy, start, stop and collect a real swarm over ssh (lab side)."""
+"""The lab side of a real swarm: inventory, deploy, synchronous start/stop, status, collection."""

@@ -10,40 +10,67 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from marabunta import defaults
+
+#: the default k: the paper's all-to-all for 11 robots, and a ring of 10 for big swarms
+#: (all-to-all among hundreds would make every robot handle hundreds of frames a tick)
+DEFAULT_MAX_K = 10
+
 if TYPE_CHECKING:
     from marabunta.lab.swarm.launcher import SwarmSpec
 
 
-SPEEDUP = {"udp": 10.0, "xbee": 2.0}
+SPEEDUP = {"udp": defaults.SWARM_SPEEDUP, "xbee": 2.0}
 """Default time acceleration per comms backend."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "swarm",
-        help="run a mock swarm of robot processes over loopback UDP or emulated XBee radios",
-        description="Start N robot processes (robot 0 leads), then print the collective response.",
+        help="run a mock swarm of robots over loopback UDP or emulated XBee radios",
+        description="Run N robots (robot 0 leads), several per worker process (one per core) "
+        "on the robot runtime's own code, then print the collective response.",
     )
-    s.add_argument("--robots", type=int, default=11, metavar="N", help="robots incl. the leader")
+    s.add_argument(
+        "--robots",
+        type=int,
+        default=defaults.SWARM_SIZE,
+        metavar="N",
+        help="robots incl. the leader",
+    )
     s.add_argument(
         "--k",
         type=int,
         nargs="+",
         default=None,
-        help="ring neighbours (default: the largest even k, all-to-all for odd N; k = N-1 is all)",
+        help="ring neighbours (default: the largest even k up to 10: all-to-all for the "
+        "paper's 11 robots; k = N-1 is all)",
     )
     s.add_argument(
         "--frequency",
         type=float,
         nargs="+",
-        default=[0.04],
+        default=[defaults.FREQUENCY],
         metavar="HZ",
         help="leader frequency; several k and frequencies run the whole grid",
     )
     s.add_argument(
-        "--periods", type=float, default=4.0, metavar="P", help="leader periods measured"
+        "--periods",
+        type=float,
+        default=defaults.PERIODS,
+        metavar="P",
+        help="leader periods measured",
     )
-    s.add_argument("--settle", type=float, default=20.0, metavar="S", help="s run before measuring")
+    s.add_argument(
+        "--settle", type=float, default=defaults.SETTLE, metavar="S", help="s run before measuring"
+    )
+    s.add_argument(
+        "--period",
+        type=float,
+        default=defaults.PERIOD,
+        metavar="DT",
+        help="control period ΔT of every robot (s)",
+    )
     s.add_argument(
         "--speedup",
         type=float,
@@ -53,6 +80,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "~0.5 ms of CPU per frame)",
     )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="W",
+        help="worker processes sharing the robots (default: one per core; "
+        "0: one `marabunta run` process per robot)",
+    )
     s.add_argument(
         "--body",
         choices=["sim", "ebot"],
@@ -117,7 +152,9 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         periods=args.periods,
         settle=args.settle,
         speedup=args.speedup if args.speedup is not None else SPEEDUP[args.comms],
+        period=args.period,
         seed=args.seed,
+        workers=args.workers,
         body=args.body,
         backend=args.comms,
         radio=_radio_settings(args),
@@ -176,6 +213,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         "frequency_hz": spec.frequency,
         "periods": spec.periods,
         "speedup": spec.speedup,
+        "period": spec.period,
         **resp.to_json(),
         "receive": _receive_summary(run),
         "logs": str(swarm.log_dir),
@@ -187,7 +225,7 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
 
 def cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
-    ks = args.k or [max(2, (args.robots - 1) // 2 * 2)]
+    ks = args.k or [max(2, min(DEFAULT_MAX_K, (args.robots - 1) // 2 * 2))]
     grid = [(k, f) for f in args.frequency for k in ks]
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
