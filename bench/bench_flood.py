@@ -77,7 +77,7 @@ def robot_config(rid: int, ports: list[int], extra_udp: dict) -> dict:
             "settings": {"mode": "unicast", "port": ports[rid], "peers": peers, **extra_udp},
         },
         "body": {"backend": "sim", "settings": {"seed": rid}},
-        "log": {"dir": "logs", "rx": "all"},
+        "log": {"dir": "logs", "rx": "all", "rx_records": "frames"},
     }
 
 

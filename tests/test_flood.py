@@ -22,6 +22,7 @@ from typing import Any
 from conftest import base_config
 
 from marabunta.comms.codec import REASONS
+from marabunta.errors import LogFormatError
 from marabunta.logs.jsonl import read_records
 
 RATE = 4000
@@ -105,7 +106,10 @@ def wait_for(what: str, predicate, timeout: float = 60.0) -> None:
 
 
 def records(path: Path) -> list[dict[str, Any]]:
-    return list(read_records(path)) if path.exists() else []
+    try:  # the log, whether still open or closed as a (compressed) segment
+        return list(read_records(path))
+    except LogFormatError:  # not written yet
+        return []
 
 
 def stop(procs: list[subprocess.Popen]) -> list[str]:
