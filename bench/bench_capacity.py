@@ -37,10 +37,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from marabunta.logs.segments import find_logs
 
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
 from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 
 P99_LIMIT_MS = 10.0
 OVERRUN_LIMIT = 0.001

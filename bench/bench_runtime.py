@@ -25,10 +25,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from marabunta.logs.segments import find_logs
 
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
 from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 
 
 def startup(tmp: Path, repeats: int = 3) -> list[float]:

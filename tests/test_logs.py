@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import base_config, run_cli
-from marabunta.logs.records import RxLog, tick_line
-from marabunta.logs.segments import SegmentPolicy, find_logs
 
 from marabunta.errors import LogFormatError, LogWriteError
 from marabunta.lab.analysis.clocks import min_delays
 from marabunta.logs import segments
 from marabunta.logs.jsonl import JsonlWriter, read_records, wait_for_compression
+from marabunta.logs.records import RxLog, tick_line
+from marabunta.logs.segments import SegmentPolicy, find_logs
 
 KiB = 1024
 

@@ -24,12 +24,12 @@ from typing import Any
 import pytest
 import yaml
 from conftest import base_config, run_cli
-from marabunta.logs.segments import find_logs
 
 from marabunta import config
 from marabunta.comms import keys
 from marabunta.errors import EXIT_RETRY, EXIT_USER
 from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 
 
 @pytest.fixture
