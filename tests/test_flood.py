@@ -22,7 +22,7 @@ from typing import Any
 from conftest import base_config
 
 from marabunta.comms.codec import REASONS
-from marabunta.logs.jsonl import read_records
+from marabunta.logs.jsonl import log_exists, read_records
 
 RATE = 4000
 SECONDS = 3.0
@@ -105,7 +105,7 @@ def wait_for(what: str, predicate, timeout: float = 60.0) -> None:
 
 
 def records(path: Path) -> list[dict[str, Any]]:
-    return list(read_records(path)) if path.exists() else []
+    return list(read_records(path)) if log_exists(path) else []
 
 
 def stop(procs: list[subprocess.Popen]) -> list[str]:

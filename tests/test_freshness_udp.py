@@ -28,7 +28,7 @@ from marabunta.body import open_body
 from marabunta.comms import keys
 from marabunta.comms.codec import StateSender
 from marabunta.comms.udp import UdpBus, UdpOptions
-from marabunta.logs.jsonl import read_records
+from marabunta.logs.jsonl import log_exists, read_records
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.robot import RobotRuntime
 
@@ -54,7 +54,7 @@ class Robot:
             swarm={"size": 3, "key_file": "swarm.key"},
             network={"kind": "all", "ttl": ttl, "clock_window": WINDOW},
             comms={"backend": "udp", "settings": {"group": net.group, "port": net.port}},
-            log={"dir": "logs", "rx": "all"},
+            log={"dir": "logs", "rx": "all", "rx_records": "frames"},  # every frame's record
         )
         cfg = config.from_mapping(data, source=f"{name}.yaml", base_dir=net.tmp)
         self.name = name
@@ -79,7 +79,7 @@ class Robot:
             assert not self.thread.is_alive(), f"{self.name} did not stop"
 
     def records(self) -> list[dict[str, Any]]:
-        return list(read_records(self.path)) if self.path.exists() else []
+        return list(read_records(self.path)) if log_exists(self.path) else []
 
     def events(self, name: str) -> list[dict[str, Any]]:
         return [r for r in self.records() if r.get("event") == name]

@@ -19,13 +19,25 @@ def radio_report(swarm) -> dict:
     return json.loads((swarm.log_dir / "radio.json").read_text())
 
 
+def heard(records) -> dict[int, tuple[int, int, int]]:
+    """Per sender: (first seq, last seq, frames received), from per-frame ``rx`` records or
+    their ``rxs`` summaries (docs/log-format.md; the decoder never accepts a seq twice)."""
+    out: dict[int, tuple[int, int, int]] = {}
+    for r in records:
+        if r["type"] not in ("rx", "rxs"):
+            continue
+        lo, hi, n = (r["seq"], r["seq"], 1) if r["type"] == "rx" else (r["seq0"], r["seq1"], r["n"])
+        if r["from"] in out:
+            lo0, hi0, n0 = out[r["from"]]
+            lo, hi, n = min(lo, lo0), max(hi, hi0), n + n0
+        out[r["from"]] = (lo, hi, n)
+    return out
+
+
 def sequence_gaps(swarm, rid: int) -> dict[int, int]:
     """Frames missing from each sender between the first and the last heard by ``rid``."""
-    seqs = collections.defaultdict(set)
-    for r in read_records(swarm.log_dir / f"robot-{rid}.jsonl"):
-        if r["type"] == "rx":
-            seqs[r["from"]].add(r["seq"])
-    return {s: max(got) - min(got) + 1 - len(got) for s, got in seqs.items()}
+    got = heard(read_records(swarm.log_dir / f"robot-{rid}.jsonl"))
+    return {s: hi - lo + 1 - n for s, (lo, hi, n) in got.items()}
 
 
 def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: Path) -> None:
@@ -92,15 +104,12 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
         footer = records[-1]
         assert footer["type"] == "footer" and footer["stop_reason"] == "duration reached"
         dropped += footer["bus"]["tx_dropped"]
-        seqs = collections.defaultdict(set)
-        for r in records:
-            if r["type"] == "rx":
-                seqs[r["from"]].add(r["seq"])
-        assert sorted(seqs) == sorted(set(robots) - {rid})
-        for sender, got in seqs.items():
-            span = max(got) - min(got) + 1
+        got = heard(records)
+        assert sorted(got) == sorted(set(robots) - {rid})
+        for sender, (lo, hi, n) in got.items():
+            span = hi - lo + 1
             expected[sender] += span
-            missing[sender] += span - len(got)
+            missing[sender] += span - n
     for sender in robots:
         # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent
         assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)

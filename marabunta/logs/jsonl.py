@@ -220,6 +220,12 @@ def segments_of(base: Path) -> list[tuple[int, Path]]:
     return segments.closed_segments(base)
 
 
+def log_exists(path: str | Path) -> bool:
+    """Whether the log ``path`` has any file yet (its current segment or a closed one)."""
+    p = Path(path)
+    return p.exists() or bool(segments.closed_segments(p))
+
+
 def wait_for_compression() -> None:
     """Block until this process's closed segments are compressed (end of a run)."""
     COMPRESSOR.wait()
