@@ -288,8 +288,9 @@ class RobotRuntime:
             {
                 "type": "event",
                 "event": name,
-                "t_mono": t_mono,
-                "t_wall": self.clock.wall(),
+                # to the tick records' resolution (1 µs), so that times compare across them
+                "t_mono": round(t_mono, 6),
+                "t_wall": round(self.clock.wall(), 6),
                 **fields,
             }
         )
