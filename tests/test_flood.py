@@ -22,8 +22,7 @@ from typing import Any
 from conftest import base_config
 
 from marabunta.comms.codec import REASONS
-from marabunta.errors import LogFormatError
-from marabunta.logs.jsonl import read_records
+from marabunta.logs.jsonl import log_exists, read_records
 
 RATE = 4000
 SECONDS = 3.0
@@ -106,10 +105,7 @@ def wait_for(what: str, predicate, timeout: float = 60.0) -> None:
 
 
 def records(path: Path) -> list[dict[str, Any]]:
-    try:  # the log, whether still open or closed as a (compressed) segment
-        return list(read_records(path))
-    except LogFormatError:  # not written yet
-        return []
+    return list(read_records(path)) if log_exists(path) else []
 
 
 def stop(procs: list[subprocess.Popen]) -> list[str]:
