@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import random
@@ -64,6 +65,20 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+def _log_settings() -> dict:
+    """One rx record per frame (the share of real frames received is counted from them),
+    on code that can summarise them (log.rx_records) and on code that cannot (before)."""
+    from marabunta import config
+
+    settings = {"dir": "logs", "rx": "all"}
+    if "rx_records" in {f.name for f in dataclasses.fields(config.LogSection)}:
+        settings["rx_records"] = "frames"
+    return settings
+
+
+LOG_SETTINGS = _log_settings()
+
+
 def robot_config(rid: int, ports: list[int], extra_udp: dict) -> dict:
     peers = [f"127.0.0.1:{p}" for p in ports]
     return {
@@ -77,7 +92,7 @@ def robot_config(rid: int, ports: list[int], extra_udp: dict) -> dict:
             "settings": {"mode": "unicast", "port": ports[rid], "peers": peers, **extra_udp},
         },
         "body": {"backend": "sim", "settings": {"seed": rid}},
-        "log": {"dir": "logs", "rx": "all", "rx_records": "frames"},
+        "log": LOG_SETTINGS,
     }
 
 
