@@ -298,8 +298,10 @@ def test_runtime_logs_rotate_with_the_configured_policy(write_config, tmp_path: 
                    "--speedup", "20")  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     folder = tmp_path / "logs" / "rot"
-    names = sorted(p.name for p in folder.iterdir())
+    # the log's segments; beside them the run's sha256 manifest (docs/log-format.md)
+    names = sorted(p.name for p in folder.iterdir() if not p.name.endswith(".manifest.json"))
     assert len(names) >= 2 and all(n.endswith(".jsonl.gz") for n in names), names
+    assert (folder / "robot-1.manifest.json").exists()
     recs = list(read_records(folder / "robot-1.jsonl"))
     ticks = [r["n"] for r in recs if r["type"] == "tick"]
     assert ticks == list(range(len(ticks))) and recs[-1]["type"] == "footer"
