@@ -59,11 +59,15 @@ class ProbedPlant(BodyPlant):
         self.delays: list[float] = []
 
     def measure(self) -> tuple[float, float]:
+        t, y = super().measure()
+        # Read the receipt time only once the next sample is in: by then the firmware
+        # has read the command that answered the previous one (reading it before
+        # waiting raced the firmware's thread, and on a busy machine lost every delay).
+        # The only command sent since that sample is the one answering it.
         if self.t_sample is not None:
             rx = self.bot.firmware().last_wheels_rx
             if rx is not None and rx >= self.t_sample:
                 self.delays.append(rx - self.t_sample)
-        t, y = super().measure()
         self.t_sample = t
         return t, y
 
@@ -73,6 +77,7 @@ def relay(rig) -> tuple[RelayResult, float]:
     bot, body = rig
     plant = ProbedPlant(body, bot)
     result = relay_experiment(plant, RelaySettings(amplitude=1.2, cycles=10))
+    assert len(plant.delays) >= 50, f"only {len(plant.delays)} link delays measured"
     # t_ms is whole milliseconds (truncated): the sample's instant is up to 1 ms later
     eps = float(np.median(plant.delays)) - 0.0005
     return result, eps
