@@ -290,8 +290,12 @@ def test_fixed_rate_loop_does_not_drift(write_config) -> None:
     period = 0.02
     rt = _drift_runtime(write_config, Clock(), period)
     summary = rt.run(duration=1.0)
-    ticks = [r for r in read_records(summary.log_path) if r["type"] == "tick"]
+    recs = list(read_records(summary.log_path))
+    ticks = [r for r in recs if r["type"] == "tick"]
     t0 = ticks[0]["t_mono"] - ticks[0]["late"]
+    # the first tick's own deadline: the first one of the run, unless a busy machine made
+    # the loop miss it (the run starts at the header's time, to within a few µs)
+    first = round((t0 - recs[0]["t_mono"]) / period)
     slots = [(r["t_mono"] - r["late"] - t0) / period for r in ticks]
     for j in slots:
         # on the grid to the log's 1 µs resolution (three rounded times), where a drifting
@@ -300,7 +304,7 @@ def test_fixed_rate_loop_does_not_drift(write_config) -> None:
     slots_i = [round(j) for j in slots]
     assert slots_i == sorted(set(slots_i))  # each deadline at most once, in order
     # every deadline of the 1 s run was either ticked or counted as an overrun
-    assert len(ticks) + summary.overruns == slots_i[-1] + 1 == 51  # deadlines 0 s .. 1 s
+    assert len(ticks) + summary.overruns == first + slots_i[-1] + 1 == 51  # deadlines 0 .. 1 s
     assert rt.bus.closed
 
 

@@ -22,6 +22,7 @@ Waiting goes through the clock (:meth:`Clock.sleep`), so tests on a
 
 from __future__ import annotations
 
+import gc
 import heapq
 import logging
 import os
@@ -32,6 +33,9 @@ from typing import Any, Protocol
 from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
+
+#: longest single wait (clock seconds): the loop looks at stop requests this often
+MAX_SLEEP = 0.1
 
 
 class Schedulable(Protocol):
@@ -72,7 +76,9 @@ class Scheduler:
         """Run every robot until each one's duration or stop request; their summaries.
 
         The heap holds each robot's next wake-up: its deadline, or an earlier read
-        it asked for (:meth:`RobotRuntime.wake`).
+        it asked for (:meth:`RobotRuntime.wake`).  Call it before a shared origin in
+        the future: every robot's header is written and the garbage settled before
+        the first deadline, not in the first ticks' time.
         """
         robots = [rt for rt, _d, _s in self._robots]
         heap: list[tuple[float, int]] = []
@@ -89,30 +95,37 @@ class Scheduler:
             done[i] = robots[i].finish(process)
 
         cpu0 = time.process_time()
+        settle_garbage()  # before the first deadline is laid out
         try:
             for i, (rt, duration, start) in enumerate(self._robots):
                 heapq.heappush(heap, (rt.begin(duration, start), i))
                 started.append(i)
             cpu0 = time.process_time()  # the loop's CPU, without the one-off headers
             clock = self.clock
+            ended: list[int] = []  # finished after the last tick: a footer is slow
             while heap:
                 when, i = heap[0]
                 rt = robots[i]
                 if rt.stopping:
                     heapq.heappop(heap)
-                    finish(i)
+                    ended.append(i)
                     continue
                 wait = when - clock.monotonic()
                 if wait > 1e-9:  # (a float step of an injected clock is not worth a wait)
-                    clock.sleep(wait)
+                    # in steps, so that a stop asked for before a distant origin is seen
+                    clock.sleep(min(wait, MAX_SLEEP))
                     continue
                 heapq.heappop(heap)
                 if when < rt.deadline - 1e-9:  # a read between ticks
                     rt.read()
                 elif rt.due() is None:
-                    finish(i)
+                    ended.append(i)
                     continue
                 heapq.heappush(heap, (rt.wake(), i))
+            # Robots sharing a process end at their own phases; writing one's footer,
+            # manifest and last segment while others still tick would make them late.
+            for i in ended:
+                finish(i)
         finally:
             for i in started:
                 if i not in done:
@@ -121,6 +134,20 @@ class Scheduler:
                     except Exception:  # keep shutting the others down; the first error wins
                         log.exception("shutting down a robot after an error failed")
         return [done[i] for i in range(len(robots)) if i in done]
+
+
+def settle_garbage() -> None:
+    """Collect once and freeze what survives, just before the loop starts.
+
+    Everything allocated while opening the robots (configs, modules, sockets, log
+    writers) lives as long as the process.  Left in the collector's oldest
+    generation, every full collection walks it again: measured in a worker hosting
+    250 robots, 40-105 ms pauses every few seconds, each one a late tick for every
+    robot due meanwhile.  Frozen, a full collection sees only what the loop itself
+    allocated (2-5 ms).
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def peak_rss_kb() -> int:
@@ -140,4 +167,4 @@ def peak_rss_kb() -> int:
     return 0
 
 
-__all__ = ["Schedulable", "Scheduler", "peak_rss_kb"]
+__all__ = ["Schedulable", "Scheduler", "peak_rss_kb", "settle_garbage"]

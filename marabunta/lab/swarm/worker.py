@@ -89,9 +89,7 @@ def run_worker(
         late = time.time() - start_at
         if late > 0:
             log.warning("robots opened %.3f s after the origin; they join the schedule late", late)
-        while (remaining := start_at - time.time()) > 0 and not any(rt.stopping for rt in runtimes):
-            time.sleep(min(0.05, remaining))
-    try:
+    try:  # (the scheduler writes the headers, then waits for the origin)
         scheduler.run()
     finally:
         wait_for_compression()
