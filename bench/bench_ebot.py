@@ -36,6 +36,7 @@ from marabunta.body.ebot.driver import DriverConfig, EbotDriver
 from marabunta.comms import keys
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
 from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 from marabunta.runtime.clock import Clock
 
 EMULATOR = [sys.executable, "-m", "marabunta.lab.swarm.ebot_firmware"]
@@ -158,7 +159,7 @@ def swarm_run(tmp: Path, robots: int, seconds: float, body: str) -> dict[str, fl
     late: list[float] = []
     cpu_per_tick: list[float] = []
     overruns = drops = 0
-    for f in sorted(swarm.log_dir.glob("robot-*.jsonl")):
+    for f in find_logs(swarm.log_dir):
         recs = list(read_records(f))
         late.extend(r["late"] for r in recs if r["type"] == "tick")
         foot = recs[-1]
