@@ -103,6 +103,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from marabunta.runtime.clock import Clock
     from marabunta.runtime.notify import Notifier
     from marabunta.runtime.robot import open_runtime
+    from marabunta.runtime.scheduler import settle_garbage
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -131,6 +132,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     if start_at is not None:
+        # the one-off garbage collection now, not in the first ticks' time (the
+        # scheduler's own, after the origin, then finds nothing left to do)
+        settle_garbage()
         while not runtime.stopping and (remaining := start_at - time.time()) > 0:
             notifier.watchdog()
             time.sleep(min(0.05, remaining))
