@@ -21,8 +21,10 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def slow_all_to_all(tmp_path_factory):
     out = tmp_path_factory.mktemp("slow")
+    # x10, as the main job: at x20 a worker starved for 75 ms (two CPU hogs on a slow
+    # host) outlived the TTL in robot time, and its five robots lost their neighbours
     spec = SwarmSpec(
-        out=out, robots=11, k=10, frequency=0.01, periods=1, settle=10, speedup=20, workers=2
+        out=out, robots=11, k=10, frequency=0.01, periods=1, settle=10, speedup=10, workers=2
     )
     return run_swarm(spec)
 

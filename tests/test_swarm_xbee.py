@@ -74,10 +74,12 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
             assert bus["rx_bad_frames"] == 0 and bus["tx_failed"] == 0
             assert bus["tx_confirmed"] > 0.9 * bus["sent"]
             # every frame missing at a receiver is one its sender did not send, or one the
-            # receiver's decoder refused as a replay (a callback later than RELEASE_HOLD)
+            # receiver's decoder refused as late: a replay (a callback later than
+            # RELEASE_HOLD) or outside the clock window (a frame delayed more than 1 s of
+            # swarm time, 0.67 s real at x1.5: seen with two CPU hogs on a slow host)
             gaps = sequence_gaps(swarm, rid)
             assert sorted(gaps) == sorted(set(run.tracks) - {rid})
-            late = tr.footer["decoder"]["replay"]
+            late = tr.footer["decoder"]["replay"] + tr.footer["decoder"]["clock_skew"]
             assert all(gaps[s] <= unsent[s] + late for s in gaps), (gaps, unsent, late)
     slow, fast = runs["slow"][2], runs["fast"][2]
     print(f"H2/N over xbee: slow {slow.H2_over_N:.3f}, fast {fast.H2_over_N:.3f}")
