@@ -17,6 +17,41 @@ from marabunta.comms import keys
 # real sshd processes on loopback standing in for the robots' computers
 pytest_plugins = ["robot_install", "sshd_robots"]
 
+#: The suite runs on two xdist workers (README: ``-n 2 --dist loadgroup``).  Each module is
+#: one group, so its module-scoped fixtures (swarm runs, emulators) are built once; the
+#: modules that install marabunta as on a robot share one group, so their session fixtures
+#: (the wheel, the wheelhouse in the user's cache) are built once and never raced.
+SHARED_GROUPS = {"test_deploy": "robot-install", "test_fleet": "robot-install"}
+#: Modules handed out first, longest first (seconds measured on 2 cores, idle): a long module
+#: started last would leave one worker idle while the other finishes it.  Only an order.
+LONGEST_FIRST = [
+    "test_deploy", "test_fleet",  # 114 s together (one group)
+    "test_tune_emulator",  # 93
+    "test_swarm_xbee",  # 80
+    "test_compare",  # 72
+    "test_localiser_emulator",  # 62
+    "test_swarm",  # 61
+    "test_swarm_ebot",  # 49
+    "test_comms_xbee",  # 35
+    "test_ebot_body",  # 28
+    "test_ebot_driver",  # 20
+    "test_tune_cli",  # 20
+    "test_hostile_config",  # 20
+]  # fmt: skip
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Group the tests by module for xdist and start the longest modules first."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+
+    def module(item: pytest.Item) -> str:
+        return item.module.__name__ if getattr(item, "module", None) else item.nodeid
+
+    for item in items:
+        name = module(item)
+        item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
+    items.sort(key=lambda item: rank.get(module(item), len(rank)))  # stable: file order kept
+
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:
     """A valid follower config mapping on the virtual backend; ``over`` replaces sections."""
