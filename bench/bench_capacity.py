@@ -11,7 +11,9 @@ For each size it prints, from the robots' own logs:
   robots it hosts.  Beside it, today's figure: the largest ``ru_maxrss``, which Linux
   carries over from the parent across fork and exec, so it is the launcher's memory;
 * log bytes per robot-second: every log file of the run, after compression;
-* the 1-minute load average, sampled every second during the run (mean and max).
+* the 1-minute load average, sampled every second during the run (mean and max), and the
+  machine's busy share of CPU time over the run (/proc/stat): the load average lags, so a
+  run after a heavy one shows some of its load;
 
 A size is sustained when its p99 lateness is under 10 ms and under 0.1 % of its
 deadlines overran.  The capacity is the largest size such that it and every smaller
@@ -65,6 +67,13 @@ class LoadSampler(threading.Thread):
         return float(np.mean(s)), float(max(s))
 
 
+def cpu_times() -> tuple[int, int]:
+    """(busy, total) jiffies of the whole machine from /proc/stat (idle and iowait not busy)."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    return sum(v) - v[3] - v[4], sum(v)
+
+
 #: how the mock swarm ran before: every frame decoded and logged, one JSON line each
 TODAY_LOGS = {"rx": "all", "rx_records": "frames", "compress": False}
 
@@ -93,10 +102,13 @@ def run_size(
     swarm.prepare()
     load0 = os.getloadavg()[0]
     sampler = LoadSampler()
+    busy0 = busy1 = (0, 0)
     try:
         swarm.start(ready_timeout=600)
+        busy0 = cpu_times()
         sampler.start()
         swarm.wait()
+        busy1 = cpu_times()
     except BaseException:
         swarm.terminate()
         raise
@@ -135,12 +147,15 @@ def run_size(
         "load_before": load0,
         "load_mean": load_mean,
         "load_max": load_max,
+        # the 1-minute load average lags (a previous run's load shows in the next one):
+        # the machine's busy share during this run is the direct figure
+        "cpu_busy": (busy1[0] - busy0[0]) / max(1, busy1[1] - busy0[1]),
     }
 
 
 HEAD = (
     "robots procs   ticks  p50 ms  p99 ms  max ms  overruns (frac)   CPU µs/tick  "
-    "MB/robot (VmHWM; per process)  [ru_maxrss MB]  log B/robot-s  load mean/max"
+    "MB/robot (VmHWM; per process)  [ru_maxrss MB]  log B/robot-s  load mean/max  CPU busy"
 )
 
 
@@ -151,7 +166,7 @@ def row(r: dict[str, float], verdict: str) -> str:
         f" {r['cpu_us_per_tick']:>11.1f}  {r['mem_mb_per_robot']:>12.2f}"
         f" ({r['mem_mb_per_process']:>6.1f} MB)   "
         f"[{r['maxrss_mb']:>12.1f}]  {r['log_bytes_per_robot_s']:>13.0f}  "
-        f"{r['load_mean']:.2f}/{r['load_max']:.2f}  {verdict}"
+        f"{r['load_mean']:.2f}/{r['load_max']:.2f}  {r['cpu_busy']:>6.0%}  {verdict}"
     )
 
 

@@ -96,3 +96,22 @@ def test_options_are_validated() -> None:
         schema.build(SimOptions, {"time_constant": 0})
     with pytest.raises(schema.Invalid, match="unknown key"):
         schema.build(SimOptions, {"mass": 3})
+
+
+def test_motors_off_before_the_first_command_and_after_stop() -> None:
+    """With wheel noise on, a robot that was never commanded (or was stopped) stays exactly
+    where it is, however long it waits: its motors are off.  Commanded, it moves."""
+    clock = ManualClock()
+    body = SimBody(1, SimOptions(x=1.0, y=2.0, heading=30.0, wheel_noise=0.01), clock.monotonic)
+    clock.advance(60.0)
+    p = body.pose()
+    assert (p.x, p.y, p.heading) == (1.0, 2.0, math.radians(30.0))
+    assert body.stats["substeps"] == 0
+    body.command(math.radians(30.0), 0.1)
+    clock.advance(1.0)
+    moved = body.pose()
+    assert math.hypot(moved.x - 1.0, moved.y - 2.0) == pytest.approx(0.1, rel=0.05)
+    assert body.stats["substeps"] == 100
+    body.stop()
+    clock.advance(60.0)
+    assert body.pose() == moved

@@ -126,8 +126,8 @@ def ticks_of(rt: RobotRuntime) -> list[dict]:
 
 def test_each_robot_keeps_its_own_deadline_grid(tmp_path: Path) -> None:
     """Seven robots in one scheduler on a manual clock: robot i ticks exactly at
-    t0 + frac(i·φ)·ΔT + n·ΔT (the golden-ratio phase), never late, as many times as one
-    robot run alone by ``run()`` over the same span."""
+    t0 + round(50·frac(i·φ))·ΔT/50 + n·ΔT (the golden-ratio phase on a grid of 50 slots per
+    period), never late, as many times as one robot run alone by ``run()`` over the same span."""
     clock = ManualClock(start=5.0)
     rts = lockstep_robots(tmp_path / "many", clock, 7)
     sched = Scheduler(clock)
@@ -136,7 +136,7 @@ def test_each_robot_keeps_its_own_deadline_grid(tmp_path: Path) -> None:
     summaries = sched.run()
     assert [s.stop_reason for s in summaries] == ["duration reached"] * 7
     for rid, rt in enumerate(rts):
-        offset = (rid * GOLDEN) % 1.0 * 0.1
+        offset = round(50 * ((rid * GOLDEN) % 1.0)) % 50 * 0.1 / 50
         times = [r["t_mono"] for r in ticks_of(rt)]
         assert times == pytest.approx([5.0 + offset + j * 0.1 for j in range(len(times))], abs=1e-6)
         assert all(r["late"] == 0.0 for r in ticks_of(rt))
@@ -174,7 +174,7 @@ def test_a_stall_makes_each_robot_late_by_its_own_measure(tmp_path: Path) -> Non
     (t_s,) = t_stall
     woke = t_s + stall
     for rid, rt in enumerate(rts):
-        offset = (rid * GOLDEN) % 1.0 * period
+        offset = round(50 * ((rid * GOLDEN) % 1.0)) % 50 * period / 50  # 50 phase slots
         grid = [offset + j * period for j in range(25)]
         # the first deadline of this robot after the stall began
         nxt = min(d for d in grid if d > t_s + 1e-9)

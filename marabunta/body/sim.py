@@ -10,6 +10,7 @@ Model, integrated lazily in fixed sub-steps up to the injected clock's "now":
 - kinematics θ' = (v_R − v_L)/L, x' = ½(v_R + v_L) cos θ, y' = ½(v_R + v_L) sin θ.
 
 The pose estimate is the true pose plus optional seeded heading measurement noise.
+Before the first command and after ``stop()`` the motors are off: the robot stands still.
 """
 
 from __future__ import annotations
@@ -97,6 +98,9 @@ class SimBody(Body):
         self.target_speed = 0.0
         self.t0 = clock()
         self.steps = 0  # sub-steps integrated since t0 (integer: no drift from summing dt)
+        # motors off until the first command and after stop(): the robot stands still
+        # (no wheel noise either), and the time at rest costs no sub-steps
+        self.driven = False
         self.stats = {"substeps": 0, "saturated": 0}
         self._noise: list[tuple[float, float]] = []
 
@@ -112,6 +116,9 @@ class SimBody(Body):
         o = self.options
         due = math.floor((now - self.t0) / o.substep + 1e-9)
         if self.steps >= due:
+            return
+        if not self.driven:
+            self.steps = due
             return
         # locals: this loop is the body's whole per-tick cost
         dt, tau, base, v_max = o.substep, o.time_constant, o.wheel_base, o.max_wheel_speed
@@ -155,6 +162,7 @@ class SimBody(Body):
         self._advance(self.clock())
         self.target_heading = heading
         self.target_speed = speed
+        self.driven = True
 
     def stop(self) -> None:
         if self._closed:
@@ -162,4 +170,5 @@ class SimBody(Body):
         self._advance(self.clock())
         self.target_speed = 0.0
         self.target_heading = self.theta
+        self.driven = False
         log.debug("robot %d body stopped at %s", self.robot_id, self.pose())

@@ -97,6 +97,17 @@ CHECK_EVERY = 32
 """Frames read between two looks at the clock while draining."""
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
+PHASE_SLOTS = 50
+"""Tick phases are multiples of ΔT / PHASE_SLOTS (2 ms at ΔT = 0.1 s).  Robots of one
+process whose phases share a slot tick back to back after one wake-up: every sleep
+costs ~30 µs of CPU and overshoots ~0.1 ms on a VM, which at 2,500 distinct deadlines a
+second (250 robots in a worker) was a quarter of the worker's time.  Eleven robots
+still get eleven slots (their golden-ratio phases are ≥ 0.056 ΔT apart)."""
+
+
+def phase_offset(robot_id: int, period: float) -> float:
+    """The tick phase (s after the origin, in [0, ΔT)) of robot ``robot_id``."""
+    return round((robot_id * GOLDEN) % 1.0 * PHASE_SLOTS) % PHASE_SLOTS / PHASE_SLOTS * period
 
 
 def make_behaviour(cfg: RobotConfig) -> Behaviour:
@@ -335,7 +346,12 @@ class RobotRuntime:
         ``cpu`` seconds of this thread's CPU time are spent; return how many."""
         mono, cpu_time = self.clock.monotonic, time.thread_time
         start, cpu_end = mono(), cpu_time() + cpu
-        queue = self.bus.rx_queue()
+        # The queue's fill costs system calls (one per socket): measured before the read
+        # only while the reads are adapting to a flood; otherwise at the first check of the
+        # clock (CHECK_EVERY frames: a flood's first read) and never in a calm read, which
+        # empties a queue far too short to drop frames.
+        flooded = self._gap < self.period or self._backlog
+        queue = self.bus.rx_queue() if flooded else None
         recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
         ids = self._accept_ids
         n = 0
@@ -356,14 +372,20 @@ class RobotRuntime:
                 if msg is not None:
                     accept(msg)
             n += 1
-            if n % CHECK_EVERY == 0 and (mono() >= until or cpu_time() >= cpu_end):
-                self.rx_stats["cut_short"] += 1
-                self._backlog = True
-                break
+            if n % CHECK_EVERY == 0:
+                if queue is None:
+                    queue = self.bus.rx_queue()
+                if mono() >= until or cpu_time() >= cpu_end:
+                    self.rx_stats["cut_short"] += 1
+                    self._backlog = True
+                    break
         self.rx_stats["reads"] += 1
         end = mono()
-        if queue is not None and self._drained_at is not None:
-            self._adapt(queue, start - self._drained_at if measured else 0.0)
+        if self._drained_at is not None:
+            if queue is not None:
+                self._adapt(queue, start - self._drained_at if measured else 0.0)
+            else:  # a calm read: as if the queue had been found empty
+                self._gap = min(self.period, 2.0 * self._gap)
         self._drained_at = end
         return n
 
@@ -481,8 +503,8 @@ class RobotRuntime:
         now = self.clock.monotonic()
         self._t0 = t0 = now if start is None else start
         # Robots sharing an origin tick asynchronously, as in the paper: each at its own
-        # phase (golden-ratio spread of the robot id), never all at the same instant.
-        self._offset = 0.0 if start is None else (self.cfg.robot.id * GOLDEN) % 1.0 * period
+        # phase (golden-ratio spread of the robot id, on a grid of PHASE_SLOTS per period).
+        self._offset = 0.0 if start is None else phase_offset(self.cfg.robot.id, period)
         # a late starter joins the schedule
         self._n = max(0, math.ceil((now - t0 - self._offset) / period))
         self._end = None if duration is None else t0 + duration

@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 #: longest single wait (clock seconds): the loop looks at stop requests this often
 MAX_SLEEP = 0.1
+#: middle-generation collections between two full ones in the loop (CPython's default: 10)
+FULL_COLLECTION_EVERY = 1000
 
 
 class Schedulable(Protocol):
@@ -144,10 +146,16 @@ def settle_garbage() -> None:
     generation, every full collection walks it again: measured in a worker hosting
     250 robots, 40-105 ms pauses every few seconds, each one a late tick for every
     robot due meanwhile.  Frozen, a full collection sees only what the loop itself
-    allocated (2-5 ms).
+    allocated.  Even so, with 250 robots in each of two workers the automatic full
+    collections (about every 5 s) took 1-30 ms each, and found nothing to free: the
+    loop's garbage is acyclic and refcounting frees it.  So they run
+    :data:`FULL_COLLECTION_EVERY` / 10 times less often than CPython's default (young
+    collections unchanged): about once a minute in a 250-robot worker.
     """
     gc.collect()
     gc.freeze()
+    young, middle, _full = gc.get_threshold()
+    gc.set_threshold(young, middle, FULL_COLLECTION_EVERY)
 
 
 def peak_rss_kb() -> int:
@@ -167,4 +175,4 @@ def peak_rss_kb() -> int:
     return 0
 
 
-__all__ = ["Schedulable", "Scheduler", "peak_rss_kb", "settle_garbage"]
+__all__ = ["FULL_COLLECTION_EVERY", "Schedulable", "Scheduler", "peak_rss_kb", "settle_garbage"]
