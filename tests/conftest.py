@@ -40,8 +40,22 @@ LONGEST_FIRST = [
 ]  # fmt: skip
 
 
+#: Modules whose assertions depend on wall-clock timing: robots, radios and firmware
+#: emulated in real time (or a few times faster).  They pass beside two CPU hogs, but not
+#: beside two hogs *and* another test worker (measured: the relay tuning, the 60 s drive
+#: and both eleven-robot radio tests failed then), so the README runs them after the rest,
+#: in one process: ``-m "not realtime"`` on two workers, then ``-m realtime``.
+REALTIME = {
+    "test_clock_drift", "test_comms_xbee", "test_ebot_body", "test_ebot_driver",
+    "test_ebot_firmware", "test_flood", "test_lan", "test_localiser_emulator", "test_notify",
+    "test_scale", "test_service", "test_swarm", "test_swarm_ebot", "test_swarm_xbee",
+    "test_tune_cli", "test_tune_emulator", "test_xbee_emulator",
+}  # fmt: skip
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Group the tests by module for xdist and start the longest modules first."""
+    """Mark the real-time modules, group the tests by module for xdist and start the
+    longest modules first."""
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
 
     def module(item: pytest.Item) -> str:
@@ -50,6 +64,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         name = module(item)
         item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
+        if name in REALTIME:
+            item.add_marker(pytest.mark.realtime)
     items.sort(key=lambda item: rank.get(module(item), len(rank)))  # stable: file order kept
 
 
