@@ -41,10 +41,11 @@ LONGEST_FIRST = [
 
 
 #: Modules whose assertions depend on wall-clock timing: robots, radios and firmware
-#: emulated in real time (or a few times faster).  They pass beside two CPU hogs, but not
-#: beside two hogs *and* another test worker (measured: the relay tuning, the 60 s drive
-#: and both eleven-robot radio tests failed then), so the README runs them after the rest,
-#: in one process: ``-m "not realtime"`` on two workers, then ``-m realtime``.
+#: emulated in real time (or a few times faster).  They form one xdist group, so they run
+#: one after another on one worker, never beside each other (measured with every module
+#: spread over both workers and two CPU hogs: the relay tuning, the 60 s drive and both
+#: eleven-robot radio tests failed); the other worker runs everything else meanwhile.
+#: The group is handed out first: it is the longest (about 9 minutes idle).
 REALTIME = {
     "test_clock_drift", "test_comms_xbee", "test_ebot_body", "test_ebot_driver",
     "test_ebot_firmware", "test_flood", "test_lan", "test_localiser_emulator", "test_notify",
@@ -63,10 +64,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
     for item in items:
         name = module(item)
-        item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
         if name in REALTIME:
             item.add_marker(pytest.mark.realtime)
-    items.sort(key=lambda item: rank.get(module(item), len(rank)))  # stable: file order kept
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+        else:
+            item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
+    # stable: file order kept within a rank
+    items.sort(key=lambda item: (module(item) not in REALTIME, rank.get(module(item), len(rank))))
 
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:

@@ -100,12 +100,13 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
     robots = range(5)
     missing = collections.Counter()
     expected = collections.Counter()
-    dropped = 0
+    dropped = late = 0
     for rid in robots:
         records = list(read_records(log_dir / f"robot-{rid}.jsonl"))
         footer = records[-1]
         assert footer["type"] == "footer" and footer["stop_reason"] == "duration reached"
         dropped += footer["bus"]["tx_dropped"]
+        late += footer["decoder"]["replay"] + footer["decoder"]["clock_skew"]
         got = heard(records)
         assert sorted(got) == sorted(set(robots) - {rid})
         for sender, (lo, hi, n) in got.items():
@@ -116,12 +117,14 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
         # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent
         assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)
     # the gaps are the frames the emulator dropped on the air (it counts them per receiver),
-    # plus any a starved sender dropped from its own queue (missed by all 4 receivers)
+    # plus any a starved sender dropped from its own queue (missed by all 4 receivers),
+    # plus frames that arrived but their receiver's decoder refused as late (as in the
+    # test above; the CI run of 2026-12-20 had 889 gaps for 858 lost and 7 dropped)
     report = json.loads((log_dir / "radio.json").read_text())
     assert report["channel"]["loss"] == 0.2
     lost = sum(m.get("lost", 0) for m in report["modules"].values())
     gaps = sum(missing.values())
-    assert gaps <= lost + 4 * dropped
+    assert gaps <= lost + 4 * dropped + late, (gaps, lost, dropped, late)
     assert lost <= gaps + 2 * 20  # lost before the first or after the last frame heard
 
 
