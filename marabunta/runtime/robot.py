@@ -55,7 +55,7 @@ from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, open_body
 from marabunta.comms import registry
-from marabunta.comms.base import Bus, RxQueue
+from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
     REASONS,
     Decoder,
@@ -382,28 +382,27 @@ class RobotRuntime:
         self.rx_stats["reads"] += 1
         end = mono()
         if self._drained_at is not None:
-            if queue is not None:
-                self._adapt(queue, start - self._drained_at if measured else 0.0)
-            else:  # a calm read: as if the queue had been found empty
-                self._gap = min(self.period, 2.0 * self._gap)
+            # a calm read (queue not probed): as if the queue had been found empty
+            fill, drops = (0.0, self._drops) if queue is None else (queue.fill, queue.drops)
+            self._adapt(fill, drops, start - self._drained_at if measured else 0.0)
         self._drained_at = end
         return n
 
-    def _adapt(self, queue: RxQueue, idle: float) -> None:
+    def _adapt(self, fill: float, drops: int, idle: float) -> None:
         """Choose the gap to the next read from the last one, which found the queue
-        ``queue.fill`` full after ``idle`` s (0: not a measure of the rate).
+        ``fill`` full, with ``drops`` kernel drops so far, after ``idle`` s (0: not a
+        measure of the rate).
 
         The fill rate is fill / idle, so a read finds the queue at most TARGET_FILL
         full if  gap <= TARGET_FILL · idle / fill,  within [MIN_GAP·ΔT, ΔT], growing
         at most 2× per read.  New kernel drops mean the gap was too long: the
         shortest gap.
         """
-        fill = queue.fill
         if fill > self.rx_stats["max_fill"]:
             self.rx_stats["max_fill"] = fill
         low, high = MIN_GAP * self.period, self.period
-        if queue.drops > self._drops:
-            self._drops = queue.drops
+        if drops > self._drops:
+            self._drops = drops
             self._gap = low
             return
         if idle <= 0:
