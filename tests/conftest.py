@@ -62,13 +62,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     def module(item: pytest.Item) -> str:
         return item.module.__name__ if getattr(item, "module", None) else item.nodeid
 
+    grouped = config.pluginmanager.hasplugin("xdist")  # its marker exists only with it
     for item in items:
         name = module(item)
         if name in REALTIME:
             item.add_marker(pytest.mark.realtime)
-            item.add_marker(pytest.mark.xdist_group("realtime"))
-        else:
-            item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
+        if grouped:
+            group = "realtime" if name in REALTIME else SHARED_GROUPS.get(name, name)
+            item.add_marker(pytest.mark.xdist_group(group))
     # stable: file order kept within a rank
     items.sort(key=lambda item: (module(item) not in REALTIME, rank.get(module(item), len(rank))))
 

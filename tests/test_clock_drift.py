@@ -70,7 +70,8 @@ def test_offsets_and_drift_are_recovered_within_one_control_period(
     skew(swarm_logs, tmp_path / "skewed", t_mid)
     skewed = load_run(tmp_path / "skewed", align="none")
     rx = {i: tr.rx for i, tr in skewed.tracks.items()}
-    est = estimate_clock_models(rx, sorted(skewed.tracks), reference=0)
+    frames = {i: tr.rx_frames for i, tr in skewed.tracks.items()}  # an rxs stands for n frames
+    est = estimate_clock_models(rx, sorted(skewed.tracks), reference=0, frames=frames)
     const = estimate_offsets(rx, sorted(skewed.tracks), reference=0)
     worst, worst_const = 0.0, 0.0
     for rid, tr in truth.tracks.items():

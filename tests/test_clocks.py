@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marabunta.lab.analysis.clocks import estimate_offsets
-from marabunta.lab.analysis.experiment import load_run, response
+from marabunta.lab.analysis.clocks import estimate_clock_models, estimate_offsets
+from marabunta.lab.analysis.experiment import load_run, load_track, response
 from marabunta.logs.jsonl import JsonlWriter
 
 F = 0.05
@@ -88,3 +88,54 @@ def test_robots_without_two_way_frames_are_reported() -> None:
     assert est.unresolved == (2,)
     assert est.offsets[1] == pytest.approx((0.01 - 0.03) / 2)
     assert est.offsets[2] == 0.0
+
+
+def test_drift_from_summaries_counts_their_frames(tmp_path: Path) -> None:
+    """``rxs`` summaries are one record for many frames: windows are judged by the frames.
+
+    Each robot writes one summary per sender every 4 s (40 frames at 10 Hz), so a 10 s
+    window holds 2–3 records but ~100 frames.  The drift and offsets injected below are
+    the reference.
+    """
+    a = {0: 0.0, 1: 0.3, 2: -0.2}  # s at t = 100
+    b = {0: 0.0, 1: 4e-3, 2: -3e-3}  # s/s
+
+    def o(rid: int, t: float) -> float:
+        return a[rid] + b[rid] * (t - 100.0)
+
+    rng = np.random.default_rng(7)
+    for rid in a:
+        with JsonlWriter(tmp_path / f"robot-{rid}.jsonl", fsync_interval=0) as w:
+            w.write({"type": "header", "run_id": "s", "robot_id": rid, "role": "follower"})
+            w.write({"type": "tick", "n": 0, "t_wall": 1.7e9 + o(rid, 0.0), "heading": 0.0})
+            for t_start in np.arange(0.0, 200.0, 4.0):
+                for j in a:
+                    if j == rid:
+                        continue
+                    t_arr = t_start + np.arange(40) * 0.1  # true arrival times
+                    d = 0.002 + rng.exponential(0.004, size=40)
+                    k = int(np.argmin(d))  # the summary keeps its frame of least delay
+                    w.write(
+                        {
+                            "type": "rxs",
+                            "from": j,
+                            "n": 40,
+                            "t_sent": 1.7e9 + t_arr[k] - d[k] + o(j, t_arr[k] - d[k]),
+                            "t_wall": 1.7e9 + t_arr[k] + o(rid, t_arr[k]),
+                        }
+                    )
+    tracks = {rid: load_track(tmp_path / f"robot-{rid}.jsonl") for rid in a}
+    assert all(len(tr.rx_frames[j]) == 50 for tr in tracks.values() for j in tr.rx_frames)
+    rx = {i: tr.rx for i, tr in tracks.items()}
+    frames = {i: tr.rx_frames for i, tr in tracks.items()}
+    est = estimate_clock_models(rx, sorted(a), reference=0, frames=frames)
+    assert est.windows >= 3 * 18  # three pairs, ~20 windows each (edges may fall short)
+    for rid in (1, 2):
+        assert est.drift[rid] == pytest.approx(b[rid], abs=2e-4)
+        t_mid = est.t0 - 1.7e9  # offsets are quoted at t0, on the reference clock
+        assert est.offsets[rid] == pytest.approx(o(rid, t_mid), abs=0.01)
+    # counted as one frame per record, every window has too few and no drift is fitted
+    blind = estimate_clock_models(rx, sorted(a), reference=0)
+    assert blind.windows == 0
+    with pytest.raises(ValueError, match=r"frames\[1\]\[0\] has 3 counts for 50 entries"):
+        estimate_clock_models(rx, sorted(a), 0, frames={1: {0: np.ones(3)}})

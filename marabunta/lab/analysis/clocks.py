@@ -147,13 +147,17 @@ def estimate_clock_models(
     reference: int,
     window: float = 10.0,
     min_frames: int = 5,
+    frames: Mapping[int, Mapping[int, np.ndarray]] | None = None,
 ) -> Offsets:
     """Offsets and drifts o_i(t) = a_i + b_i (t − t0) of ``robots`` (module docstring).
 
     ``window``: seconds per minimum (long enough for several frames per pair, short
     enough that drift within it is small); windows with fewer than ``min_frames``
-    frames are skipped.  With fewer than two windows the drift is not identifiable
-    and this falls back to :func:`estimate_offsets`.
+    frames are skipped.  ``frames[i][j]``, if given, says how many frames each entry
+    of ``rx[i][j]`` stands for: a log's ``rxs`` summary is one entry (its frame of
+    least delay) for ``n`` frames, and counting it as one would skip windows that
+    hold hundreds of frames.  With fewer than two windows the drift is not
+    identifiable and this falls back to :func:`estimate_offsets`.
     """
     times = [np.asarray(tw, float) for by in rx.values() for (_ts, tw) in by.values() if len(tw)]
     if not times:
@@ -170,8 +174,14 @@ def estimate_clock_models(
         for j, (t_sent, t_wall) in by_sender.items():
             if i == j or len(t_sent) == 0:
                 continue
+            weights = (frames or {}).get(i, {}).get(j)
+            if weights is not None and len(weights) != len(t_wall):
+                raise ValueError(
+                    f"frames[{i}][{j}] has {len(weights)} counts for {len(t_wall)} entries"
+                )
             counts = np.bincount(
                 np.clip(np.searchsorted(edges, np.asarray(t_wall), side="right") - 1, 0, n_win - 1),
+                weights=weights,
                 minlength=n_win,
             )
             m = windowed_minima(t_sent, t_wall, edges)

@@ -44,6 +44,8 @@ class RobotTrack:
     path: Path | None = None
     #: per sender: (t_sent, t_wall at arrival) of every logged frame, for clock offsets
     rx: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    #: per sender: how many frames each of those entries stands for (an ``rxs`` summary: n)
+    rx_frames: dict[int, np.ndarray] = field(default_factory=dict)
 
     @property
     def span(self) -> tuple[float, float]:
@@ -114,6 +116,7 @@ def load_track(path: str | Path) -> RobotTrack:
     h: list[float] = []
     rx = 0
     rx_times: dict[int, tuple[list[float], list[float]]] = {}
+    rx_n: dict[int, list[int]] = {}
     for rec in read_records(p):
         kind = rec["type"]
         if kind == "tick":
@@ -124,11 +127,13 @@ def load_track(path: str | Path) -> RobotTrack:
             sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
+            rx_n.setdefault(int(rec["from"]), []).append(1)
         elif kind == "rxs":  # a summary: its frame of least delay is all the clocks need
             rx += int(rec["n"])
             sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
+            rx_n.setdefault(int(rec["from"]), []).append(int(rec["n"]))
         elif kind == "header":
             header = rec
         elif kind == "footer":
@@ -149,6 +154,7 @@ def load_track(path: str | Path) -> RobotTrack:
         rx_count=rx,
         path=p,
         rx={j: (np.asarray(a), np.asarray(b)) for j, (a, b) in rx_times.items()},
+        rx_frames={j: np.asarray(n, dtype=float) for j, n in rx_n.items()},
     )
 
 

@@ -150,7 +150,11 @@ def analyse(
     leaders = [i for i, tr in tracks.items() if tr.role == "leader"]
     reference = leaders[0] if leaders else min(tracks)
     an.offsets = estimate_clock_models(
-        {i: tr.rx for i, tr in tracks.items()}, sorted(tracks), reference, window=window
+        {i: tr.rx for i, tr in tracks.items()},
+        sorted(tracks),
+        reference,
+        window=window,
+        frames={i: tr.rx_frames for i, tr in tracks.items()},
     )
     for rid, tr in tracks.items():
         tr.t = an.offsets.to_reference(rid, tr.t)
