@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -101,11 +102,14 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
     missing = collections.Counter()
     expected = collections.Counter()
     dropped = late = 0
+    sent: dict[int, int] = {}
+    spans: list[tuple[int, int]] = []  # (sender, frames of its seq span that a receiver heard)
     for rid in robots:
         records = list(read_records(log_dir / f"robot-{rid}.jsonl"))
         footer = records[-1]
         assert footer["type"] == "footer" and footer["stop_reason"] == "duration reached"
         dropped += footer["bus"]["tx_dropped"]
+        sent[rid] = footer["bus"]["sent"]
         late += footer["decoder"]["replay"] + footer["decoder"]["clock_skew"]
         got = heard(records)
         assert sorted(got) == sorted(set(robots) - {rid})
@@ -113,9 +117,10 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
             span = hi - lo + 1
             expected[sender] += span
             missing[sender] += span - n
+            spans.append((sender, span))
     for sender in robots:
         # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent
-        assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected)
+        assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected, dropped, late)
     # the gaps are the frames the emulator dropped on the air (it counts them per receiver),
     # plus any a starved sender dropped from its own queue (missed by all 4 receivers),
     # plus frames that arrived but their receiver's decoder refused as late (as in the
@@ -125,7 +130,15 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
     lost = sum(m.get("lost", 0) for m in report["modules"].values())
     gaps = sum(missing.values())
     assert gaps <= lost + 4 * dropped + late, (gaps, lost, dropped, late)
-    assert lost <= gaps + 2 * 20  # lost before the first or after the last frame heard
+    # Every frame lost within a receiver's span is a gap; the emulator also loses frames
+    # sent before a receiver's first or after its last heard frame (start-up and shut-down,
+    # which a loaded machine stretches).  Those are Binomial(outside, 0.2) at most, where
+    # outside counts each sender's frames beyond each receiver's span: 4 sigma above it.
+    outside = sum(sent[sender] - span for sender, span in spans)
+    assert outside >= 0, (sent, spans)
+    edge = 0.2 * outside + 4 * math.sqrt(0.2 * 0.8 * outside) + 1
+    assert lost - gaps <= edge, (lost, gaps, outside)
+    print(f"lost {lost}, gaps {gaps}, outside {outside}, edge bound {edge:.0f}")
 
 
 def test_xbee_options_without_xbee_comms_are_a_usage_error(tmp_path: Path) -> None:

@@ -52,6 +52,10 @@ from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
 log = logging.getLogger(__name__)
 
 IDLE_POLL = 0.2
+PREPARE = 0.5
+"""Seconds before a run's start that its runtime is built (log opened, header written), so
+that a busy machine still makes the first tick: under load that took 0.15–0.35 s, and a
+robot that prepared one period ahead started its 5 s run up to 0.3 s late."""
 """Longest wait (s) of the idle loop between two looks at the clock and the watchdog."""
 MAX_LEAD = 86400.0
 """A START more than this many seconds ahead is refused (a typo in the lab, not a plan)."""
@@ -116,7 +120,7 @@ class RobotService:
         try:
             while not self._stop:
                 cmd = self.pending
-                lead = self.cfg.control.period
+                lead = max(PREPARE, self.cfg.control.period)
                 if cmd is not None and self.clock.wall() >= cmd.t_at_ns * 1e-9 - lead:
                     self._run(cmd)
                     continue
@@ -335,4 +339,4 @@ def open_service(
         raise
 
 
-__all__ = ["IDLE_POLL", "MAX_LEAD", "STATUS_FILE", "RobotService", "open_service"]
+__all__ = ["IDLE_POLL", "MAX_LEAD", "PREPARE", "STATUS_FILE", "RobotService", "open_service"]
