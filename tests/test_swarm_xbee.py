@@ -103,12 +103,14 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
     expected = collections.Counter()
     dropped = late = 0
     sent: dict[int, int] = {}
+    own_drops: dict[int, int] = {}
     spans: list[tuple[int, int]] = []  # (sender, frames of its seq span that a receiver heard)
     for rid in robots:
         records = list(read_records(log_dir / f"robot-{rid}.jsonl"))
         footer = records[-1]
         assert footer["type"] == "footer" and footer["stop_reason"] == "duration reached"
         dropped += footer["bus"]["tx_dropped"]
+        own_drops[rid] = footer["bus"]["tx_dropped"]
         sent[rid] = footer["bus"]["sent"]
         late += footer["decoder"]["replay"] + footer["decoder"]["clock_skew"]
         got = heard(records)
@@ -119,8 +121,13 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
             missing[sender] += span - n
             spans.append((sender, span))
     for sender in robots:
-        # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent
-        assert 0.14 < missing[sender] / expected[sender] < 0.26, (missing, expected, dropped, late)
+        # 4 receivers x about 220 frames per sender: the rate is 0.2 within a few percent.
+        # A loaded machine adds gaps that are not the channel's: frames the sender dropped
+        # from its own queue (missed by all 4) and frames a receiver's decoder refused as
+        # late (counted per receiver, so all of them may be this sender's).
+        extra = 4 * own_drops[sender] + late
+        assert missing[sender] / expected[sender] > 0.14, (missing, expected)
+        assert (missing[sender] - extra) / expected[sender] < 0.26, (missing, expected, extra)
     # the gaps are the frames the emulator dropped on the air (it counts them per receiver),
     # plus any a starved sender dropped from its own queue (missed by all 4 receivers),
     # plus frames that arrived but their receiver's decoder refused as late (as in the
