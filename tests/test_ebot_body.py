@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from conftest import base_config, run_cli
@@ -103,6 +104,43 @@ def test_stop_stops_the_wheels_and_close_is_idempotent(body, host) -> None:
     with pytest.raises(BodyError, match="closed"):
         b.command(0.0, 0.0)
     b.stop()  # safe after close
+
+
+def test_a_drive_law_runs_on_every_sample_and_a_failing_one_stops_the_wheels(body, host) -> None:
+    b, bot = body()
+    seen: list[float] = []
+
+    def law(t: float, heading: float) -> float:
+        seen.append(t)
+        return 1.0  # rad/s, counter-clockwise
+
+    h0 = bot.truth().heading
+    b.drive_law(law)
+    got = [b.wait_sample(5.0) for _ in range(20)]
+    b.drive_law(None)
+    assert all(g is not None for g in got)
+    # called once per sample with that sample's robot time (20 Hz stream: 50 ms apart)
+    steps = np.diff(seen)
+    assert len(seen) >= 19 and np.all(np.abs(steps - 0.05) < 0.002), steps
+    assert wrap(bot.truth().heading - h0) > 0.5  # ~1 s at 1 rad/s, less the wheels' lag
+    wheels_stop(bot, host.clock)  # ending the law stops the wheels
+
+    def broken(t: float, heading: float) -> float:
+        raise ZeroDivisionError("law failed")
+
+    b.drive_law(broken)
+    assert b.wait_sample(5.0) is not None and b.wait_sample(5.0) is not None
+    assert isinstance(b.law_error, ZeroDivisionError)
+    assert b.wait_sample(5.0) is not None  # the reader thread lives on
+    wheels_stop(bot, host.clock)
+
+
+def wheels_stop(bot, clock: Clock) -> None:
+    """The firmware's applied wheel commands reach 0 within 5 s of clock time."""
+    t = clock.monotonic()
+    while bot.truth().u_l != 0.0 and clock.monotonic() < t + 5:
+        time.sleep(0.01)
+    assert bot.truth().u_l == bot.truth().u_r == 0.0
 
 
 def test_hostile_bytes_never_reach_the_localiser(body, host) -> None:

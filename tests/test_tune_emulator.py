@@ -16,6 +16,7 @@ eBot hand gains (Kp = 3, Ti = 11 s, Td = 0.01 s).  Figures are printed (pytest -
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from pathlib import Path
@@ -25,12 +26,12 @@ import pytest
 from heading_model import continuous_crossover, discrete_crossover
 
 from marabunta.body import open_body
-from marabunta.control.autotune import RelayResult, RelaySettings, relay_experiment
+from marabunta.control.autotune import RelayResult, RelaySettings
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.geometry import wrap
 from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.runtime.clock import Clock
-from marabunta.runtime.tune import BodyPlant, step_response
+from marabunta.runtime.tune import relay_on_body, step_response
 
 pytestmark = pytest.mark.slow
 
@@ -48,42 +49,49 @@ def rig(tmp_path_factory: pytest.TempPathFactory):
     host.stop()
 
 
-class ProbedPlant(BodyPlant):
-    """BodyPlant that also measures the link delay ε of every command it sends: the
-    firmware's receipt time of the command minus the time of the sample it answers."""
+class DelayProbe:
+    """The link delay ε of the commands that answer samples: for each sample, the
+    firmware's receipt time of the first wheel command after it (within one stream
+    period) minus the sample's time, both on the firmware clock.  Samples with no
+    command in that period (the driver does not repeat an unchanged command) count
+    for nothing."""
 
-    def __init__(self, body, bot) -> None:
-        super().__init__(body)
+    def __init__(self, bot) -> None:
         self.bot = bot
-        self.t_sample: float | None = None
-        self.delays: list[float] = []
+        self.samples: list[float] = []
 
-    def measure(self) -> tuple[float, float]:
-        t, y = super().measure()
-        # Read the receipt time only once the next sample is in: by then the firmware
-        # has read the command that answered the previous one (reading it before
-        # waiting raced the firmware's thread, and on a busy machine lost every delay).
-        # The only command sent since that sample is the one answering it.
-        if self.t_sample is not None:
-            rx = self.bot.firmware().last_wheels_rx
-            if rx is not None and rx >= self.t_sample:
-                self.delays.append(rx - self.t_sample)
-        self.t_sample = t
-        return t, y
+    def sampled(self, t: float) -> None:
+        """Call with each sample's time."""
+        self.samples.append(t)
+
+    def delays(self) -> list[float]:
+        rx = self.bot.wheels_received(self.samples[0]) if self.samples else []
+        out = []
+        for t in self.samples:
+            i = bisect.bisect_left(rx, t)
+            if i < len(rx) and rx[i] < t + FW.stream_period:
+                out.append(rx[i] - t)
+        return out
+
+    def epsilon(self) -> float:
+        """Median ε; t_ms is whole milliseconds (truncated): the sample's instant is up to
+        1 ms later than it says."""
+        delays = self.delays()
+        assert len(delays) >= 50, f"only {len(delays)} link delays measured"
+        return float(np.median(delays)) - 0.0005
 
 
 @pytest.fixture(scope="module")
 def relay(rig) -> tuple[RelayResult, float]:
     bot, body = rig
-    plant = ProbedPlant(body, bot)
-    result = relay_experiment(plant, RelaySettings(amplitude=1.2, cycles=10))
-    assert len(plant.delays) >= 50, f"only {len(plant.delays)} link delays measured"
-    # t_ms is whole milliseconds (truncated): the sample's instant is up to 1 ms later
-    eps = float(np.median(plant.delays)) - 0.0005
-    return result, eps
+    probe = DelayProbe(bot)
+    result = relay_on_body(body, RelaySettings(amplitude=1.2, cycles=10), on_sample=probe.sampled)
+    return result, probe.epsilon()
 
 
-def p_trial(body, kp: float, seconds: float = 5.0, step: float = 0.05) -> tuple[float, float]:
+def p_trial(
+    body, kp: float, seconds: float = 5.0, step: float = 0.05, probe: DelayProbe | None = None
+) -> tuple[float, float]:
     """Proportional control at gain ``kp`` after a set-point step: the growth rate σ (1/s,
     a log-linear fit of the half-cycles' peaks after the first 0.5 s, while the output
     stays below the wheels' limit) and the period (from zero crossings interpolated
@@ -96,6 +104,8 @@ def p_trial(body, kp: float, seconds: float = 5.0, step: float = 0.05) -> tuple[
     body.command(target, 0.0)
     while not ts or ts[-1] < seconds:
         t, pose = body.wait_sample(2.0)
+        if probe is not None:
+            probe.sampled(t)
         ts.append(t - t0)
         es.append(wrap(target - pose.heading))
     body.stop()
@@ -128,7 +138,9 @@ def p_trial(body, kp: float, seconds: float = 5.0, step: float = 0.05) -> tuple[
     return growth, period
 
 
-def ziegler_nichols_procedure(body) -> tuple[float, float, list[tuple[float, float, float]]]:
+def ziegler_nichols_procedure(
+    body, probe: DelayProbe | None = None
+) -> tuple[float, float, list[tuple[float, float, float]]]:
     """Raise Kp by ×1.5 from 4 until the oscillation grows (σ > 0); then measure σ at six
     gains spread over the last step and take the gain where the least-squares line
     σ(ln Kp) crosses 0 (σ is smooth in Kp there, each trial's σ is noisy: the wheels'
@@ -137,7 +149,7 @@ def ziegler_nichols_procedure(body) -> tuple[float, float, list[tuple[float, flo
     trials: list[tuple[float, float, float]] = []
     kp, lo = 4.0, None
     while True:
-        growth, period = p_trial(body, kp)
+        growth, period = p_trial(body, kp, probe=probe)
         trials.append((kp, growth, period))
         if growth > 0:
             break
@@ -147,7 +159,7 @@ def ziegler_nichols_procedure(body) -> tuple[float, float, list[tuple[float, flo
     assert lo is not None, "unstable already at the lowest gain"
     for f in np.linspace(0.0, 1.0, 6):
         k = lo * (kp / lo) ** f
-        growth, period = p_trial(body, k)
+        growth, period = p_trial(body, k, probe=probe)
         trials.append((k, growth, period))
     near = [(k, g, p) for k, g, p in trials if math.isfinite(g) and lo <= k <= kp]
     slope, icept = np.polyfit([math.log(k) for k, _, _ in near], [g for _, g, _ in near], 1)
@@ -159,20 +171,22 @@ def ziegler_nichols_procedure(body) -> tuple[float, float, list[tuple[float, flo
 
 
 def test_relay_against_the_analytic_crossover_and_the_zn_procedure(rig, relay) -> None:
-    _bot, body = rig
+    bot, body = rig
     res, eps = relay
     delta = FW.latency + eps
     ku_a, tu_a = discrete_crossover(FW.wheel_tau, FW.stream_period, delta)
     ku_c, tu_c = continuous_crossover(FW.wheel_tau, FW.stream_period, delta)
     ku_0, tu_0 = discrete_crossover(FW.wheel_tau, FW.stream_period, FW.latency)
-    ku_z, tu_z, trials = ziegler_nichols_procedure(body)
+    zn_probe = DelayProbe(bot)
+    ku_z, tu_z, trials = ziegler_nichols_procedure(body, zn_probe)
+    eps_z = zn_probe.epsilon()
     print(
         f"\nrelay: Ku {res.ku:.2f} Tu {res.tu:.3f} s (a {math.degrees(res.a):.2f}°, "
         f"{len(res.cycles)} cycles); link delay ε {eps * 1e3:.1f} ms -> δ {delta * 1e3:.1f} ms"
         f"\nanalytic (sampled, δ): Ku {ku_a:.2f} Tu {tu_a:.3f} s; continuous approx. "
         f"Ku {ku_c:.2f} Tu {tu_c:.3f} s; documented d only: Ku {ku_0:.2f} Tu {tu_0:.3f} s"
-        f"\nZN procedure: Ku {ku_z:.2f} Tu {tu_z:.3f} s after {len(trials)} trials "
-        + " ".join(f"{k:.1f}:{g:+.2f}" for k, g, _ in trials)
+        f"\nZN procedure: Ku {ku_z:.2f} Tu {tu_z:.3f} s, ε {eps_z * 1e3:.1f} ms, "
+        f"after {len(trials)} trials " + " ".join(f"{k:.1f}:{g:+.2f}" for k, g, _ in trials)
     )
     assert 0.0 <= eps < 0.01  # the pty adds well under one stream period
     assert res.ku == pytest.approx(ku_a, rel=0.10)

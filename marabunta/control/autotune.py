@@ -24,9 +24,11 @@ computer, a jittery link) does not bias them.
 
 Ziegler–Nichols (frequency response, classic PID): Kp = 0.6·Ku, Ti = Tu/2, Td = Tu/8.
 
-The experiment is pure: it talks to a :class:`Plant` (``apply(u)``, ``measure()`` ->
-(t, y)) and takes time from the plant's own samples, so unit tests drive a simulated
-plant on explicit dt and ``marabunta tune`` drives the robot through its driver.
+The experiment is pure: :class:`Relay` takes one sample (t, y) at a time and returns
+the command, with time from the samples themselves, so unit tests drive a simulated
+plant on explicit dt (:func:`relay_experiment` over a :class:`Plant`: ``apply(u)``,
+``measure()`` -> (t, y)) and ``marabunta tune`` runs it in the robot body's own sample
+callback, as the body's PID runs.
 """
 
 from __future__ import annotations
@@ -203,61 +205,103 @@ def analyse(
     return RelayResult(ku, tu, a, a_peak, d, hysteresis, tuple(cycles), n, t, e, u)
 
 
+class Relay:
+    """The relay experiment one sample at a time: :meth:`step` takes each sample and
+    returns the command to hold until the next, so the relay can run wherever the
+    samples arrive (a body's reader thread, with no hand-over to another thread: the
+    loop it measures then has the delay of the loop its gains are for).
+
+    When :attr:`done`, :meth:`finish` gives the result (or raises why there is none).
+    """
+
+    def __init__(self, settings: RelaySettings = RelaySettings()) -> None:
+        self.settings = settings
+        self.done = False
+        self._ts: list[float] = []
+        self._es: list[float] = []
+        self._us: list[float] = []
+        self._t0: float | None = None
+        self._r = 0.0
+        self._u = 0.0
+        self._switches_up = 0
+        self._result: RelayResult | None = None
+        self._last_error: TuningError | None = None
+
+    def step(self, t: float, y: float) -> float:
+        """Sample (time ``t`` s, heading ``y`` rad) in; the relay output u out (0 once done)."""
+        if self.done:
+            return 0.0
+        if not (math.isfinite(t) and math.isfinite(y)):
+            self.done = True
+            raise TuningError(f"the plant returned a non-finite sample (t={t!r}, y={y!r})")
+        s = self.settings
+        d, eps = s.amplitude, s.hysteresis
+        if self._t0 is None:
+            self._t0 = t
+            self._r = y if s.setpoint is None else s.setpoint
+            self._u = d if wrap(self._r - y) >= 0 else -d
+        e = wrap(self._r - y)
+        prev = self._u
+        if e > eps:
+            self._u = d
+        elif e < -eps:
+            self._u = -d
+        self._ts.append(t)
+        self._es.append(e)
+        self._us.append(self._u)
+        if self._u > 0 > prev:
+            self._switches_up += 1
+            if self._switches_up > s.settle_cycles + s.cycles:  # − 1 complete cycles so far
+                try:
+                    self._result = self._analyse(s.consistent)
+                    self.done = True
+                    return 0.0
+                except TuningError as err:
+                    self._last_error = err  # not steady yet: run on
+        if t - self._t0 > s.max_time:
+            self.done = True
+            return 0.0
+        return self._u
+
+    def _analyse(self, consistent: float | None) -> RelayResult:
+        s = self.settings
+        args = (np.array(self._ts), np.array(self._es), np.array(self._us), s.amplitude)
+        if consistent is None:
+            return analyse(*args, s.hysteresis, s.cycles, s.tolerance)
+        return analyse(*args, s.hysteresis, s.cycles, s.tolerance, consistent)
+
+    def finish(self) -> RelayResult:
+        """The measured limit cycle (after :attr:`done`, or now with what there is)."""
+        if not self._ts:
+            raise TuningError("the relay experiment got no sample")
+        log.info(
+            "relay: %d samples over %.2f s, %d switches to +d",
+            len(self._ts), self._ts[-1] - self._ts[0], self._switches_up,
+        )  # fmt: skip
+        if self._result is not None:
+            return self._result
+        if self._last_error is not None:
+            raise TuningError(f"{self._last_error} (after {self.settings.max_time:g} s)")
+        return self._analyse(None)
+
+
 def relay_experiment(plant: Plant, settings: RelaySettings = RelaySettings()) -> RelayResult:
     """Run the relay on ``plant`` until the last ``cycles`` cycles are steady (after at
     least ``settle_cycles`` + ``cycles``) or ``max_time`` passes; analyse them.
 
     The plant is commanded 0 at the end whatever happens.
     """
-    s = settings
-    d, eps = s.amplitude, s.hysteresis
-    ts: list[float] = []
-    es: list[float] = []
-    us: list[float] = []
-    needed = s.settle_cycles + s.cycles
-    switches_up = 0
-    result: RelayResult | None = None
-    last_error: TuningError | None = None
+    relay = Relay(settings)
     try:
-        t0, y = plant.measure()
-        r = y if s.setpoint is None else s.setpoint
-        u = d if wrap(r - y) >= 0 else -d
-        t = t0
         while True:
-            e = wrap(r - y)
-            prev = u
-            if e > eps:
-                u = d
-            elif e < -eps:
-                u = -d
-            plant.apply(u)
-            ts.append(t)
-            es.append(e)
-            us.append(u)
-            if u > 0 > prev:
-                switches_up += 1
-                if switches_up > needed:  # switches_up − 1 complete cycles so far
-                    try:
-                        result = analyse(
-                            np.array(ts), np.array(es), np.array(us), d, eps, s.cycles,
-                            s.tolerance, s.consistent,
-                        )  # fmt: skip
-                        break
-                    except TuningError as err:
-                        last_error = err  # not steady yet: run on
-            if t - t0 > s.max_time:
-                break
             t, y = plant.measure()
-            if not (math.isfinite(t) and math.isfinite(y)):
-                raise TuningError(f"the plant returned a non-finite sample (t={t!r}, y={y!r})")
+            u = relay.step(t, y)
+            if relay.done:
+                break
+            plant.apply(u)
     finally:
         plant.apply(0.0)
-    log.info("relay: %d samples over %.2f s, %d switches to +d", len(ts), ts[-1] - t0, switches_up)
-    if result is None:
-        if last_error is not None:
-            raise TuningError(f"{last_error} (after {s.max_time:g} s)")
-        return analyse(np.array(ts), np.array(es), np.array(us), d, eps, s.cycles, s.tolerance)
-    return result
+    return relay.finish()
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,13 @@
 """Tuning a robot's heading loop: the relay experiment through its body, and the gains file.
 
-The body must offer the open-loop hooks of the ``ebot`` body: ``turn(omega)`` (a turn
-rate with the heading loop off) and ``wait_sample(timeout)`` (the next localised
-stream sample).  The relay therefore runs at the stream's rate through the real
-driver and localiser, the same loop the body's PID closes at run time.
+The body must offer the open-loop hooks of the ``ebot`` body: ``drive_law(law)`` (a
+turn rate computed from each sample on the body's reader thread, with the heading loop
+off), ``turn(omega)`` and ``wait_sample(timeout)`` (the next localised stream sample).
+The relay therefore runs at the stream's rate through the real driver and localiser,
+in the same place and with the same delay as the loop the body's PID closes at run
+time.  (Run from another thread, through ``turn`` after ``wait_sample``, it measured a
+loop with one thread hand-over more: 7 ms more delay on a busy 2-core machine, and a
+Ku for a slower loop than the one the gains are for.)
 
 The gains go to the file ``body.settings.gains_file`` names (YAML: kp, ti, td and what
 they came from), never into the robot's own config file, whose comments and layout
@@ -16,7 +20,7 @@ import datetime as _dt
 import logging
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,7 +28,13 @@ from typing import Any, Protocol
 import numpy as np
 import yaml
 
-from marabunta.control.autotune import RelayResult, StepMetrics, step_metrics
+from marabunta.control.autotune import (
+    Relay,
+    RelayResult,
+    RelaySettings,
+    StepMetrics,
+    step_metrics,
+)
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.errors import TuningError
 from marabunta.geometry import Pose, wrap
@@ -38,6 +48,10 @@ class TunableBody(Protocol):
     pid: HeadingPID
 
     def turn(self, omega: float, speed: float = 0.0) -> None: ...
+
+    def drive_law(self, law: Callable[[float, float], float] | None) -> None: ...
+
+    law_error: BaseException | None
 
     def wait_sample(self, timeout: float) -> tuple[float, Pose] | None: ...
 
@@ -63,6 +77,31 @@ class BodyPlant:
             raise TuningError(f"no sensor sample from the robot within {self.timeout:g} s")
         t, pose = got
         return t, pose.heading
+
+
+def relay_on_body(
+    body: TunableBody,
+    settings: RelaySettings | None = None,
+    timeout: float = 2.0,
+    on_sample: Callable[[float], None] | None = None,
+) -> RelayResult:
+    """The relay experiment on ``body``, stepped by its own sample callback; the wheels
+    are stopped at the end whatever happens.  ``on_sample(t)``: called (on this thread)
+    after each sample the relay has seen."""
+    relay = Relay(settings or RelaySettings())
+    body.drive_law(relay.step)
+    try:
+        while not relay.done:
+            got = body.wait_sample(timeout)
+            if body.law_error is not None:
+                raise body.law_error
+            if got is None:
+                raise TuningError(f"no sensor sample from the robot within {timeout:g} s")
+            if on_sample is not None:
+                on_sample(got[0])
+    finally:
+        body.drive_law(None)
+    return relay.finish()
 
 
 @dataclass(frozen=True)
@@ -190,6 +229,7 @@ __all__ = [
     "StepResponse",
     "TunableBody",
     "gains_record",
+    "relay_on_body",
     "sketch",
     "step_response",
     "write_gains",

@@ -253,6 +253,8 @@ class EbotBody(Body):
             self._wheel_speeds: tuple[float, float] = (0.0, 0.0)  # commanded (v_R, v_L) m/s
             self._pose = start
             self._target: tuple[float, float] | None = None  # (θ*, v) of the heading loop
+            self._law: Callable[[float, float], float] | None = None  # open loop (tuning)
+            self.law_error: BaseException | None = None  # what the last law raised
             self._counts = {
                 "samples_used": 0,
                 "time_resyncs": 0,
@@ -317,7 +319,13 @@ class EbotBody(Body):
             )
             self._counts["samples_used"] += 1
             self._pid_dt += dt
-            if self._target is not None and loc.calibrated:
+            if self._law is not None and loc.calibrated:
+                if newest:
+                    self._run_law(t_ms * 1e-3)
+                else:
+                    self._counts["backlog_samples"] += 1
+                self._pid_dt = 0.0
+            elif self._target is not None and loc.calibrated:
                 if newest:
                     heading, speed = self._target
                     omega = self.pid.update(heading, self._pose.heading, dt=self._pid_dt)
@@ -328,6 +336,18 @@ class EbotBody(Body):
             else:
                 self._pid_dt = 0.0
             self._sampled.notify_all()
+
+    def _run_law(self, t: float) -> None:
+        """One step of the open-loop law (reader thread, lock held); a law that raises is
+        taken off, the robot stopped, and the error kept for :meth:`drive_law`'s caller."""
+        law = self._law
+        assert law is not None
+        try:
+            omega = float(law(t, self._pose.heading))
+        except BaseException as err:  # the reader thread must survive it
+            self.law_error, self._law = err, None
+            omega = 0.0
+        self._drive(0.0, omega)
 
     def _drive(self, speed: float, omega: float) -> None:
         """Send (v, ω) as wheel fractions (rotation first); the caller holds the lock."""
@@ -358,13 +378,14 @@ class EbotBody(Body):
         """Set the heading loop's target; the next stream sample acts on it."""
         self._check_open()
         with self._lock:
+            self._law = None
             self._target = (heading, speed)
 
     def stop(self) -> None:
         if self._closed:
             return
         with self._lock:
-            self._target = None
+            self._target = self._law = None
             self.driver.halt()
             self._wheel_speeds = (0.0, 0.0)
             self.pid.reset()
@@ -376,9 +397,23 @@ class EbotBody(Body):
         (until the next :meth:`command`): what the relay experiment of ``tune`` does."""
         self._check_open()
         with self._lock:
-            self._target = None
+            self._target = self._law = None
             self.pid.reset()
             self._drive(speed, omega)
+
+    def drive_law(self, law: Callable[[float, float], float] | None) -> None:
+        """Turn on the spot at ``law(t, heading)`` rad/s, called with each new sample's
+        robot time (s) and heading estimate on the reader thread, as the heading loop
+        runs, so the command goes out with the loop's own delay; None ends it (the
+        wheels stop).  What the relay experiment of ``tune`` does."""
+        self._check_open()
+        with self._lock:
+            self._target = None
+            self.pid.reset()
+            self.law_error = None
+            self._law = law
+            if law is None:
+                self._drive(0.0, 0.0)
 
     def wait_sample(self, timeout: float) -> tuple[float, Pose] | None:
         """Wait up to ``timeout`` clock seconds for the next localised stream sample;

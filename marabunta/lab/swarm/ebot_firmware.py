@@ -101,6 +101,7 @@ RANGE_ANGLES = tuple(math.radians(a) for a in (-135.0, -90.0, 0.0, 90.0, 135.0, 
 MAX_INPUT = 4096  # bytes of unframed input kept (a flood of garbage cannot grow memory)
 MAX_OUTPUT = 8192  # bytes queued towards the pty before lines are dropped
 MAX_BACKLOG = 20  # stream lines a late host still sends (older ones are skipped)
+WHEEL_RX_KEPT = 4096  # wheel command receipt times kept (at 20 Hz, the last 200 s)
 
 Fault = Literal["hangup", "mute", "quiet"]
 
@@ -260,6 +261,7 @@ class EmulatedEbot:
         self.rng = random.Random(options.seed)
         self.drive = DiffDrive(options)
         self.fw = FirmwareState()
+        self._wheel_rx: deque[float] = deque(maxlen=WHEEL_RX_KEPT)  # 8w receipt times
         self.pending: deque[tuple[float, float, float]] = deque()  # (t_apply, u_l, u_r)
         self.stream_start = 0.0  # firmware time of F; line k is due at start + k·T_s
         self.stream_k = 0
@@ -400,6 +402,12 @@ class EmulatedEbot:
             fw = self.fw
             return replace(fw, deadman_fired=list(fw.deadman_fired), halts=list(fw.halts))
 
+    def wheels_received(self, since: float = -math.inf) -> list[float]:
+        """Firmware times at which wheel commands (``8w``) arrived, from ``since`` on (the
+        last ``WHEEL_RX_KEPT``): a test's measure of the link delay, sample to command."""
+        with self.lock:
+            return [t for t in self._wheel_rx if t >= since]
+
     # -- firmware input ---------------------------------------------------------
     def feed(self, data: bytes, t: float) -> None:
         """Bytes received at firmware time ``t``: frame and execute complete commands."""
@@ -480,6 +488,7 @@ class EmulatedEbot:
             self.advance(t)
             self.pending.append((t + self.o.latency, u_l, u_r))
             self.fw.last_wheels_rx = t
+            self._wheel_rx.append(t)
             self.fw.deadman_at = t + self.o.deadman
             self.stats["wheel_commands"] += 1
         elif kind == b"B" and len(values) == 2 and all(v >= 0 for v in values):
