@@ -22,6 +22,7 @@ from marabunta.comms.codec import (
     encode_command,
     parse_command,
 )
+from marabunta.comms.virtual import channel_size
 from marabunta.errors import CodecError, DecodeError
 
 KEY = bytes(range(32))
@@ -143,3 +144,25 @@ def test_authenticated_garbage_is_checked_after_the_tag(body: bytes) -> None:
         assert dec.stats["value"] + dec.stats["version"] + dec.stats["replay"] == 1
     else:
         assert codec.check_run_id(got.run_id, allow_empty=got.op == CommandOp.STOP) == got.run_id
+
+
+def test_broadcast_makes_deferred_commands_once_the_bus_is_open() -> None:
+    from marabunta.comms import registry
+    from marabunta.lab.fleet.command import broadcast
+
+    channel = f"deferred-{id(object())}"
+    listener = registry.open_bus("virtual", 7, {"channel": channel})
+    made: list[int] = []
+
+    def commands() -> list[Command]:
+        made.append(channel_size(channel))  # the broadcaster's bus is on the channel by now
+        return [Command(CommandOp.START, "late", 1_800_000_000_000_000_000)]
+
+    sent = broadcast(commands, key=KEY, backend="virtual", settings={"channel": channel},
+                     repeat=3, sleep=lambda _s: None)  # fmt: skip
+    assert made == [2] and sent == 3
+    dec = CommandDecoder(KEY, max_age=math.inf)
+    got = [dec.decode(f) for f in iter(lambda: listener.recv(0.0), None)]
+    assert [c.run_id for c in got if c is not None] == ["late"] * 3
+    assert len({c.identity for c in got if c is not None}) == 1  # repeats: one command
+    listener.close()

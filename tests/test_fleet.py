@@ -162,7 +162,10 @@ def test_deploy_start_stop_collect_over_real_ssh(
 def _run_the_fleet(tmp_path, inv, ids, roots, services, lab) -> None:  # type: ignore[no-untyped-def]
     for rid in ids:
         argv, _logs = unit_sandbox(roots[rid], rid, {})
-        services[rid] = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # a file, not a pipe: a pipe nobody drains until the end would block a chatty service
+        err = (tmp_path / f"service-{rid}.log").open("wb")
+        services[rid] = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err)
+        err.close()
     logs = {rid: roots[rid] / f"var/log/marabunta/{rid}" for rid in ids}
     for rid in ids:
         _wait(lambda r=rid: (logs[r] / "status.json").exists(), what=f"robot {rid} up")
@@ -242,4 +245,4 @@ def _run_the_fleet(tmp_path, inv, ids, roots, services, lab) -> None:  # type: i
         os.kill(sandboxed_pid(services[rid].pid), signal.SIGTERM)
     for rid in (0, 1):
         services[rid].wait(30)
-        assert services[rid].returncode == 0, services[rid].stderr.read()
+        assert services[rid].returncode == 0, (tmp_path / f"service-{rid}.log").read_text()

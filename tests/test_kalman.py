@@ -220,6 +220,32 @@ def test_spinning_through_pi_many_times() -> None:
     assert np.all(np.isfinite(ekf.P))
 
 
+def test_update_is_the_textbook_joseph_form() -> None:
+    # the measurement model written out from the module's definition (z = [ω − b, v_R,
+    # v_L], h(x) = H x) and the textbook update in the Joseph form, on a random prior
+    rng = np.random.default_rng(11)
+    opts = KalmanOptions(wheel_base=L, r_gyro=4e-4, r_encoder=1e-4)
+    ekf = DiffDriveEKF(opts)
+    ekf.set_gyro(0.01)
+    a = rng.normal(size=(5, 5))
+    P0 = a @ a.T * 1e-3 + np.eye(5) * 1e-4
+    x0 = np.array([0.3, -0.2, 3.1, 0.12, 0.08])
+    ekf.kf.x, ekf.kf.P = x0.copy(), P0.copy()
+    gyro, vr, vl = 0.45, 0.125, 0.081
+    ekf.update(gyro, vr, vl)
+    H = np.array([[0, 0, 0, 1 / L, -1 / L], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]], dtype=float)
+    R = np.diag([4e-4, 1e-4, 1e-4])
+    z = np.array([gyro - 0.01, vr, vl])
+    S = H @ P0 @ H.T + R
+    K = np.linalg.solve(S, H @ P0).T  # P Hᵀ S⁻¹ (S symmetric)
+    x = x0 + K @ (z - H @ x0)
+    ikh = np.eye(5) - K @ H
+    P = ikh @ P0 @ ikh.T + K @ R @ K.T
+    x[2] = wrap(x[2])
+    assert ekf.x == pytest.approx(x, abs=1e-12)
+    assert ekf.P == pytest.approx(P, abs=1e-15)
+
+
 def test_heading_fix_across_pi_uses_the_wrapped_residual() -> None:
     ekf = DiffDriveEKF(KalmanOptions(), Pose(0, 0, math.pi - 0.05), p0=(1e-4, 1e-4, 1e-2, 1, 1))
     ekf.update_heading(-math.pi + 0.05, 1e-2)  # 0.1 rad counter-clockwise, across ±π

@@ -111,6 +111,24 @@ def test_parameters_of_the_command_reach_the_run(write_config, tmp_path: Path) -
     assert svc.pending_cfg.neighbours == frozenset({1, 2, 4, 5})  # ring k=4 around robot 3
 
 
+def test_our_own_frames_after_a_run_are_not_a_duplicate_id(write_config, tmp_path) -> None:
+    svc, key, clock = make_service(write_config, tmp_path)
+    listener = registry.open_bus("virtual", 9, {"channel": svc.bus.options.channel})
+    sender = CommandSender(key, 65534, wall_ns=lambda: int(clock.wall() * 1e9))
+    svc.on_command(sender.frame(start(t_at=WALL0 + 0.5, duration=1.0)))
+    svc._run(svc.pending)
+    frames = []
+    while (got := listener.recv(0.0)) is not None:
+        frames.append(got)
+    ours = [f for f in frames if f[2:4] == (3).to_bytes(2, "little")]  # sender id: bytes 2-3
+    assert len(ours) >= 5, len(frames)
+    for f in ours[-3:]:  # what was still queued on the service's bus when the run ended
+        svc._on_frame(f)
+    assert svc.decoder.stats["own"] == 3
+    assert svc.decoder.stats["duplicate_id"] == 0
+    listener.close()
+
+
 def _serve(cfg: Path) -> subprocess.Popen:
     env = dict(os.environ)
     env.pop("NOTIFY_SOCKET", None)

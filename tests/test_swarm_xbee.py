@@ -43,8 +43,11 @@ def sequence_gaps(swarm, rid: int) -> dict[int, int]:
 
 def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: Path) -> None:
     runs = {}
-    # digi-xbee costs a robot ~0.5 ms of CPU per frame received (10x UDP): at speed-up 1.5
-    # the 11 robots and the emulator need about one core
+    # digi-xbee costs a robot ~0.5 ms of CPU per frame received (10x UDP): in real time the
+    # 11 robots and the emulator need about two thirds of a core.  At speed-up 1.5 they
+    # needed a whole one, and beside two CPU hogs and the fleet test (three services, ssh,
+    # pip) they got less: frames queued for over the clock window (1 s of swarm time) and
+    # two thirds were refused as late (hog run of 2026-12-21, H²/N 0.001).
     for name, frequency, periods in (("slow", 0.02, 1), ("fast", 0.1, 2)):
         spec = SwarmSpec(
             out=tmp_path / name,
@@ -53,7 +56,7 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
             frequency=frequency,
             periods=periods,
             settle=10,
-            speedup=1.5,
+            speedup=1.0,
             backend="xbee",
         )
         runs[name] = run_swarm(spec)
@@ -77,7 +80,7 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
             # every frame missing at a receiver is one its sender did not send, or one the
             # receiver's decoder refused as late: a replay (a callback later than
             # RELEASE_HOLD) or outside the clock window (a frame delayed more than 1 s of
-            # swarm time, 0.67 s real at x1.5: seen with two CPU hogs on a slow host)
+            # swarm time: seen with two CPU hogs on a slow host)
             gaps = sequence_gaps(swarm, rid)
             assert sorted(gaps) == sorted(set(run.tracks) - {rid})
             late = tr.footer["decoder"]["replay"] + tr.footer["decoder"]["clock_skew"]

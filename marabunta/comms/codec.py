@@ -419,6 +419,15 @@ class Decoder:
     def note_sent(self, frame: bytes) -> None:
         """Remember that we sent ``frame``: its echo, and replays of it, count as ``own``."""
         epoch, seq = _EPOCH_SEQ.unpack_from(frame, 4)
+        self.note_own(epoch, seq)
+
+    def own_epochs(self) -> dict[int, int]:
+        """Our epochs, each with the highest seq we sent in it."""
+        return dict(self._own_epochs)
+
+    def note_own(self, epoch: int, seq: int) -> None:
+        """Frames of ours up to ``seq`` in ``epoch`` (sent by another decoder's owner: a
+        run of this robot's service) count as ``own``, not as a duplicate id."""
         if seq > self._own_epochs.get(epoch, -1):
             self._own_epochs[epoch] = seq
             if len(self._own_epochs) > 4:  # a new epoch only after 2**32 frames

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+from filterpy.kalman import update as kalman_update
 
 from marabunta.geometry import Pose, wrap
 from marabunta.schema import Invalid
@@ -99,12 +100,23 @@ class KalmanOptions:
 
 
 class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
-    """filterpy's EKF with the nonlinear state transition f(x) (filterpy: override predict_x)."""
+    """filterpy's EKF with the nonlinear state transition f(x) (filterpy: override
+    predict_x), whose measurement model is linear (H constant), so the update is
+    filterpy's own Kalman update function: the same Joseph form as ``EKF.update``, with
+    numpy's inverse of the 3×3 S instead of scipy's input-checked one and no deep copy
+    of z.  That halves the cost of a sample (bench/bench_control.py)."""
 
     f_x: np.ndarray
 
     def predict_x(self, u: object = 0) -> None:
         self.x = self.f_x
+
+    def update_linear(self, z: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
+        """y = z − H x, S = H P Hᵀ + R, K = P Hᵀ S⁻¹, x += K y, P Joseph form."""
+        self.x, self.P = kalman_update(self.x, self.P, z, R, H)
+        self.z = z
+        self.x_post = self.x.copy()
+        self.P_post = self.P.copy()
 
 
 class DiffDriveEKF:
@@ -129,6 +141,7 @@ class DiffDriveEKF:
         self.r_gyro = R_GYRO_DEFAULT if o.r_gyro is None else o.r_gyro
         self.R = np.diag([self.r_gyro, o.r_encoder, o.r_encoder])
         self._q = np.array([o.q_xy, o.q_xy, o.q_heading, o.q_wheel, o.q_wheel])
+        self._Q1 = np.diag(self._q)  # Q per second
         self.kf = kf
         self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
         self._active: tuple[float, float] = (0.0, 0.0)  # wheel command in force (m/s)
@@ -181,7 +194,7 @@ class DiffDriveEKF:
             self._active = (float(command[0]), float(command[1]))
         kf.f_x = x
         kf.F = F
-        kf.Q = np.diag(self._q * dt)  # Q = diag(q)·dt
+        kf.Q = self._Q1 * dt  # Q = diag(q)·dt
         kf.predict()  # x = f(x); P = F P Fᵀ + Q
         self._symmetrise()
         self.stats["predicts"] += 1
@@ -237,10 +250,9 @@ class DiffDriveEKF:
     def update(self, gyro_rate: float, v_right: float, v_left: float) -> None:
         """Fuse one sample: gyro yaw rate (rad/s, bias included) and encoder speeds (m/s)."""
         z = np.array([gyro_rate - self.bias, v_right, v_left])
-        if not np.all(np.isfinite(z)):
+        if not (math.isfinite(gyro_rate) and math.isfinite(v_right) and math.isfinite(v_left)):
             raise ValueError(f"non-finite measurement {z.tolist()}")
-        H = self.H
-        self.kf.update(z, lambda _x: H, lambda x: H @ x, R=self.R)  # Joseph-form update
+        self.kf.update_linear(z, self.H, self.R)  # Joseph-form update
         self._after_update()
         self.stats["updates"] += 1
 
@@ -248,14 +260,10 @@ class DiffDriveEKF:
         """Fuse an absolute heading fix (rad) with the wrapped residual y = wrap(z − θ)."""
         if not (math.isfinite(heading) and variance > 0):
             raise ValueError(f"bad heading fix {heading!r} with variance {variance!r}")
-        H = self.H_heading
-        self.kf.update(
-            np.array([heading]),
-            lambda _x: H,
-            lambda x: H @ x,
-            R=np.array([[variance]]),
-            residual=lambda a, b: np.array([wrap(float(a[0] - b[0]))]),
-        )
+        # z moved by whole turns to within π of the prior heading: then z − H x = wrap(z − θ)
+        theta = float(self.kf.x[2])
+        z = np.array([theta + wrap(heading - theta)])
+        self.kf.update_linear(z, self.H_heading, np.array([[variance]]))
         self._after_update()
         self.stats["heading_fixes"] += 1
 

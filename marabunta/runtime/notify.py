@@ -91,6 +91,8 @@ class Notifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # never block the control loop: a datagram the manager cannot take is dropped
+                self._sock.setblocking(False)
             self._sock.sendto(text.encode(), _address(self.socket_path))
         except OSError as err:
             if not self._failed:

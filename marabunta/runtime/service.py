@@ -254,6 +254,9 @@ class RobotService:
         try:
             summary = rt.run(cmd.duration or None, start=start)
         finally:
+            # the run's frames still on the bus (our own echo) are ours, not a twin's
+            for epoch, seq in rt.decoder.own_epochs().items():
+                self.decoder.note_own(epoch, seq)
             self.runtime = self.active = None
             self.last_run = {
                 "run_id": cmd.run_id,

@@ -148,17 +148,25 @@ def cmd_start(args: argparse.Namespace) -> int:
         raise UsageError(f"--duration must be >= 0, got {args.duration}")
     if args.k is not None and not 1 <= args.k <= 255:
         raise UsageError(f"--k must be from 1 to 255, got {args.k}")
-    t_at = args.at if args.at is not None else time.time() + args.lead
-    if t_at < time.time() + 0.5:
+    ahead = args.lead if args.at is None else args.at - time.time()
+    if not ahead >= 0.5:
         raise UsageError("the start time must be at least 0.5 s ahead (--in / --at)")
     freq = math.nan if args.frequency is None else args.frequency
-    cmd = Command(CommandOp.START, run_id, int(t_at * 1e9), args.duration, freq, args.k or 0)
     targets = [r.id for r in robots]
-    if args.robots:
-        commands = [Command(**{**_fields(cmd), "target": rid}) for rid in targets]
-    else:
-        commands = [cmd]
-    print(f"run {run_id}: start at {t_at:.3f} (in {t_at - time.time():.1f} s)", file=sys.stderr)
+    t_at = math.nan
+
+    def commands() -> list:  # type: ignore[type-arg]
+        # made once the bus is open: --in counts from when the frames go out
+        nonlocal t_at
+        t_at = args.at if args.at is not None else time.time() + args.lead
+        if t_at < time.time() + 0.5:
+            raise UsageError("the start time must be at least 0.5 s ahead (--in / --at)")
+        cmd = Command(CommandOp.START, run_id, int(t_at * 1e9), args.duration, freq, args.k or 0)
+        print(f"run {run_id}: start at {t_at:.3f} (in {t_at - time.time():.1f} s)", file=sys.stderr)
+        if args.robots:
+            return [Command(**{**_fields(cmd), "target": rid}) for rid in targets]
+        return [cmd]
+
     _broadcast(inv, commands)
     step = functools.partial(confirm_run, run_id=run_id, want="started", wait=10.0)
     outcomes = for_each(robots, step, progress, inv.lab.jobs)

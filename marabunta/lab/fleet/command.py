@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from marabunta.comms import registry
@@ -23,7 +23,7 @@ INTERVAL = 0.2  # s between repeats
 
 
 def broadcast(
-    commands: list[Command],
+    commands: Sequence[Command] | Callable[[], Sequence[Command]],
     *,
     key: bytes,
     backend: str,
@@ -33,10 +33,16 @@ def broadcast(
     interval: float = INTERVAL,
     sleep: Callable[[float], None] = time.sleep,
 ) -> int:
-    """Send each command ``repeat`` times over a fresh bus; return the frames sent."""
+    """Send each command ``repeat`` times over a fresh bus; return the frames sent.
+
+    ``commands`` may be a function that makes them once the bus is open: a start time
+    "in 2 s" is then counted from when the frames can go out, not from before the
+    imports and the bus's set-up (over a second on a busy machine)."""
     sender = CommandSender(key, issuer)
     sent = 0
     with registry.open_bus(backend, issuer, dict(settings)) as bus:
+        if callable(commands):
+            commands = commands()
         for n in range(repeat):
             for cmd in commands:
                 bus.send(sender.frame(cmd))
