@@ -115,13 +115,17 @@ def test_a_drive_law_runs_on_every_sample_and_a_failing_one_stops_the_wheels(bod
         return 1.0  # rad/s, counter-clockwise
 
     h0 = bot.truth().heading
+    backlog = b._counts["backlog_samples"]
     b.drive_law(law)
     got = [b.wait_sample(5.0) for _ in range(20)]
     b.drive_law(None)
     assert all(g is not None for g in got)
-    # called once per sample with that sample's robot time (20 Hz stream: 50 ms apart)
-    steps = np.diff(seen)
-    assert len(seen) >= 19 and np.all(np.abs(steps - 0.05) < 0.002), steps
+    # called with each sample's robot time (20 Hz stream: 50 ms apart), except for samples
+    # that queued behind a newer one (a stalled process): like the PID, the law acts on
+    # the newest only, and the others are counted
+    k = np.diff(seen) / 0.05
+    assert len(seen) >= 10 and np.all(np.abs(k - np.round(k)) < 0.04) and np.all(k > 0.5), k
+    assert round(float(np.sum(np.round(k) - 1))) == b._counts["backlog_samples"] - backlog
     assert wrap(bot.truth().heading - h0) > 0.5  # ~1 s at 1 rad/s, less the wheels' lag
     wheels_stop(bot, host.clock)  # ending the law stops the wheels
 
