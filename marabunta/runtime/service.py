@@ -48,14 +48,16 @@ from marabunta.logs.manifest import log_files
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
+from marabunta.runtime.scheduler import settle_garbage
 
 log = logging.getLogger(__name__)
 
 IDLE_POLL = 0.2
-PREPARE = 0.5
+PREPARE = 1.0
 """Seconds before a run's start that its runtime is built (log opened, header written), so
-that a busy machine still makes the first tick: under load that took 0.15–0.35 s, and a
-robot that prepared one period ahead started its 5 s run up to 0.3 s late."""
+that a busy machine still makes the first tick.  One period ahead, robots beside two CPU
+hogs and a real-time swarm started a 5 s run up to 0.55 s late; 0.5 s ahead, still up
+to 0.4 s (a process starved to an eighth of a core, on cold caches)."""
 """Longest wait (s) of the idle loop between two looks at the clock and the watchdog."""
 MAX_LEAD = 86400.0
 """A START more than this many seconds ahead is refused (a typo in the lab, not a plan)."""
@@ -92,6 +94,7 @@ class RobotService:
         ) | {"other_robot": 0, "no_run": 0}
         self.pending: Command | None = None
         self.pending_cfg: RobotConfig | None = None
+        self._scheduled_at: float | None = None  # wall clock of the pending START's acceptance
         self.active: Command | None = None
         self.runtime: RobotRuntime | None = None
         self.last_run: dict[str, Any] | None = None
@@ -188,8 +191,12 @@ class RobotService:
             self._refuse("invalid", cmd, str(err))
             return
         self.pending, self.pending_cfg = cmd, run_cfg
+        self._scheduled_at = now
         self.stats["scheduled"] += 1
         self._set_state("scheduled")
+        # the run's loop collects and freezes the heap before its first deadline (15 ms
+        # idle here, many times that on a starved machine): done now, that is nearly free
+        settle_garbage()
         log.info("robot %d: run %s at %.3f (in %.2f s)", rid, cmd.run_id, t_at, t_at - now)
         self.notifier.status(self._idle_status())
 
@@ -224,6 +231,7 @@ class RobotService:
 
     # -- a run -----------------------------------------------------------------------------
     def _run(self, cmd: Command) -> None:
+        prepared_at = self.clock.wall()
         cfg = self.pending_cfg or self.cfg
         self.pending = self.pending_cfg = None
         t_at = cmd.t_at_ns * 1e-9
@@ -238,7 +246,14 @@ class RobotService:
                 run_id=cmd.run_id,
                 notifier=self.notifier,
                 owns_devices=False,
-                header_extra={"command": cmd.to_json(), "service": True},
+                header_extra={
+                    "command": cmd.to_json(),
+                    "service": True,
+                    # wall clock (s) when the START was accepted and when the run's set-up
+                    # began: a late first tick can be traced to one or the other
+                    "scheduled_at": self._scheduled_at,
+                    "prepared_at": prepared_at,
+                },
                 on_command=self.on_command,
             )
         except MarabuntaError as err:
