@@ -447,8 +447,22 @@ def _run_swarm_in_process(lab: Lab, baud: int, caplog) -> tuple[list[XBeeBus], o
         for bus, sender in zip(buses, senders, strict=True):
             bus.send(sender.next(0.0, 0.0, 0.0, tick))
         time.sleep(0.1)
-    time.sleep(1.0)
     return buses, emu
+
+
+def _received(buses: list[XBeeBus], quiet: float = 1.0, limit: float = 60.0) -> dict[int, int]:
+    """Frames each bus received, drained until none arrives for ``quiet`` s (a fixed
+    wait after sending lost frames still on their way on a busy machine)."""
+    counts = dict.fromkeys((b.robot_id for b in buses), 0)
+    end = time.monotonic() + limit
+    last = time.monotonic()
+    while time.monotonic() < end and time.monotonic() - last < quiet:
+        time.sleep(0.1)
+        for b in buses:
+            if n := len(drain(b)):
+                counts[b.robot_id] += n
+                last = time.monotonic()
+    return counts
 
 
 def test_9600_baud_overloads_11_robots_at_10_hz_and_the_load_check_says_so(
@@ -457,7 +471,7 @@ def test_9600_baud_overloads_11_robots_at_10_hz_and_the_load_check_says_so(
     buses, emu = _run_swarm_in_process(lab, 9600, caplog)
     warned = [r for r in caplog.records if "overloaded" in r.getMessage()]
     assert len(warned) == 11 and "serial out" in warned[0].getMessage()
-    received = sum(len(drain(b)) for b in buses)
+    received = sum(_received(buses).values())
     assert emu.total("serial_overflow") > 0
     # the emulator's loss agrees with the load check's utilisation: delivered ≈ 1/load
     load = buses[0].load
@@ -469,7 +483,7 @@ def test_9600_baud_overloads_11_robots_at_10_hz_and_the_load_check_says_so(
 def test_115200_baud_carries_11_robots_at_10_hz(lab: Lab, caplog) -> None:
     buses, emu = _run_swarm_in_process(lab, 115200, caplog)
     assert not [r for r in caplog.records if "overloaded" in r.getMessage()]
-    received = collections.Counter({b.robot_id: len(drain(b)) for b in buses})
+    received = collections.Counter(_received(buses))
     assert emu.total("serial_overflow") == 0 and emu.total("tx_overflow") == 0
     assert all(n == 10 * 30 for n in received.values()), received
     assert all(b.stats["tx_dropped"] == 0 for b in buses)
