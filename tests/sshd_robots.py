@@ -96,6 +96,19 @@ class Lab:
             ["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(host_key)], check=True
         )
         (d / "authorized_keys").write_text(self.key.with_suffix(".pub").read_text())
+        # Each ssh session is a session of its own (sshd calls setsid), hence its own
+        # scheduler autogroup, and CFS weighs every autogroup like the whole test run: three
+        # parallel `pip install`s over ssh left the test run, real-time swarms and all,
+        # a quarter of the machine.  These sshds stand in for the robots' own computers, so
+        # their sessions run at the lowest autogroup weight and take only idle CPU.
+        session = d / "session.sh"
+        session.write_text(
+            "#!/bin/sh\n"
+            "echo 19 > /proc/self/autogroup 2>/dev/null\n"
+            'if [ -n "$SSH_ORIGINAL_COMMAND" ]; then exec "$SHELL" -c "$SSH_ORIGINAL_COMMAND"; fi\n'
+            'exec "$SHELL"\n'
+        )
+        session.chmod(0o755)
         port = free_port()
         (d / "sshd_config").write_text(
             f"""Port {port}
@@ -113,6 +126,7 @@ X11Forwarding no
 AllowTcpForwarding no
 PrintMotd no
 LogLevel ERROR
+ForceCommand {session}
 """
         )
         Path("/run/sshd").mkdir(mode=0o755, exist_ok=True)  # sshd's privilege separation dir
