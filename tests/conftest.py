@@ -54,15 +54,6 @@ REALTIME = {
 }  # fmt: skip
 
 
-#: Real-time modules run last within their group.  Each needs most of a core for itself
-#: (digi-xbee costs 0.5 ms of CPU per received frame, and the radio emulator is one thread),
-#: and beside two CPU hogs they failed when the other worker was installing marabunta with
-#: pip at the same time (test_deploy and test_fleet, handed out first): frames queued past
-#: the decoders' clock window.  Last, they overlap the other worker's short modules or
-#: nothing.
-REALTIME_LAST = ["test_comms_xbee", "test_swarm_xbee"]
-
-
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Mark the real-time modules, group the tests by module for xdist and start the
     longest modules first."""
@@ -79,15 +70,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if grouped:
             group = "realtime" if name in REALTIME else SHARED_GROUPS.get(name, name)
             item.add_marker(pytest.mark.xdist_group(group))
-    last = {name: i for i, name in enumerate(REALTIME_LAST)}
-
-    def key(item: pytest.Item) -> tuple[bool, int, int]:
-        name = module(item)
-        if name in last:
-            return (False, 1, last[name])
-        return (name not in REALTIME, 0, rank.get(name, len(rank)))
-
-    items.sort(key=key)  # stable: file order kept within a rank
+    # stable: file order kept within a rank
+    items.sort(key=lambda item: (module(item) not in REALTIME, rank.get(module(item), len(rank))))
 
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:
