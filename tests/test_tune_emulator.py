@@ -26,12 +26,12 @@ import pytest
 from heading_model import continuous_crossover, discrete_crossover
 
 from marabunta.body import open_body
-from marabunta.control.autotune import RelayResult, RelaySettings
+from marabunta.control.autotune import RelayResult, RelaySettings, relay_experiment
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.geometry import wrap
 from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.runtime.clock import Clock
-from marabunta.runtime.tune import relay_on_body, step_response
+from marabunta.runtime.tune import BodyPlant, step_response
 
 pytestmark = pytest.mark.slow
 
@@ -81,11 +81,24 @@ class DelayProbe:
         return float(np.median(delays)) - 0.0005
 
 
+class ProbedPlant(BodyPlant):
+    """The relay's plant as ``marabunta tune`` drives it, noting each sample's time."""
+
+    def __init__(self, body, probe: DelayProbe) -> None:
+        super().__init__(body)
+        self.probe = probe
+
+    def measure(self) -> tuple[float, float]:
+        t, y = super().measure()
+        self.probe.sampled(t)
+        return t, y
+
+
 @pytest.fixture(scope="module")
 def relay(rig) -> tuple[RelayResult, float]:
     bot, body = rig
     probe = DelayProbe(bot)
-    result = relay_on_body(body, RelaySettings(amplitude=1.2, cycles=10), on_sample=probe.sampled)
+    result = relay_experiment(ProbedPlant(body, probe), RelaySettings(amplitude=1.2, cycles=10))
     return result, probe.epsilon()
 
 
@@ -193,8 +206,11 @@ def test_relay_against_the_analytic_crossover_and_the_zn_procedure(rig, relay) -
     assert res.tu == pytest.approx(tu_a, rel=0.10)
     assert res.ku == pytest.approx(ku_z, rel=0.10)
     assert res.tu == pytest.approx(tu_z, rel=0.10)
-    # the two references agree with each other more closely still
-    assert ku_z == pytest.approx(ku_a, rel=0.07)
+    # the two references agree with each other more closely still, each at the delay of
+    # its own loop (the relay's commands leave from this thread after each sample, the ZN
+    # procedure's from the body's reader thread: on a busy machine the hand-over adds ms)
+    ku_az, _tu_az = discrete_crossover(FW.wheel_tau, FW.stream_period, FW.latency + eps_z)
+    assert ku_z == pytest.approx(ku_az, rel=0.07)
 
 
 def test_tuned_step_response_settles_beside_the_hand_gains(rig, relay) -> None:

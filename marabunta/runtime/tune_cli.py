@@ -83,8 +83,8 @@ def load_for_tuning(path: str) -> tuple[Any, Path]:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     from marabunta.body import open_body
-    from marabunta.control.autotune import RelaySettings
-    from marabunta.runtime.tune import gains_record, relay_on_body, step_response, write_gains
+    from marabunta.control.autotune import RelaySettings, relay_experiment
+    from marabunta.runtime.tune import BodyPlant, gains_record, step_response, write_gains
 
     if not (math.isfinite(args.amplitude) and args.amplitude > 0):
         raise UsageError(f"--amplitude must be a positive turn rate, got {args.amplitude}")
@@ -104,7 +104,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, time.monotonic)
     try:
         old = body.pid.gains
-        result = relay_on_body(body, settings)
+        result = relay_experiment(BodyPlant(body), settings)
         checks = []
         if args.verify:
             for name, g in (("before", old), ("tuned", result.gains)):
