@@ -27,8 +27,7 @@ Ziegler–Nichols (frequency response, classic PID): Kp = 0.6·Ku, Ti = Tu/2, Td
 The experiment is pure: :class:`Relay` takes one sample (t, y) at a time and returns
 the command, with time from the samples themselves, so unit tests drive a simulated
 plant on explicit dt (:func:`relay_experiment` over a :class:`Plant`: ``apply(u)``,
-``measure()`` -> (t, y)) and ``marabunta tune`` runs it in the robot body's own sample
-callback, as the body's PID runs.
+``measure()`` -> (t, y)), as ``marabunta tune`` drives the robot through its body.
 """
 
 from __future__ import annotations

@@ -104,7 +104,7 @@ class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
     predict_x), whose measurement model is linear (H constant), so the update is
     filterpy's own Kalman update function: the same Joseph form as ``EKF.update``, with
     numpy's inverse of the 3×3 S instead of scipy's input-checked one and no deep copy
-    of z.  That halves the cost of a sample (bench/bench_control.py)."""
+    of z: 20–25% less per sample, measured beside the old update in one process."""
 
     f_x: np.ndarray
 

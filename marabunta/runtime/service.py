@@ -53,12 +53,12 @@ from marabunta.runtime.scheduler import settle_garbage
 log = logging.getLogger(__name__)
 
 IDLE_POLL = 0.2
+"""Longest wait (s) of the idle loop between two looks at the clock and the watchdog."""
 PREPARE = 1.0
 """Seconds before a run's start that its runtime is built (log opened, header written), so
 that a busy machine still makes the first tick.  One period ahead, robots beside two CPU
 hogs and a real-time swarm started a 5 s run up to 0.55 s late; 0.5 s ahead, still up
 to 0.4 s (a process starved to an eighth of a core, on cold caches)."""
-"""Longest wait (s) of the idle loop between two looks at the clock and the watchdog."""
 MAX_LEAD = 86400.0
 """A START more than this many seconds ahead is refused (a typo in the lab, not a plan)."""
 STATUS_FILE = "status.json"

@@ -1,13 +1,13 @@
 """Tuning a robot's heading loop: the relay experiment through its body, and the gains file.
 
-The body must offer the open-loop hooks of the ``ebot`` body: ``drive_law(law)`` (a
-turn rate computed from each sample on the body's reader thread, with the heading loop
-off), ``turn(omega)`` and ``wait_sample(timeout)`` (the next localised stream sample).
-The relay therefore runs at the stream's rate through the real driver and localiser,
-in the same place and with the same delay as the loop the body's PID closes at run
-time.  (Run from another thread, through ``turn`` after ``wait_sample``, it measured a
-loop with one thread hand-over more: 7 ms more delay on a busy 2-core machine, and a
-Ku for a slower loop than the one the gains are for.)
+The body must offer the open-loop hooks of the ``ebot`` body: ``turn(omega)`` (a turn
+rate with the heading loop off) and ``wait_sample(timeout)`` (the next localised stream
+sample); ``marabunta tune`` runs :func:`relay_experiment` over them (:class:`BodyPlant`),
+at the stream's rate through the real driver and localiser.  :func:`relay_on_body` runs
+the relay instead in the body's sample callback (``drive_law``), where the PID runs, so
+its commands have the PID loop's delay (from this thread they wait for a hand-over: a few
+ms more on a busy machine); it is not the default, since in one of six full-suite runs
+it locked into a 10-sample limit cycle (docs/control.md).
 
 The gains go to the file ``body.settings.gains_file`` names (YAML: kp, ti, td and what
 they came from), never into the robot's own config file, whose comments and layout
