@@ -309,3 +309,18 @@ def test_filterpy_loads_only_with_the_ebot_body() -> None:
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_link_clock_keeps_the_fastest_recent_sample() -> None:
+    from marabunta.body.ebot.body import LinkClock
+
+    c = LinkClock(block=4)
+    assert c.robot_time(10.0) is None
+    for k, late in enumerate([0.004, 0.001, 0.030, 0.002]):  # local = robot + 100 + late
+        c.add(0.05 * k, 100.0 + 0.05 * k + late)
+    assert c.robot_time(101.0) == pytest.approx(0.999)  # the 1 ms sample, not the 30 ms one
+    for k in range(4, 12):  # two blocks later the offset has drifted to +100.01
+        c.add(0.05 * k, 100.01 + 0.05 * k + 0.003)
+    assert c.robot_time(101.0) == pytest.approx(0.987)
+    c.reset()
+    assert c.robot_time(101.0) is None

@@ -357,3 +357,45 @@ def test_prediction_with_the_command_delay_matches_the_emulator_physics() -> Non
 
     assert run(fw.latency) < 1e-9  # exact: the same first-order wheels, piece by piece
     assert run(0.0) > 0.01  # rad: the delay matters at 20 Hz
+
+
+def test_a_command_sent_late_is_predicted_from_its_send_time() -> None:
+    # A busy process answers a sample late: the command is sent ``lag`` s into the
+    # interval, sometimes after its end (its effect then falls in the next interval).
+    # The emulator's physics applies each command at its send time + 0.03 s, in send
+    # order.  Given each command's lag, the prediction from the true state is exact;
+    # assuming every command went out at the interval's start, it is not.
+    from marabunta.lab.swarm.ebot_firmware import DiffDrive, FirmwareOptions
+
+    fw = FirmwareOptions(x=0.0, y=0.0, heading=0.0)
+
+    def run(tell_lag: bool) -> tuple[float, int]:
+        rng = np.random.default_rng(5)
+        phys = DiffDrive(fw)
+        ekf = DiffDriveEKF(
+            KalmanOptions(wheel_time_constant=fw.wheel_tau, command_delay=fw.latency)
+        )
+        due: list[tuple[float, float, float]] = []  # (t_apply, u_l, u_r) in send order
+        worst, t, sent, late = 0.0, 0.0, -1.0, 0
+        for _ in range(300):
+            lag = rng.uniform(0.0, 0.12) if rng.random() < 0.2 else rng.uniform(0.0, 0.01)
+            sent = max(t + lag, sent + 1e-3)  # one link: commands go out in order
+            late += sent - t > DT
+            u_l, u_r = rng.uniform(-1, 1, 2).round(2)
+            due.append((sent + fw.latency, u_l, u_r))
+            s = phys.s
+            ekf.kf.x = np.array([s.x, s.y, s.heading, s.v_r, s.v_l])  # from the truth
+            while due and due[0][0] <= t + DT:
+                at, ul, ur = due.pop(0)
+                phys.integrate(at)
+                s.u_l, s.u_r = ul, ur
+            phys.integrate(t + DT)
+            ekf.predict(DT, (u_r * fw.top_speed, u_l * fw.top_speed), sent - t if tell_lag else 0)
+            worst = max(worst, abs(wrap(ekf.x[2] - s.heading)))
+            t += DT
+        return worst, late
+
+    worst, late = run(tell_lag=True)
+    assert late > 20  # the case under test: many commands sent after their interval
+    assert worst < 1e-9  # exact, the late ones included
+    assert run(tell_lag=False)[0] > 0.01  # rad: the send time matters

@@ -4,8 +4,8 @@ driver and the ``ebot`` body's heading loop, against the emulator's true state.
 The script drives straight, turns across ±π both ways and spins on the spot for three
 turns; the firmware's gyro has its default bias (1.2 °/s, estimated at start-up) and
 noise (0.3 °/s), the encoders 4 mm/s of noise.  Each estimate is compared with the truth
-at the instant of its sample (the truth, read a few ms later, is moved back along its
-own velocity).  The bounds below are stated in the README beside the measured figures.
+at the instant of its sample, as the emulator recorded it when it wrote the line.  The
+bounds below are stated in the README beside the measured figures.
 """
 
 from __future__ import annotations
@@ -66,18 +66,15 @@ def scripted_drive(tmp_path: Path, speedup: float = SPEEDUP, **settings) -> list
             rows = []
             while True:
                 t, est = body.wait_sample(2.0)
-                truth = bot.truth()
                 if t - t0 > 60.0:
                     break
                 body.command(*script(t - t0))
-                # the truth at the sample's instant (t_ms is truncated to the millisecond)
-                back = truth.t - (t + 0.0005)
-                v = 0.5 * (truth.v_r + truth.v_l)
-                w = (truth.v_r - truth.v_l) / bot.o.wheel_base
-                th = truth.theta - w * back
-                x = truth.x - v * back * math.cos(th)
-                y = truth.y - v * back * math.sin(th)
-                rows.append((t - t0, wrap(est.heading - th), est.x - x, est.y - y, wrap(th), x, y))
+                # the truth at the sample's own instant, recorded by the emulator as it
+                # wrote the line (exact however late this thread reads it)
+                truth = bot.truth_at_line(round(t * 1000.0))
+                assert truth is not None, f"no true state kept for the line at {t:.3f} s"
+                dh, th = wrap(est.heading - truth.theta), wrap(truth.theta)
+                rows.append((t - t0, dh, est.x - truth.x, est.y - truth.y, th, truth.x, truth.y))
             body.stop()
         finally:
             body.close()

@@ -18,11 +18,14 @@ Predict (midpoint rule, second order in dt along arcs)::
     With the commanded wheel speeds u and first-order wheels of time constant τ_w the
     wheel step is exact: a = 1 − e^(−dt/τ_w) and the interval's mean speed uses
     b = 1 − (τ_w/dt)·a.  Without a command (or τ_w None) a = b = 0: a random walk.
-    A command sent at the start of an interval reaches the motors ``command_delay`` s
+    A command sent ``lag`` s into an interval reaches the motors ``command_delay`` s
     later (the link and motor driver; the emulator's 0.03 s by default): f runs over
     that piece with the previous command, then over the rest with the new one, and F
-    is the product of the two pieces' Jacobians.  The defaults (τ_w = 0.05 s, delay
-    0.03 s) are the emulated eBot's documented dynamics; set them for a real robot.
+    is the product of the pieces' Jacobians (a late command, due after the interval's
+    end, takes effect in the next).  The body measures ``lag`` from the command's send
+    time, so a process that answers a sample late does not mislead the prediction.
+    The defaults (τ_w = 0.05 s, delay 0.03 s) are the emulated eBot's documented
+    dynamics; set them for a real robot.
     F = ∂f/∂x   (the Jacobian below, evaluated at the prior state)
     P⁻ = F P Fᵀ + Q,   Q = diag(q_xy, q_xy, q_θ, q_w, q_w)·dt    (Q scales with dt)
 
@@ -46,6 +49,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,6 +149,8 @@ class DiffDriveEKF:
         self.kf = kf
         self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
         self._active: tuple[float, float] = (0.0, 0.0)  # wheel command in force (m/s)
+        # commands sent but not yet in force: (s from the next interval's start, (u_R, u_L))
+        self._pending: deque[tuple[float, tuple[float, float]]] = deque()
         self.stats = {"predicts": 0, "updates": 0, "heading_fixes": 0}
 
     # -- state -------------------------------------------------------------------
@@ -169,29 +175,44 @@ class DiffDriveEKF:
             self.R[0, 0] = self.r_gyro
 
     # -- filter ------------------------------------------------------------------
-    def predict(self, dt: float, command: tuple[float, float] | None = None) -> None:
-        """Propagate by ``dt`` s; ``command`` = the wheel speeds (u_R, u_L) in m/s sent at
-        the start of the interval.  It takes effect ``command_delay`` s later; until then
-        the previous command drives the wheels (f is applied over the two pieces, F is
-        the product of their Jacobians)."""
+    def predict(
+        self, dt: float, command: tuple[float, float] | None = None, lag: float = 0.0
+    ) -> None:
+        """Propagate by ``dt`` s; ``command`` = the wheel speeds (u_R, u_L) in m/s last
+        sent, ``lag`` s after the start of the interval (negative: before it).
+
+        A command takes effect ``lag + command_delay`` s into the interval; until then
+        the one before it drives the wheels.  f runs piecewise over the interval and F is
+        the product of the pieces' Jacobians.  A command whose effect falls beyond the
+        interval's end (a late send) is kept and takes effect in the next one."""
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        if not math.isfinite(lag):
+            raise ValueError(f"lag must be a finite number of seconds, got {lag!r}")
         kf = self.kf
-        delay = self.options.command_delay
         if command is None or self.options.wheel_time_constant is None:
             x, F = self._transition(kf.x, dt, None)
-        elif delay <= 0.0:
-            x, F = self._transition(kf.x, dt, command)
         else:
-            h1 = min(delay, dt)
-            x, F1 = self._transition(kf.x, h1, self._active)
-            if dt > h1:
-                x, F2 = self._transition(x, dt - h1, command)
-                F = F2 @ F1
-            else:
-                F = F1
-        if command is not None:
-            self._active = (float(command[0]), float(command[1]))
+            u = (float(command[0]), float(command[1]))
+            due = lag + self.options.command_delay  # when u reaches the motors
+            events = self._pending
+            if due <= 0.0:
+                events.clear()  # u has been in force since before the interval
+                self._active = u
+            elif not events or events[-1][1] != u:
+                events.append((due, u))
+            x, F, t = kf.x, None, 0.0
+            while events and events[0][0] < dt:
+                at, nxt = events.popleft()
+                if at > t:
+                    x, Fi = self._transition(x, at - t, self._active)
+                    F = Fi if F is None else Fi @ F
+                    t = at
+                self._active = nxt
+            x, Fi = self._transition(x, dt - t, self._active)
+            F = Fi if F is None else Fi @ F
+            for i, (at, nxt) in enumerate(events):  # still to come: times from the next start
+                events[i] = (at - dt, nxt)
         kf.f_x = x
         kf.F = F
         kf.Q = self._Q1 * dt  # Q = diag(q)·dt
@@ -328,11 +349,13 @@ class Localiser:
         v_right: float,
         v_left: float,
         command: tuple[float, float] | None = None,
+        lag: float = 0.0,
     ) -> Pose:
         """Feed one sample ``dt`` s after the previous one; return the pose estimate.
 
         Until the bias is known the samples calibrate the gyro (the robot must stand still;
-        the pose is held).  ``command``: the wheel speeds (m/s) commanded over the interval.
+        the pose is held).  ``command``: the wheel speeds (m/s) last commanded, sent
+        ``lag`` s after the previous sample (negative: before it).
         """
         if not self.calibration.done:
             if self.calibration.add(gyro_rate, v_right, v_left):
@@ -340,7 +363,7 @@ class Localiser:
                 self.ekf.set_gyro(c.bias, c.variance)
                 log.info("gyro bias %.5f rad/s (variance %s)", c.bias, c.variance)
             return self.ekf.pose()
-        self.ekf.predict(dt, command)
+        self.ekf.predict(dt, command, lag)
         self.ekf.update(gyro_rate, v_right, v_left)
         return self.ekf.pose()
 

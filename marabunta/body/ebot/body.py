@@ -3,7 +3,8 @@
 Per stream sample (every ~50 ms, in the driver's reader thread)::
 
     localiser:  predict over the sample's dt from the robot's t_ms (with the wheel
-                command in force), update from gyro z and the encoders
+                command in force, from when it was sent: the send placed on the
+                robot's clock by LinkClock), update from gyro z and the encoders
     heading loop (once command() has set a target θ*, v):
                 ω = PID(wrap(θ* − θ̂), dt) limited to ±max_turn_rate,
                 (u_L, u_R) = wheel_fractions(v, ω) (rotation first), sent as ``8w``
@@ -56,6 +57,36 @@ EMULATOR_MODULE = "marabunta.lab.swarm.ebot_firmware"  # started as a process, n
 # rebooted, or a long outage): shorter gaps (samples a busy link or host dropped) are
 # predicted through with the wheel command in force
 MAX_GAP = 5.0
+
+
+class LinkClock:
+    """The robot's clock seen from ours: offset = local time − robot time of the fastest
+    recent sample (the least of t_rx − t_ms over the last two blocks of ``block``
+    samples), so a late-read sample does not move it and slow drift renews it.
+
+    It places a command's send on the robot's clock, where the localiser needs it."""
+
+    def __init__(self, block: int = 40) -> None:
+        self.block = block
+        self._prev = math.inf  # least of the last full block
+        self._cur = math.inf  # least of the block being filled
+        self._n = 0
+
+    def add(self, t_robot: float, t_local: float) -> None:
+        self._cur = min(self._cur, t_local - t_robot)
+        self._n += 1
+        if self._n >= self.block:
+            self._prev, self._cur, self._n = self._cur, math.inf, 0
+
+    def reset(self) -> None:
+        """Forget the offset (the robot rebooted: its clock started again)."""
+        self._prev = self._cur = math.inf
+        self._n = 0
+
+    def robot_time(self, t_local: float) -> float | None:
+        """Robot time (s) at local time ``t_local``, or None before any sample."""
+        offset = min(self._prev, self._cur)
+        return None if offset == math.inf else t_local - offset
 
 
 @dataclass(frozen=True)
@@ -251,6 +282,8 @@ class EbotBody(Body):
             self._gyro = o.gyro_sign * math.pi / 180.0  # °/s -> rad/s, CCW positive
             self._last_t_ms: int | None = None
             self._wheel_speeds: tuple[float, float] = (0.0, 0.0)  # commanded (v_R, v_L) m/s
+            self._sent_at: float | None = None  # robot time (s) _wheel_speeds was sent
+            self._link_clock = LinkClock()
             self._pose = start
             self._target: tuple[float, float] | None = None  # (θ*, v) of the heading loop
             self._law: Callable[[float, float], float] | None = None  # open loop (tuning)
@@ -290,13 +323,13 @@ class EbotBody(Body):
         log.info("robot %d: %s, gyro bias %.4f rad/s", self.robot_id, self.identity,
                  self.localiser.ekf.bias)  # fmt: skip
 
-    def _on_sample(self, sample: Sample, _t_rx: float, newest: bool = True) -> None:
+    def _on_sample(self, sample: Sample, t_rx: float, newest: bool = True) -> None:
         """One stream sample (reader thread): localise, then one step of the heading loop.
 
         After a stall of this process the queued samples arrive together: each is
         localised, but only the newest drives the heading loop, so no command goes out
-        late (the localiser assumes a command reaches the motors a fixed delay after the
-        sample it answers)."""
+        late (the localiser predicts with each command from its send time, placed on the
+        robot's clock by :class:`LinkClock`)."""
         with self._sampled:
             loc = self.localiser
             t_ms = sample.t_ms
@@ -305,17 +338,24 @@ class EbotBody(Body):
             if not 0.0 < dt <= MAX_GAP:
                 if last is not None:
                     self._counts["time_resyncs"] += 1  # robot rebooted or a long outage
+                    self._link_clock.reset()
+                    self._sent_at = None
                 if loc.calibrated:
                     self.pid.reset()  # no derivative or integral across the gap
                     self._pid_dt = 0.0
                     return
                 dt = 1e-3
+            self._link_clock.add(t_ms * 1e-3, t_rx)
+            # when the command in force was sent, from the previous sample (its interval's
+            # start); unknown (never sent, or before a resync): long before
+            sent = -MAX_GAP if self._sent_at is None else self._sent_at - (t_ms * 1e-3 - dt)
             self._pose = loc.step(
                 dt,
                 sample.gyro[2] * self._gyro,
                 sample.enc_right * 1e-3,
                 sample.enc_left * 1e-3,
                 command=self._wheel_speeds,
+                lag=sent,
             )
             self._counts["samples_used"] += 1
             self._pid_dt += dt
@@ -356,8 +396,11 @@ class EbotBody(Body):
         # the localiser predicts with what the firmware applies: the command's whole codes
         code_l, code_r = (int(c) for c in protocol.wheels(u_l, u_r)[2:].split(b";"))
         q_l, q_r = protocol.decode_wheels(code_l), protocol.decode_wheels(code_r)
-        self._wheel_speeds = (q_r * o.top_speed, q_l * o.top_speed)
+        speeds = (q_r * o.top_speed, q_l * o.top_speed)
         self.driver.wheels(u_l, u_r)
+        if speeds != self._wheel_speeds:  # (an unchanged command is not sent again)
+            self._wheel_speeds = speeds
+            self._sent_at = self._link_clock.robot_time(self.clock())
         self._counts["wheel_commands"] += 1
 
     def _refresh_stats(self) -> None:
@@ -387,7 +430,9 @@ class EbotBody(Body):
         with self._lock:
             self._target = self._law = None
             self.driver.halt()
-            self._wheel_speeds = (0.0, 0.0)
+            if self._wheel_speeds != (0.0, 0.0):
+                self._wheel_speeds = (0.0, 0.0)
+                self._sent_at = self._link_clock.robot_time(self.clock())
             self.pid.reset()
         self._refresh_stats()
 

@@ -102,6 +102,7 @@ MAX_INPUT = 4096  # bytes of unframed input kept (a flood of garbage cannot grow
 MAX_OUTPUT = 8192  # bytes queued towards the pty before lines are dropped
 MAX_BACKLOG = 20  # stream lines a late host still sends (older ones are skipped)
 WHEEL_RX_KEPT = 4096  # wheel command receipt times kept (at 20 Hz, the last 200 s)
+LINE_TRUTH_KEPT = 1200  # true states kept at the stream lines' instants (at 20 Hz, 60 s)
 
 Fault = Literal["hangup", "mute", "quiet"]
 
@@ -262,6 +263,10 @@ class EmulatedEbot:
         self.drive = DiffDrive(options)
         self.fw = FirmwareState()
         self._wheel_rx: deque[float] = deque(maxlen=WHEEL_RX_KEPT)  # 8w receipt times
+        # (t_ms, x, y, θ, v_R, v_L) at each stream line's instant, for truth_at_line
+        self._line_truth: deque[tuple[int, float, float, float, float, float]] = deque(
+            maxlen=LINE_TRUTH_KEPT
+        )
         self.pending: deque[tuple[float, float, float]] = deque()  # (t_apply, u_l, u_r)
         self.stream_start = 0.0  # firmware time of F; line k is due at start + k·T_s
         self.stream_k = 0
@@ -402,6 +407,18 @@ class EmulatedEbot:
             fw = self.fw
             return replace(fw, deadman_fired=list(fw.deadman_fired), halts=list(fw.halts))
 
+    def truth_at_line(self, t_ms: int) -> Truth | None:
+        """The true state at the instant of the stream line stamped ``t_ms`` (one of the
+        last ``LINE_TRUTH_KEPT``), or None: a test's reference for the estimate made from
+        that line, exact however late the test reads it."""
+        with self.lock:
+            for k, x, y, theta, v_r, v_l in reversed(self._line_truth):
+                if k == t_ms:
+                    return Truth(t_ms * 1e-3, x, y, theta, v_r, v_l)
+                if k < t_ms:
+                    break
+        return None
+
     def wheels_received(self, since: float = -math.inf) -> list[float]:
         """Firmware times at which wheel commands (``8w``) arrived, from ``since`` on (the
         last ``WHEEL_RX_KEPT``): a test's measure of the link delay, sample to command."""
@@ -523,6 +540,8 @@ class EmulatedEbot:
         """The sensor line for firmware time ``t`` (the state is advanced to ``t`` first)."""
         self.advance(t)
         o, s, g = self.o, self.drive.s, self.rng.gauss
+        t_ms = int(t * 1000.0)
+        self._line_truth.append((t_ms, s.x, s.y, s.theta, s.v_r, s.v_l))
         r = (s.v_r - s.v_l) / o.wheel_base
         v = 0.5 * (s.v_r + s.v_l)
         ka, kg, i16 = o.accel_scale, o.gyro_scale, _i16
@@ -551,7 +570,7 @@ class EmulatedEbot:
         volts = 7.4 - 0.2 * draw + g(0.0, 0.005)
         amps = 0.12 + 0.5 * draw + g(0.0, 0.005)
         fields_ = (
-            f"{int(t * 1000.0)};{ax};{ay};{az};{gx};{gy};{gz};"
+            f"{t_ms};{ax};{ay};{az};{gx};{gy};{gz};"
             + ";".join(str(m) for m in ranges)
             + f";{enc_r};{enc_l};{top:.3f};{front:.3f};{temp:.2f};{volts:.3f};{amps:.3f}\n"
         )
