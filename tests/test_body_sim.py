@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from marabunta import schema
 from marabunta.body import open_body
-from marabunta.body.sim import SimBody, SimOptions
+from marabunta.body.sim import NOISE_BLOCK, SimBody, SimOptions
 from marabunta.errors import BodyError
 from marabunta.runtime.clock import ManualClock
 
@@ -115,3 +116,52 @@ def test_motors_off_before_the_first_command_and_after_stop() -> None:
     body.stop()
     clock.advance(60.0)
     assert body.pose() == moved
+
+
+def test_wheel_noise_is_the_generators_consecutive_draws() -> None:
+    """Each sub-step's (n_R, n_L) is the next pair of one seeded stream, wherever the
+    body splits it into blocks (the first block is shorter, and differs by robot id)."""
+    for robot_id in (1, 2, 77):
+        options = schema.build(SimOptions, {"x": 0.0, "y": 0.0, "heading": 0.0, "seed": 11})
+        b = SimBody(robot_id, options, ManualClock().monotonic)
+        got = [b._noise_pair() for _ in range(1500)]  # three refills or more
+        ref = np.random.default_rng(11).normal(0.0, options.wheel_noise, size=(1500, 2))
+        assert np.array_equal(np.array(got), ref)
+
+
+class _CountingRng:
+    """A generator that counts the wheel-noise blocks drawn from it."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.blocks = 0
+
+    def normal(self, *args, **kwargs):
+        self.blocks += 1
+        return self.rng.normal(*args, **kwargs)
+
+
+def test_robots_started_together_do_not_draw_noise_in_the_same_tick() -> None:
+    """Hundreds of sim bodies share one mock-swarm worker and start at one instant.
+    Drawn in lockstep, every one refilled its noise block in the same tick every 5.12 s
+    (the workers of a 500-robot swarm fell 20-80 ms behind then).  Spread by robot id,
+    a tick sees about robots × ticks-per-block⁻¹ refills: 400 robots over 51.2 ticks."""
+    clock = ManualClock()
+    robots = 400
+    bodies = []
+    for i in range(robots):
+        options = schema.build(SimOptions, {"x": 0.0, "y": 0.0, "heading": 0.0})
+        b = SimBody(i, options, clock.monotonic)
+        b.rng = _CountingRng(b.rng)  # type: ignore[assignment]
+        b.command(0.3, 0.05)
+        bodies.append(b)
+    per_tick = []
+    for _ in range(110):  # 11 s: two whole blocks of every robot
+        clock.advance(0.1)
+        before = sum(b.rng.blocks for b in bodies)
+        for b in bodies:
+            b.pose()
+        per_tick.append(sum(b.rng.blocks for b in bodies) - before)
+    even = robots / (NOISE_BLOCK * 0.01 / 0.1)  # 7.8 a tick
+    assert sum(per_tick) >= 2 * robots  # every robot refilled at least twice
+    assert max(per_tick) <= 2 * even, per_tick  # lockstep: all 400 in one tick

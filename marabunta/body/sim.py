@@ -58,6 +58,10 @@ class SimOptions:
 
 SEED_MAX = 2**63 - 1
 
+#: sub-steps of wheel noise drawn from the generator at once (5.12 s at the default step)
+NOISE_BLOCK = 512
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
 #: every numeric option's range: a value inside runs.  The floor on substep bounds the
 #: work: a sub-step costs 1.5-7 µs (idle to loaded machine), so 1 ms sub-steps keep an
 #: 11-robot mock swarm at speedup 20 within about one core; a 1 ns step used to hang.
@@ -102,15 +106,33 @@ class SimBody(Body):
         # (no wheel noise either), and the time at rest costs no sub-steps
         self.driven = False
         self.stats = {"substeps": 0, "saturated": 0}
-        self._noise: list[tuple[float, float]] = []
+        # wheel noise still to use, flat and reversed: pop() gives n_R then n_L.  The
+        # first block is drawn now, before any tick, and its length is spread over
+        # robot ids, so that robots started together (the hundreds of one mock-swarm
+        # worker) do not all draw their next block in the same tick: in lockstep, a
+        # 500-robot swarm's two workers fell 20-80 ms behind every 5.12 s.  Blocks are
+        # consecutive values of one generator, so the noise of each sub-step does not
+        # depend on where they split.
+        self._noise: list[float] = []
+        self._next_block = 1 + int((robot_id * _GOLDEN) % 1.0 * NOISE_BLOCK)
+        if o.wheel_noise != 0.0:
+            self._refill()
 
     # -- physics -------------------------------------------------------------
+    def _refill(self) -> None:
+        """Draw the next block of wheel noise: one flat list of floats, not a tuple per
+        sub-step (floats are not tracked by the garbage collector, so a refill starts
+        no collection)."""
+        block = self.rng.normal(0.0, self.options.wheel_noise, size=2 * self._next_block)
+        self._next_block = NOISE_BLOCK
+        self._noise = block[::-1].tolist()
+
     def _noise_pair(self) -> tuple[float, float]:
-        """The next sub-step's wheel-speed noise (drawn from the seeded generator in blocks)."""
+        """The next sub-step's wheel-speed noise (n_R, n_L)."""
         if not self._noise:
-            block = self.rng.normal(0.0, self.options.wheel_noise, size=(512, 2))
-            self._noise = [tuple(p) for p in block.tolist()][::-1]
-        return self._noise.pop()
+            self._refill()
+        noise = self._noise
+        return noise.pop(), noise.pop()
 
     def _advance(self, now: float) -> None:
         o = self.options
