@@ -293,3 +293,96 @@ def test_step_metrics_of_a_second_order_response() -> None:
 
 def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class SampledHeadingLoop:
+    """The emulated eBot's loop as its documented model has it (tests/heading_model.py):
+    a sample every T; the command decided at sample k acts from t_k + δ to t_{k+1} + δ
+    (δ < T) on ρ̇ = (u − ρ)/τ, ẏ = ρ, integrated exactly piece by piece."""
+
+    def __init__(
+        self, tau: float, period: float, delta: float, noise: float = 0.0, lose_every: int = 0
+    ) -> None:
+        self.tau, self.period, self.delta = tau, period, delta
+        self.y = self.rho = self.t = 0.0
+        self.u = self.u_prev = 0.0
+        self.noise = noise
+        self.rng = np.random.default_rng(3)
+        self.lose_every = lose_every  # every n-th sample is lost: the next comes a T later
+        self.n = 0
+
+    def apply(self, u: float) -> None:
+        self.u = u
+
+    def _hold(self, u: float, h: float) -> None:
+        a = math.exp(-h / self.tau)
+        self.y += u * h + (self.rho - u) * self.tau * (1.0 - a)
+        self.rho = u + (self.rho - u) * a
+
+    def measure(self) -> tuple[float, float]:
+        self.n += 1
+        for _ in range(2 if self.lose_every and self.n % self.lose_every == 0 else 1):
+            self._hold(self.u_prev, self.delta)
+            self._hold(self.u, self.period - self.delta)
+            self.u_prev = self.u
+            self.t += self.period
+        return self.t, self.y + (self.rng.normal(0.0, self.noise) if self.noise else 0.0)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.001])
+def test_a_sampled_loop_is_bracketed_to_its_crossover(noise: float) -> None:
+    """At 20 Hz the relay's cycle is a whole number of samples (8 or 10 here), and which
+    one it settles into depends on the delay and on chance; the crossover between them
+    moves with the delay.  The bracketed estimate must match the closed-form crossover
+    of the sampled loop (heading_model.discrete_crossover, from the pulse transfer
+    function) within 2 % at every delay (measured: 0.9 %); the relay's own cycle is off by
+    up to 23 % in Ku and 15 % in Tu (δ = 49 ms)."""
+    from heading_model import discrete_crossover
+
+    tau, period = 0.05, 0.05
+    worst_relay = 0.0
+    for delta in (0.030, 0.035, 0.040, 0.045, 0.049):
+        res = relay_experiment(
+            SampledHeadingLoop(tau, period, delta, noise),
+            RelaySettings(amplitude=1.2, setpoint=0.0),
+        )
+        ku, tu = discrete_crossover(tau, period, delta)
+        assert res.bracketed, delta
+        assert res.ku == pytest.approx(ku, rel=0.02), delta
+        assert res.tu == pytest.approx(tu, rel=0.02), delta
+        cycle_samples = res.tu_relay / period
+        assert abs(cycle_samples - round(cycle_samples)) < 0.05  # whole samples, as said
+        worst_relay = max(worst_relay, abs(res.ku_relay / ku - 1), abs(res.tu_relay / tu - 1))
+    assert worst_relay > 0.05  # what the bracketing is for
+
+
+def test_crossover_interpolates_between_two_points_of_a_known_response() -> None:
+    """On H(jω) = e^{−jωL}/(jω(τjω + 1)), two points either side of −π (10 % below and
+    12 % above Tu, as 8- and 10-sample cycles lie around it at 20 Hz) give the
+    crossover of the closed form ω L + atan(ωτ) = π/2 within 1 %."""
+    from marabunta.control.autotune import crossover
+
+    tau, delay = 0.05, 0.055
+    ku, tu = phase_crossover(1.0, tau, delay)
+
+    def point(t: float) -> tuple[float, complex]:
+        w = 2 * math.pi / t
+        return t, complex(np.exp(-1j * w * delay) / (1j * w * (1j * w * tau + 1)))
+
+    got = crossover(point(0.9 * tu), point(1.12 * tu))  # cycles a sample pair apart, as at 20 Hz
+    assert got == pytest.approx((ku, tu), rel=0.01)
+
+
+def test_a_lost_sample_now_and_then_does_not_move_the_bracketed_estimate() -> None:
+    """A busy computer loses or queues a sample now and then (one in 23 here, each
+    holding the command over two periods): the per-cycle medians keep the estimate within
+    3 % of the closed-form crossover."""
+    from heading_model import discrete_crossover
+
+    for delta in (0.032, 0.045):
+        plant = SampledHeadingLoop(0.05, 0.05, delta, noise=0.0005, lose_every=23)
+        res = relay_experiment(plant, RelaySettings(amplitude=1.2, setpoint=0.0))
+        ku, tu = discrete_crossover(0.05, 0.05, delta)
+        assert res.bracketed, delta
+        assert res.ku == pytest.approx(ku, rel=0.03), delta
+        assert res.tu == pytest.approx(tu, rel=0.03), delta

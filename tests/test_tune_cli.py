@@ -18,15 +18,11 @@ from marabunta.lab.swarm.ebot_firmware import FirmwareOptions
 EXAMPLE = Path(__file__).resolve().parent.parent / "marabunta" / "examples" / "ebot-emulated.yaml"
 
 
-def _relay_bounds() -> tuple[tuple[float, float], tuple[float, float]]:
-    """Ku and Tu of the emulator's loop (its documented d, T_s, τ_w), for a link delay of
-    0 to 10 ms on top, widened by the relay method's 10%."""
+def _crossover_at(lag_ms: float) -> tuple[float, float]:
+    """Ku and Tu of the emulator's loop (its documented d, T_s, τ_w) with the commands'
+    measured lag after their samples on top: the sampled loop's closed-form crossover."""
     fw = FirmwareOptions()
-    fast = discrete_crossover(fw.wheel_tau, fw.stream_period, fw.latency)
-    slow = discrete_crossover(fw.wheel_tau, fw.stream_period, fw.latency + 0.01)
-    ku = (0.9 * slow[0], 1.1 * fast[0])
-    tu = (0.9 * fast[1], 1.1 * slow[1])
-    return ku, tu
+    return discrete_crossover(fw.wheel_tau, fw.stream_period, fw.latency + lag_ms * 1e-3)
 
 
 @pytest.mark.slow
@@ -43,13 +39,18 @@ def test_tune_the_example_twice_json_gains_file_backup(tmp_path: Path) -> None:
     assert len(lines) == 1
     first = json.loads(lines[0])
     assert set(first) == {"Ku", "Tu", "Kp", "Ti", "Td"}
-    (ku_lo, ku_hi), (tu_lo, tu_hi) = _relay_bounds()
-    assert ku_lo < first["Ku"] < ku_hi
-    assert tu_lo < first["Tu"] < tu_hi
+    written = yaml.safe_load(gains.read_text())
+    lag = written["command_lag_ms"]  # the loop's delay beyond the firmware's, as measured
+    assert 0 <= lag < 25, lag  # a busy machine answers late, but within half a sample
+    ku, tu = _crossover_at(lag)
+    # the relay method's 10 % (the bracketed estimate is within 1 % of this model when
+    # the delay is known: tests/test_autotune.py)
+    assert first["Ku"] == pytest.approx(ku, rel=0.10)
+    assert first["Tu"] == pytest.approx(tu, rel=0.10)
+    assert written["bracketed_by"][0] == pytest.approx(written["relay_cycle"]["Tu"])
     assert first["Kp"] == pytest.approx(0.6 * first["Ku"])
     assert first["Ti"] == pytest.approx(first["Tu"] / 2)
     assert first["Td"] == pytest.approx(first["Tu"] / 8)
-    written = yaml.safe_load(gains.read_text())
     assert written["kp"] == pytest.approx(first["Kp"], abs=1e-5)
     assert written["ti"] == pytest.approx(first["Ti"], abs=1e-5)
     assert written["td"] == pytest.approx(first["Td"], abs=1e-5)
@@ -68,6 +69,8 @@ def test_tune_the_example_twice_json_gains_file_backup(tmp_path: Path) -> None:
     assert yaml.safe_load(backup.read_text()) == written
     out = proc.stdout
     assert "Ku = " in out and "Tu = " in out and "Ziegler–Nichols PID: Kp = " in out
+    assert "relay cycle: Ku = " in out and "interpolated between it" in out
+    assert "ms (median) after their samples" in out
     assert "relay |" in out  # the sketch of the last cycles
     assert f"wrote {gains}" in out and "previous kept as ebot-gains.yaml.bak" in out
     second = yaml.safe_load(gains.read_text())

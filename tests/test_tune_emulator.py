@@ -26,7 +26,7 @@ import pytest
 from heading_model import continuous_crossover, discrete_crossover
 
 from marabunta.body import open_body
-from marabunta.control.autotune import RelayResult, RelaySettings, relay_experiment
+from marabunta.control.autotune import RelayResult, RelaySettings, loop_phase, relay_experiment
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.geometry import wrap
 from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
@@ -195,7 +195,10 @@ def test_relay_against_the_analytic_crossover_and_the_zn_procedure(rig, relay) -
     eps_z = zn_probe.epsilon()
     print(
         f"\nrelay: Ku {res.ku:.2f} Tu {res.tu:.3f} s (a {math.degrees(res.a):.2f}°, "
-        f"{len(res.cycles)} cycles); link delay ε {eps * 1e3:.1f} ms -> δ {delta * 1e3:.1f} ms"
+        f"{len(res.cycles)} cycles; the relay's cycle alone: Ku {res.ku_relay:.2f} Tu "
+        f"{res.tu_relay:.3f} s; bracketed by "
+        + ", ".join(f"{t:.3f} s at {math.degrees(loop_phase(h)):.1f}°" for t, h in res.points)
+        + f"); link delay ε {eps * 1e3:.1f} ms -> δ {delta * 1e3:.1f} ms"
         f"\nanalytic (sampled, δ): Ku {ku_a:.2f} Tu {tu_a:.3f} s; continuous approx. "
         f"Ku {ku_c:.2f} Tu {tu_c:.3f} s; documented d only: Ku {ku_0:.2f} Tu {tu_0:.3f} s"
         f"\nZN procedure: Ku {ku_z:.2f} Tu {tu_z:.3f} s, ε {eps_z * 1e3:.1f} ms, "

@@ -22,6 +22,25 @@ cycle) is reported too; on a near-triangular wave it is up to ~20% larger.  Tu a
 are the medians over the steady cycles, so that a late sample now and then (a busy
 computer, a jittery link) does not bias them.
 
+**Sampled loops: the crossover bracketed by two cycles.**  Where the relay reads the
+heading once per stream sample (20 Hz on an eBot), it switches only at samples, so its
+cycle lasts a whole number n of samples: 8 (0.40 s) or 10 (0.50 s) on the emulated eBot,
+whose crossover lies between them and moves with the link's delay.  Both cycles can be
+stable at once, and which one the relay falls into is chance: the 10-sample cycle gives
+Ku 25 % low.  So when a cycle is shorter than ``RelaySettings.coarse`` samples the
+experiment goes on with a square wave of the same amplitude and the neighbouring even
+length on the other side of −π (n − 2 or n + 2 samples), and measures the pulse
+response of the loop at both fundamentals, over whole cycles::
+
+    H(e^{jωT}) = Y(ω) / U(ω) = −E(ω) / U(ω),   X(ω) = Σ_k (x_k − x̄) e^{−jω t_k}
+
+The crossover is interpolated between the two points, the phase linear in ω and
+log |H| linear in log ω; there Ku = 1/|H| and Tu = 2π/ω_u.  On the emulator's model
+(τ_w = T = 50 ms, delay δ = 30-49 ms) this is within 0.9 % of the closed-form crossover
+of the sampled loop, with or without 1 mrad of heading noise, where the relay's own
+8-sample cycle is off by up to 23 % in Ku and 15 % in Tu (tests/test_autotune.py).  The
+relay's own estimate is kept in the result (``ku_relay``, ``tu_relay``).
+
 Ziegler–Nichols (frequency response, classic PID): Kp = 0.6·Ku, Ti = Tu/2, Td = Tu/8.
 
 The experiment is pure: :class:`Relay` takes one sample (t, y) at a time and returns
@@ -32,6 +51,7 @@ plant on explicit dt (:func:`relay_experiment` over a :class:`Plant`: ``apply(u)
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -69,6 +89,10 @@ class RelaySettings:
     max_time: float = 60.0  # plant seconds before giving up
     tolerance: float = 0.1  # largest drift of period and amplitude between the halves
     consistent: float = 0.7  # least share of cycles within 2·tolerance of the median
+    # cycles of fewer samples than this are bracketed by a square wave of the
+    # neighbouring length (0: never; module docstring)
+    coarse: int = 40
+    probe_cycles: int = 12  # square-wave cycles, the first 2 discarded
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.amplitude) and self.amplitude > 0):
@@ -79,6 +103,8 @@ class RelaySettings:
             raise ValueError("need cycles >= 2 and settle_cycles >= 0")
         if not (self.max_time > 0 and self.tolerance > 0 and 0 < self.consistent <= 1):
             raise ValueError("max_time and tolerance must be > 0, consistent in (0, 1]")
+        if self.coarse < 0 or self.probe_cycles < 3:
+            raise ValueError("need coarse >= 0 and probe_cycles >= 3")
 
 
 @dataclass(frozen=True)
@@ -106,6 +132,22 @@ class RelayResult:
     t: np.ndarray = field(repr=False)  # the samples' times (s)
     e: np.ndarray = field(repr=False)  # the error e = wrap(r − y) (rad)
     u: np.ndarray = field(repr=False)  # the relay output after each sample
+    # the relay's own estimate, from its cycle alone (= ku, tu unless bracketed)
+    ku_relay: float = math.nan
+    tu_relay: float = math.nan
+    # the pulse response at each measured fundamental: (Tu of that cycle (s), H), the
+    # relay's cycle first, then the square wave's; empty when not bracketed
+    points: tuple[tuple[float, complex], ...] = ()
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.ku_relay):
+            object.__setattr__(self, "ku_relay", self.ku)
+        if math.isnan(self.tu_relay):
+            object.__setattr__(self, "tu_relay", self.tu)
+
+    @property
+    def bracketed(self) -> bool:
+        return len(self.points) == 2
 
     @property
     def gains(self) -> Gains:
@@ -142,6 +184,53 @@ def fundamental_amplitude(t: np.ndarray, e: np.ndarray, period: float) -> float:
     basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
     (a, b, _c), *_ = np.linalg.lstsq(basis, e, rcond=None)
     return float(math.hypot(a, b))
+
+
+def pulse_response(t: np.ndarray, e: np.ndarray, u: np.ndarray, period: float) -> complex:
+    """H(e^{jωT}) = −E(ω)/U(ω) at ω = 2π/``period`` from samples spanning whole cycles:
+    the plant's response from the command u_k (after sample k) to the heading y_k = r − e_k."""
+    t, e, u = (np.asarray(v, dtype=float) for v in (t, e, u))
+    rot = np.exp(-2j * math.pi / period * (t - t[0]))
+    uw = complex(np.dot(u - u.mean(), rot))
+    if uw == 0:
+        raise TuningError("the command has no component at the oscillation's frequency")
+    return -complex(np.dot(e - e.mean(), rot)) / uw
+
+
+def cycle_response(
+    t: np.ndarray, e: np.ndarray, u: np.ndarray, cycles: list[tuple[int, int]], period: float
+) -> complex:
+    """The pulse response at 2π/``period`` from whole cycles ``[i0, i1)`` of samples: per
+    cycle, then the median of |H| and of its phase, so that a cycle upset by a late or
+    lost sample (a busy computer) does not move it."""
+    if not cycles:
+        raise TuningError("no whole cycle to measure the response on")
+    hs = [pulse_response(t[i0:i1], e[i0:i1], u[i0:i1], period) for i0, i1 in cycles]
+    mag = float(np.median([abs(h) for h in hs]))
+    ph = float(np.median([loop_phase(h) for h in hs]))
+    return complex(mag * math.cos(ph), mag * math.sin(ph))
+
+
+def loop_phase(h: complex) -> float:
+    """arg H in (−2π, 0]: a heading loop lags (an integrator, a lag, a delay)."""
+    p = math.atan2(h.imag, h.real)
+    return p - 2 * math.pi if p > 0 else p
+
+
+def crossover(a: tuple[float, complex], b: tuple[float, complex]) -> tuple[float, float]:
+    """(Ku, Tu) where arg H = −π, interpolated between two (Tu, H) points (linear phase
+    in ω, log-linear magnitude in log ω; beyond them, if both lie on one side)."""
+    (ta, ha), (tb, hb) = a, b
+    wa, wb = 2 * math.pi / ta, 2 * math.pi / tb
+    pa, pb = loop_phase(ha), loop_phase(hb)
+    if pa == pb or wa == wb:
+        raise TuningError("the two cycles give the same phase: cannot interpolate")
+    w = wa + (-math.pi - pa) * (wb - wa) / (pb - pa)
+    if not w > 0:
+        raise TuningError(f"no phase crossover near the cycles of {ta:.3f} s and {tb:.3f} s")
+    f = math.log(w / wa) / math.log(wb / wa)
+    log_h = math.log(abs(ha)) + f * (math.log(abs(hb)) - math.log(abs(ha)))
+    return math.exp(-log_h), 2 * math.pi / w
 
 
 def analyse(
@@ -225,6 +314,10 @@ class Relay:
         self._switches_up = 0
         self._result: RelayResult | None = None
         self._last_error: TuningError | None = None
+        # the square wave that brackets the crossover: its period (s), its start (half a
+        # sample before its first sample: its edges fall between samples), the relay
+        # cycle's (Tu, H)
+        self._probe: tuple[float, float, tuple[float, complex]] | None = None
 
     def step(self, t: float, y: float) -> float:
         """Sample (time ``t`` s, heading ``y`` rad) in; the relay output u out (0 once done)."""
@@ -235,6 +328,8 @@ class Relay:
             raise TuningError(f"the plant returned a non-finite sample (t={t!r}, y={y!r})")
         s = self.settings
         d, eps = s.amplitude, s.hysteresis
+        if self._probe is not None:
+            return self._probe_step(t, y)
         if self._t0 is None:
             self._t0 = t
             self._r = y if s.setpoint is None else s.setpoint
@@ -253,14 +348,88 @@ class Relay:
             if self._switches_up > s.settle_cycles + s.cycles:  # − 1 complete cycles so far
                 try:
                     self._result = self._analyse(s.consistent)
-                    self.done = True
-                    return 0.0
                 except TuningError as err:
                     self._last_error = err  # not steady yet: run on
+                else:
+                    if self._start_probe():
+                        return self._u  # the square wave's first half: +d, as the relay
+                    self.done = True
+                    return 0.0
         if t - self._t0 > s.max_time:
             self.done = True
             return 0.0
         return self._u
+
+    def _start_probe(self) -> bool:
+        """After a steady relay result: start the bracketing square wave if the cycle is
+        coarse (module docstring); False when the relay's estimate stands as it is."""
+        s, res = self.settings, self._result
+        assert res is not None
+        ts, es, us = np.array(self._ts), np.array(self._es), np.array(self._us)
+        up = np.flatnonzero((us[1:] > 0) & (us[:-1] < 0)) + 1  # the last is this sample
+        edges = up[-res.steady - 1 :]
+        step = float(np.median(np.diff(ts[edges[0] : edges[-1] + 1])))  # the sample period
+        samples = res.tu / step
+        if not samples < s.coarse:
+            return False
+        h = cycle_response(ts, es, us, [(int(i), int(j)) for i, j in itertools.pairwise(edges)],
+                           res.tu)  # fmt: skip
+        n = round(samples)
+        if loop_phase(h) < -math.pi:  # past the crossover: the next slower cycle
+            m = n + 2 if n % 2 == 0 else n + 1
+        else:
+            m = n - 2 if n % 2 == 0 else n - 1
+        if m < 4:
+            return False
+        log.info("relay cycle of %d samples, phase %.1f°: bracketing with %d samples",
+                 n, math.degrees(loop_phase(h)), m)  # fmt: skip
+        self._probe = (m * step, self._ts[-1] - 0.5 * step, (res.tu, h))
+        return True
+
+    def _probe_step(self, t: float, y: float) -> float:
+        """One sample of the square wave: +d for the first half of each period P, −d for
+        the second, timed by the samples' clock (a sample lost on the way does not shift
+        it); after ``probe_cycles`` periods, the bracketed result."""
+        assert self._probe is not None and self._result is not None
+        s = self.settings
+        period, start, first = self._probe
+        e = wrap(self._r - y)
+        phase = (t - start) / period
+        self._ts.append(t)
+        self._es.append(e)
+        if phase < s.probe_cycles:
+            u = s.amplitude if phase % 1.0 < 0.5 else -s.amplitude
+            self._us.append(u)
+            return u
+        self._us.append(0.0)
+        self.done = True
+        ts = np.array(self._ts)
+        which = np.floor((ts - start) / period)  # the square wave's cycle of each sample
+        cycles = []
+        for c in range(2, s.probe_cycles):  # the first two settle the wheels' lag
+            idx = np.flatnonzero(which == c)
+            if len(idx):
+                cycles.append((int(idx[0]), int(idx[-1]) + 1))
+        res = self._result
+        try:
+            second = (period, cycle_response(ts, np.array(self._es), np.array(self._us), cycles,
+                                             period))  # fmt: skip
+            ku, tu = crossover(first, second)
+        except TuningError as err:
+            log.warning("%s; the relay's own estimate stands", err)
+            return 0.0
+        self._result = dataclasses.replace(
+            res,
+            ku=ku,
+            tu=tu,
+            ku_relay=res.ku,
+            tu_relay=res.tu,
+            points=(first, second),
+            t=ts,
+            e=np.array(self._es),
+            u=np.array(self._us),
+        )
+        return 0.0
 
     def _analyse(self, consistent: float | None) -> RelayResult:
         s = self.settings

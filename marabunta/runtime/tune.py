@@ -55,6 +55,9 @@ class TunableBody(Protocol):
 
     def wait_sample(self, timeout: float) -> tuple[float, Pose] | None: ...
 
+    @property
+    def sent_at(self) -> float | None: ...
+
     def command(self, heading: float, speed: float) -> None: ...
 
     def stop(self) -> None: ...
@@ -62,21 +65,36 @@ class TunableBody(Protocol):
 
 class BodyPlant:
     """The relay experiment's :class:`~marabunta.control.autotune.Plant` over a body:
-    ``apply`` is a turn-rate command, ``measure`` the next sample's (robot time, heading)."""
+    ``apply`` is a turn-rate command, ``measure`` the next sample's (robot time, heading).
+
+    ``lags`` keeps, for every command that changed the wheels, how long after its sample
+    it was sent (robot clock, s).  Ku depends on the loop's whole delay, so the gains
+    file records it: a busy computer answers late and measures a lower Ku."""
 
     def __init__(self, body: TunableBody, timeout: float = 2.0) -> None:
         self.body = body
         self.timeout = timeout
+        self.lags: list[float] = []
+        self._t: float | None = None
 
     def apply(self, u: float) -> None:
+        before = self.body.sent_at
         self.body.turn(u)
+        after = self.body.sent_at
+        if after is not None and after != before and self._t is not None:
+            self.lags.append(after - self._t)
 
     def measure(self) -> tuple[float, float]:
         got = self.body.wait_sample(self.timeout)
         if got is None:
             raise TuningError(f"no sensor sample from the robot within {self.timeout:g} s")
         t, pose = got
+        self._t = t
         return t, pose.heading
+
+    def lag(self) -> float | None:
+        """The median lag (s) of the commands sent, None if none was placed in time."""
+        return float(np.median(self.lags)) if self.lags else None
 
 
 def relay_on_body(
@@ -159,20 +177,30 @@ def step_response(
 
 
 # -- the gains file --------------------------------------------------------------------
-def gains_record(result: RelayResult, source: str) -> dict[str, Any]:
-    """What a gains file holds: the PID gains (kp, ti, td: what the body reads) and their origin."""
+def gains_record(result: RelayResult, source: str, lag: float | None = None) -> dict[str, Any]:
+    """What a gains file holds: the PID gains (kp, ti, td: what the body reads) and their
+    origin; ``lag``: the commands' median delay after their samples (s), if measured."""
     g = result.gains
+    extra: dict[str, Any] = {}
+    if result.bracketed:
+        extra["relay_cycle"] = {"Ku": round(result.ku_relay, 6), "Tu": round(result.tu_relay, 6)}
+        extra["bracketed_by"] = [round(tu, 6) for tu, _h in result.points]
+    if lag is not None:
+        extra["command_lag_ms"] = round(lag * 1e3, 2)
     return {
         "kp": round(g.kp, 6),
         "ti": round(g.ti, 6),
         "td": round(g.td, 6),
         "Ku": round(result.ku, 6),
         "Tu": round(result.tu, 6),
-        "method": "relay feedback (Åström–Hägglund), classic Ziegler–Nichols PID",
+        "method": "relay feedback (Åström–Hägglund)"
+        + (", crossover bracketed by two sampled cycles" if result.bracketed else "")
+        + ", classic Ziegler–Nichols PID",
         "relay_amplitude": result.d,
         "relay_hysteresis": result.hysteresis,
         "oscillation_amplitude": round(result.a, 6),
         "cycles_measured": result.steady,
+        **extra,
         "config": source,
         "tuned_at": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }

@@ -104,7 +104,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, time.monotonic)
     try:
         old = body.pid.gains
-        result = relay_experiment(BodyPlant(body), settings)
+        plant = BodyPlant(body)
+        result = relay_experiment(plant, settings)
         checks = []
         if args.verify:
             for name, g in (("before", old), ("tuned", result.gains)):
@@ -113,11 +114,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         body.close()
     backup = None
     if not args.dry_run:
-        backup = write_gains(gains_path, gains_record(result, str(args.config)))
+        backup = write_gains(gains_path, gains_record(result, str(args.config), plant.lag()))
     if args.json:
         print(json.dumps(result.to_dict()))
         return 0
-    show(result, settings)
+    show(result, settings, plant.lag())
     for name, g, resp in checks:
         m = resp.metrics
         settle = f"{m.settling_time:.2f} s" if m.settled else "not settled"
@@ -133,8 +134,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
-def show(result: Any, settings: Any) -> None:
+def show(result: Any, settings: Any, lag: float | None = None) -> None:
     """The human-readable report: cycles, Ku/Tu, gains, and a sketch of the last cycles."""
+    from marabunta.control.autotune import loop_phase
     from marabunta.runtime.tune import sketch
 
     r = result
@@ -148,9 +150,20 @@ def show(result: Any, settings: Any) -> None:
         mark = "" if i > n - r.steady else "  (settling)"
         print(f"  {i:5d}  {c.period:10.3f}  {math.degrees(c.amplitude):13.2f}{mark}")
     print(
-        f"Ku = {r.ku:.3g} (rad/s)/rad, Tu = {r.tu:.3f} s  (a = {math.degrees(r.a):.2f}° "
-        f"fundamental, {math.degrees(r.a_peak):.2f}° peak)"
+        f"relay cycle: Ku = {r.ku_relay:.3g} (rad/s)/rad, Tu = {r.tu_relay:.3f} s  "
+        f"(a = {math.degrees(r.a):.2f}° fundamental, {math.degrees(r.a_peak):.2f}° peak)"
     )
+    if r.bracketed:
+        (t1, h1), (t2, h2) = r.points
+        print(
+            f"sampled loop: the cycle lasts whole samples, so the crossover (phase −180°) is "
+            f"interpolated between it ({t1:.3f} s, {math.degrees(loop_phase(h1)):.1f}°) and "
+            f"a square wave of {t2:.3f} s ({math.degrees(loop_phase(h2)):.1f}°)"
+        )
+    if lag is not None:
+        print(f"commands left {lag * 1e3:.1f} ms (median) after their samples; Ku falls "
+              "as this delay grows")  # fmt: skip
+    print(f"Ku = {r.ku:.3g} (rad/s)/rad, Tu = {r.tu:.3f} s")
     g = r.gains
     print(f"Ziegler–Nichols PID: Kp = {g.kp:.3g}, Ti = {g.ti:.3f} s, Td = {g.td:.3f} s")
     # the last two measured cycles

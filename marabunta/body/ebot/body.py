@@ -475,6 +475,14 @@ class EbotBody(Body):
             assert self._last_t_ms is not None
             return self._last_t_ms * 1e-3, self._pose
 
+    @property
+    def sent_at(self) -> float | None:
+        """Robot time (s) at which the wheel command now in force was sent (None: none
+        yet, or not placed on the robot's clock): with a sample's time from
+        :meth:`wait_sample`, how long the caller took to answer it."""
+        with self._lock:
+            return self._sent_at
+
     # -- the eBot's extras -------------------------------------------------------
     def light(self) -> tuple[float, float] | None:
         """(top, front) light sensor readings 0..1, None before the first sample."""
