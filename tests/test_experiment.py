@@ -133,3 +133,26 @@ def test_heading_plot_says_its_time_is_accelerated(tmp_path: Path) -> None:
     run = synthetic_run(tmp_path, {i: 0.1 * i for i in range(1, 11)})
     png = plot_headings(run, response(run), tmp_path / "headings.png")
     assert png.stat().st_size > 20_000
+
+
+def test_a_large_swarm_plot_shows_some_followers_and_every_h_i(tmp_path: Path) -> None:
+    """Beyond 20 followers the heading plot draws 20 of them (spread over the ids, the
+    first and last among them) and a panel each, and H_i of every follower as a scatter:
+    499 panels and a 500-line legend took 8.5 minutes to lay out."""
+    import matplotlib.pyplot as plt
+
+    from marabunta.lab.analysis.plots import MAX_SHOWN, headings_figure, shown_followers
+
+    assert shown_followers(list(range(1, 11))) == list(range(1, 11))
+    picked = shown_followers(list(range(1, 300)))
+    assert len(picked) == MAX_SHOWN and picked[0] == 1 and picked[-1] == 299
+    assert max(np.diff(picked)) - min(np.diff(picked)) <= 1  # evenly spread
+
+    run = synthetic_run(tmp_path, {i: 0.01 * i for i in range(1, 61)})
+    fig = headings_figure(run, response(run))
+    heading_ax, h_ax, *panels = fig.axes
+    assert len(panels) == MAX_SHOWN
+    assert len(heading_ax.get_legend().get_texts()) == MAX_SHOWN + 2  # + leader, window
+    assert len(h_ax.collections[0].get_offsets()) == 60  # every follower's H_i
+    assert "20 of 60 followers shown" in heading_ax.get_title()
+    plt.close(fig)

@@ -36,17 +36,45 @@ def _colours(n: int) -> list:
     return [plt.get_cmap("hsv")(j / n) for j in range(n)]
 
 
+#: followers drawn one by one; a larger swarm shows this many, spread evenly over its ids
+#: (a figure of 499 small panels and a 500-line legend took 8.5 minutes to lay out)
+MAX_SHOWN = 20
+
+
+def shown_followers(followers: list[int], limit: int = MAX_SHOWN) -> list[int]:
+    """All of ``followers`` up to ``limit``; beyond, ``limit`` of them spread evenly over
+    the list (the first and the last among them), so a ring is seen all the way round."""
+    if len(followers) <= limit:
+        return list(followers)
+    picks = np.linspace(0, len(followers) - 1, limit).round().astype(int)
+    return [followers[i] for i in sorted(set(picks.tolist()))]
+
+
 def plot_headings(run: RunData, resp: Response, path: str | Path, title: str = "") -> Path:
+    """Draw :func:`headings_figure` to ``path`` (PNG)."""
+    fig = headings_figure(run, resp, title)  # (selects the Agg backend first)
+    import matplotlib.pyplot as plt
+
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplotlib Figure
     """Every robot's heading against time, the leader in black (like the paper's Figure 3),
-    a lateral bar of each follower's H_i, and one small panel per follower of its lag
-    behind the leader, θ_i − θ_L (what H_i = ⟨cos(θ_i − θ_L)⟩ averages), so that
-    followers who move together do not hide one another."""
+    each follower's H_i beside it, and one small panel per follower of its lag behind the
+    leader, θ_i − θ_L (what H_i = ⟨cos(θ_i − θ_L)⟩ averages), so that followers who move
+    together do not hide one another.  Beyond :data:`MAX_SHOWN` followers the headings and
+    the panels show that many (:func:`shown_followers`) and H_i is a scatter over all."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    followers = run.followers
+    everyone = run.followers
+    followers = shown_followers(everyone)
     colours = _colours(len(followers))
     n_cols = min(5, max(1, len(followers)))
     n_rows = math.ceil(len(followers) / n_cols)
@@ -75,14 +103,22 @@ def plot_headings(run: RunData, resp: Response, path: str | Path, title: str = "
     ax.set_ylim(-180, 180)
     ax.set_yticks([-180, -90, 0, 90, 180])
     k = f", k = {run.k}" if run.k is not None else ""
-    ax.set_title(title or f"run {run.run_id}: leader at {run.frequency:g} Hz{k}")
+    some = (
+        f" ({len(followers)} of {len(everyone)} followers shown)" if followers != everyone else ""
+    )
+    ax.set_title(title or f"run {run.run_id}: leader at {run.frequency:g} Hz{k}{some}")
     # outside the axes, so the start-up transient stays visible
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ids = list(resp.H_i)
     vals = [resp.H_i[i] for i in ids]
     by_id = dict(zip(followers, colours, strict=True))
-    bar.barh([str(i) for i in ids], vals, color=[by_id.get(i, "0.5") for i in ids])
-    bar.set_xlim(min(0.0, min(vals, default=0.0)), 1.0)
+    low = min(0.0, min(vals, default=0.0))
+    if some:  # hundreds of bars would not be read: H_i against the follower's id
+        bar.scatter(vals, ids, s=4, color=[by_id.get(i, "0.6") for i in ids])
+        bar.invert_yaxis()
+    else:
+        bar.barh([str(i) for i in ids], vals, color=[by_id.get(i, "0.5") for i in ids])
+    bar.set_xlim(low, 1.0)
     bar.set_xlabel("H_i")
     bar.set_ylabel("follower")
     bar.set_title(f"H²/N = {resp.H2_over_N:.3f}")
@@ -106,8 +142,4 @@ def plot_headings(run: RunData, resp: Response, path: str | Path, title: str = "
         else:
             sub.set_ylabel("θ_i − θ_L (°)", fontsize=8)
     fig.supxlabel(xlabel, fontsize=9)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return fig
