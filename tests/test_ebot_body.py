@@ -10,7 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 from conftest import base_config, run_cli
@@ -104,39 +103,6 @@ def test_stop_stops_the_wheels_and_close_is_idempotent(body, host) -> None:
     with pytest.raises(BodyError, match="closed"):
         b.command(0.0, 0.0)
     b.stop()  # safe after close
-
-
-def test_a_drive_law_runs_on_every_sample_and_a_failing_one_stops_the_wheels(body, host) -> None:
-    b, bot = body()
-    seen: list[float] = []
-
-    def law(t: float, heading: float) -> float:
-        seen.append(t)
-        return 1.0  # rad/s, counter-clockwise
-
-    h0 = bot.truth().heading
-    backlog = b._counts["backlog_samples"]
-    b.drive_law(law)
-    got = [b.wait_sample(5.0) for _ in range(20)]
-    b.drive_law(None)
-    assert all(g is not None for g in got)
-    # called with each sample's robot time (20 Hz stream: 50 ms apart), except for samples
-    # that queued behind a newer one (a stalled process): like the PID, the law acts on
-    # the newest only, and the others are counted
-    k = np.diff(seen) / 0.05
-    assert len(seen) >= 10 and np.all(np.abs(k - np.round(k)) < 0.04) and np.all(k > 0.5), k
-    assert round(float(np.sum(np.round(k) - 1))) == b._counts["backlog_samples"] - backlog
-    assert wrap(bot.truth().heading - h0) > 0.5  # ~1 s at 1 rad/s, less the wheels' lag
-    wheels_stop(bot, host.clock)  # ending the law stops the wheels
-
-    def broken(t: float, heading: float) -> float:
-        raise ZeroDivisionError("law failed")
-
-    b.drive_law(broken)
-    assert b.wait_sample(5.0) is not None and b.wait_sample(5.0) is not None
-    assert isinstance(b.law_error, ZeroDivisionError)
-    assert b.wait_sample(5.0) is not None  # the reader thread lives on
-    wheels_stop(bot, host.clock)
 
 
 def wheels_stop(bot, clock: Clock) -> None:

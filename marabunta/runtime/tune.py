@@ -3,11 +3,9 @@
 The body must offer the open-loop hooks of the ``ebot`` body: ``turn(omega)`` (a turn
 rate with the heading loop off) and ``wait_sample(timeout)`` (the next localised stream
 sample); ``marabunta tune`` runs :func:`relay_experiment` over them (:class:`BodyPlant`),
-at the stream's rate through the real driver and localiser.  :func:`relay_on_body` runs
-the relay instead in the body's sample callback (``drive_law``), where the PID runs, so
-its commands have the PID loop's delay (from this thread they wait for a hand-over: a few
-ms more on a busy machine); it is not the default, since in one of six full-suite runs
-it locked into a 10-sample limit cycle (docs/control.md).
+at the stream's rate through the real driver and localiser.  Its commands leave from
+this thread, after a hand-over from the driver's reader thread: on a busy machine a few
+ms later than the PID's, so the lag is measured (:class:`BodyPlant`) and recorded.
 
 The gains go to the file ``body.settings.gains_file`` names (YAML: kp, ti, td and what
 they came from), never into the robot's own config file, whose comments and layout
@@ -20,7 +18,7 @@ import datetime as _dt
 import logging
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -29,9 +27,7 @@ import numpy as np
 import yaml
 
 from marabunta.control.autotune import (
-    Relay,
     RelayResult,
-    RelaySettings,
     StepMetrics,
     step_metrics,
 )
@@ -48,10 +44,6 @@ class TunableBody(Protocol):
     pid: HeadingPID
 
     def turn(self, omega: float, speed: float = 0.0) -> None: ...
-
-    def drive_law(self, law: Callable[[float, float], float] | None) -> None: ...
-
-    law_error: BaseException | None
 
     def wait_sample(self, timeout: float) -> tuple[float, Pose] | None: ...
 
@@ -95,31 +87,6 @@ class BodyPlant:
     def lag(self) -> float | None:
         """The median lag (s) of the commands sent, None if none was placed in time."""
         return float(np.median(self.lags)) if self.lags else None
-
-
-def relay_on_body(
-    body: TunableBody,
-    settings: RelaySettings | None = None,
-    timeout: float = 2.0,
-    on_sample: Callable[[float], None] | None = None,
-) -> RelayResult:
-    """The relay experiment on ``body``, stepped by its own sample callback; the wheels
-    are stopped at the end whatever happens.  ``on_sample(t)``: called (on this thread)
-    after each sample the relay has seen."""
-    relay = Relay(settings or RelaySettings())
-    body.drive_law(relay.step)
-    try:
-        while not relay.done:
-            got = body.wait_sample(timeout)
-            if body.law_error is not None:
-                raise body.law_error
-            if got is None:
-                raise TuningError(f"no sensor sample from the robot within {timeout:g} s")
-            if on_sample is not None:
-                on_sample(got[0])
-    finally:
-        body.drive_law(None)
-    return relay.finish()
 
 
 @dataclass(frozen=True)
@@ -257,7 +224,6 @@ __all__ = [
     "StepResponse",
     "TunableBody",
     "gains_record",
-    "relay_on_body",
     "sketch",
     "step_response",
     "write_gains",

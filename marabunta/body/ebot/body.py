@@ -286,8 +286,6 @@ class EbotBody(Body):
             self._link_clock = LinkClock()
             self._pose = start
             self._target: tuple[float, float] | None = None  # (θ*, v) of the heading loop
-            self._law: Callable[[float, float], float] | None = None  # open loop (tuning)
-            self.law_error: BaseException | None = None  # what the last law raised
             self._counts = {
                 "samples_used": 0,
                 "time_resyncs": 0,
@@ -345,10 +343,11 @@ class EbotBody(Body):
                     self._pid_dt = 0.0
                     return
                 dt = 1e-3
-            self._link_clock.add(t_ms * 1e-3, t_rx)
+            t_robot = t_ms * 1e-3
+            self._link_clock.add(t_robot, t_rx)
             # when the command in force was sent, from the previous sample (its interval's
             # start); unknown (never sent, or before a resync): long before
-            sent = -MAX_GAP if self._sent_at is None else self._sent_at - (t_ms * 1e-3 - dt)
+            sent = -MAX_GAP if self._sent_at is None else self._sent_at - (t_robot - dt)
             self._pose = loc.step(
                 dt,
                 sample.gyro[2] * self._gyro,
@@ -359,13 +358,7 @@ class EbotBody(Body):
             )
             self._counts["samples_used"] += 1
             self._pid_dt += dt
-            if self._law is not None and loc.calibrated:
-                if newest:
-                    self._run_law(t_ms * 1e-3)
-                else:
-                    self._counts["backlog_samples"] += 1
-                self._pid_dt = 0.0
-            elif self._target is not None and loc.calibrated:
+            if self._target is not None and loc.calibrated:
                 if newest:
                     heading, speed = self._target
                     omega = self.pid.update(heading, self._pose.heading, dt=self._pid_dt)
@@ -377,18 +370,6 @@ class EbotBody(Body):
                 self._pid_dt = 0.0
             self._sampled.notify_all()
 
-    def _run_law(self, t: float) -> None:
-        """One step of the open-loop law (reader thread, lock held); a law that raises is
-        taken off, the robot stopped, and the error kept for :meth:`drive_law`'s caller."""
-        law = self._law
-        assert law is not None
-        try:
-            omega = float(law(t, self._pose.heading))
-        except BaseException as err:  # the reader thread must survive it
-            self.law_error, self._law = err, None
-            omega = 0.0
-        self._drive(0.0, omega)
-
     def _drive(self, speed: float, omega: float) -> None:
         """Send (v, ω) as wheel fractions (rotation first); the caller holds the lock."""
         o = self.options
@@ -398,10 +379,15 @@ class EbotBody(Body):
         q_l, q_r = protocol.decode_wheels(code_l), protocol.decode_wheels(code_r)
         speeds = (q_r * o.top_speed, q_l * o.top_speed)
         self.driver.wheels(u_l, u_r)
-        if speeds != self._wheel_speeds:  # (an unchanged command is not sent again)
+        self._commanded(speeds)
+        self._counts["wheel_commands"] += 1
+
+    def _commanded(self, speeds: tuple[float, float]) -> None:
+        """Note the wheel speeds (v_R, v_L) just sent and, if they changed, their send
+        time on the robot's clock (an unchanged command is not sent again by the driver)."""
+        if speeds != self._wheel_speeds:
             self._wheel_speeds = speeds
             self._sent_at = self._link_clock.robot_time(self.clock())
-        self._counts["wheel_commands"] += 1
 
     def _refresh_stats(self) -> None:
         self.stats = {
@@ -421,18 +407,15 @@ class EbotBody(Body):
         """Set the heading loop's target; the next stream sample acts on it."""
         self._check_open()
         with self._lock:
-            self._law = None
             self._target = (heading, speed)
 
     def stop(self) -> None:
         if self._closed:
             return
         with self._lock:
-            self._target = self._law = None
+            self._target = None
             self.driver.halt()
-            if self._wheel_speeds != (0.0, 0.0):
-                self._wheel_speeds = (0.0, 0.0)
-                self._sent_at = self._link_clock.robot_time(self.clock())
+            self._commanded((0.0, 0.0))
             self.pid.reset()
         self._refresh_stats()
 
@@ -442,23 +425,9 @@ class EbotBody(Body):
         (until the next :meth:`command`): what the relay experiment of ``tune`` does."""
         self._check_open()
         with self._lock:
-            self._target = self._law = None
-            self.pid.reset()
-            self._drive(speed, omega)
-
-    def drive_law(self, law: Callable[[float, float], float] | None) -> None:
-        """Turn on the spot at ``law(t, heading)`` rad/s, called with each new sample's
-        robot time (s) and heading estimate on the reader thread, as the heading loop
-        runs, so the command goes out with the loop's own delay; None ends it (the
-        wheels stop).  What the relay experiment of ``tune`` does."""
-        self._check_open()
-        with self._lock:
             self._target = None
             self.pid.reset()
-            self.law_error = None
-            self._law = law
-            if law is None:
-                self._drive(0.0, 0.0)
+            self._drive(speed, omega)
 
     def wait_sample(self, timeout: float) -> tuple[float, Pose] | None:
         """Wait up to ``timeout`` clock seconds for the next localised stream sample;
