@@ -133,17 +133,11 @@ class RelayResult:
     e: np.ndarray = field(repr=False)  # the error e = wrap(r − y) (rad)
     u: np.ndarray = field(repr=False)  # the relay output after each sample
     # the relay's own estimate, from its cycle alone (= ku, tu unless bracketed)
-    ku_relay: float = math.nan
-    tu_relay: float = math.nan
+    ku_relay: float
+    tu_relay: float
     # the pulse response at each measured fundamental: (Tu of that cycle (s), H), the
     # relay's cycle first, then the square wave's; empty when not bracketed
     points: tuple[tuple[float, complex], ...] = ()
-
-    def __post_init__(self) -> None:
-        if math.isnan(self.ku_relay):
-            object.__setattr__(self, "ku_relay", self.ku)
-        if math.isnan(self.tu_relay):
-            object.__setattr__(self, "tu_relay", self.tu)
 
     @property
     def bracketed(self) -> bool:
@@ -233,6 +227,11 @@ def crossover(a: tuple[float, complex], b: tuple[float, complex]) -> tuple[float
     return math.exp(-log_h), 2 * math.pi / w
 
 
+def up_switches(u: np.ndarray) -> np.ndarray:
+    """Indices of the samples where the relay output switched to +d (a cycle's start)."""
+    return np.flatnonzero((u[1:] > 0) & (u[:-1] < 0)) + 1
+
+
 def analyse(
     t: np.ndarray,
     e: np.ndarray,
@@ -253,7 +252,7 @@ def analyse(
     e.g. after a late sample, is allowed); Tu and a are the medians of those cycles.
     """
     t, e, u = (np.asarray(v, dtype=float) for v in (t, e, u))
-    up = np.flatnonzero((u[1:] > 0) & (u[:-1] < 0)) + 1  # samples where u switched to +d
+    up = up_switches(u)
     cycles, fundamentals = [], []
     for i0, i1 in itertools.pairwise(up):
         seg = e[i0:i1]
@@ -290,7 +289,7 @@ def analyse(
     a = float(np.median(measures["amplitude"][good]))
     ku = ultimate_from_relay(d, a, hysteresis)
     a_peak = float(np.median([c.amplitude for c, g in zip(last, good, strict=True) if g]))
-    return RelayResult(ku, tu, a, a_peak, d, hysteresis, tuple(cycles), n, t, e, u)
+    return RelayResult(ku, tu, a, a_peak, d, hysteresis, tuple(cycles), n, t, e, u, ku, tu)
 
 
 class Relay:
@@ -366,7 +365,7 @@ class Relay:
         s, res = self.settings, self._result
         assert res is not None
         ts, es, us = np.array(self._ts), np.array(self._es), np.array(self._us)
-        up = np.flatnonzero((us[1:] > 0) & (us[:-1] < 0)) + 1  # the last is this sample
+        up = up_switches(us)  # the last is this sample
         edges = up[-res.steady - 1 :]
         step = float(np.median(np.diff(ts[edges[0] : edges[-1] + 1])))  # the sample period
         samples = res.tu / step
@@ -374,15 +373,13 @@ class Relay:
             return False
         h = cycle_response(ts, es, us, [(int(i), int(j)) for i, j in itertools.pairwise(edges)],
                            res.tu)  # fmt: skip
-        n = round(samples)
-        if loop_phase(h) < -math.pi:  # past the crossover: the next slower cycle
-            m = n + 2 if n % 2 == 0 else n + 1
-        else:
-            m = n - 2 if n % 2 == 0 else n - 1
+        n, phase = round(samples), loop_phase(h)
+        # the neighbouring even length: slower past the crossover, faster before it
+        m = 2 * (n // 2) + 2 if phase < -math.pi else 2 * ((n + 1) // 2) - 2
         if m < 4:
             return False
         log.info("relay cycle of %d samples, phase %.1f°: bracketing with %d samples",
-                 n, math.degrees(loop_phase(h)), m)  # fmt: skip
+                 n, math.degrees(phase), m)  # fmt: skip
         self._probe = (m * step, self._ts[-1] - 0.5 * step, (res.tu, h))
         return True
 

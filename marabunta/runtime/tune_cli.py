@@ -113,12 +113,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
     finally:
         body.close()
     backup = None
+    lag = plant.lag()
     if not args.dry_run:
-        backup = write_gains(gains_path, gains_record(result, str(args.config), plant.lag()))
+        backup = write_gains(gains_path, gains_record(result, str(args.config), lag))
     if args.json:
         print(json.dumps(result.to_dict()))
         return 0
-    show(result, settings, plant.lag())
+    show(result, settings, lag)
     for name, g, resp in checks:
         m = resp.metrics
         settle = f"{m.settling_time:.2f} s" if m.settled else "not settled"
