@@ -8,7 +8,8 @@ loop run as on a robot.  The relay experiment's Ku and Tu must come within 10% o
     form (tests/heading_model.py) with the loop's delay δ = the firmware's latency plus
     the link delay measured here (command receipt time − sample time, firmware clock);
 (b) the classic Ziegler–Nichols procedure on the same emulator: a proportional gain
-    raised until the oscillation no longer decays, then bisected to 2%.
+    raised until the oscillation no longer decays, then the gain where its growth rate
+    crosses zero, fitted over trials around it.
 
 Then the tuned gains' step response must settle; it is measured beside the original
 eBot hand gains (Kp = 3, Ti = 11 s, Td = 0.01 s).  Figures are printed (pytest -s).
@@ -151,34 +152,57 @@ def p_trial(
     return growth, period
 
 
+def _theil_sen_root(points: list[tuple[float, float]]) -> float:
+    """Where the Theil–Sen line through (x, y) crosses y = 0: the median of the pairwise
+    slopes and the median intercept, so one trial thrown far by noise moves it little."""
+    xs = np.array([x for x, _ in points])
+    ys = np.array([y for _, y in points])
+    i, j = np.triu_indices(len(xs), 1)
+    ok = xs[j] != xs[i]
+    slope = float(np.median((ys[j] - ys[i])[ok] / (xs[j] - xs[i])[ok]))
+    assert slope > 0, f"σ does not rise with the gain: {points}"
+    icept = float(np.median(ys - slope * xs))
+    return -icept / slope
+
+
 def ziegler_nichols_procedure(
     body, probe: DelayProbe | None = None
 ) -> tuple[float, float, list[tuple[float, float, float]]]:
-    """Raise Kp by ×1.5 from 4 until the oscillation grows (σ > 0); then measure σ at six
-    gains spread over the last step and take the gain where the least-squares line
-    σ(ln Kp) crosses 0 (σ is smooth in Kp there, each trial's σ is noisy: the wheels'
-    command quantisation keeps exciting a nearly undamped loop).  Tu is the period
-    at the gains nearest that crossing."""
+    """Raise Kp by ×1.5 from 4 until the oscillation grows (σ > 0); measure σ at six gains
+    spread over that last step and take the gain where the line σ(ln Kp) crosses 0; then
+    measure six more within ±6% of it and take the crossing of the Theil–Sen line through
+    every trial within ±10%.  σ is smooth in Kp there but each trial's σ is noisy (the
+    wheels' command quantisation keeps exciting a nearly undamped loop, and on a busy
+    machine a late command adds its own kick), so the second, narrow round keeps the
+    curvature of σ over the wide step and a stray trial out of the answer.  Tu is the
+    period at the gains nearest that crossing."""
     trials: list[tuple[float, float, float]] = []
+
+    def trial(k: float) -> None:
+        growth, period = p_trial(body, k, probe=probe)
+        trials.append((k, growth, period))
+
     kp, lo = 4.0, None
     while True:
-        growth, period = p_trial(body, kp, probe=probe)
-        trials.append((kp, growth, period))
-        if growth > 0:
+        trial(kp)
+        if trials[-1][1] > 0:
             break
         lo = kp
         kp *= 1.5
         assert kp < 200, "no oscillation at any gain"
     assert lo is not None, "unstable already at the lowest gain"
     for f in np.linspace(0.0, 1.0, 6):
-        k = lo * (kp / lo) ** f
-        growth, period = p_trial(body, k, probe=probe)
-        trials.append((k, growth, period))
+        trial(lo * (kp / lo) ** f)
     near = [(k, g, p) for k, g, p in trials if math.isfinite(g) and lo <= k <= kp]
     slope, icept = np.polyfit([math.log(k) for k, _, _ in near], [g for _, g, _ in near], 1)
     assert slope > 0, f"σ does not rise with the gain: {near}"
     ku = math.exp(-icept / slope)
-    closest = sorted(near, key=lambda r: abs(math.log(r[0] / ku)))[:3]
+    for f in np.linspace(-1.0, 1.0, 6):
+        trial(ku * 1.06**f)
+    local = [(k, g, p) for k, g, p in trials if math.isfinite(g) and abs(math.log(k / ku)) < 0.0953]
+    assert len(local) >= 5, f"too few finite trials near Kp {ku:.2f}: {trials}"
+    ku = math.exp(_theil_sen_root([(math.log(k), g) for k, g, _ in local]))
+    closest = sorted(local, key=lambda r: abs(math.log(r[0] / ku)))[:3]
     tu = float(np.mean([p for _, _, p in closest]))
     return ku, tu, trials
 
