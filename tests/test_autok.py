@@ -184,3 +184,56 @@ def test_a_k_auto_robot_loads_no_scipy(write_config, metric: str) -> None:
     out = json.loads(proc.stdout)
     assert out["heavy"] == []
     assert out["k"] == yaml.safe_load(path.read_text())["swarm"]["size"] - 1  # 0.04 Hz: all
+
+
+FINITE = [(n, k, f) for n in (6, 12) for k in (2, n) for f in (0.02, 0.08)]
+
+
+@pytest.mark.parametrize(("n", "k", "f"), FINITE)
+def test_finite_run_average_matches_scipy(n: int, k: int, f: float) -> None:
+    """A run from scattered start headings, averaged over its own window: scipy's solve_ivp
+    on the paper's protocol, its dense output sampled on a fine grid and averaged by the
+    trapezoid rule (a second method for the integral as well as for the trajectory)."""
+    a = ring_adjacency(n, k)
+    x = 2 * np.pi * f * (1 / W0 + TAU)
+    phi0 = np.random.default_rng(n * 100 + k).uniform(-np.pi, np.pi, n)
+    s0, s1 = 20.0 / (1 / W0 + TAU), (20.0 + 2 / f) / (1 / W0 + TAU)
+    ours = phase_lock.phase_averaged_batch(a[None], 0, x, phi0[None], s0, s1)[0]
+    sol = scipy_integrate.solve_ivp(
+        lambda _s, y: x - drive(a, y), (0, s1), phi0, rtol=1e-10, atol=1e-12, dense_output=True
+    )
+    s = np.linspace(s0, s1, 40_001)
+    ref = np.trapezoid(np.cos(sol.sol(s)), s, axis=1) / (s1 - s0)
+    assert np.max(np.abs(ours - ref)) < 1e-5
+
+
+def test_finite_run_from_aligned_tends_to_the_locked_state() -> None:
+    """Started aligned, a run whose window begins long after the slowest relaxation
+    (10/λ_min) measures what the settled prediction says, and a run that starts at the
+    locked lags measures them from the first instant."""
+    n, k, f = 10, 4, 0.03
+    a = ring_adjacency(n, k)
+    x = 2 * np.pi * f * (1 / W0 + TAU)
+    locked = phase_lock.phase_locked(a, 0, x, 10.0)
+    _tau, lam, _sub = phase_lock.lag_profile(a, 0)
+    s0 = 30.0 / float(lam.min())
+    late = phase_lock.phase_averaged_batch(a[None], 0, x, np.zeros((1, n)), s0, s0 + 5.0)[0]
+    assert np.max(np.abs(late - locked)) < 1e-6
+    early = phase_lock.phase_averaged_batch(a[None], 0, x, np.zeros((1, n)), 0.0, 5.0)[0]
+    assert np.max(np.abs(early - locked)) > 0.01  # the transient is not the settled state
+
+
+def test_finite_run_batch_equals_one_by_one_and_checks_its_input() -> None:
+    n, f = 12, 0.05
+    ks = (2, 4, 8)
+    nets = np.stack([ring_adjacency(n, k) for k in ks])
+    phi0 = np.random.default_rng(3).uniform(-np.pi, np.pi, (len(ks), n))
+    x = 2 * np.pi * f * (1 / W0 + TAU)
+    batch = phase_lock.phase_averaged_batch(nets, 0, x, phi0, 10.0, 60.0)
+    for row, a, p in zip(batch, nets, phi0, strict=True):
+        one = phase_lock.phase_averaged_batch(a[None], 0, x, p[None], 10.0, 60.0)[0]
+        assert np.max(np.abs(row - one)) < 1e-6
+    with pytest.raises(ValueError, match="phi0 must have shape"):
+        phase_lock.phase_averaged_batch(nets, 0, x, phi0[:, 1:], 10.0, 60.0)
+    with pytest.raises(ValueError, match="s_start < s_end"):
+        phase_lock.phase_averaged_batch(nets, 0, x, phi0, 60.0, 10.0)

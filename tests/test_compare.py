@@ -7,10 +7,11 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import run_cli
 
-from marabunta.lab.analysis.compare import analyse_runs, fit_omega0, predict_h2n
+from marabunta.lab.analysis.compare import analyse_runs, fit_omega0, predict_h2n, predict_runs
 from marabunta.lab.theory.simulate import simulate_heading_consensus
 from marabunta.logs.jsonl import JsonlWriter
 
@@ -166,3 +167,117 @@ def test_analyse_cli_errors(tmp_path: Path) -> None:
     proc = run_cli("analyse", str(undated))
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "give no control period" in proc.stderr
+
+
+def write_unsettled_run(
+    folder: Path, n: int, k: int, f: float, omega0: float, settle: float, periods: float
+) -> tuple[float, np.ndarray]:
+    """Logs of a ring that starts scattered and is measured long before it settles.
+
+    An independent integration of the paper's protocol in real time, RK4 at 20 ms:
+    dθ_i/dt = ω0_eff · arg Σ_j a_ij e^{i(θ_j − θ_i)}, θ_L = 2πft, with ω0_eff =
+    1/(1/ω0 + ΔT) the rate the analysis assumes for agents at ω0 acting on information
+    ΔT old.  The ring is built here from its definition (k/2 neighbours each side).
+    Returns the true H²/N of the window and the start lags θ_L − θ_i."""
+    period = 0.1
+    rate = 1.0 / (1.0 / omega0 + period)
+    a = np.zeros((n + 1, n + 1))
+    for i in range(n + 1):
+        for d in range(1, k // 2 + 1):
+            a[i, (i + d) % (n + 1)] = a[i, (i - d) % (n + 1)] = 1.0
+    rng = np.random.default_rng(n + k)
+    theta = np.concatenate([[0.0], rng.uniform(-math.pi, math.pi, n)])
+    lags0 = -theta[1:].copy()
+    omega_l = 2 * math.pi * f
+
+    def rhs(t: float, th: np.ndarray) -> np.ndarray:
+        full = th.copy()
+        full[0] = omega_l * t
+        z = (a[1:] * np.exp(1j * (full[None, :] - full[1:, None]))).sum(axis=1)
+        return np.concatenate([[omega_l], rate * np.angle(z)])
+
+    dt, end = 0.02, settle + periods / f
+    per_tick = round(period / dt)
+    ticks = [(0.0, theta.copy())]
+    for s in range(round(end / dt)):
+        t = s * dt
+        k1 = rhs(t, theta)
+        k2 = rhs(t + dt / 2, theta + dt / 2 * k1)
+        k3 = rhs(t + dt / 2, theta + dt / 2 * k2)
+        k4 = rhs(t + dt, theta + dt * k3)
+        theta = theta + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if (s + 1) % per_tick == 0:
+            ticks.append(((s + 1) * dt, theta.copy()))
+    t = np.array([tk for tk, _ in ticks])
+    th = np.array([v for _, v in ticks])
+    th[:, 0] = omega_l * t
+    folder.mkdir(parents=True)
+    for rid in range(n + 1):
+        with JsonlWriter(folder / f"robot-{rid}.jsonl", fsync_interval=0) as w:
+            w.write(
+                {
+                    "type": "header",
+                    "run_id": f"n{n}-k{k}-f{f}",
+                    "robot_id": rid,
+                    "k": k,
+                    "role": "leader" if rid == 0 else "follower",
+                    "period": period,
+                    "speedup": 1.0,
+                    "config": {
+                        "leader": {"frequency": f},
+                        "network": {"kind": "ring", "k": k},
+                        "control": {"period": period},
+                    },
+                }
+            )
+            for i, (tk, h) in enumerate(zip(t, th[:, rid], strict=True)):
+                wrapped = (h + math.pi) % (2 * math.pi) - math.pi
+                w.write({"type": "tick", "n": i, "t_wall": 1.7e9 + tk, "heading": wrapped})
+    window = {"t_start": 1.7e9 + settle, "t_end": 1.7e9 + end}
+    (folder / "run.json").write_text(json.dumps({"clock_origin_wall": 1.7e9, "window": window}))
+    sel = t >= settle - 1e-9
+    c = np.cos(th[sel, 0:1] - th[sel, 1:])
+    h_i = np.trapezoid(c, t[sel], axis=0) / (t[sel][-1] - t[sel][0])
+    return float(np.sum(h_i**2) / n), lags0
+
+
+UNSETTLED = [(40, 2, 0.01), (40, 8, 0.01), (20, 4, 0.02), (20, 2, 0.03)]
+
+
+@pytest.fixture(scope="module")
+def unsettled_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("unsettled")
+    truth = {
+        (k, f): write_unsettled_run(root / f"k{k}-f{f:g}", n, k, f, OMEGA0, 15.0, 2)
+        for n, k, f in UNSETTLED
+    }
+    return root, truth
+
+
+def test_run_mapping_predicts_a_run_that_has_not_settled(unsettled_runs) -> None:
+    """The "run" mapping integrates the protocol from the logged start headings: it must
+    give the run's measured H²/N at the true ω0, where the settled prediction cannot
+    (these rings relax over 10/λ_min, far longer than their 15 s of settling: the settled
+    prediction misses them by 0.3–0.41 in H²/N)."""
+    root, truth = unsettled_runs
+    results = analyse_runs([root])
+    assert len(results) == len(UNSETTLED)
+    settled_miss = []
+    for r in results:
+        h2n, lags0 = truth[(r.k, r.frequency)]
+        assert r.origin == 1.7e9
+        got = np.array([r.start_lags[i] for i in range(1, r.n_followers + 1)])
+        assert np.max(np.abs(np.angle(np.exp(1j * (got - lags0))))) < 1e-9
+        assert r.h2n == pytest.approx(h2n, abs=2e-3)  # the 0.1 s log ticks, trapezoid
+        settled = predict_h2n(r.n_followers, r.k, r.frequency, OMEGA0, latency=r.latency)
+        settled_miss.append(abs(settled - r.h2n))
+    predicted = predict_runs(results, OMEGA0, "run")
+    for r, p in zip(results, predicted, strict=True):
+        # the model is the simulation's own equation: only the logging's 0.1 s
+        # sampling of the measured side differs (measured: < 1e-3)
+        print(f"N {r.n_followers} k {r.k} f {r.frequency}: measured {r.h2n:.4f} run {p:.4f}")
+        assert p == pytest.approx(r.h2n, abs=3e-3), (r.k, r.frequency)
+    print("settled prediction misses by", [round(m, 3) for m in settled_miss])
+    assert min(settled_miss) > 0.1  # the runs had not settled: the mapping matters
+    fit = fit_omega0(results, mapping="run")
+    assert fit.omega0 == pytest.approx(OMEGA0, rel=0.02)

@@ -14,7 +14,9 @@ and the experiment's metric is H_i = time average of cos φ_i.  Starting aligned
 (φ = 0, as robots do), the lags relax for 10/λ_min (λ_min the slowest linear rate,
 of I − P_F with P = D⁻¹A), then Newton's method polishes the locked state; if no
 stable locked state is near, the followers slip and cos φ is averaged along the
-trajectory over the measurement window.
+trajectory over the measurement window.  :func:`phase_averaged_batch` is the same
+protocol over a finite run instead, from the lags the robots started at: what a ring
+of hundreds measures long before its 10/λ_min (the lab's "run" mapping).
 
 The integrator is the Dormand–Prince 5(4) pair with the usual error control
 (the method of scipy's ``solve_ivp(method="RK45")``), written out here so that a
@@ -40,6 +42,7 @@ __all__ = [
     "dopri5",
     "information_age",
     "lag_profile",
+    "phase_averaged_batch",
     "phase_locked",
     "phase_locked_batch",
     "reaches_leader",
@@ -289,17 +292,61 @@ def phase_locked_batch(a: FloatArray, leader: int, x: float, s_window: float) ->
             slipping.append(b)
     if slipping:
         idx = np.array(slipping)
-        sub_drive = _Drive(a[idx], sub)
-        n_s = idx.size
+        h[idx[:, None], pos[None, :]] = _mean_cos(_Drive(a[idx], sub), x, phi[idx], s_window)
+    return h
 
-        def rhs_avg(y: FloatArray) -> FloatArray:
-            yy = y.reshape(n_s, 2 * m)
-            p = yy[:, :m]
-            return np.concatenate([x - sub_drive(p), np.cos(p)], axis=1).ravel()
 
-        y0 = np.concatenate([phi[idx], np.zeros((n_s, m))], axis=1).ravel()
-        y = dopri5(rhs_avg, y0, s_window, groups=n_s).reshape(n_s, 2 * m)
-        h[idx[:, None], pos[None, :]] = y[:, m:] / s_window
+def _mean_cos(drive: _Drive, x: float, phi: FloatArray, span: float) -> FloatArray:
+    """(1/span) ∫ cos φ ds over [0, span] of the lags ``phi`` (B, m) as they evolve: the
+    augmented system [φ, ∫cos φ] integrated as one, so the average is as accurate as φ."""
+    n_b, m = phi.shape
+
+    def rhs(y: FloatArray) -> FloatArray:
+        yy = y.reshape(n_b, 2 * m)
+        p = yy[:, :m]
+        return np.concatenate([x - drive(p), np.cos(p)], axis=1).ravel()
+
+    y0 = np.concatenate([phi, np.zeros((n_b, m))], axis=1).ravel()
+    y = dopri5(rhs, y0, span, groups=n_b).reshape(n_b, 2 * m)
+    return y[:, m:] / span
+
+
+def phase_averaged_batch(
+    a: FloatArray, leader: int, x: float, phi0: FloatArray, s_start: float, s_end: float
+) -> FloatArray:
+    """H_i of a finite run: mean cos φ_i over [s_start, s_end] from the lags ``phi0`` at s = 0.
+
+    ``a`` (B, n, n) networks sharing one set of followers linked to the leader, ``phi0``
+    (B, n − 1) the followers' lags θ_L − θ_i at the start (agent order, leader removed);
+    shape (B, n − 1).  Where :func:`phase_locked_batch` is the run that has settled, this
+    is the run as it went: a ring of hundreds with few neighbours relaxes over hours of
+    model time (10/λ_min), far beyond any run, and its measured H_i is still the transient
+    from where the robots started.  Followers cut off from the leader get 0.
+    """
+    a = np.asarray(a, dtype=float)
+    phi0 = np.asarray(phi0, dtype=float)
+    n_b, n, _ = a.shape
+    if phi0.shape != (n_b, n - 1):
+        raise ValueError(f"phi0 must have shape {(n_b, n - 1)}, got {phi0.shape}")
+    if not 0.0 <= s_start < s_end:
+        raise ValueError(f"need 0 <= s_start < s_end, got [{s_start}, {s_end}]")
+    followers = np.delete(np.arange(n), leader)
+    sub = lag_profile(a[0], leader)[2]
+    for ai in a[1:]:
+        if not np.array_equal(lag_profile(ai, leader)[2], sub):
+            raise ValueError("the networks of one batch must link the same followers")
+    h = np.zeros((n_b, followers.size))
+    if sub.size == 0:
+        return h
+    pos = np.searchsorted(followers, sub)
+    drive = _Drive(a, sub)
+    m = sub.size
+
+    def rhs(y: FloatArray) -> FloatArray:
+        return (x - drive(y.reshape(n_b, m))).ravel()
+
+    phi = dopri5(rhs, phi0[:, pos].ravel(), s_start, groups=n_b).reshape(n_b, m)
+    h[:, pos] = _mean_cos(drive, x, phi, s_end - s_start)
     return h
 
 

@@ -26,9 +26,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("paths", nargs="+", type=Path, help="run folders, or folders holding runs")
     p.add_argument(
         "--mapping",
-        choices=["phase", "ramp", "phasor", "real", "lti"],
+        choices=["phase", "ramp", "phasor", "real", "run", "lti"],
         default="phase",
-        help="how the LTI response maps to the measured H_i (docs/experiment-vs-theory.md)",
+        help="how the theory maps to the measured H_i (docs/experiment-vs-theory.md); run: "
+        "the phase-locking protocol integrated over each run from its robots' start headings, "
+        "for runs that have not settled (rings of hundreds)",
     )
     p.add_argument("--omega0", type=float, help="use this omega0 (rad/s) instead of fitting it")
     p.add_argument(
@@ -72,9 +74,9 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     out = args.out or (args.paths[0] if args.paths[0].is_dir() else args.paths[0].parent)
     png = compare.plot_comparison(results, fit, out / "compare.png")
     runs = []
-    for r in results:
+    predicted = compare.predict_runs(results, fit.omega0, fit.mapping)
+    for r, pred in zip(results, predicted, strict=True):
         tau = r.latency
-        pred = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, fit.mapping, tau)
         lti = compare.predict_h2n(r.n_followers, r.k, r.frequency, fit.omega0, "lti", tau)
         runs.append(
             {
@@ -88,7 +90,7 @@ def cmd_analyse(args: argparse.Namespace) -> int:
                 "latency": tau,
                 "omega0_eff": fit.omega0 / (1.0 + fit.omega0 * tau),
                 **r.response.to_json(),
-                "predicted_H2_over_N": pred,
+                "predicted_H2_over_N": float(pred),
                 "lti_H2_over_N": lti,
                 "clock_offsets": None
                 if r.clock_offsets is None

@@ -19,23 +19,29 @@ import functools
 import logging
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from marabunta.behaviour import phase_lock
 from marabunta.behaviour.autok import model_frequency
 from marabunta.behaviour.phase_lock import information_age
 from marabunta.errors import AnalysisError, LogFormatError
-from marabunta.lab.analysis.experiment import Response, load_run, response
+from marabunta.lab.analysis.experiment import Response, load_run, response, run_start
 from marabunta.logs.segments import find_logs
 
 log = logging.getLogger(__name__)
 
+FloatArray = NDArray[np.float64]
+
 #: "phase" (default), "ramp", "phasor", "real": see theory.simulate.predicted_H_i;
+#: "run": the phase-locking protocol integrated over each run's own span, from the
+#: headings its robots started at (:func:`predict_runs`);
 #: "lti": the paper's |h_i|² read at ω = 2πf/ω0, for comparison.
-MAPPINGS = ("phase", "ramp", "phasor", "real", "lti")
+MAPPINGS = ("phase", "ramp", "phasor", "real", "run", "lti")
 
 
 @dataclass
@@ -51,6 +57,9 @@ class RunResult:
     clock_offsets: dict[int, float] | None = None  # s, removed before measuring
     period: float = math.nan  # ΔT (s) from the log headers
     speedup: float = 1.0  # clock acceleration from the log headers
+    leader_id: int = 0
+    origin: float = math.nan  # clock s at which the run started (run_start)
+    start_lags: dict[int, float] = field(default_factory=dict)  # θ_L − θ_i there (rad)
 
     @property
     def h2n(self) -> float:
@@ -112,6 +121,7 @@ def analyse_runs(
         if not run.frequency > 0:
             log.warning("%s: leader frequency is %r; skipped", d, run.frequency)
             continue
+        origin, lags = run_start(run)
         if run.period is None:
             raise LogFormatError(
                 f"{d}: the follower logs' headers give no control period (period or "
@@ -128,6 +138,9 @@ def analyse_runs(
                 None if run.offsets is None else run.offsets.offsets,
                 run.period,
                 1.0 if run.speedup is None else run.speedup,
+                run.leader_id,
+                origin,
+                lags,
             )
         )
     if not out:
@@ -155,6 +168,8 @@ def predict_h2n(
 
     if mapping not in MAPPINGS:
         raise AnalysisError(f"unknown mapping {mapping!r} (known: {', '.join(MAPPINGS)})")
+    if mapping == "run":
+        raise AnalysisError("the run mapping predicts logged runs: use predict_runs")
     if mapping == "lti":
         w = model_frequency(frequency_hz, omega0, latency)
         return float(lti.h2_ring(n_followers, k, np.array([w]))[0]) / n_followers
@@ -164,6 +179,64 @@ def predict_h2n(
         predicted_H_i(graphs.ring(n_followers, k), frequency_hz, omega0, mapping, latency=latency)
     )
     return float(np.sum(h * h)) / n_followers
+
+
+#: (run path, run id, window, ω0) -> predicted H²/N of the "run" mapping
+_RUN_PREDICTIONS: dict[tuple[str, str, float, float, float], float] = {}
+
+
+def predict_runs(results: Sequence[RunResult], omega0: float, mapping: str = "phase") -> FloatArray:
+    """Predicted H²/N of each run: :func:`predict_h2n` at its (N, k, f, τ), or for
+    ``mapping="run"`` the phase-locking protocol integrated from the run's start lags
+    over its own span and averaged over its measured window.
+
+    "run" is what a run that has not settled measures: a ring of hundreds of robots
+    with few neighbours relaxes over 10/λ_min, hours of model time.  Model time is
+    s = t / (1/ω0 + τ) from the run's origin (:func:`run_start`).  Runs that share
+    N, f, τ and window are integrated as one batch, one network per run.
+    """
+    if mapping != "run":
+        return np.array(
+            [
+                predict_h2n(r.n_followers, r.k, r.frequency, omega0, mapping, r.latency)
+                for r in results
+            ]
+        )
+    out = np.empty(len(results))
+    groups: dict[tuple[int, float, float, float, float], list[int]] = {}
+    for i, r in enumerate(results):
+        key = (str(r.path), r.run_id, r.response.t_start, r.response.t_end, omega0)
+        if key in _RUN_PREDICTIONS:
+            out[i] = _RUN_PREDICTIONS[key]
+            continue
+        if sorted([r.leader_id, *r.start_lags]) != list(range(r.n_followers + 1)):
+            raise AnalysisError(
+                f"{r.path}: the run mapping needs robot ids 0..{r.n_followers} (the ring's "
+                f"order), got {sorted([r.leader_id, *r.start_lags])}"
+            )
+        scale = 1.0 / omega0 + r.latency
+        s0 = (r.response.t_start - r.origin) / scale
+        s1 = (r.response.t_end - r.origin) / scale
+        if not 0.0 <= s0 < s1:
+            raise AnalysisError(f"{r.path}: the window starts before the run's origin")
+        gkey = (r.n_followers, r.frequency, r.latency, round(s0, 9), round(s1, 9))
+        groups.setdefault(gkey, []).append(i)
+    from marabunta.lab.theory import graphs
+
+    for (n, f, tau, s0, s1), idx in groups.items():
+        runs = [results[i] for i in idx]
+        nets = np.stack([graphs.ring(n, r.k) for r in runs])
+        # the ring is the same from every robot: agent j is robot (leader + j) mod (N + 1)
+        phi0 = np.array(
+            [[r.start_lags[(r.leader_id + j) % (n + 1)] for j in range(1, n + 1)] for r in runs]
+        )
+        x = 2.0 * math.pi * f * (1.0 / omega0 + tau)
+        h = phase_lock.phase_averaged_batch(nets, 0, x, phi0, s0, s1)
+        for i, r, hi in zip(idx, runs, h, strict=True):
+            out[i] = float(np.sum(hi * hi)) / n
+            key = (str(r.path), r.run_id, r.response.t_start, r.response.t_end, omega0)
+            _RUN_PREDICTIONS[key] = out[i]
+    return out
 
 
 def fit_omega0(
@@ -185,11 +258,7 @@ def fit_omega0(
     measured = np.array([r.h2n for r in results])
 
     def residuals(log_w0: float) -> np.ndarray:
-        w0 = math.exp(log_w0)
-        pred = [
-            predict_h2n(r.n_followers, r.k, r.frequency, w0, mapping, r.latency) for r in results
-        ]
-        return np.asarray(pred) - measured
+        return predict_runs(results, math.exp(log_w0), mapping) - measured
 
     def cost(log_w0: float) -> float:
         return float(np.sum(residuals(log_w0) ** 2))
@@ -240,17 +309,26 @@ def plot_comparison(results: Sequence[RunResult], fit: Fit | None, path: str | P
             n = runs[0].n_followers
             tau = runs[0].latency
             ks = np.arange(2, n + 1, 2)
-            pred = [predict_h2n(n, int(k), f, fit.omega0, fit.mapping, tau) for k in ks]
+            if fit.mapping == "run":  # a prediction per run, from its own start
+                pred_k = [r.k for r in runs]
+                pred = list(predict_runs(runs, fit.omega0, "run"))
+            else:
+                # beyond 40 followers, at the measured k only: a settled prediction of a
+                # sparse ring of hundreds relaxes over hours of model time
+                pred_k = list(ks) if n <= 40 else sorted({r.k for r in runs})
+                pred = [predict_h2n(n, int(k), f, fit.omega0, fit.mapping, tau) for k in pred_k]
             lti = [predict_h2n(n, int(k), f, fit.omega0, "lti", tau) for k in ks]
-            ax.plot(ks, pred, "-", color=colour, lw=1.5)
+            ax.plot(pred_k, pred, "x-" if fit.mapping == "run" else "-", color=colour, lw=1.5)
             ax.plot(ks, lti, ":", color=colour, lw=1.2)
     ax.set_xlabel("k (ring neighbours)")
     ax.set_ylabel("H²/N")
     ax.set_ylim(-0.02, 1.02)
     title = "experiment (dots)"
     if fit is not None:
+        each = ", x: each run" if fit.mapping == "run" else ""
         title += (
-            f", {fit.mapping}-mapped theory (lines), LTI |h|² (dotted); "
+            f", {fit.mapping}-mapped theory (lines{each}), "
+            "LTI |h|² (dotted); "
             f"ω0 = {fit.omega0:.3g} ± {fit.sigma:.2g} rad/s"
         )
     ax.set_title(title, fontsize=9)
