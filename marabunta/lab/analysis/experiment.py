@@ -263,21 +263,22 @@ def run_start(run: RunData) -> tuple[float, dict[int, float]]:
     The origin is the manifest's ``clock_origin_wall`` (the mock swarm's common start)
     when there is one, else the earliest logged tick.  A follower's start heading is its
     first logged one (robots stand still until their first tick); the leader's heading
-    at the origin is its first logged one turned back by 2πf over the gap.
+    at the origin is its first logged one turned back by 2πf over the gap.  A follower
+    that logged no tick has no lag (the "run" mapping then refuses the run; the other
+    measurements give it H_i = 0, as :func:`response` does).
     """
-    origin = run.manifest.get("clock_origin_wall")
-    first = min(float(tr.t[0]) for tr in run.tracks.values() if len(tr.t))
-    t0 = first if origin is None else float(origin)
     lead = run.tracks[run.leader_id]
     if not len(lead.t):
         raise LogFormatError(f"run {run.run_id}: the leader logged no tick")
+    origin = run.manifest.get("clock_origin_wall")
+    first = min(float(tr.t[0]) for tr in run.tracks.values() if len(tr.t))
+    t0 = first if origin is None else float(origin)
     theta_l = float(lead.heading[0]) - 2.0 * math.pi * run.frequency * (float(lead.t[0]) - t0)
     lags = {}
     for rid in run.followers:
         tr = run.tracks[rid]
-        if not len(tr.t):
-            raise LogFormatError(f"run {run.run_id}: robot {rid} logged no tick")
-        lags[rid] = math.remainder(theta_l - float(tr.heading[0]), 2.0 * math.pi)
+        if len(tr.t):
+            lags[rid] = math.remainder(theta_l - float(tr.heading[0]), 2.0 * math.pi)
     return t0, lags
 
 
