@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from marabunta.errors import LogFormatError
-from marabunta.lab.analysis.experiment import default_window, load_run, response
+from marabunta.lab.analysis.experiment import default_window, load_run, response, run_start
 from marabunta.logs.jsonl import JsonlWriter
 
 
@@ -156,3 +157,31 @@ def test_a_large_swarm_plot_shows_some_followers_and_every_h_i(tmp_path: Path) -
     assert len(h_ax.collections[0].get_offsets()) == 60  # every follower's H_i
     assert "20 of 60 followers shown" in heading_ax.get_title()
     plt.close(fig)
+
+
+def test_a_follower_that_logged_no_tick_gets_no_start_lag_and_h_zero(tmp_path: Path) -> None:
+    f = 0.05
+    run = synthetic_run(tmp_path, {1: 0.4, 2: 1.1, 3: 0.2}, f=f)
+    # load_run refuses a header-only log by name; a track without ticks (a RunData built
+    # by other means) gets no start lag and H_i = 0 instead of failing the run
+    path = tmp_path / "robot-3.jsonl"
+    path.write_text(path.read_text().splitlines()[0] + "\n")
+    with pytest.raises(LogFormatError, match=r"robot-3\.jsonl: no tick records"):
+        load_run(tmp_path)
+    empty = dataclasses.replace(run.tracks[3], t=np.zeros(0), heading=np.zeros(0))
+    run = dataclasses.replace(run, tracks={**run.tracks, 3: empty})
+    origin, lags = run_start(run)
+    assert origin == pytest.approx(1000.0)  # the earliest tick: no manifest here
+    assert sorted(lags) == [1, 2]
+    # a follower's first tick is 0.037·rid s after the leader's (synthetic_run), by which
+    # time the leader has turned 2π f·0.037·rid further than the follower's lag shows
+    for rid, lag in ((1, 0.4), (2, 1.1)):
+        assert lags[rid] == pytest.approx(lag - 2 * math.pi * f * 0.037 * rid, abs=1e-5)
+    resp = response(run)
+    assert resp.H_i[3] == 0.0
+    for rid, lag in ((1, 0.4), (2, 1.1)):
+        assert resp.H_i[rid] == pytest.approx(math.cos(lag), abs=1e-4)
+    # without the leader's ticks there is no origin to measure lags from
+    lead = dataclasses.replace(run.tracks[0], t=np.zeros(0), heading=np.zeros(0))
+    with pytest.raises(LogFormatError, match=r"run synthetic: the leader logged no tick"):
+        run_start(dataclasses.replace(run, tracks={**run.tracks, 0: lead}))

@@ -11,8 +11,15 @@ from pathlib import Path
 import pytest
 from conftest import run_cli
 
-from marabunta.lab.analysis.experiment import load_run
-from marabunta.lab.swarm.launcher import Swarm, SwarmSpec, run_swarm
+from marabunta.errors import UsageError
+from marabunta.lab.analysis.experiment import load_run, run_start
+from marabunta.lab.swarm.launcher import (
+    Swarm,
+    SwarmSpec,
+    initial_pose,
+    robot_config,
+    run_swarm,
+)
 from marabunta.logs.jsonl import read_records
 
 pytestmark = pytest.mark.slow
@@ -175,3 +182,53 @@ def test_grid_then_analyse_end_to_end(tmp_path: Path) -> None:
     # the period is read from the logs, so both grids see the same robots (measured: 5 %
     # apart); ignoring ΔT, their effective rates 1/(1/ω0 + ΔT) would be 4.0 and 2.9 rad/s
     assert fits["0.2"]["omega0"] == pytest.approx(fits["0.1"]["omega0"], rel=0.10)
+
+
+def test_aligned_start_puts_every_robot_at_the_leaders_initial_heading(tmp_path: Path) -> None:
+    # the reference is the raw logs: each robot's first tick record, before it has turned
+    headings = {}
+    for start in ("random", "aligned"):
+        out = tmp_path / start
+        proc = run_cli(
+            "swarm", "--robots", "7", "--k", "2", "--frequency", "0.05", "--periods", "0.2",
+            "--settle", "1", "--speedup", "5", "--start", start, "--out", str(out),
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        (log_dir,) = (p.parent for p in out.rglob("run.json"))
+        assert json.loads((log_dir / "run.json").read_text())["start"] == start
+        headings[start] = {}
+        for rid in range(7):
+            recs = read_records(log_dir / f"robot-{rid}.jsonl")
+            first = next(r for r in recs if r["type"] == "tick")
+            headings[start][rid] = first["heading"]
+    # aligned: the leader's initial heading, 0 (its config says 0 degrees)
+    assert all(abs(h) < 1e-6 for h in headings["aligned"].values()), headings["aligned"]
+    # random (the default): the seeded starts, spread around the circle
+    assert max(abs(h) for h in headings["random"].values()) > 1.0, headings["random"]
+    # the run's start lags, as the run mapping reads them, are all 0 when aligned
+    run = load_run(log_dir)
+    _origin, lags = run_start(run)
+    assert sorted(lags) == list(range(1, 7))
+    # the leader turns 2π·0.05 Hz·(its first tick's delay) before anyone's first tick
+    assert all(abs(lag) < 0.05 for lag in lags.values()), lags
+
+
+def test_start_other_than_random_or_aligned_is_a_usage_error(tmp_path: Path) -> None:
+    proc = run_cli("swarm", "--robots", "3", "--start", "sideways", "--out", str(tmp_path))
+    assert proc.returncode == 2
+    assert "--start" in proc.stderr and "sideways" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    with pytest.raises(UsageError, match=r"--start must be random or aligned, got 'north'"):
+        SwarmSpec(out=tmp_path, robots=3, k=2, start="north").check()  # type: ignore[arg-type]
+
+
+def test_aligned_ebot_start_keeps_the_positions_and_zeroes_the_headings(tmp_path: Path) -> None:
+    rand = SwarmSpec(out=tmp_path, robots=5, k=2, body="ebot", seed=3)
+    aligned = SwarmSpec(out=tmp_path, robots=5, k=2, body="ebot", seed=3, start="aligned")
+    for rid in range(5):
+        x, y, _h = initial_pose(rand, rid)
+        xa, ya, ha = initial_pose(aligned, rid)
+        assert (xa, ya, ha) == (x, y, 0.0)
+        cfg = robot_config(aligned, rid)["body"]["settings"]
+        assert (cfg["x"], cfg["y"], cfg["heading"]) == (x, y, 0.0)
+    assert len({initial_pose(rand, rid)[2] for rid in range(5)}) == 5

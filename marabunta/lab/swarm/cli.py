@@ -81,6 +81,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
     s.add_argument(
+        "--start",
+        choices=["random", "aligned"],
+        default="random",
+        help="headings at the start: random (seeded, uniform) or aligned (every robot at the "
+        "leader's initial heading, the phase-locking theory's own start; see README)",
+    )
+    s.add_argument(
         "--workers",
         type=int,
         default=None,
@@ -156,6 +163,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         seed=args.seed,
         workers=args.workers,
         body=args.body,
+        start=args.start,
         backend=args.comms,
         radio=_radio_settings(args),
     )

@@ -79,6 +79,9 @@ _CHANNEL_KEYS = frozenset(("loss", "latency", "seed"))
 PROCESS_PER_ROBOT_MAX = 32
 """Swarms up to this size run one process per robot by default (``workers=None``)."""
 
+ALIGNED_HEADING = 0.0
+"""The leader's initial heading (degrees), where ``start="aligned"`` puts every robot."""
+
 PER_SENDER_MAX_K = 64
 """Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
@@ -124,6 +127,9 @@ class SwarmSpec:
     log_settings: dict[str, Any] = field(default_factory=dict)
     body: Literal["sim", "ebot"] = "sim"
     arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
+    #: headings at the start: "random" (seeded, uniform on the circle) or "aligned" (every
+    #: robot at the leader's initial heading, 0: the phase-locking theory's own start)
+    start: Literal["random", "aligned"] = "random"
 
     def check(self) -> None:
         n = self.robots
@@ -149,6 +155,8 @@ class SwarmSpec:
             raise UsageError(f"--body must be sim or ebot, got {self.body!r}")
         if self.backend not in ("udp", "xbee"):
             raise UsageError(f"--comms must be udp or xbee, got {self.backend!r}")
+        if self.start not in ("random", "aligned"):
+            raise UsageError(f"--start must be random or aligned, got {self.start!r}")
         loss = self.radio.get("loss", 0.0)
         if not 0.0 <= loss <= 1.0:
             raise UsageError(f"--xbee-loss must be in [0, 1], got {loss}")
@@ -221,14 +229,14 @@ def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
     """Robot ``rid``'s seeded start (x, y in m; heading in degrees) for an eBot swarm.
 
     The robots start inside the middle of the emulated arena (2·arena wide) so its
-    walls are seen but never reached in a run."""
+    walls are seen but never reached in a run.  With ``start="aligned"`` every heading is
+    the leader's initial heading (0); the positions are drawn the same either way."""
     rng = random.Random(spec.seed * 1000 + rid)
     margin = spec.arena / 2
-    return (
-        margin + rng.uniform(0.0, spec.arena),
-        margin + rng.uniform(0.0, spec.arena),
-        rng.uniform(-180.0, 180.0),
-    )
+    x = margin + rng.uniform(0.0, spec.arena)
+    y = margin + rng.uniform(0.0, spec.arena)
+    heading = rng.uniform(-180.0, 180.0)
+    return x, y, ALIGNED_HEADING if spec.start == "aligned" else heading
 
 
 def pty_link(out: Path, rid: int) -> Path:
@@ -258,11 +266,14 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         }
         body = {"backend": "ebot", "settings": {**ebot, **spec.body_settings}}
     else:
-        body = {"backend": "sim", "settings": {"seed": seed, **spec.body_settings}}
+        sim: dict[str, Any] = {"seed": seed}
+        if spec.start == "aligned":
+            sim["heading"] = ALIGNED_HEADING
+        body = {"backend": "sim", "settings": {**sim, **spec.body_settings}}
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
-        "leader": {"frequency": spec.frequency, "initial_heading": 0.0},
+        "leader": {"frequency": spec.frequency, "initial_heading": ALIGNED_HEADING},
         "control": {"period": spec.period, "cruise_speed": spec.cruise_speed},
         "network": {"kind": "ring", "k": spec.k, "ttl": spec.ttl},
         "comms": comms,
@@ -551,6 +562,7 @@ class Swarm:
             "period": spec.period,
             "seed": spec.seed,
             "body": spec.body,
+            "start": spec.start,
             "processes": {str(k): v for k, v in self.members.items()},
             "comms": spec.backend,
             "clock_origin_wall": self.start_at,
