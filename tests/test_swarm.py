@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from conftest import run_cli
 
-from marabunta.errors import UsageError
+from marabunta.errors import SwarmError, UsageError
 from marabunta.lab.analysis.experiment import load_run, run_start
 from marabunta.lab.swarm.launcher import (
     Swarm,
@@ -92,6 +92,41 @@ def test_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path
     assert result["H2_over_N"] < slow.H2_over_N / 3
     assert (out / "headings.png").stat().st_size > 10_000
     assert json.loads((out / "response.json").read_text())["H2"] == result["H2"]
+
+
+def test_a_worker_stopped_from_outside_makes_the_run_incomplete(tmp_path: Path) -> None:
+    # SIGINT ends a worker's robots cleanly, with status 0: what a `pkill -INT` of a
+    # swarm's workers does.  Their logs then stop short of the measured window.
+    spec = SwarmSpec(
+        out=tmp_path, robots=5, k=2, frequency=0.02, periods=1, settle=0, speedup=10, workers=2
+    )
+    swarm = Swarm(spec)
+    swarm.prepare()
+    swarm.start()
+    try:
+        while swarm.elapsed() < 10.0:
+            time.sleep(0.05)
+        swarm.procs[0].send_signal(signal.SIGINT)
+        assert swarm.procs[0].wait(30) == 0
+        with pytest.raises(
+            SwarmError,
+            match=r"1 process\(es\) ended before the run's end \(worker 0 \(robots 0\.\.2\) "
+            r"exited 0 at \d+\.\d s of 50 s: stopped from outside\?\); the run is incomplete",
+        ):
+            swarm.wait()
+    except BaseException:
+        swarm.terminate()
+        raise
+    # the other worker ran its robots to the end, and the stopped ones' logs say why
+    assert swarm.procs[1].returncode == 0
+    footers = {}
+    for rid in range(5):
+        recs = list(read_records(swarm.log_dir / f"robot-{rid}.jsonl"))
+        footers[rid] = recs[-1]
+        assert footers[rid]["type"] == "footer"
+    assert all(footers[rid]["ticks"] < 0.5 * footers[4]["ticks"] for rid in (0, 1, 2))
+    assert {footers[rid]["stop_reason"] for rid in (0, 1, 2)} == {"SIGINT"}
+    assert {footers[rid]["stop_reason"] for rid in (3, 4)} == {"duration reached"}
 
 
 def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path) -> None:

@@ -501,7 +501,9 @@ class Swarm:
         """Wait for every robot to finish; ``progress(fraction, running)`` is called meanwhile.
 
         A process that exits non-zero is an error unless every robot it hosts is in
-        ``expect_dead``.
+        ``expect_dead``.  So is one that exits 0 before the run's duration: robots
+        stopped from outside (SIGINT or SIGTERM end a robot cleanly, with status 0) leave
+        logs shorter than the measured window, which is not a finished run.
         """
         deadline = (
             time.time()
@@ -510,9 +512,16 @@ class Swarm:
             + 0.5 * len(self.procs)
             + 0.05 * self.spec.robots  # closing: every robot's last segment is compressed
         )
-        while self.running():
+        ended: dict[int, float] = {}  # clock s from the origin at which each was seen done
+        while True:
+            now = self.elapsed()
+            for key, p in self.procs.items():
+                if key not in ended and p.poll() is not None:
+                    ended[key] = now
+            if len(ended) == len(self.procs):
+                break
             if progress is not None:
-                progress(min(1.0, max(0.0, self.elapsed() / self.spec.duration)), self.running())
+                progress(min(1.0, max(0.0, now / self.spec.duration)), self.running())
             if time.time() > deadline:
                 self.terminate()
                 raise SwarmError("robots did not finish in time; terminated them")
@@ -520,16 +529,31 @@ class Swarm:
         self._stop_firmware()
         if progress is not None:
             progress(1.0, 0)
+
+        def expected(key: int) -> bool:
+            return set(self.members.get(key, [key])) <= set(expect_dead)
+
         failed = {
             key: p.returncode
             for key, p in self.procs.items()
-            if p.returncode != 0 and not set(self.members.get(key, [key])) <= set(expect_dead)
+            if p.returncode != 0 and not expected(key)
         }
         if failed:
             key, code = next(iter(failed.items()))
             raise SwarmError(
                 f"{len(failed)} process(es) failed ({self._name(key)} exit {code}): "
                 f"{self._stderr_tail(key)}"
+            )
+        # a robot ends at the origin + duration (clock time), and is seen done after that;
+        # one seen done more than a control period earlier was stopped
+        cut = self.spec.duration - self.spec.period
+        early = {key: t for key, t in ended.items() if t < cut and not expected(key)}
+        if early:
+            key, t = min(early.items(), key=lambda kv: kv[1])
+            raise SwarmError(
+                f"{len(early)} process(es) ended before the run's end ({self._name(key)} "
+                f"exited 0 at {max(0.0, t):.1f} s of {self.spec.duration:g} s: stopped from "
+                "outside?); the run is incomplete"
             )
 
     def terminate(self, grace: float = 5.0) -> None:
