@@ -94,20 +94,31 @@ def test_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path
     assert json.loads((out / "response.json").read_text())["H2"] == result["H2"]
 
 
+def signal_during_run(spec: SwarmSpec, at: float, key: int, sig: signal.Signals) -> Swarm:
+    """Start ``spec``'s swarm, send ``sig`` to process ``key`` at ``at`` clock s, reap it."""
+    swarm = Swarm(spec)
+    swarm.prepare()
+    swarm.start()
+    try:
+        while swarm.elapsed() < at:
+            time.sleep(0.05)
+        swarm.procs[key].send_signal(sig)
+        swarm.procs[key].wait(30)
+    except BaseException:
+        swarm.terminate()
+        raise
+    return swarm
+
+
 def test_a_worker_stopped_from_outside_makes_the_run_incomplete(tmp_path: Path) -> None:
     # SIGINT ends a worker's robots cleanly, with status 0: what a `pkill -INT` of a
     # swarm's workers does.  Their logs then stop short of the measured window.
     spec = SwarmSpec(
         out=tmp_path, robots=5, k=2, frequency=0.02, periods=1, settle=0, speedup=10, workers=2
     )
-    swarm = Swarm(spec)
-    swarm.prepare()
-    swarm.start()
+    swarm = signal_during_run(spec, 10.0, 0, signal.SIGINT)
+    assert swarm.procs[0].returncode == 0
     try:
-        while swarm.elapsed() < 10.0:
-            time.sleep(0.05)
-        swarm.procs[0].send_signal(signal.SIGINT)
-        assert swarm.procs[0].wait(30) == 0
         with pytest.raises(
             SwarmError,
             match=r"1 process\(es\) ended before the run's end \(worker 0 \(robots 0\.\.2\) "
@@ -142,14 +153,8 @@ def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path
         ttl=1.5,
         workers=0,
     )
-    swarm = Swarm(spec)
-    swarm.prepare()
-    swarm.start()
+    swarm = signal_during_run(spec, 8.0, 5, signal.SIGKILL)
     try:
-        while swarm.elapsed() < 8.0:
-            time.sleep(0.05)
-        swarm.procs[5].send_signal(signal.SIGKILL)
-        swarm.procs[5].wait(5)
         swarm.wait(expect_dead={5})
     except BaseException:
         swarm.terminate()
