@@ -4,11 +4,13 @@
 1. Per tick at 10 Hz, real time: the wall time of ``pose()`` + ``command()`` (driver
    drain, Kalman predict/update of the samples since the last tick, PID, wheel command)
    and the process CPU per tick including the stream reader thread; beside the ``sim``
-   body's ``pose()`` + ``command()``.  Goal: the whole robot loop under 1 ms per tick.
+   body's ``pose()`` + ``command()``, and the ``ebot`` body with the ``structured``
+   localiser engine.  Goal: the whole robot loop under 1 ms per tick.
 2. The stream reader alone at 20 Hz: process CPU while only the driver runs.
 3. Start-up to the first tick of ``marabunta run`` (median of 3): ``sim``; ``ebot``
    against a running emulator (handshake and gyro calibration included); ``ebot`` with
-   ``emulate: true`` (the body also starts the emulator); and the import cost of filterpy.
+   ``emulate: true`` (the body also starts the emulator); ``ebot`` with the structured
+   engine (no filterpy or scipy); and the import cost of filterpy.
 4. Mock-swarm capacity at 10 Hz in real time, ``--body ebot`` beside ``--body sim`` in the
    same run: p99 tick lateness < 10 ms over every tick of every robot (as
    bench_runtime.py measures ``sim``), and the CPU of the launcher's firmware thread.
@@ -51,8 +53,13 @@ def start_emulator(link: Path) -> subprocess.Popen[bytes]:
 def per_tick(port: str, seconds: float) -> dict[str, float]:
     clock = Clock()
     out: dict[str, float] = {}
-    for name, settings in (("ebot", {"port": port}), ("sim", {})):
-        body = open_body(name, 1, settings, clock.monotonic)
+    variants = (
+        ("ebot", "ebot", {"port": port}),
+        ("ebots", "ebot", {"port": port, "localiser": {"engine": "structured"}}),
+        ("sim", "sim", {}),
+    )
+    for name, backend, settings in variants:
+        body = open_body(backend, 1, settings, clock.monotonic)
         costs, thread_cpu = [], []
         cpu0, n = time.process_time(), 0
         next_t = clock.monotonic()
@@ -108,6 +115,10 @@ def startup(tmp: Path, port: str, repeats: int = 3) -> dict[str, list[float]]:
         "sim": {"backend": "sim"},
         "ebot (emulator running)": {"backend": "ebot", "settings": {"port": port}},
         "ebot (emulate: true)": {"backend": "ebot", "settings": {"emulate": True}},
+        "ebot (emulator running, engine structured)": {
+            "backend": "ebot",
+            "settings": {"port": port, "localiser": {"engine": "structured"}},
+        },
     }
     out: dict[str, list[float]] = {}
     for name, body in variants.items():
@@ -206,6 +217,11 @@ def main() -> None:
                 f"{t['ebot_cpu_us_per_tick']:.0f} us, sim {t['sim_cpu_us_per_tick']:.0f} us "
                 "(goal: the whole loop < 1000 us)"
             )
+            print(
+                f"  ebot with localiser engine structured: {t['ebots_cpu_us_per_tick']:.0f} us "
+                f"(filterpy / structured = "
+                f"{t['ebot_cpu_us_per_tick'] / t['ebots_cpu_us_per_tick']:.2f})"
+            )
             frac, lines = reader_cpu(port, args.seconds)
             print(
                 f"stream reader at 20 Hz: {frac * 100:.2f} % of a core "
@@ -221,8 +237,10 @@ def main() -> None:
             emu.wait()
         base = import_cost("marabunta.body.sim")
         kal = import_cost("marabunta.localisation.kalman")
+        fast = import_cost("marabunta.localisation.structured")
         print(f"import cost: marabunta.body.sim {base:.2f} s, the Kalman localiser (filterpy, "
-              f"scipy) {kal:.2f} s: +{kal - base:.2f} s")  # fmt: skip
+              f"scipy) {kal:.2f} s: +{kal - base:.2f} s; the structured engine {fast:.2f} s: "
+              f"+{fast - base:.2f} s")  # fmt: skip
         if args.skip_capacity:
             return
         print(f"capacity at 10 Hz, real time, {args.seconds:g} s per run (same machine, same run):")

@@ -68,8 +68,12 @@ def test_starts_at_its_configured_pose_with_the_gyro_bias_known(body) -> None:
     assert b.identity == "eBot-emu-0"
 
 
-def test_steers_to_the_commanded_heading_and_drives(body, host) -> None:
-    b, bot = body()
+@pytest.mark.parametrize("engine", ["filterpy", "structured"])
+def test_steers_to_the_commanded_heading_and_drives(body, host, engine: str) -> None:
+    b, bot = body(**({} if engine == "filterpy" else {"localiser": {"engine": engine}}))
+    assert type(b.localiser.ekf).__name__ == {"filterpy": "DiffDriveEKF"}.get(
+        engine, "StructuredEKF"
+    )
     target = wrap(math.radians(30.0) + 2.5)  # a turn across +π
     drive(b, host.clock, target, 0.05, 6.0)
     truth = bot.truth()
@@ -262,14 +266,19 @@ def test_the_shipped_example_checks(tmp_path: Path) -> None:
     assert opts.emulate and opts.gains() == (3.0, 11.0, 0.01)  # not tuned yet
 
 
-def test_filterpy_loads_only_with_the_ebot_body() -> None:
+def test_filterpy_loads_only_with_the_ebot_bodys_filterpy_localiser() -> None:
+    # the body's modules load no filterpy: its localiser imports the engine it is given
+    # (tests/test_kalman_structured.py: the structured engine never loads it)
     code = (
         "import sys, marabunta.body.ebot.driver, marabunta.body.ebot.protocol\n"
         "from marabunta.body import get_body\n"
         "get_body('sim')\n"
+        "get_body('ebot')\n"
         "bad = [m for m in ('filterpy', 'scipy') if m in sys.modules]\n"
         "assert not bad, bad\n"
-        "get_body('ebot')\n"
+        "from marabunta.body.ebot.body import EbotOptions\n"
+        "from marabunta.localisation.localiser import Localiser\n"
+        "Localiser(EbotOptions().localiser)  # the default engine\n"
         "assert 'filterpy' in sys.modules\n"
     )
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}

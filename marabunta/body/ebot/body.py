@@ -47,7 +47,7 @@ from marabunta.body.ebot.protocol import Sample, StreamFormat
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.errors import BodyError, DeviceUnavailable
 from marabunta.geometry import Pose
-from marabunta.localisation.kalman import KalmanOptions, Localiser
+from marabunta.localisation.localiser import KalmanOptions, Localiser
 from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
@@ -266,6 +266,10 @@ class EbotBody(Body):
     ) -> None:
         super().__init__(robot_id, options, clock)
         o = options
+        # first, before any link or emulator: the engine's import (filterpy and scipy,
+        # about a second) would otherwise stall the reader, holding the GIL mid-stream
+        start = Pose(o.x, o.y, math.radians(o.heading))
+        self.localiser = Localiser(replace(o.localiser, wheel_base=o.wheel_base), start)
         self._emulator = _Emulator(robot_id, o) if o.emulate else None
         port = self._emulator.port if self._emulator else o.port
         self.driver = EbotDriver(o.driver_config(port), clock, o.stream_format())
@@ -277,8 +281,6 @@ class EbotBody(Body):
                 output_limits=(-o.max_turn_rate, o.max_turn_rate),
                 clock=clock,
             )
-            start = Pose(o.x, o.y, math.radians(o.heading))
-            self.localiser = Localiser(replace(o.localiser, wheel_base=o.wheel_base), start)
             self._gyro = o.gyro_sign * math.pi / 180.0  # °/s -> rad/s, CCW positive
             self._last_t_ms: int | None = None
             self._wheel_speeds: tuple[float, float] = (0.0, 0.0)  # commanded (v_R, v_L) m/s
