@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import math
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import base_config, run_cli
+from conftest import base_config, run_cli, run_python
 
 from marabunta import config, schema
 from marabunta.body import open_body
@@ -281,8 +279,7 @@ def test_filterpy_loads_only_with_the_ebot_bodys_filterpy_localiser() -> None:
         "Localiser(EbotOptions().localiser)  # the default engine\n"
         "assert 'filterpy' in sys.modules\n"
     )
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    proc = run_python(code)
     assert proc.returncode == 0, proc.stderr
 
 

@@ -14,11 +14,13 @@ import math
 
 import numpy as np
 import pytest
+from kalman_reference import joseph_update, random_prior
 from scipy.stats import chi2
 
 from marabunta import schema
 from marabunta.geometry import Pose, wrap
 from marabunta.localisation.kalman import DiffDriveEKF, GyroBias, KalmanOptions, Localiser
+from marabunta.localisation.localiser import make_engine
 
 L = 0.1
 DT = 0.05
@@ -223,25 +225,14 @@ def test_spinning_through_pi_many_times() -> None:
 def test_update_is_the_textbook_joseph_form() -> None:
     # the measurement model written out from the module's definition (z = [ω − b, v_R,
     # v_L], h(x) = H x) and the textbook update in the Joseph form, on a random prior
-    rng = np.random.default_rng(11)
     opts = KalmanOptions(wheel_base=L, r_gyro=4e-4, r_encoder=1e-4)
     ekf = DiffDriveEKF(opts)
     ekf.set_gyro(0.01)
-    a = rng.normal(size=(5, 5))
-    P0 = a @ a.T * 1e-3 + np.eye(5) * 1e-4
-    x0 = np.array([0.3, -0.2, 3.1, 0.12, 0.08])
+    x0, P0 = random_prior(11)
     ekf.kf.x, ekf.kf.P = x0.copy(), P0.copy()
     gyro, vr, vl = 0.45, 0.125, 0.081
     ekf.update(gyro, vr, vl)
-    H = np.array([[0, 0, 0, 1 / L, -1 / L], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]], dtype=float)
-    R = np.diag([4e-4, 1e-4, 1e-4])
-    z = np.array([gyro - 0.01, vr, vl])
-    S = H @ P0 @ H.T + R
-    K = np.linalg.solve(S, H @ P0).T  # P Hᵀ S⁻¹ (S symmetric)
-    x = x0 + K @ (z - H @ x0)
-    ikh = np.eye(5) - K @ H
-    P = ikh @ P0 @ ikh.T + K @ R @ K.T
-    x[2] = wrap(x[2])
+    x, P = joseph_update(x0, P0, np.array([gyro - 0.01, vr, vl]), L, np.diag([4e-4, 1e-4, 1e-4]))
     assert ekf.x == pytest.approx(x, abs=1e-12)
     assert ekf.P == pytest.approx(P, abs=1e-15)
 
@@ -254,11 +245,15 @@ def test_heading_fix_across_pi_uses_the_wrapped_residual() -> None:
     assert ekf.P[2, 2] == pytest.approx(0.5e-2)
 
 
-def test_covariance_stays_spd_over_a_long_run() -> None:
+@pytest.mark.parametrize("engine", ["filterpy", "structured"])
+def test_covariance_stays_spd_over_a_long_run(engine: str) -> None:
     rng = np.random.default_rng(11)
-    ekf = DiffDriveEKF(KalmanOptions(wheel_base=L, wheel_time_constant=0.1, r_gyro=1e-4))
+    opts = KalmanOptions(
+        wheel_base=L, wheel_time_constant=0.1, r_gyro=1e-4, engine=engine  # type: ignore[arg-type]
+    )
+    ekf = make_engine(opts)
     for k in range(20_000):  # 1000 s at 20 Hz with random commands and a fix every 30 s
-        cmd = tuple(rng.uniform(-0.3, 0.3, 2))
+        cmd = (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.3, 0.3)))
         ekf.predict(DT, cmd)
         ekf.update(
             (cmd[0] - cmd[1]) / L + rng.normal(0, 0.01),
@@ -268,7 +263,7 @@ def test_covariance_stays_spd_over_a_long_run() -> None:
         if k % 600 == 599:
             ekf.update_heading(rng.uniform(-math.pi, math.pi), 0.1)
         if k % 500 == 0:
-            P = ekf.P
+            P = np.array(ekf.P)
             assert np.array_equal(P, P.T)
             assert np.linalg.eigvalsh(P).min() > 0
             np.linalg.cholesky(P)

@@ -3,23 +3,21 @@
 - the filterpy engine (filterpy's EKF over numpy) on the same inputs, step by step. The
   drives are long, with random commands, late sends, heading fixes across ±π, the
   random-walk model (no wheel time constant) and a start-up bias;
-- the textbook joint update in the Joseph form (numpy, written out here), for one update
-  from a random prior. The engine does three scalar updates instead.
+- the textbook joint update in the Joseph form (numpy, tests/kalman_reference.py), for one
+  update from a random prior. The engine does three scalar updates instead.
 
-Also covered: P stays symmetric positive definite over a long run, and the engine loads
-neither filterpy nor scipy.
+Also covered: the engine loads neither filterpy nor scipy.  (That P stays symmetric
+positive definite over a long run is tested for both engines in tests/test_kalman.py.)
 """
 
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_python
+from kalman_reference import joseph_update, random_prior
 
 from marabunta import schema
 from marabunta.body.ebot.body import EbotOptions
@@ -98,24 +96,13 @@ def test_agrees_with_the_filterpy_engine(options: KalmanOptions, fixes: int, lag
 
 def test_one_update_is_the_textbook_joseph_form() -> None:
     # the joint update of z = [ω − b, v_R, v_L] with H and R from the module docstring
-    rng = np.random.default_rng(11)
     eng = StructuredEKF(KalmanOptions(wheel_base=L, r_gyro=4e-4, r_encoder=1e-4))
     eng.set_gyro(0.01)
-    a = rng.normal(size=(5, 5))
-    P0 = a @ a.T * 1e-3 + np.eye(5) * 1e-4
-    x0 = np.array([0.3, -0.2, 3.1, 0.12, 0.08])
+    x0, P0 = random_prior(11)
     eng.set_state(x0.tolist(), P0.tolist())
     gyro, vr, vl = 0.45, 0.125, 0.081
     eng.update(gyro, vr, vl)
-    H = np.array([[0, 0, 0, 1 / L, -1 / L], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]], dtype=float)
-    R = np.diag([4e-4, 1e-4, 1e-4])
-    z = np.array([gyro - 0.01, vr, vl])
-    S = H @ P0 @ H.T + R
-    K = np.linalg.solve(S, H @ P0).T  # P Hᵀ S⁻¹ (S symmetric)
-    x = x0 + K @ (z - H @ x0)
-    ikh = np.eye(5) - K @ H
-    P = ikh @ P0 @ ikh.T + K @ R @ K.T
-    x[2] = wrap(x[2])
+    x, P = joseph_update(x0, P0, np.array([gyro - 0.01, vr, vl]), L, np.diag([4e-4, 1e-4, 1e-4]))
     assert eng.x == pytest.approx(x, abs=1e-12)
     assert np.array(eng.P) == pytest.approx(P, abs=1e-15)
 
@@ -126,27 +113,6 @@ def test_heading_fix_across_pi_uses_the_wrapped_residual() -> None:
     # equal variances: the posterior lies half-way, at ±π, not near 0 (the unwrapped mean)
     assert abs(wrap(eng.x[2] - math.pi)) < 1e-9
     assert eng.P[2][2] == pytest.approx(0.5e-2)
-
-
-def test_covariance_stays_spd_over_a_long_run() -> None:
-    rng = np.random.default_rng(11)
-    eng = StructuredEKF(KalmanOptions(wheel_base=L, wheel_time_constant=0.1, r_gyro=1e-4))
-    for k in range(20_000):  # 1000 s at 20 Hz with random commands and a fix every 30 s
-        cmd = (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.3, 0.3)))
-        eng.predict(DT, cmd)
-        eng.update(
-            (cmd[0] - cmd[1]) / L + rng.normal(0, 0.01),
-            cmd[0] + rng.normal(0, 0.01),
-            cmd[1] + rng.normal(0, 0.01),
-        )
-        if k % 600 == 599:
-            eng.update_heading(float(rng.uniform(-math.pi, math.pi)), 0.1)
-        if k % 500 == 0:
-            P = np.array(eng.P)
-            assert np.array_equal(P, P.T)
-            assert np.linalg.eigvalsh(P).min() > 0
-            np.linalg.cholesky(P)
-    assert eng.stats == {"predicts": 20_000, "updates": 20_000, "heading_fixes": 33}
 
 
 def test_the_localiser_runs_the_engine_it_is_given() -> None:
@@ -207,6 +173,5 @@ def test_the_structured_engine_loads_neither_filterpy_nor_scipy() -> None:
         "Localiser(KalmanOptions())\n"
         "assert 'filterpy' in sys.modules and 'scipy' in sys.modules\n"
     )
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    proc = run_python(code)
     assert proc.returncode == 0, proc.stderr

@@ -59,10 +59,7 @@ from filterpy.kalman import update as kalman_update
 
 from marabunta.geometry import Pose, wrap
 from marabunta.localisation.localiser import (
-    ORIGIN,
-    R_GYRO_DEFAULT,
-    R_GYRO_FLOOR,
-    CommandSchedule,
+    EngineBase,
     GyroBias,
     Jacobian,
     KalmanOptions,
@@ -97,17 +94,11 @@ class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
         self.P_post = self.P.copy()
 
 
-class DiffDriveEKF:
+class DiffDriveEKF(EngineBase):
     """EKF over [x, y, θ, v_R, v_L]: :meth:`predict` with dt, :meth:`update` with a sample."""
 
-    def __init__(
-        self,
-        options: KalmanOptions | None = None,
-        pose: Pose = ORIGIN,
-        *,
-        p0: tuple[float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 1e-4, 1e-4),
-    ) -> None:
-        self.options = o = options or KalmanOptions()
+    def _start(self, pose: Pose, p0: tuple[float, float, float, float, float]) -> None:
+        o = self.options
         kf = _MidpointEKF(dim_x=5, dim_z=3)
         kf.x = np.array([pose.x, pose.y, wrap(pose.heading), 0.0, 0.0])
         kf.P = np.diag(np.asarray(p0, dtype=float))
@@ -116,14 +107,10 @@ class DiffDriveEKF:
             [[0.0, 0.0, 0.0, inv_l, -inv_l], [0.0, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]]
         )
         self.H_heading = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
-        self.r_gyro = R_GYRO_DEFAULT if o.r_gyro is None else o.r_gyro
         self.R = np.diag([self.r_gyro, o.r_encoder, o.r_encoder])
         self._q = np.array([o.q_xy, o.q_xy, o.q_heading, o.q_wheel, o.q_wheel])
         self._Q1 = np.diag(self._q)  # Q per second
         self.kf = kf
-        self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
-        self._schedule = CommandSchedule(o.command_delay)
-        self.stats = {"predicts": 0, "updates": 0, "heading_fixes": 0}
 
     # -- state -------------------------------------------------------------------
     @property
@@ -139,12 +126,8 @@ class DiffDriveEKF:
         return Pose(float(x[0]), float(x[1]), float(x[2]))
 
     def set_gyro(self, bias: float, variance: float | None = None) -> None:
-        """Use gyro bias b_g (rad/s) and, unless ``r_gyro`` is configured, the measured
-        noise variance (floored at :data:`R_GYRO_FLOOR`) as r_gyro."""
-        self.bias = float(bias)
-        if variance is not None and self.options.r_gyro is None:
-            self.r_gyro = max(float(variance), R_GYRO_FLOOR)
-            self.R[0, 0] = self.r_gyro
+        super().set_gyro(bias, variance)
+        self.R[0, 0] = self.r_gyro
 
     # -- filter ------------------------------------------------------------------
     def predict(

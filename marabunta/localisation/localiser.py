@@ -218,6 +218,40 @@ class Engine(Protocol):
     def update_heading(self, heading: float, variance: float) -> None: ...
 
 
+#: P's diagonal at the start, (x, y, θ, v_R, v_L)
+P0 = (1e-4, 1e-4, 1e-4, 1e-4, 1e-4)
+
+
+class EngineBase:
+    """What both engines keep beside x and P: the options, the gyro's bias and noise,
+    the command schedule and the step counts."""
+
+    def __init__(
+        self,
+        options: KalmanOptions | None = None,
+        pose: Pose = ORIGIN,
+        *,
+        p0: tuple[float, float, float, float, float] = P0,
+    ) -> None:
+        self.options = o = options or KalmanOptions()
+        self.r_gyro = R_GYRO_DEFAULT if o.r_gyro is None else o.r_gyro
+        self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
+        self._schedule = CommandSchedule(o.command_delay)
+        self.stats = {"predicts": 0, "updates": 0, "heading_fixes": 0}
+        self._start(pose, p0)
+
+    def _start(self, pose: Pose, p0: tuple[float, float, float, float, float]) -> None:
+        """Set x to ``pose`` at rest and P to diag(``p0``)."""
+        raise NotImplementedError
+
+    def set_gyro(self, bias: float, variance: float | None = None) -> None:
+        """Use gyro bias b_g (rad/s) and, unless ``r_gyro`` is configured, the measured
+        noise variance (floored at :data:`R_GYRO_FLOOR`) as r_gyro."""
+        self.bias = float(bias)
+        if variance is not None and self.options.r_gyro is None:
+            self.r_gyro = max(float(variance), R_GYRO_FLOOR)
+
+
 def make_engine(options: KalmanOptions, pose: Pose = ORIGIN) -> Engine:
     """The EKF engine that ``options.engine`` names, at ``pose`` (its module imported now)."""
     if options.engine == "structured":
@@ -302,8 +336,10 @@ class Localiser:
 
 __all__ = [
     "ENGINES",
+    "P0",
     "CommandSchedule",
     "Engine",
+    "EngineBase",
     "GyroBias",
     "KalmanOptions",
     "Localiser",

@@ -26,11 +26,7 @@ import math
 
 from marabunta.geometry import Pose, wrap
 from marabunta.localisation.localiser import (
-    ORIGIN,
-    R_GYRO_DEFAULT,
-    R_GYRO_FLOOR,
-    CommandSchedule,
-    KalmanOptions,
+    EngineBase,
     State,
     check_sample,
     check_step,
@@ -44,25 +40,15 @@ log = logging.getLogger(__name__)
 _UPPER = {(i, j): n for n, (i, j) in enumerate((i, j) for i in range(5) for j in range(i, 5))}
 
 
-class StructuredEKF:
+class StructuredEKF(EngineBase):
     """EKF over [x, y, θ, v_R, v_L] in floats; the interface of ``DiffDriveEKF``."""
 
-    def __init__(
-        self,
-        options: KalmanOptions | None = None,
-        pose: Pose = ORIGIN,
-        *,
-        p0: tuple[float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 1e-4, 1e-4),
-    ) -> None:
-        self.options = o = options or KalmanOptions()
+    def _start(self, pose: Pose, p0: tuple[float, float, float, float, float]) -> None:
+        o = self.options
         self._x: list[float] = [pose.x, pose.y, wrap(pose.heading), 0.0, 0.0]
         self._p = [float(p0[i]) if i == j else 0.0 for i in range(5) for j in range(i, 5)]
         self._q = (o.q_xy, o.q_xy, o.q_heading, o.q_wheel, o.q_wheel)  # Q per second
         self._inv_l = 1.0 / o.wheel_base
-        self.r_gyro = R_GYRO_DEFAULT if o.r_gyro is None else o.r_gyro
-        self.bias = 0.0  # gyro bias b_g (rad/s), subtracted from every gyro sample
-        self._schedule = CommandSchedule(o.command_delay)
-        self.stats = {"predicts": 0, "updates": 0, "heading_fixes": 0}
 
     # -- state -------------------------------------------------------------------
     @property
@@ -87,13 +73,6 @@ class StructuredEKF:
     def pose(self) -> Pose:
         x = self._x
         return Pose(x[0], x[1], x[2])
-
-    def set_gyro(self, bias: float, variance: float | None = None) -> None:
-        """Use gyro bias b_g (rad/s) and, unless ``r_gyro`` is configured, the measured
-        noise variance (floored at R_GYRO_FLOOR) as r_gyro."""
-        self.bias = float(bias)
-        if variance is not None and self.options.r_gyro is None:
-            self.r_gyro = max(float(variance), R_GYRO_FLOOR)
 
     # -- filter ------------------------------------------------------------------
     def predict(
