@@ -249,7 +249,10 @@ def test_heading_fix_across_pi_uses_the_wrapped_residual() -> None:
 def test_covariance_stays_spd_over_a_long_run(engine: str) -> None:
     rng = np.random.default_rng(11)
     opts = KalmanOptions(
-        wheel_base=L, wheel_time_constant=0.1, r_gyro=1e-4, engine=engine  # type: ignore[arg-type]
+        wheel_base=L,
+        wheel_time_constant=0.1,
+        r_gyro=1e-4,
+        engine=engine,  # type: ignore[arg-type]
     )
     ekf = make_engine(opts)
     for k in range(20_000):  # 1000 s at 20 Hz with random commands and a fix every 30 s
