@@ -66,9 +66,6 @@ from marabunta.localisation.localiser import (
     Localiser,
     State,
     check_sample,
-    check_step,
-    compose,
-    transition,
 )
 
 log = logging.getLogger(__name__)
@@ -140,17 +137,9 @@ class DiffDriveEKF(EngineBase):
         the one before it drives the wheels.  f runs piecewise over the interval and F is
         the product of the pieces' Jacobians.  A command whose effect falls beyond the
         interval's end (a late send) is kept and takes effect in the next one."""
-        check_step(dt, lag)
         kf = self.kf
-        x: State = tuple(float(v) for v in kf.x)  # type: ignore[assignment]
-        if command is None or self.options.wheel_time_constant is None:
-            x, jac = transition(x, dt, None, self.options)
-        else:
-            jac = None
-            for span, u in self._schedule.pieces(dt, command, lag):
-                x, piece = transition(x, span, u, self.options)
-                jac = piece if jac is None else compose(piece, jac)
-        assert jac is not None
+        x0: State = tuple(float(v) for v in kf.x)  # type: ignore[assignment]
+        x, jac = self._propagate(x0, dt, command, lag)
         kf.f_x = np.array(x)
         kf.F = jacobian_matrix(jac)
         kf.Q = self._Q1 * dt  # Q = diag(q)·dt

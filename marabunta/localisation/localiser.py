@@ -251,6 +251,23 @@ class EngineBase:
         if variance is not None and self.options.r_gyro is None:
             self.r_gyro = max(float(variance), R_GYRO_FLOOR)
 
+    def _propagate(
+        self, x: State, dt: float, command: tuple[float, float] | None, lag: float
+    ) -> tuple[State, Jacobian]:
+        """f(x) over ``dt`` s and F, piece by piece as the commands reach the motors
+        (:class:`CommandSchedule`); ValueError for a bad ``dt`` or ``lag``."""
+        check_step(dt, lag)
+        o = self.options
+        if command is None or o.wheel_time_constant is None:
+            return transition(x, dt, None, o)
+        pieces = self._schedule.pieces(dt, command, lag)
+        span, u = next(pieces)
+        x, jac = transition(x, span, u, o)
+        for span, u in pieces:
+            x, piece = transition(x, span, u, o)
+            jac = compose(piece, jac)
+        return x, jac
+
 
 def make_engine(options: KalmanOptions, pose: Pose = ORIGIN) -> Engine:
     """The EKF engine that ``options.engine`` names, at ``pose`` (its module imported now)."""

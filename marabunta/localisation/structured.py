@@ -25,14 +25,7 @@ import logging
 import math
 
 from marabunta.geometry import Pose, wrap
-from marabunta.localisation.localiser import (
-    EngineBase,
-    State,
-    check_sample,
-    check_step,
-    compose,
-    transition,
-)
+from marabunta.localisation.localiser import EngineBase, State, check_sample
 
 log = logging.getLogger(__name__)
 
@@ -79,18 +72,8 @@ class StructuredEKF(EngineBase):
         self, dt: float, command: tuple[float, float] | None = None, lag: float = 0.0
     ) -> None:
         """Propagate by ``dt`` s; ``command`` and ``lag`` as for ``DiffDriveEKF.predict``."""
-        check_step(dt, lag)
-        o = self.options
-        x: State = (self._x[0], self._x[1], self._x[2], self._x[3], self._x[4])
-        if command is None or o.wheel_time_constant is None:
-            x, jac = transition(x, dt, None, o)
-        else:
-            pieces = self._schedule.pieces(dt, command, lag)
-            span, u = next(pieces)
-            x, jac = transition(x, span, u, o)
-            for span, u in pieces:
-                x, piece = transition(x, span, u, o)
-                jac = compose(piece, jac)
+        x0: State = (self._x[0], self._x[1], self._x[2], self._x[3], self._x[4])
+        x, jac = self._propagate(x0, dt, command, lag)
         self._x = list(x)
         a2, a3, a4, b2, b3, b4, c3, c4, d = jac
         (p00, p01, p02, p03, p04, p11, p12, p13, p14, p22, p23, p24, p33, p34, p44) = self._p
