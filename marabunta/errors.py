@@ -20,7 +20,7 @@ need to catch these::
     ├── BodyError                  the robot body (simulated or real driver) failed
     ├── TuningError                the relay experiment saw no steady oscillation
     ├── LogWriteError              a run log cannot be written (the runtime names log.dir)
-    ├── SwarmError                 a mock-swarm robot process failed to start or finish
+    ├── SwarmError                 a mock-swarm robot failed to start or finish, or began late
     ├── LogFormatError             a run log cannot be read by the analysis tools
     └── AnalysisError              a theory or analysis computation cannot be done as asked
 

@@ -17,13 +17,14 @@ import socket
 import stat
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
-from conftest import base_config, run_cli
+from conftest import base_config, run_cli, run_python
 
 from marabunta import config
 from marabunta.comms import keys
@@ -282,3 +283,89 @@ def test_full_option_names_still_work(tmp_path: Path) -> None:
     """The same parsers accept the spelled-out options (the test above is not vacuous)."""
     assert run_cli("-v", "--version").returncode == 0
     assert run_cli("keygen", str(tmp_path / "k.key"), "--force").returncode == 0
+
+
+# -- a swarm robot says "ready" once its libraries are loaded ---------------------------------
+
+PRELOAD_CASES = {
+    # (comms, body) -> the module that opening them imports, and one it must not
+    "sim": ({}, {"backend": "sim", "settings": {"seed": 3}}, None, "scipy"),
+    "ebot-filterpy": ({}, {"backend": "ebot", "settings": {"emulate": True}}, "scipy", None),
+    "ebot-structured": (
+        {},
+        {"backend": "ebot", "settings": {"emulate": True, "localiser": {"engine": "structured"}}},
+        None,
+        "scipy",
+    ),
+    "xbee": (
+        {"backend": "xbee", "settings": {"port": "/dev/null"}},
+        {"backend": "sim", "settings": {"seed": 3}},
+        "digi.xbee.devices",
+        None,
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PRELOAD_CASES))
+def test_preload_imports_what_opening_the_parts_will(write_config, case: str) -> None:
+    comms, body, loaded, absent = PRELOAD_CASES[case]
+    over = {"body": body} | ({"comms": comms} if comms else {})
+    path = write_config(base_config(**over))
+    code = (
+        "import sys\n"
+        "from marabunta import config\n"
+        "from marabunta.runtime.robot import preload_parts\n"
+        f"cfg = config.load({str(path)!r})\n"
+        "before = set(sys.modules)\n"
+        "preload_parts(cfg)\n"
+        "print(sorted(set(sys.modules) - before))\n"
+    )
+    proc = run_python(code)
+    assert proc.returncode == 0, proc.stderr
+    new = eval(proc.stdout)  # a printed list of module names
+    if loaded is not None:
+        assert loaded in new
+    if absent is not None:
+        assert not [m for m in new if m == absent or m.startswith(absent + ".")]
+
+
+def _mapped(pid: int, fragment: str) -> bool:
+    """Whether process ``pid`` has a file whose path holds ``fragment`` mapped (a loaded
+    C extension shows there, whatever the process's own bookkeeping says)."""
+    return fragment in Path(f"/proc/{pid}/maps").read_text()
+
+
+@pytest.mark.parametrize("engine", ["filterpy", "structured"])
+def test_a_swarm_robot_says_ready_only_once_its_libraries_are_loaded(
+    write_config, tmp_path: Path, engine: str
+) -> None:
+    # the launcher sets the clock origin a short lead after the last "ready": a robot
+    # that imported filterpy and scipy only after it began whole seconds late, and an
+    # 11-robot eBot swarm measured its own start-up transient (H²/N 0.53 for 0.98)
+    settings = {"emulate": True, "localiser": {"engine": engine}}
+    path = write_config(base_config(body={"backend": "ebot", "settings": settings}))
+    cmd = [sys.executable, "-m", "marabunta", "run", "--config", str(path)]
+    cmd += ["--run-id", "ready-test", "--duration", "2", "--speedup", "5", "--start-from-stdin"]
+    proc = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path
+    )
+    try:
+        assert proc.stdout is not None and proc.stdin is not None
+        assert proc.stdout.readline().strip() == b"ready"
+        # filterpy's engine pulls in scipy's compiled linear algebra; the structured one
+        # needs neither, and must not pay for it
+        assert _mapped(proc.pid, "/scipy/") is (engine == "filterpy")
+        # a lead that covers opening the body (spawning its emulator, the handshake, the
+        # gyro's stationary samples) even on a loaded machine
+        origin = time.time() + 3.0
+        _out, err = proc.communicate(f"{origin!r}\n".encode(), timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err.decode()
+    (log,) = find_logs(tmp_path / "logs")
+    ticks = [r for r in read_records(log) if r["type"] == "tick"]
+    # t_wall runs x5 from the origin: the robot ticks from the origin, not before it
+    # and within a few control periods (0.1 s each) of clock time after it
+    assert ticks and 0.0 <= ticks[0]["t_wall"] - origin < 1.0, ticks[:1]

@@ -14,6 +14,7 @@ from conftest import run_cli
 from marabunta.errors import SwarmError, UsageError
 from marabunta.lab.analysis.experiment import load_run, run_start
 from marabunta.lab.swarm.launcher import (
+    LATE_REAL,
     Swarm,
     SwarmSpec,
     initial_pose,
@@ -138,6 +139,39 @@ def test_a_worker_stopped_from_outside_makes_the_run_incomplete(tmp_path: Path) 
     assert all(footers[rid]["ticks"] < 0.5 * footers[4]["ticks"] for rid in (0, 1, 2))
     assert {footers[rid]["stop_reason"] for rid in (0, 1, 2)} == {"SIGINT"}
     assert {footers[rid]["stop_reason"] for rid in (3, 4)} == {"duration reached"}
+
+
+def test_a_robot_that_begins_inside_the_measured_window_fails_the_run(tmp_path: Path) -> None:
+    # a robot held up (here SIGSTOP, from before the origin until well past the settle)
+    # begins inside the measured window: its start transient would read as its
+    # response, so the run is refused, and its logs are kept
+    spec = SwarmSpec(out=tmp_path, robots=3, k=2, frequency=0.05, periods=1, settle=5, speedup=10)
+    swarm = Swarm(spec)
+    swarm.prepare()
+    swarm.start()
+    try:
+        swarm.procs[1].send_signal(signal.SIGSTOP)
+        resume = spec.settle + LATE_REAL * spec.speedup + 4.0  # clock s after the origin
+        while swarm.elapsed() < resume:
+            time.sleep(0.05)
+        swarm.procs[1].send_signal(signal.SIGCONT)
+        swarm.wait()
+        swarm.write_manifest()
+    except BaseException:
+        swarm.terminate()
+        raise
+    finally:
+        swarm.close()
+    run = load_run(swarm.log_dir)
+    first = {rid: float(tr.t[0]) - swarm.start_at for rid, tr in run.tracks.items()}
+    assert first[1] >= resume and max(first[0], first[2]) < spec.settle, first
+    with pytest.raises(
+        SwarmError,
+        match=r"^1 robot\(s\) began inside the measured window \(robot 1 at \d+\.\d s of clock "
+        r"time; the settle is 5 s\): their start transient would bias the response; logs kept in ",
+    ):
+        swarm.check_starts(run)
+    assert swarm.late_starts(run).keys() == {1}
 
 
 def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path) -> None:

@@ -32,6 +32,12 @@ def test_ebot_swarm_follows_a_slow_leader(slow_all_to_all) -> None:
     assert sorted(run.tracks) == list(range(11))
     assert len(resp.H_i) == 10
     assert resp.H2_over_N > 0.9, resp.H_i
+    # every robot ticked within the settle: its libraries were loaded before the launcher
+    # set the origin (fb86cd4 imported filterpy after "ready", and its robots began 30-48 s
+    # of clock time late, so the measured window held their start transient)
+    origin = run.manifest["clock_origin_wall"]
+    first = {rid: float(tr.t[0]) - origin for rid, tr in run.tracks.items()}
+    assert max(first.values()) < swarm.spec.settle, first
     pids = {tr.header["pid"] for tr in run.tracks.values()}
     assert len(pids) == 11
     for tr in run.tracks.values():

@@ -33,6 +33,15 @@ class Body(ABC):
         self.stats: dict[str, int] = {}
         self._closed = False
 
+    @classmethod  # noqa: B027 - an optional hook: most backends need nothing loaded
+    def preload(cls, options: Any) -> None:
+        """Import now what opening this body with ``options`` would import later.
+
+        A mock-swarm robot calls it before it tells the launcher ``ready``, so a slow
+        import (filterpy and scipy, a second or more on a loaded machine) is over before
+        the clock origin is set, not eaten out of the run's settle time.
+        """
+
     @abstractmethod
     def pose(self) -> Pose:
         """The current pose estimate."""

@@ -123,6 +123,11 @@ class Bus(ABC):
     Options: ClassVar[type[Any]] = NoOptions
     """Frozen dataclass of this backend's options."""
 
+    @classmethod  # noqa: B027 - an optional hook: most backends need nothing loaded
+    def preload(cls, options: Any) -> None:
+        """Import now what opening this backend with ``options`` would import later
+        (see :meth:`marabunta.body.base.Body.preload`); the errors of opening it."""
+
     def __init__(self, robot_id: int, options: Any = None) -> None:
         if isinstance(robot_id, bool) or not isinstance(robot_id, int):
             raise UsageError(f"robot id must be an integer, got {robot_id!r}")

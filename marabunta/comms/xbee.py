@@ -481,6 +481,11 @@ class XBeeBus(Bus):
     Options = XBeeOptions
     options: XBeeOptions
 
+    @classmethod
+    def preload(cls, options: XBeeOptions) -> None:
+        """digi-xbee (DependencyError if it is missing, as opening would raise)."""
+        _library()
+
     def __init__(
         self,
         robot_id: int,

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -269,15 +269,21 @@ class EngineBase:
         return x, jac
 
 
-def make_engine(options: KalmanOptions, pose: Pose = ORIGIN) -> Engine:
-    """The EKF engine that ``options.engine`` names, at ``pose`` (its module imported now)."""
-    if options.engine == "structured":
+def engine_class(name: str) -> Callable[[KalmanOptions, Pose], Engine]:
+    """The class of the EKF engine ``name`` ("filterpy" or "structured"), its module
+    imported now: filterpy's engine brings filterpy and scipy, about a second of start-up."""
+    if name == "structured":
         from marabunta.localisation.structured import StructuredEKF
 
-        return StructuredEKF(options, pose)
+        return StructuredEKF
     from marabunta.localisation.kalman import DiffDriveEKF
 
-    return DiffDriveEKF(options, pose)
+    return DiffDriveEKF
+
+
+def make_engine(options: KalmanOptions, pose: Pose = ORIGIN) -> Engine:
+    """The EKF engine that ``options.engine`` names, at ``pose`` (its module imported now)."""
+    return engine_class(options.engine)(options, pose)
 
 
 class GyroBias:
@@ -361,6 +367,7 @@ __all__ = [
     "KalmanOptions",
     "Localiser",
     "compose",
+    "engine_class",
     "make_engine",
     "transition",
 ]

@@ -102,7 +102,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from marabunta import config
     from marabunta.runtime.clock import Clock
     from marabunta.runtime.notify import Notifier
-    from marabunta.runtime.robot import open_runtime
+    from marabunta.runtime.robot import open_runtime, preload_parts
     from marabunta.runtime.scheduler import settle_garbage
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -112,6 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     start_at = None if args.start_at is None else _start_time(args.start_at, "--start-at")
     cfg = config.load(args.config)
     if args.start_from_stdin:
+        preload_parts(cfg)  # "ready" means imported: the origin's lead covers opening only
         print("ready", flush=True)
         line = sys.stdin.readline(100)
         try:

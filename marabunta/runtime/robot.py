@@ -53,7 +53,7 @@ import numpy as np
 
 from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
-from marabunta.body import Body, open_body
+from marabunta.body import Body, get_body, open_body
 from marabunta.comms import registry
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
@@ -609,6 +609,24 @@ def _startup_error(cfg: RobotConfig, section: str, err: MarabuntaError) -> Marab
     if isinstance(err, RetryableError):
         return type(err)(f"{cfg.source}: {key}: {err}", key=key)
     return ConfigError(cfg.source, key, str(err))
+
+
+def preload_parts(cfg: RobotConfig) -> None:
+    """Import now every module opening ``cfg``'s bus and body will import.
+
+    A robot started by the mock swarm calls this before it prints ``ready``: the
+    launcher then sets the clock origin a short, fixed lead ahead, which only covers
+    opening the parts, not importing a library as big as filterpy's scipy.  The errors
+    are those :func:`open_parts` gives.
+    """
+    try:
+        registry.get_backend(cfg.comms.backend).preload(cfg.comms_options)
+    except (CommsError, RetryableError) as err:
+        raise _startup_error(cfg, "comms", err) from err
+    try:
+        get_body(cfg.body.backend).preload(cfg.body_options)
+    except (BodyError, RetryableError) as err:
+        raise _startup_error(cfg, "body", err) from err
 
 
 def open_parts(cfg: RobotConfig, clock: Clock) -> tuple[bytes, Bus, Body]:

@@ -47,7 +47,7 @@ from marabunta.body.ebot.protocol import Sample, StreamFormat
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.errors import BodyError, DeviceUnavailable
 from marabunta.geometry import Pose
-from marabunta.localisation.localiser import KalmanOptions, Localiser
+from marabunta.localisation.localiser import KalmanOptions, Localiser, engine_class
 from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
@@ -260,6 +260,11 @@ class EbotBody(Body):
     """An eBot over Bluetooth serial (or the emulated firmware on a pty)."""
 
     Options = EbotOptions
+
+    @classmethod
+    def preload(cls, options: EbotOptions) -> None:
+        """The localiser engine's module (filterpy's brings filterpy and scipy)."""
+        engine_class(options.localiser.engine)
 
     def __init__(
         self, robot_id: int, options: EbotOptions, clock: Callable[[], float] = time.monotonic

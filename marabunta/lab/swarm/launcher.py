@@ -82,6 +82,11 @@ PROCESS_PER_ROBOT_MAX = 32
 ALIGNED_HEADING = 0.0
 """The leader's initial heading (degrees), where ``start="aligned"`` puts every robot."""
 
+LATE_TICKS = 10
+LATE_REAL = 0.5
+"""Every robot must have ticked by the measured window's start plus LATE_TICKS control
+periods or LATE_REAL s of real time, whichever is longer (a busy machine's hiccup)."""
+
 PER_SENDER_MAX_K = 64
 """Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
@@ -599,6 +604,34 @@ class Swarm:
             (self.log_dir / "radio.json").write_text(json.dumps(report, indent=2) + "\n")
         return path
 
+    def late_starts(self, run: Any) -> dict[int, float]:
+        """Robots whose first tick came well after the measured window began (by more
+        than :data:`LATE_TICKS` control periods and :data:`LATE_REAL` s of real time),
+        each with its clock s after the origin.
+
+        Robots tick from the origin once ready, so only a process that needed longer than
+        the lead plus the settle to open its parts (or was stopped meanwhile) is here.
+        """
+        t0, _ = self.window()
+        late = t0 + max(LATE_TICKS * self.spec.period, LATE_REAL * self.spec.speedup)
+        return {
+            rid: float(tr.t[0]) - self.start_at
+            for rid, tr in sorted(run.tracks.items())
+            if len(tr.t) and float(tr.t[0]) > late
+        }
+
+    def check_starts(self, run: Any) -> None:
+        """SwarmError if a robot began inside the measured window (:meth:`late_starts`):
+        its start transient would be measured as its response to the leader."""
+        late = self.late_starts(run)
+        if late:
+            rid, lag = max(late.items(), key=lambda kv: kv[1])
+            raise SwarmError(
+                f"{len(late)} robot(s) began inside the measured window (robot {rid} at "
+                f"{lag:.1f} s of clock time; the settle is {self.spec.settle:g} s): their "
+                f"start transient would bias the response; logs kept in {self.log_dir}"
+            )
+
     def window(self) -> tuple[float, float]:
         """The measured window on the logs' (accelerated) wall clock."""
         t0 = self.start_at + self.spec.settle
@@ -625,4 +658,5 @@ def run_swarm(
     finally:
         swarm.close()
     run = load_run(swarm.log_dir)
+    swarm.check_starts(run)
     return swarm, run, response(run, t0, t1)

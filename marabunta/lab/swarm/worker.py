@@ -8,9 +8,9 @@ of robots per process differs, which is what removes the per-process wake-up
 cost that capped the mock swarm at about 100 robots.
 
 Protocol with the launcher (as ``marabunta run --start-from-stdin``): load and
-check every config, print ``ready``, read the clock origin (unix time) from
-stdin, open the robots, run them from the origin for ``--duration`` clock
-seconds, print one summary line.
+check every config, import what opening them needs, print ``ready``, read the clock
+origin (unix time) from stdin, open the robots, run them from the origin for
+``--duration`` clock seconds, print one summary line.
 
     python -m marabunta.lab.swarm.worker --config a.yaml --config b.yaml \\
         --run-id R --duration 60 --speedup 10
@@ -32,7 +32,7 @@ from marabunta import config
 from marabunta.errors import MarabuntaError, UsageError, UserError
 from marabunta.logs.jsonl import wait_for_compression
 from marabunta.runtime.clock import Clock
-from marabunta.runtime.robot import RobotRuntime, open_runtime
+from marabunta.runtime.robot import RobotRuntime, open_runtime, preload_parts
 from marabunta.runtime.scheduler import Scheduler
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,8 @@ def run_worker(
     cfgs = [config.load(p) for p in paths]  # every config error before anything opens
     raise_fd_limit()
     if ready:
+        for cfg in cfgs:  # "ready" means imported: the origin's lead covers opening only
+            preload_parts(cfg)
         print("ready", flush=True)
         line = sys.stdin.readline()
         try:
