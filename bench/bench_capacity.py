@@ -38,6 +38,7 @@ import threading
 import time
 from pathlib import Path
 
+import machine
 import numpy as np
 
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
@@ -190,11 +191,7 @@ def main() -> None:
         help="also run N robots one process per robot on a shared group (today's design)",
     )
     args = ap.parse_args()
-    print(
-        f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
-        f"load average now {os.getloadavg()[0]:.2f}; ring k = 2, 10 Hz, real time, "
-        f"{args.seconds:g} s per run"
-    )
+    print(f"{machine.describe()}; ring k = 2, 10 Hz, real time, {args.seconds:g} s per run")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         if args.baseline:
@@ -236,6 +233,7 @@ def main() -> None:
                 f"vs {b['cpu_us_per_tick']:.1f} µs one process per robot "
                 f"({b['cpu_us_per_tick'] / same['cpu_us_per_tick']:.1f}x)"
             )
+    print(f"speed index at the end: {machine.speed_ms():.2f} ms (see the machine line)")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+import machine
 import numpy as np
 
 from marabunta.control.pid import Gains, HeadingPID
@@ -103,6 +104,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5, help="fresh interpreters per import")
     parser.add_argument("--cold", type=int, default=100, help="steps timed after a sleep")
     args = parser.parse_args()
+    print(machine.describe())
     n = args.n
     rng = np.random.default_rng(0)
 

@@ -30,6 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import machine
 import numpy as np
 import yaml
 
@@ -195,8 +196,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--skip-capacity", action="store_true")
     args = ap.parse_args()
-    load = os.getloadavg()[0]
-    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, load {load:.1f}")
+    print(machine.describe())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         emu = start_emulator(tmp / "ebot")

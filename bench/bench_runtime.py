@@ -24,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import machine
 import numpy as np
 
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
@@ -99,10 +100,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
-    print(
-        f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
-        f"load average {os.getloadavg()[0]:.2f}"
-    )
+    print(machine.describe())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         st = startup(tmp)

@@ -1,0 +1,30 @@
+"""The machine line every benchmark prints first: cores, Python, load, and a speed index.
+
+The speed index is the best of five runs of one fixed pure-Python loop (10⁵ additions).
+The load average cannot show a virtual machine's host being busy; this can.  On the
+2-core VM of the README's figures, the capacity benchmark's CPU per robot-tick at 100
+robots was 292 µs on 2026-12-22 and 641 µs on 2026-12-24 with the same code (the loop
+then took 6.7 ms); the speed index lets a reader compare figures at equal speed.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import timeit
+
+LOOP = "s = 0\nfor i in range(100_000):\n    s += i"
+
+
+def speed_ms() -> float:
+    """Milliseconds of the fixed loop, best of five (lower is a faster machine)."""
+    return min(timeit.repeat(LOOP, number=1, repeat=5)) * 1e3
+
+
+def describe() -> str:
+    """``machine: …`` with cores, Python version, 1-minute load and the speed index."""
+    return (
+        f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
+        f"load {os.getloadavg()[0]:.2f}, speed index {speed_ms():.2f} ms "
+        "(a 10^5-step Python loop; lower is faster)"
+    )
