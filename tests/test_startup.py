@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import ast
 import os
 import socket
 import stat
@@ -322,7 +323,7 @@ def test_preload_imports_what_opening_the_parts_will(write_config, case: str) ->
     )
     proc = run_python(code)
     assert proc.returncode == 0, proc.stderr
-    new = eval(proc.stdout)  # a printed list of module names
+    new = ast.literal_eval(proc.stdout)  # a printed list of module names
     if loaded is not None:
         assert loaded in new
     if absent is not None:
