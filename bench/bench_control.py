@@ -112,7 +112,7 @@ def main() -> None:
     ys = rng.uniform(-math.pi, math.pi, n)
     pid_us = per_call_us(lambda i: pid.update(0.3, ys[i], dt=0.05), n)
 
-    opts = KalmanOptions()
+    opts = KalmanOptions(engine="filterpy")  # named: the default is the structured one
     loc = Localiser(opts)
     for _ in range(opts.bias_samples):
         loc.step(0.05, 0.02, 0.0, 0.0)

@@ -4,13 +4,14 @@
 1. Per tick at 10 Hz, real time: the wall time of ``pose()`` + ``command()`` (driver
    drain, Kalman predict/update of the samples since the last tick, PID, wheel command)
    and the process CPU per tick including the stream reader thread; beside the ``sim``
-   body's ``pose()`` + ``command()``, and the ``ebot`` body with the ``structured``
-   localiser engine.  Goal: the whole robot loop under 1 ms per tick.
+   body's ``pose()`` + ``command()``, and the ``ebot`` body with the ``filterpy``
+   localiser engine (the default is ``structured``).  Goal: the whole robot loop under
+   1 ms per tick.
 2. The stream reader alone at 20 Hz: process CPU while only the driver runs.
 3. Start-up to the first tick of ``marabunta run`` (median of 3): ``sim``; ``ebot``
    against a running emulator (handshake and gyro calibration included); ``ebot`` with
-   ``emulate: true`` (the body also starts the emulator); ``ebot`` with the structured
-   engine (no filterpy or scipy); and the import cost of filterpy.
+   ``emulate: true`` (the body also starts the emulator); ``ebot`` with the filterpy
+   engine (filterpy and scipy imported); and the import cost of filterpy.
 4. Mock-swarm capacity at 10 Hz in real time, ``--body ebot`` beside ``--body sim`` in the
    same run: p99 tick lateness < 10 ms over every tick of every robot (as
    bench_runtime.py measures ``sim``), and the CPU of the launcher's firmware thread.
@@ -56,7 +57,7 @@ def per_tick(port: str, seconds: float) -> dict[str, float]:
     out: dict[str, float] = {}
     variants = (
         ("ebot", "ebot", {"port": port}),
-        ("ebots", "ebot", {"port": port, "localiser": {"engine": "structured"}}),
+        ("ebotf", "ebot", {"port": port, "localiser": {"engine": "filterpy"}}),
         ("sim", "sim", {}),
     )
     for name, backend, settings in variants:
@@ -116,9 +117,9 @@ def startup(tmp: Path, port: str, repeats: int = 3) -> dict[str, list[float]]:
         "sim": {"backend": "sim"},
         "ebot (emulator running)": {"backend": "ebot", "settings": {"port": port}},
         "ebot (emulate: true)": {"backend": "ebot", "settings": {"emulate": True}},
-        "ebot (emulator running, engine structured)": {
+        "ebot (emulator running, engine filterpy)": {
             "backend": "ebot",
-            "settings": {"port": port, "localiser": {"engine": "structured"}},
+            "settings": {"port": port, "localiser": {"engine": "filterpy"}},
         },
     }
     out: dict[str, list[float]] = {}
@@ -218,9 +219,9 @@ def main() -> None:
                 "(goal: the whole loop < 1000 us)"
             )
             print(
-                f"  ebot with localiser engine structured: {t['ebots_cpu_us_per_tick']:.0f} us "
-                f"(filterpy / structured = "
-                f"{t['ebot_cpu_us_per_tick'] / t['ebots_cpu_us_per_tick']:.2f})"
+                f"  ebot with localiser engine filterpy: {t['ebotf_cpu_us_per_tick']:.0f} us "
+                f"(filterpy / structured, the default = "
+                f"{t['ebotf_cpu_us_per_tick'] / t['ebot_cpu_us_per_tick']:.2f})"
             )
             frac, lines = reader_cpu(port, args.seconds)
             print(

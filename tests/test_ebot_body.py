@@ -68,7 +68,7 @@ def test_starts_at_its_configured_pose_with_the_gyro_bias_known(body) -> None:
 
 @pytest.mark.parametrize("engine", ["filterpy", "structured"])
 def test_steers_to_the_commanded_heading_and_drives(body, host, engine: str) -> None:
-    b, bot = body(**({} if engine == "filterpy" else {"localiser": {"engine": engine}}))
+    b, bot = body(**({} if engine == "structured" else {"localiser": {"engine": engine}}))
     assert type(b.localiser.ekf).__name__ == {"filterpy": "DiffDriveEKF"}.get(
         engine, "StructuredEKF"
     )
@@ -272,12 +272,16 @@ def test_filterpy_loads_only_with_the_ebot_bodys_filterpy_localiser() -> None:
         "from marabunta.body import get_body\n"
         "get_body('sim')\n"
         "get_body('ebot')\n"
-        "bad = [m for m in ('filterpy', 'scipy') if m in sys.modules]\n"
-        "assert not bad, bad\n"
+        "from dataclasses import replace\n"
         "from marabunta.body.ebot.body import EbotOptions\n"
         "from marabunta.localisation.localiser import Localiser\n"
-        "Localiser(EbotOptions().localiser)  # the default engine\n"
-        "assert 'filterpy' in sys.modules\n"
+        "loc = EbotOptions().localiser\n"
+        "assert loc.engine == 'structured', loc.engine  # the default\n"
+        "Localiser(loc)\n"
+        "bad = [m for m in ('filterpy', 'scipy') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+        "Localiser(replace(loc, engine='filterpy'))\n"
+        "assert 'filterpy' in sys.modules and 'scipy' in sys.modules\n"
     )
     proc = run_python(code)
     assert proc.returncode == 0, proc.stderr

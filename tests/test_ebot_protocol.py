@@ -190,3 +190,47 @@ def test_splitter_matches_a_reference_split(chunks: list[bytes], max_line: int) 
     if len(tail) > max_line:
         expected.append(Rejected("overlong"))
     assert got == expected
+
+
+_WHOLE_LINE = st.binary(max_size=40).map(lambda b: b.replace(b"\n", b"") + b"\n")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(_WHOLE_LINE, st.binary(max_size=40)), max_size=20), st.integers(1, 64))
+def test_splitter_reads_of_one_whole_line_match_the_reference(
+    chunks: list[bytes], max_line: int
+) -> None:
+    # the reader's usual read is exactly one line, which takes the splitter's short path:
+    # mixed with arbitrary chunks (a partial line pending, an overlong one being
+    # discarded) it must cut the stream as one split of the whole does
+    sp = LineSplitter(max_line)
+    got: list[bytes | Rejected] = []
+    for c in chunks:
+        got.extend(sp.feed(c))
+    *complete, tail = b"".join(chunks).split(b"\n")
+    expected: list[bytes | Rejected] = [
+        Rejected("overlong") if len(line) > max_line else line.rstrip(b"\r") for line in complete
+    ]
+    if len(tail) > max_line:
+        expected.append(Rejected("overlong"))
+    assert got == expected
+
+
+def test_splitter_short_path_keeps_the_length_limit_and_the_discard_state() -> None:
+    sp = LineSplitter(max_line=8)
+    assert sp.feed(b"12345678\r\n") == [Rejected("overlong")]  # 9 bytes before the \n
+    assert sp.feed(b"12345678\n") == [b"12345678"]
+    assert sp.feed(b"0123456789") == [Rejected("overlong")]  # discarding to its newline
+    assert sp.feed(b"tail\n") == []  # the rest of that line, not a line of its own
+    assert sp.feed(b"ok\n") == [b"ok"]
+    assert sp.feed(b"par") == []
+    assert sp.feed(b"tial\n") == [b"partial"]  # a pending partial line is joined
+
+
+def test_speed_codes_are_the_api_formula() -> None:
+    # int((u + 2)·100), the eBot API's formula, for exact decimals; clipped; NaN stops
+    for u, code in [(-1.0, 100), (-0.5, 150), (0.0, 200), (0.29, 229), (1.0, 300)]:
+        assert protocol.speed_code(u) == code
+    assert protocol.speed_code(7.0) == 300 and protocol.speed_code(-3.0) == 100
+    assert protocol.speed_code(math.nan) == 200
+    assert protocol.wheels(0.29, -0.5) == b"8w229;150"

@@ -286,12 +286,14 @@ def test_start_up_gyro_bias() -> None:
     assert est.variance == pytest.approx(sigma**2, rel=0.5)
 
 
-def test_localiser_removes_the_bias_before_driving() -> None:
+@pytest.mark.parametrize("engine", ["structured", "filterpy"])
+def test_localiser_removes_the_bias_before_driving(engine: str) -> None:
     # 1 s standing (20 samples), then the weaving drive; without the bias correction the
     # heading drifts by bias·t = 0.9 rad over 30 s
     rng = np.random.default_rng(9)
     bias = 0.03
-    loc = Localiser(KalmanOptions(wheel_base=L, wheel_time_constant=None, bias_samples=20))
+    opts = KalmanOptions(wheel_base=L, wheel_time_constant=None, bias_samples=20, engine=engine)
+    loc = Localiser(opts)
     for _ in range(20):
         held = loc.step(DT, bias + rng.normal(0, 0.005), 0.0, 0.0)
         assert held == Pose(0.0, 0.0, 0.0)

@@ -170,7 +170,9 @@ def test_the_structured_engine_loads_neither_filterpy_nor_scipy() -> None:
         "    loc.step(0.05, 0.01, 0.0, 0.0, command=(0.0, 0.0))\n"
         "bad = [m for m in ('filterpy', 'scipy') if m in sys.modules]\n"
         "assert not bad, bad\n"
-        "Localiser(KalmanOptions())\n"
+        "Localiser(KalmanOptions())  # the default engine: the structured one\n"
+        "assert 'filterpy' not in sys.modules\n"
+        "Localiser(KalmanOptions(engine='filterpy'))\n"
         "assert 'filterpy' in sys.modules and 'scipy' in sys.modules\n"
     )
     proc = run_python(code)

@@ -291,13 +291,13 @@ def test_full_option_names_still_work(tmp_path: Path) -> None:
 PRELOAD_CASES = {
     # (comms, body) -> the module that opening them imports, and one it must not
     "sim": ({}, {"backend": "sim", "settings": {"seed": 3}}, None, "scipy"),
-    "ebot-filterpy": ({}, {"backend": "ebot", "settings": {"emulate": True}}, "scipy", None),
-    "ebot-structured": (
+    "ebot-filterpy": (
         {},
-        {"backend": "ebot", "settings": {"emulate": True, "localiser": {"engine": "structured"}}},
-        None,
+        {"backend": "ebot", "settings": {"emulate": True, "localiser": {"engine": "filterpy"}}},
         "scipy",
+        None,
     ),
+    "ebot-structured": ({}, {"backend": "ebot", "settings": {"emulate": True}}, None, "scipy"),
     "xbee": (
         {"backend": "xbee", "settings": {"port": "/dev/null"}},
         {"backend": "sim", "settings": {"seed": 3}},

@@ -34,8 +34,8 @@ body:
     ti: 11.0             # s
     td: 0.01             # s
     gains_file: ebot-gains.yaml   # written by `marabunta tune`; used once it exists
-    # localiser: {engine: structured}   # the same Kalman filter in plain floats: no
-    #                                   # filterpy or scipy, a fifth of the CPU (README)
+    # localiser: {engine: filterpy}     # the same Kalman filter through filterpy (the
+    #                                   # reference): scipy loaded, 2x the CPU (README)
     x: 0.0               # initial pose: m, m, degrees (the emulator starts there too)
     y: 0.0
     heading: 0.0

@@ -4,14 +4,16 @@ the start-up gyro bias, and :class:`Localiser`, which picks the engine (robot si
 Two engines compute the same extended Kalman filter (its equations are in
 :mod:`marabunta.localisation.kalman`):
 
-- ``filterpy`` (:class:`~marabunta.localisation.kalman.DiffDriveEKF`, the default):
-  filterpy's EKF over numpy arrays.  filterpy imports scipy, about 0.9 s of start-up.
-- ``structured`` (:class:`~marabunta.localisation.structured.StructuredEKF`): the same
-  f, F, Q, H and R in plain Python floats, written out over the zeros of F and H, with
-  one scalar update per measurement (R is diagonal, so that equals the joint update).
-  It agrees with the filterpy engine to rounding (tests/test_kalman_structured.py),
-  costs a fifth of its step on this machine (bench/bench_control.py), and loads neither
-  filterpy nor scipy.
+- ``filterpy`` (:class:`~marabunta.localisation.kalman.DiffDriveEKF`, the reference):
+  filterpy's EKF over numpy arrays.  filterpy imports scipy, 1.4-2.2 s of start-up.
+- ``structured`` (:class:`~marabunta.localisation.structured.StructuredEKF`, the
+  default): the same f, F, Q, H and R in plain Python floats, written out over the
+  zeros of F and H, with one scalar update per measurement (R is diagonal, so that
+  equals the joint update).  It agrees with the filterpy engine to rounding
+  (tests/test_kalman_structured.py, every CI run), costs a fifth of its step on this
+  machine (bench/bench_control.py), and loads neither filterpy nor scipy.  It is the
+  default because with filterpy's the eBot's whole robot loop costs 1.3-1.9 ms of CPU
+  per 10 Hz tick on this machine, against 0.7 ms (bench/bench_ebot.py; README).
 
 This module imports neither engine; :func:`make_engine` imports the one asked for.
 """
@@ -58,9 +60,10 @@ class KalmanOptions:
     r_encoder: float = 1e-4  # encoder speed noise variance ((m/s)²)
     bias_samples: int = 20  # stationary gyro samples averaged for the bias at start-up
     stationary_speed: float = 0.005  # m/s: encoders below this count as standing still
-    # who does the arithmetic: filterpy's EKF (numpy, the reference), or the same filter
-    # written out over F's and H's zeros in plain floats (no filterpy or scipy loaded)
-    engine: Literal["filterpy", "structured"] = "filterpy"
+    # who does the arithmetic: the filter written out over F's and H's zeros in plain
+    # floats (no filterpy or scipy loaded), or filterpy's EKF (numpy, the reference it is
+    # tested against)
+    engine: Literal["filterpy", "structured"] = "structured"
 
     def check(self) -> None:
         for name in ("wheel_base", "q_xy", "q_heading", "q_wheel", "r_gyro", "r_encoder"):

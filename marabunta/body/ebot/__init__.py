@@ -1,8 +1,8 @@
 """The eBot: serial protocol, driver, and the ``ebot`` body (driver + Kalman localiser + PID).
 
-:class:`EbotBody` is loaded on first access: it imports filterpy (through the
-localiser), which only robots with the ``ebot`` body pay for; :mod:`.protocol` and
-:mod:`.driver` import neither filterpy nor scipy.
+:class:`EbotBody` is loaded on first access.  Its localiser imports the engine it is
+given: filterpy (and scipy) only for ``localiser: {engine: filterpy}``;
+:mod:`.protocol` and :mod:`.driver` import neither.
 """
 
 from __future__ import annotations

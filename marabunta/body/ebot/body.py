@@ -16,7 +16,8 @@ whatever the runtime's control period.
 
 Start-up: open the port (or start the emulated firmware first, ``emulate: true``), do
 the handshake, then hold the wheels still until the localiser has the gyro bias.
-filterpy is imported here and nowhere else on the robot side.  PID gains are
+filterpy (with scipy) is imported here, by the localiser, and nowhere else on the robot
+side, and only for ``localiser: {engine: filterpy}``.  PID gains are
 ``kp``, ``ti``, ``td`` of ``body.settings``, or the file ``gains_file`` names once it
 exists (YAML
 written by ``marabunta tune``: a mapping with at least kp, ti, td).
@@ -302,6 +303,7 @@ class EbotBody(Body):
             self._pid_dt = 0.0  # robot time since the heading loop last acted
             self._lock = threading.Lock()
             self._sampled = threading.Condition(self._lock)
+            self._waiting = 0  # threads in _wait_sampled: notify only when one is
             self.driver.on_sample = self._on_sample
             self.driver.start()
             self._calibrate()
@@ -324,7 +326,7 @@ class EbotBody(Body):
                         f"eBot on {self.driver.config.port}: no gyro bias after {timeout:g} s "
                         f"({got} stationary samples; is the robot standing still and streaming?)"
                     )
-                self._sampled.wait(self.driver.config.poll)
+                self._wait_sampled(self.driver.config.poll)
         log.info("robot %d: %s, gyro bias %.4f rad/s", self.robot_id, self.identity,
                  self.localiser.ekf.bias)  # fmt: skip
 
@@ -375,17 +377,26 @@ class EbotBody(Body):
                     self._counts["backlog_samples"] += 1
             else:
                 self._pid_dt = 0.0
-            self._sampled.notify_all()
+            if self._waiting:
+                self._sampled.notify_all()
+
+    def _wait_sampled(self, timeout: float) -> None:
+        """Wait for the next sample's notify (the caller holds the lock)."""
+        self._waiting += 1
+        try:
+            self._sampled.wait(timeout)
+        finally:
+            self._waiting -= 1
 
     def _drive(self, speed: float, omega: float) -> None:
         """Send (v, ω) as wheel fractions (rotation first); the caller holds the lock."""
         o = self.options
         u_l, u_r = protocol.wheel_fractions(speed, omega, o.wheel_base, o.top_speed)
         # the localiser predicts with what the firmware applies: the command's whole codes
-        code_l, code_r = (int(c) for c in protocol.wheels(u_l, u_r)[2:].split(b";"))
-        q_l, q_r = protocol.decode_wheels(code_l), protocol.decode_wheels(code_r)
-        speeds = (q_r * o.top_speed, q_l * o.top_speed)
-        self.driver.wheels(u_l, u_r)
+        code_l, code_r = protocol.speed_code(u_l), protocol.speed_code(u_r)
+        top = o.top_speed
+        speeds = (protocol.decode_wheels(code_r) * top, protocol.decode_wheels(code_l) * top)
+        self.driver.wheel_codes(code_l, code_r)
         self._commanded(speeds)
         self._counts["wheel_commands"] += 1
 
@@ -447,7 +458,7 @@ class EbotBody(Body):
                 left = end - self.clock()
                 if left <= 0:
                     return None
-                self._sampled.wait(min(left, self.driver.config.poll))
+                self._wait_sampled(min(left, self.driver.config.poll))
             assert self._last_t_ms is not None
             return self._last_t_ms * 1e-3, self._pose
 

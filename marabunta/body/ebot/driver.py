@@ -13,7 +13,7 @@ state) survives a drop.
 Timing is on the injected clock (the mock swarm's accelerated one), with real-time
 waits of at most ``poll`` seconds, so the driver keeps step with an accelerated firmware.
 Bytes go through the port's file descriptor where it has one (a device, a pty,
-``socket://``): one ``select`` per read and a bare ``write`` per command, where
+``socket://``): one ``poll`` per read and a bare ``write`` per command, where
 pyserial's own ``write`` would ``select`` again after every write, which costs
 milliseconds on a loaded machine.  ``loop://`` and other handlers without one use
 pyserial's read and write.
@@ -84,6 +84,9 @@ class _Link:
             self.fd: int | None = ser.fileno()
         except (AttributeError, NotImplementedError, serial.SerialException, OSError):
             self.fd = None
+        if self.fd is not None:
+            self._poll = select.poll()  # registered once: cheaper per read than select()
+            self._poll.register(self.fd, select.POLLIN)
 
     def read(self, timeout: float) -> bytes:
         """What arrives within ``timeout`` real seconds (b"" if nothing); OSError when the
@@ -93,8 +96,7 @@ class _Link:
             data = self.ser.read(1)
             waiting = self.ser.in_waiting if data else 0
             return data + self.ser.read(waiting) if waiting else data
-        ready, _, _ = select.select([fd], [], [], timeout)
-        if not ready:
+        if not self._poll.poll(timeout * 1e3):  # ms; POLLHUP/POLLERR wake it too
             return b""
         try:
             data = os.read(fd, 4096)
@@ -358,7 +360,13 @@ class EbotDriver:
 
     def wheels(self, left: float, right: float) -> bool:
         """Command wheel fractions of top speed; returns whether it reached the link."""
-        cmd = protocol.wheels(left, right)
+        return self.wheel_codes(protocol.speed_code(left), protocol.speed_code(right))
+
+    def wheel_codes(self, left: int, right: int) -> bool:
+        """Command wheel codes (:func:`protocol.speed_code`: 200 stops); returns whether it
+        reached the link.  An unchanged command sent less than half a keepalive ago is
+        not sent again."""
+        cmd = b"8w%d;%d" % (left, right)
         self.stats["wheel_commands"] += 1
         if cmd == self._wheels and self.clock() - self._last_sent < 0.5 * self.config.keepalive:
             self.stats["wheel_commands_unchanged"] += 1  # the firmware has it already

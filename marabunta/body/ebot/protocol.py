@@ -52,7 +52,9 @@ def is_enable_reply(line: bytes) -> bool:
     return line.rstrip(b"\r\n") in (b">>1B", b">>")
 
 
-def _speed_code(u: float) -> int:
+def speed_code(u: float) -> int:
+    """The wheel code int((u + 2)·100) of a fraction of top speed ``u`` (clipped to
+    [-1, 1]; NaN stops): 100 full reverse, 200 stop, 300 full ahead."""
     u = 0.0 if math.isnan(u) else min(1.0, max(-1.0, u))
     # int() as the eBot API does; the 1e-9 undoes binary rounding (0.29 -> 229, not 228)
     return int((u + 2.0) * 100.0 + 1e-9)
@@ -60,7 +62,7 @@ def _speed_code(u: float) -> int:
 
 def wheels(left: float, right: float) -> bytes:
     """The wheel command for fractions of top speed ``left``, ``right`` (clipped to [-1, 1])."""
-    return b"8w%d;%d" % (_speed_code(left), _speed_code(right))
+    return b"8w%d;%d" % (speed_code(left), speed_code(right))
 
 
 def decode_wheels(code: int) -> float:
@@ -118,9 +120,9 @@ class Rejected(NamedTuple):
     reason: str
 
 
-@dataclass(frozen=True, slots=True)
-class Sample:
-    """One sensor line, in physical units."""
+class Sample(NamedTuple):
+    """One sensor line, in physical units (a named tuple: the reader makes one per line,
+    20 a second, and a tuple is a quarter of a frozen dataclass's cost to build)."""
 
     t_ms: int  # robot time (ms)
     accel: tuple[float, float, float]  # g
@@ -168,29 +170,36 @@ def parse_line(line: bytes, fmt: StreamFormat = DEFAULT_FORMAT) -> Sample | Reje
         lowered = {p.strip().lstrip(b"+-").lower() for p in parts}
         return Rejected("not_finite" if lowered & _NON_FINITE else "not_numeric")
     try:
-        values = [float(p) for p in parts]
+        v = list(map(float, parts))
     except ValueError:
         return Rejected("not_numeric")
     limits = _LIMITS_CACHE.get(fmt)
     if limits is None:
         limits = _LIMITS_CACHE.setdefault(fmt, _limits(fmt))
-    for value, (lo, hi) in zip(values, limits, strict=True):
+    for value, (lo, hi) in zip(v, limits, strict=True):  # both N_FIELDS long
         if not lo <= value <= hi:  # NaN fails too
             return Rejected("out_of_range" if math.isfinite(value) else "not_finite")
     ka, kg, echo = fmt.accel_scale, fmt.gyro_scale, fmt.no_echo_mm
-    v = values
+    r1, r2, r3, r4, r5, r6 = v[7:13]
     return Sample(
-        t_ms=int(v[0]),
-        accel=(v[1] / ka, v[2] / ka, v[3] / ka),
-        gyro=(v[4] / kg, v[5] / kg, v[6] / kg),
-        ranges=tuple(None if r >= echo else r for r in v[7:13]),
-        enc_right=v[13],
-        enc_left=v[14],
-        ldr_top=v[15],
-        ldr_front=v[16],
-        temp=v[17],
-        voltage=v[18],
-        current=v[19],
+        int(v[0]),  # t_ms
+        (v[1] / ka, v[2] / ka, v[3] / ka),  # accel
+        (v[4] / kg, v[5] / kg, v[6] / kg),  # gyro
+        (  # ranges
+            None if r1 >= echo else r1,
+            None if r2 >= echo else r2,
+            None if r3 >= echo else r3,
+            None if r4 >= echo else r4,
+            None if r5 >= echo else r5,
+            None if r6 >= echo else r6,
+        ),
+        v[13],  # enc_right
+        v[14],  # enc_left
+        v[15],  # ldr_top
+        v[16],  # ldr_front
+        v[17],  # temp
+        v[18],  # voltage
+        v[19],  # current
     )
 
 
@@ -210,8 +219,11 @@ class LineSplitter:
         self._discarding = False
 
     def feed(self, data: bytes) -> list[bytes | Rejected]:
-        out: list[bytes | Rejected] = []
         buf = self._buf
+        end = len(data) - 1
+        if not buf and not self._discarding and 0 <= data.find(b"\n") == end <= self.max_line:
+            return [data[:end].rstrip(b"\r")]  # the common read: exactly one whole line
+        out: list[bytes | Rejected] = []
         start = 0
         while True:
             nl = data.find(b"\n", start)
