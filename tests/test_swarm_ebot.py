@@ -10,6 +10,8 @@ import pytest
 from conftest import run_cli
 
 from marabunta.lab.swarm.launcher import SwarmSpec, run_swarm
+from marabunta.logs.jsonl import read_records
+from marabunta.logs.segments import find_logs
 
 pytestmark = pytest.mark.slow
 
@@ -56,12 +58,29 @@ def test_ebot_swarm_follows_a_slow_leader(slow_all_to_all) -> None:
 def test_ebot_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path) -> None:
     _swarm, _run, slow = slow_all_to_all
     out = tmp_path / "fast"
+    # through filterpy's engine (the slow run has the default, structured one): the two
+    # compute the same filter, so the contrast holds across them
     proc = run_cli(
         "swarm", "--robots", "11", "--k", "10", "--frequency", "0.1", "--periods", "2",
-        "--settle", "10", "--speedup", str(SPEEDUP), "--body", "ebot", "--out", str(out), "--json",
+        "--settle", "10", "--speedup", str(SPEEDUP), "--body", "ebot",
+        "--ebot-localiser", "filterpy", "--out", str(out), "--json",
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert len(result["H_i"]) == 10
     assert result["H2_over_N"] < 0.3
     assert result["H2_over_N"] < slow.H2_over_N / 3
+    # every robot ran the engine the flag named (its log's header holds its whole config)
+    engines = {}
+    for log in find_logs(out / "logs"):
+        header = next(read_records(log))
+        engines[header["robot_id"]] = header["config"]["body"]["settings"]["localiser"]["engine"]
+    assert engines == {rid: "filterpy" for rid in range(11)}
+    slow_header = next(read_records(find_logs(_swarm.log_dir)[0]))
+    assert "localiser" not in slow_header["config"]["body"]["settings"]  # the default
+
+
+def test_ebot_localiser_without_the_ebot_body_is_a_usage_error(tmp_path: Path) -> None:
+    proc = run_cli("swarm", "--ebot-localiser", "filterpy", "--out", str(tmp_path))
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "marabunta: error: --ebot-localiser needs --body ebot"

@@ -103,6 +103,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "and PID against emulated eBot firmware on ptys (see README)",
     )
     s.add_argument(
+        "--ebot-localiser",
+        choices=["structured", "filterpy"],
+        default=None,
+        metavar="ENGINE",
+        help="ebot: the Kalman localiser's engine, structured (the default: plain floats) or "
+        "filterpy (the reference; imports scipy, about twice the CPU)",
+    )
+    s.add_argument(
         "--comms",
         choices=["udp", "xbee"],
         default="udp",
@@ -166,9 +174,21 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         start=args.start,
         backend=args.comms,
         radio=_radio_settings(args),
+        body_settings=_body_settings(args),
     )
     spec.check()
     return spec
+
+
+def _body_settings(args: argparse.Namespace) -> dict[str, object]:
+    """The body settings the command line asks for (ebot only)."""
+    if args.ebot_localiser is None:
+        return {}
+    if args.body != "ebot":
+        from marabunta.errors import UsageError
+
+        raise UsageError("--ebot-localiser needs --body ebot")
+    return {"localiser": {"engine": args.ebot_localiser}}
 
 
 def _receive_summary(run: object) -> dict[str, int]:
