@@ -173,6 +173,18 @@ def test_parse_never_raises_on_near_valid_lines(parts: list[bytes]) -> None:
         assert got.reason in protocol.REASONS
 
 
+def _reference_split(chunks: list[bytes], max_line: int) -> list[bytes | Rejected]:
+    """The whole stream split at once; the unterminated tail is still pending, except that
+    a tail already too long has been reported."""
+    *complete, tail = b"".join(chunks).split(b"\n")
+    expected: list[bytes | Rejected] = [
+        Rejected("overlong") if len(line) > max_line else line.rstrip(b"\r") for line in complete
+    ]
+    if len(tail) > max_line:
+        expected.append(Rejected("overlong"))
+    return expected
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.binary(max_size=40), max_size=20), st.integers(1, 64))
 def test_splitter_matches_a_reference_split(chunks: list[bytes], max_line: int) -> None:
@@ -180,16 +192,7 @@ def test_splitter_matches_a_reference_split(chunks: list[bytes], max_line: int) 
     got: list[bytes | Rejected] = []
     for c in chunks:
         got.extend(sp.feed(c))
-    # reference: split the whole stream at once; the unterminated tail is still pending,
-    # except that a tail already too long has been reported
-    whole = b"".join(chunks)
-    *complete, tail = whole.split(b"\n")
-    expected: list[bytes | Rejected] = [
-        Rejected("overlong") if len(line) > max_line else line.rstrip(b"\r") for line in complete
-    ]
-    if len(tail) > max_line:
-        expected.append(Rejected("overlong"))
-    assert got == expected
+    assert got == _reference_split(chunks, max_line)
 
 
 _WHOLE_LINE = st.binary(max_size=40).map(lambda b: b.replace(b"\n", b"") + b"\n")
@@ -207,13 +210,7 @@ def test_splitter_reads_of_one_whole_line_match_the_reference(
     got: list[bytes | Rejected] = []
     for c in chunks:
         got.extend(sp.feed(c))
-    *complete, tail = b"".join(chunks).split(b"\n")
-    expected: list[bytes | Rejected] = [
-        Rejected("overlong") if len(line) > max_line else line.rstrip(b"\r") for line in complete
-    ]
-    if len(tail) > max_line:
-        expected.append(Rejected("overlong"))
-    assert got == expected
+    assert got == _reference_split(chunks, max_line)
 
 
 def test_splitter_short_path_keeps_the_length_limit_and_the_discard_state() -> None:

@@ -56,7 +56,7 @@ def test_ebot_swarm_follows_a_slow_leader(slow_all_to_all) -> None:
 
 
 def test_ebot_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path) -> None:
-    _swarm, _run, slow = slow_all_to_all
+    swarm, _run, slow = slow_all_to_all
     out = tmp_path / "fast"
     # through filterpy's engine (the slow run has the default, structured one): the two
     # compute the same filter, so the contrast holds across them
@@ -76,7 +76,7 @@ def test_ebot_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path:
         header = next(read_records(log))
         engines[header["robot_id"]] = header["config"]["body"]["settings"]["localiser"]["engine"]
     assert engines == {rid: "filterpy" for rid in range(11)}
-    slow_header = next(read_records(find_logs(_swarm.log_dir)[0]))
+    slow_header = next(read_records(find_logs(swarm.log_dir)[0]))
     assert "localiser" not in slow_header["config"]["body"]["settings"]  # the default
 
 

@@ -12,8 +12,9 @@ Two engines compute the same extended Kalman filter (its equations are in
   equals the joint update).  It agrees with the filterpy engine to rounding
   (tests/test_kalman_structured.py, every CI run), costs a fifth of its step on this
   machine (bench/bench_control.py), and loads neither filterpy nor scipy.  It is the
-  default because with filterpy's the eBot's whole robot loop costs 1.3-1.9 ms of CPU
-  per 10 Hz tick on this machine, against 0.7 ms (bench/bench_ebot.py; README).
+  default because with filterpy's the eBot's whole robot loop costs 1.2-1.5 ms of CPU
+  per 10 Hz tick on this machine, over its 1 ms goal, against 0.65-0.83 ms
+  (bench/bench_ebot.py, 2026-12-24; README).
 
 This module imports neither engine; :func:`make_engine` imports the one asked for.
 """

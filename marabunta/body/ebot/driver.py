@@ -366,7 +366,7 @@ class EbotDriver:
         """Command wheel codes (:func:`protocol.speed_code`: 200 stops); returns whether it
         reached the link.  An unchanged command sent less than half a keepalive ago is
         not sent again."""
-        cmd = b"8w%d;%d" % (left, right)
+        cmd = protocol.wheel_command(left, right)
         self.stats["wheel_commands"] += 1
         if cmd == self._wheels and self.clock() - self._last_sent < 0.5 * self.config.keepalive:
             self.stats["wheel_commands_unchanged"] += 1  # the firmware has it already

@@ -60,9 +60,14 @@ def speed_code(u: float) -> int:
     return int((u + 2.0) * 100.0 + 1e-9)
 
 
+def wheel_command(left: int, right: int) -> bytes:
+    """The wheel command ``8w{L};{R}`` for wheel codes (:func:`speed_code`)."""
+    return b"8w%d;%d" % (left, right)
+
+
 def wheels(left: float, right: float) -> bytes:
     """The wheel command for fractions of top speed ``left``, ``right`` (clipped to [-1, 1])."""
-    return b"8w%d;%d" % (speed_code(left), speed_code(right))
+    return wheel_command(speed_code(left), speed_code(right))
 
 
 def decode_wheels(code: int) -> float:
@@ -180,19 +185,11 @@ def parse_line(line: bytes, fmt: StreamFormat = DEFAULT_FORMAT) -> Sample | Reje
         if not lo <= value <= hi:  # NaN fails too
             return Rejected("out_of_range" if math.isfinite(value) else "not_finite")
     ka, kg, echo = fmt.accel_scale, fmt.gyro_scale, fmt.no_echo_mm
-    r1, r2, r3, r4, r5, r6 = v[7:13]
     return Sample(
         int(v[0]),  # t_ms
         (v[1] / ka, v[2] / ka, v[3] / ka),  # accel
         (v[4] / kg, v[5] / kg, v[6] / kg),  # gyro
-        (  # ranges
-            None if r1 >= echo else r1,
-            None if r2 >= echo else r2,
-            None if r3 >= echo else r3,
-            None if r4 >= echo else r4,
-            None if r5 >= echo else r5,
-            None if r6 >= echo else r6,
-        ),
+        tuple([None if r >= echo else r for r in v[7:13]]),  # ranges
         v[13],  # enc_right
         v[14],  # enc_left
         v[15],  # ldr_top
