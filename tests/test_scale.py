@@ -59,8 +59,8 @@ def test_per_sender_groups_deliver_exactly_the_subscribed_senders() -> None:
     try:
         for i, bus in enumerate(buses):
             assert bus.subscribe({(i - 1) % n, (i + 1) % n, i}) is True  # own id ignored
-            assert len(bus._rx) == 2  # one socket per subscribed sender
-        assert wide.subscribe(range(25)) is True and len(wide._rx) == 25
+            assert len(bus._rx) == 3  # one socket per subscribed sender, and the command group
+        assert wide.subscribe(range(25)) is True and len(wide._rx) == 26
         senders = [StateSender(KEY, i) for i in range(n)]  # stamped with the wall clock
         for i, bus in enumerate(buses):
             bus.send(senders[i].next(0.0, 0.0, 0.0))
@@ -88,7 +88,7 @@ def test_shared_group_bus_does_not_filter() -> None:
 
 
 def test_per_sender_group_past_the_multicast_range_is_a_comms_error() -> None:
-    with pytest.raises(CommsError, match=r"239\.255\.255\.250 \+ robot id 10 is past"):
+    with pytest.raises(CommsError, match=r"239\.255\.255\.250 \+ 1 \+ robot id 10 is past"):
         UdpBus(10, UdpOptions(port=free_port(), group="239.255.255.250", groups="per_sender"))
 
 

@@ -9,6 +9,8 @@ or others can read is refused, as OpenSSH refuses such a private key.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import os
 import secrets
@@ -102,4 +104,19 @@ def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> by
     return key
 
 
-__all__ = ["KEY_SIZE", "generate_key", "load_key"]
+RUN_KEY_LABEL = b"marabunta run frame key v1\0"
+"""Domain label of :func:`run_key` (a key for nothing else can collide with it)."""
+
+
+def run_key(key: bytes, run_id: str) -> bytes:
+    """The STATE-frame key of run ``run_id``: HMAC-SHA256(swarm key, label ‖ run id).
+
+    Each run's frames carry a tag made with its own key, so a robot still in an
+    earlier run (or a replay of one) fails the tag check of this run's robots: it is
+    counted as ``tag`` and dropped, never a neighbour.  Every robot of a run derives
+    the same key from the swarm key and the run id of the START command (the mock
+    swarm: ``marabunta run --run-id``)."""
+    return hmac.new(bytes(key), RUN_KEY_LABEL + run_id.encode("utf-8"), hashlib.sha256).digest()
+
+
+__all__ = ["KEY_SIZE", "RUN_KEY_LABEL", "generate_key", "load_key", "run_key"]

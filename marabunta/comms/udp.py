@@ -17,10 +17,14 @@ Modes:
     listens on ``interface:port``.  For networks without multicast.
 
 Per-sender groups (``groups: per_sender``, multicast only): robot *i* sends to
-its own group ``group + i`` (e.g. 239.77.0.0 + 3 = 239.77.0.3), and a robot
+its own group ``group + 1 + i`` (e.g. 239.77.0.0 + 1 + 3 = 239.77.0.4), and a robot
 joins only the groups of the robots it was told to hear (:meth:`UdpBus.subscribe`,
 its configured neighbours): the kernel then delivers a robot only its
 neighbours' frames, so a swarm's receive cost grows with N·k instead of N².
+The base ``group`` itself is the swarm's command group: every robot joins it from
+the moment its bus opens (idle or running), and the lab sends its START/STOP
+commands there (:func:`command_options`), so a robot hears commands whatever its
+``groups`` setting; no robot sends state frames to it.
 Each subscribed sender gets its own socket bound to ``(group + j, port)``: one
 membership per socket (far below ``net.ipv4.igmp_max_memberships``, 20 by
 default, whatever k is), and the kernel finds a frame's few receivers by address
@@ -157,11 +161,12 @@ class UdpOptions:
             raise Invalid("groups", f"per_sender needs mode: multicast, not {self.mode}")
 
     def sender_group(self, robot_id: int) -> str:
-        """The multicast group robot ``robot_id`` sends to with per-sender groups."""
-        address = int(ipaddress.IPv4Address(self.group)) + robot_id
+        """The multicast group robot ``robot_id`` sends to with per-sender groups:
+        ``group + 1 + robot_id`` (``group`` itself carries the lab's commands)."""
+        address = int(ipaddress.IPv4Address(self.group)) + 1 + robot_id
         if address > int(ipaddress.IPv4Address("239.255.255.255")):
             raise CommsError(
-                f"udp per_sender groups: group {self.group} + robot id {robot_id} "
+                f"udp per_sender groups: group {self.group} + 1 + robot id {robot_id} "
                 "is past 239.255.255.255; choose a lower group"
             )
         return str(ipaddress.IPv4Address(address))
@@ -194,6 +199,8 @@ class UdpBus(Bus):
         #: receiving sockets: [self._sock], or one per subscribed sender (per-sender groups)
         self._rx: list[socket.socket] = []
         self._by_sender: dict[int, socket.socket] = {}
+        #: per-sender groups: the socket on the base group, where the lab's commands arrive
+        self._command_sock: socket.socket | None = None
         #: frames read from several ready sockets at once, with the socket each came from
         self._ready: collections.deque[tuple[bytes, int]] = collections.deque()
         self._timestamps = self._meminfo = False
@@ -261,12 +268,19 @@ class UdpBus(Bus):
         if opts.groups == "shared":
             self._rx.append(sock)
             self._selector.register(sock, selectors.EVENT_READ)
+        elif opts.mode == "multicast":  # per-sender groups: hear commands from the start
+            self._command_sock = self._open_group_socket(opts.group)
+            self._rx.append(self._command_sock)
+            self._selector.register(self._command_sock, selectors.EVENT_READ)
         self._selector.register(self._wake_r, selectors.EVENT_READ)
 
     def _open_sender_socket(self, sender: int) -> socket.socket:
         """A socket bound to ``sender``'s group that receives only that group."""
+        return self._open_group_socket(self.options.sender_group(sender))
+
+    def _open_group_socket(self, group: str) -> socket.socket:
+        """A socket bound to multicast ``group`` that receives only that group."""
         opts = self.options
-        group = opts.sender_group(sender)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         try:
             sock.setblocking(False)
@@ -469,6 +483,8 @@ class UdpBus(Bus):
             self._released = True
         closers = [self._selector.close, self._sock.close, self._wake_r.close]
         closers += [sock.close for sock in self._by_sender.values()]
+        if self._command_sock is not None:
+            closers.append(self._command_sock.close)
         for closer in closers:
             with contextlib.suppress(OSError, ValueError, KeyError):
                 closer()
@@ -485,6 +501,15 @@ class UdpBus(Bus):
             self._release()
 
 
+def command_options(settings: dict[str, object]) -> dict[str, object]:
+    """``comms.settings`` for the lab's command sender: with per-sender groups, a bus on
+    the shared base group (where every robot listens for commands; the lab's issuer id
+    has no group of its own), else the settings as they are."""
+    if settings.get("groups") == "per_sender":
+        return {**settings, "groups": "shared"}
+    return dict(settings)
+
+
 __all__ = [
     "DEFAULT_GROUP",
     "DEFAULT_PORT",
@@ -492,5 +517,6 @@ __all__ = [
     "MAX_RCVBUF",
     "UdpBus",
     "UdpOptions",
+    "command_options",
     "parse_peer",
 ]

@@ -153,10 +153,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from marabunta import config
+    from marabunta.runtime import journal
     from marabunta.runtime.clock import Clock
     from marabunta.runtime.notify import Notifier
     from marabunta.runtime.service import RobotService, open_service
 
+    journal.enable()  # ready, run started, run ended: in the journal at the default level
     cfg = config.load(args.config)
     if args.max_age is not None and not args.max_age > 0:
         raise UsageError(f"--max-age must be positive, got {args.max_age}")

@@ -54,7 +54,7 @@ import numpy as np
 from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, get_body, open_body
-from marabunta.comms import registry
+from marabunta.comms import keys, registry
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
     REASONS,
@@ -704,18 +704,25 @@ def open_runtime(
     log_path: Path | None = None,
     notifier: Notifier | None = None,
 ) -> RobotRuntime:
-    """Open the key, the bus and the body a config names, and build the runtime."""
+    """Open the key, the bus and the body a config names, and build the runtime.
+
+    With a ``run_id`` given (every robot of a mock swarm shares it), the frames are tagged
+    with that run's key (:func:`~marabunta.comms.keys.run_key`), as a service's runs are:
+    robots of another run are not neighbours.  Without, each robot names its run by its
+    own start time, so the swarm key itself tags the frames."""
     key, bus, body = open_parts(cfg, clock)
+    frame_key = "swarm" if run_id is None else "run"
     try:
         return RobotRuntime(
             cfg,
             clock=clock,
             bus=bus,
             body=body,
-            key=key,
+            key=key if run_id is None else keys.run_key(key, run_id),
             run_id=run_id or default_run_id(clock),
             log_path=log_path,
             notifier=notifier,
+            header_extra={"frame_key": frame_key},
         )
     except BaseException:
         body.close()

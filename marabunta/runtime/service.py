@@ -18,7 +18,17 @@ parameters the config rejects (``invalid``).
 
 The idle loop pings systemd's watchdog, and so does the control loop during a
 run.  ``<log dir>/status.json`` says what the service is doing, for
-``marabunta status`` and ``marabunta fleet status``.
+``marabunta status`` and ``marabunta fleet status`` (and, when ``fleet start``
+cannot start a robot, why: the last refusal and its reason, the commands dropped,
+the clock).
+
+Each run's state frames are tagged with the run's own key, derived from the swarm
+key and the run id (:func:`~marabunta.comms.keys.run_key`): robots still in another
+run fail the tag check, counted and dropped, never neighbours.  A service restarted
+mid-run (kill -9, the watchdog) rejoins its run if it has not ended
+(:mod:`marabunta.runtime.rejoin`).  The journal gets, at the default level, a line
+when the robot is ready, when a run starts (run id, origin) and ends (ticks, reason),
+and about the clock (:mod:`marabunta.runtime.timesync`).
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,13 +53,17 @@ from marabunta.comms.codec import (
     Decoder,
     is_command_frame,
 )
+from marabunta.comms.keys import run_key
 from marabunta.config import RobotConfig
 from marabunta.errors import MarabuntaError
 from marabunta.logs.manifest import log_files
+from marabunta.runtime import journal
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
+from marabunta.runtime.rejoin import Rejoin, find_rejoin
 from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
 from marabunta.runtime.scheduler import settle_garbage
+from marabunta.runtime.timesync import ClockState, ClockWatch, clock_state
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +92,7 @@ class RobotService:
         key: bytes,
         notifier: Notifier | None = None,
         max_age: float = COMMAND_MAX_AGE,
+        clock_probe: Callable[[], ClockState] = clock_state,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -102,6 +118,11 @@ class RobotService:
         self.since = clock.wall()
         self._stop = False
         self._stop_reason = ""
+        self.clock_watch = ClockWatch(cfg.robot.id, clock_probe)
+        #: the last START refused: run id, reason (late, exists, invalid, busy) and why
+        self.refusal: dict[str, Any] | None = None
+        self.last_command: dict[str, Any] | None = None  # the last authentic one heard
+        self.rejoin: Rejoin | None = None
 
     # -- control -----------------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -117,9 +138,13 @@ class RobotService:
 
     def serve(self) -> None:
         """Idle, run when commanded, until :meth:`request_stop`; then stop the motors."""
+        self.clock_watch.check("at start-up:")
         self._set_state("idle")
+        self._find_rejoin()
         self.notifier.ready(self._idle_status())
-        log.info("robot %d: ready, waiting for a start command", self.cfg.robot.id)
+        journal.ready(
+            self.cfg.robot.id, f"{self.cfg.comms.backend} bus, {self.cfg.body.backend} body"
+        )
         try:
             while not self._stop:
                 cmd = self.pending
@@ -149,9 +174,14 @@ class RobotService:
     def on_command(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one COMMAND frame (idle, scheduled or during a run)."""
         now = self.clock.wall() if stamp is None else stamp
+        stale = self.commands.stats.get("stale", 0)
         cmd = self.commands.decode(data, now=now)
         if cmd is None:
+            if self.commands.stats.get("stale", 0) > stale:
+                self.clock_watch.stale_frame(data, self.key, now, self.commands.max_age)
+                self._write_status()
             return
+        self.last_command = {"op": cmd.op.name.lower(), "run_id": cmd.run_id, "t": now}
         if not cmd.for_robot(self.cfg.robot.id):
             self.stats["other_robot"] += 1
             return
@@ -167,6 +197,7 @@ class RobotService:
             reason = "duplicate" if current.identity == cmd.identity else "busy"
             self.stats[reason] += 1
             if reason == "busy":
+                self._note_refusal("busy", cmd, f"run {current.run_id} is {self.state}")
                 log.warning(
                     "robot %d: start of run %s ignored: run %s is %s",
                     rid,
@@ -186,7 +217,7 @@ class RobotService:
             self._refuse("exists", cmd, "this robot already has a log for it")
             return
         try:
-            run_cfg = self._run_config(cmd)
+            run_cfg = run_config(self.cfg, cmd)
         except MarabuntaError as err:
             self._refuse("invalid", cmd, str(err))
             return
@@ -194,6 +225,7 @@ class RobotService:
         self._scheduled_at = now
         self.stats["scheduled"] += 1
         self._set_state("scheduled")
+        self.clock_watch.check(f"run {cmd.run_id}:")
         # the run's loop collects and freezes the heap before its first deadline (15 ms
         # idle here, many times that on a starved machine): done now, that is nearly free
         settle_garbage()
@@ -202,8 +234,21 @@ class RobotService:
 
     def _refuse(self, reason: str, cmd: Command, why: str) -> None:
         self.stats[reason] += 1
+        self._note_refusal(reason, cmd, why)
         rid = self.cfg.robot.id
         log.warning("robot %d: start of run %s refused (%s): %s", rid, cmd.run_id, reason, why)
+
+    def _note_refusal(self, reason: str, cmd: Command, why: str) -> None:
+        self.refusal = {"run_id": cmd.run_id, "reason": reason, "why": why, "t": self.clock.wall()}
+        self._write_status()
+
+    def _find_rejoin(self) -> None:
+        """At start-up: a run this robot was in when it died, still going, is rejoined."""
+        found = find_rejoin(self.cfg, self.clock.wall(), run_config)
+        if found is not None:
+            self.rejoin, (self.pending, self.pending_cfg) = found, (found.command, found.cfg)
+            self._scheduled_at = self.clock.wall()
+            self._set_state("scheduled")
 
     def _on_stop(self, cmd: Command) -> None:
         if self.pending is not None and cmd.run_id in ("", self.pending.run_id):
@@ -218,22 +263,12 @@ class RobotService:
         else:
             self.stats["no_run"] += 1
 
-    def _run_config(self, cmd: Command) -> RobotConfig:
-        """The robot's config with the command's parameters, validated like the file."""
-        data = self.cfg.to_dict()
-        if not math.isnan(cmd.frequency):
-            data["leader"] = {**(data.get("leader") or {}), "frequency": cmd.frequency}
-        if cmd.k:
-            data["network"] = {**data["network"], "k": cmd.k}
-        return config.from_mapping(
-            data, source=f"{self.cfg.source} (run {cmd.run_id})", base_dir=self.cfg.base_dir
-        )
-
     # -- a run -----------------------------------------------------------------------------
     def _run(self, cmd: Command) -> None:
         prepared_at = self.clock.wall()
         cfg = self.pending_cfg or self.cfg
         self.pending = self.pending_cfg = None
+        rejoin, self.rejoin = self.rejoin, None
         t_at = cmd.t_at_ns * 1e-9
         start = self.clock.monotonic() + (t_at - self.clock.wall())
         try:
@@ -242,7 +277,7 @@ class RobotService:
                 clock=self.clock,
                 bus=self.bus,
                 body=self.body,
-                key=self.key,
+                key=run_key(self.key, cmd.run_id),  # this run's frames only (module docstring)
                 run_id=cmd.run_id,
                 notifier=self.notifier,
                 owns_devices=False,
@@ -253,6 +288,10 @@ class RobotService:
                     # began: a late first tick can be traced to one or the other
                     "scheduled_at": self._scheduled_at,
                     "prepared_at": prepared_at,
+                    "t_at_ns": cmd.t_at_ns,
+                    "frame_key": "run",
+                    "clock": self.clock_watch.status(),
+                    **({} if rejoin is None else {"rejoin": rejoin.header()}),
                 },
                 on_command=self.on_command,
             )
@@ -264,7 +303,10 @@ class RobotService:
             return
         self.runtime, self.active = rt, cmd
         self._set_state("running")
-        log.info("robot %d: run %s starting", self.cfg.robot.id, cmd.run_id)
+        if rejoin is None:
+            journal.run_started(self.cfg.robot.id, cmd)
+        else:
+            journal.run_rejoined(self.cfg.robot.id, cmd, rejoin.last_tick, self.clock.wall())
         summary = None
         try:
             summary = rt.run(cmd.duration or None, start=start)
@@ -282,13 +324,7 @@ class RobotService:
             }
             self._set_state("idle")
             self.notifier.status(self._idle_status())
-        log.info(
-            "robot %d: run %s ended: %d ticks, %s",
-            self.cfg.robot.id,
-            cmd.run_id,
-            summary.ticks,
-            summary.stop_reason,
-        )
+        journal.run_ended(self.cfg.robot.id, cmd.run_id, summary.ticks, summary.stop_reason)
 
     # -- status ------------------------------------------------------------------------------
     def _idle_status(self) -> str:
@@ -317,6 +353,9 @@ class RobotService:
             "version": __version__,
             "stats": dict(self.stats),
             "commands": dict(self.commands.stats),
+            "refusal": self.refusal,
+            "last_command": self.last_command,
+            "clock": self.clock_watch.status(),
             "t_wall": time.time(),
         }
 
@@ -342,6 +381,18 @@ class RobotService:
         self.bus.close()
 
 
+def run_config(cfg: RobotConfig, cmd: Command) -> RobotConfig:
+    """The robot's config with a START command's parameters, validated like the file."""
+    data = cfg.to_dict()
+    if not math.isnan(cmd.frequency):
+        data["leader"] = {**(data.get("leader") or {}), "frequency": cmd.frequency}
+    if cmd.k:
+        data["network"] = {**data["network"], "k": cmd.k}
+    return config.from_mapping(
+        data, source=f"{cfg.source} (run {cmd.run_id})", base_dir=cfg.base_dir
+    )
+
+
 def open_service(
     cfg: RobotConfig, *, clock: Clock, notifier: Notifier | None = None
 ) -> RobotService:
@@ -357,4 +408,12 @@ def open_service(
         raise
 
 
-__all__ = ["IDLE_POLL", "MAX_LEAD", "PREPARE", "STATUS_FILE", "RobotService", "open_service"]
+__all__ = [
+    "IDLE_POLL",
+    "MAX_LEAD",
+    "PREPARE",
+    "STATUS_FILE",
+    "RobotService",
+    "open_service",
+    "run_config",
+]

@@ -8,6 +8,13 @@ follower's tick times and the integral is the trapezoid rule over those ticks.
 The default window is the longest stretch that every robot covers, cut to a
 whole number of leader periods and ending at the end of that stretch (so the
 start-up transient is what gets dropped).
+
+A robot that stopped ticking for a while (a restart mid-run: a later header in
+its log, or :data:`GAP_PERIODS` periods or more between two ticks) has a *gap*:
+nothing is known of its heading there, so its H_i integrates only over the
+stretches it ran and divides by their total length, and :func:`gaps` says where
+the gaps are.  Follower times inside a gap of the leader's are left out too (the
+leader's heading is not interpolated across it).
 """
 
 from __future__ import annotations
@@ -46,6 +53,8 @@ class RobotTrack:
     rx: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     #: per sender: how many frames each of those entries stands for (an ``rxs`` summary: n)
     rx_frames: dict[int, np.ndarray] = field(default_factory=dict)
+    #: per tick (aligned with ``t``): the first tick after a restart (a later header)
+    restarted: np.ndarray | None = None
 
     @property
     def span(self) -> tuple[float, float]:
@@ -84,6 +93,41 @@ class RunData:
         return len(self.followers)
 
 
+GAP_PERIODS = 5.0
+"""Two consecutive ticks further apart than this many control periods bound a gap (a
+starved loop skips a few deadlines; a restart takes seconds)."""
+
+
+def track_period(tr: RobotTrack) -> float | None:
+    """The control period ΔT a robot logged (s, its clock), if its header says."""
+    return _header_period(tr.header)
+
+
+def gaps(tr: RobotTrack) -> list[tuple[float, float]]:
+    """The (from, to) tick times that bound each gap of a track: a restart (the log's next
+    header), or :data:`GAP_PERIODS` periods or more without a tick."""
+    t, period = tr.t, track_period(tr)
+    if len(t) < 2:
+        return []
+    cut = np.zeros(len(t) - 1, dtype=bool)
+    if period is not None and period > 0:
+        cut |= np.diff(t) > GAP_PERIODS * period
+    if tr.restarted is not None and len(tr.restarted) == len(t):
+        cut |= tr.restarted[1:]
+    return [(float(t[i]), float(t[i + 1])) for i in np.flatnonzero(cut)]
+
+
+def _pieces(t: np.ndarray, holes: list[tuple[float, float]]) -> list[np.ndarray]:
+    """Index arrays of the stretches of ``t`` (sorted) left between the ``holes`` (from, to):
+    the times strictly inside a hole are dropped, and a new stretch begins at its end."""
+    keep = np.ones(len(t), dtype=bool)
+    labels = np.zeros(len(t), dtype=int)
+    for a, b in holes:
+        keep &= ~((t > a) & (t < b))
+        labels += t >= b
+    return [np.flatnonzero(keep & (labels == v)) for v in np.unique(labels[keep])]
+
+
 @dataclass
 class Response:
     """H_i per follower, H² and H²/N over a window [t_start, t_end] (wall seconds)."""
@@ -117,6 +161,7 @@ def load_track(path: str | Path) -> RobotTrack:
     rx = 0
     rx_times: dict[int, tuple[list[float], list[float]]] = {}
     rx_n: dict[int, list[int]] = {}
+    restarts: list[int] = []  # tick indices that follow a later header (a rejoin)
     for rec in read_records(p):
         kind = rec["type"]
         if kind == "tick":
@@ -135,6 +180,8 @@ def load_track(path: str | Path) -> RobotTrack:
             arrived.append(rec["t_wall"])
             rx_n.setdefault(int(rec["from"]), []).append(int(rec["n"]))
         elif kind == "header":
+            if header is not None and t:
+                restarts.append(len(t))
             header = rec
         elif kind == "footer":
             footer = rec
@@ -144,6 +191,8 @@ def load_track(path: str | Path) -> RobotTrack:
         raise LogFormatError(f"{p}: no tick records")
     ta = np.asarray(t, dtype=float)
     order = np.argsort(ta, kind="stable")
+    restarted = np.zeros(len(ta), dtype=bool)
+    restarted[[i for i in restarts if i < len(ta)]] = True
     return RobotTrack(
         robot_id=int(header["robot_id"]),
         role=str(header["role"]),
@@ -155,6 +204,7 @@ def load_track(path: str | Path) -> RobotTrack:
         path=p,
         rx={j: (np.asarray(a), np.asarray(b)) for j, (a, b) in rx_times.items()},
         rx_frames={j: np.asarray(n, dtype=float) for j, n in rx_n.items()},
+        restarted=restarted[order],
     )
 
 
@@ -316,20 +366,23 @@ def response(
     if not t_end > t_start:
         raise LogFormatError(f"empty analysis window [{t_start}, {t_end}]")
     lead = run.tracks[run.leader_id]
+    lead_gaps = gaps(lead)
     H_i: dict[int, float] = {}
     coverage: dict[int, float] = {}
     for rid in run.followers:
         tr = run.tracks[rid]
         sel = (tr.t >= t_start) & (tr.t <= t_end)
-        t = tr.t[sel]
-        if len(t) < 2:
-            H_i[rid] = 0.0
-            coverage[rid] = 0.0
-            continue
-        theta_l = np.interp(t, lead.t, lead.heading)
-        c = np.cos(tr.heading[sel] - theta_l)
-        span = float(t[-1] - t[0])
-        H_i[rid] = float(np.trapezoid(c, t) / span)
+        t, heading = tr.t[sel], tr.heading[sel]
+        # the stretches it ran (and the leader too): integrated apart, never across a gap
+        integral = span = 0.0
+        for piece in _pieces(t, gaps(tr) + lead_gaps):
+            if len(piece) < 2:
+                continue
+            tp = t[piece]
+            c = np.cos(heading[piece] - np.interp(tp, lead.t, lead.heading))
+            integral += float(np.trapezoid(c, tp))
+            span += float(tp[-1] - tp[0])
+        H_i[rid] = integral / span if span > 0 else 0.0
         coverage[rid] = span / (t_end - t_start)
     h2 = float(sum(v * v for v in H_i.values()))
     n = len(H_i)

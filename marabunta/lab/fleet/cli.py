@@ -229,4 +229,4 @@ def cmd_collect(args: argparse.Namespace) -> int:
     for p in an.problems:
         print(f"problem: {p}")
     print(f"report: {report}")
-    return code
+    return 1 if an.gaps else code  # H_i of a robot with a gap covers less than the run

@@ -12,6 +12,11 @@
    (:func:`marabunta.lab.analysis.clocks.estimate_clock_models`) and removed.
 4. **Response**: H_i and H² over the run's window (from the start command's T and
    duration), a Figure-3-like heading plot and ``report.md``.
+
+A robot restarted mid-run rejoins it (:mod:`marabunta.runtime.rejoin`): its log then
+has a *gap* between its two incarnations' ticks.  Every gap is reported (robot, from
+and to as seconds after T, length), and that robot's H_i is taken over the time it
+ran (:func:`marabunta.lab.analysis.experiment.gaps`).
 """
 
 from __future__ import annotations
@@ -28,7 +33,13 @@ from typing import Any
 
 from marabunta.errors import LogFormatError
 from marabunta.lab.analysis.clocks import Offsets, estimate_clock_models
-from marabunta.lab.analysis.experiment import RobotTrack, RunData, load_track, response
+from marabunta.lab.analysis.experiment import (
+    RobotTrack,
+    RunData,
+    gaps,
+    load_track,
+    response,
+)
 from marabunta.lab.fleet import ssh
 from marabunta.lab.fleet.inventory import Robot
 from marabunta.lab.fleet.runner import Outcome
@@ -109,6 +120,8 @@ class Analysis:
     command: dict[str, Any] | None = None
     problems: list[str] = field(default_factory=list)
     ends: dict[int, float] = field(default_factory=dict)  # last tick, reference clock
+    #: per robot: (from, to) reference-clock times of each gap in its ticks, in the window
+    gaps: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
 
 
 def _command(tracks: Iterable[RobotTrack]) -> dict[str, Any] | None:
@@ -191,6 +204,18 @@ def analyse(
         return an
     an.window = (t0, t1)
     an.response = response(an.run, t0, t1)
+    origin = float(an.command["t_at"]) if an.command and an.command.get("t_at") else t0
+    for rid, tr in sorted(tracks.items()):
+        holes = [(a, b) for a, b in gaps(tr) if b > t0 and a < t1]
+        if holes:
+            an.gaps[rid] = holes
+            outcomes[rid].data["gaps"] = len(holes)
+        for a, b in holes:
+            an.problems.append(
+                f"robot {rid}: gap from T+{a - origin:.1f} s to T+{b - origin:.1f} s "
+                f"({b - a:.1f} s without a tick: restarted mid-run?); its H_i is over the "
+                f"time it ran"
+            )
     for rid, h in an.response.H_i.items():
         outcomes[rid].data["H_i"] = round(h, 4)
         cov = an.response.coverage.get(rid, 0.0)
@@ -236,6 +261,14 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
             f"{o.windows} pair-windows, rms residual {o.rms_residual * 1e3:.3f} ms.",
             "",
         ]
+    if an.gaps:
+        origin = float(an.command["t_at"]) if an.command else (an.window or (0.0, 0.0))[0]
+        lines += ["## Gaps", "", "| robot | from (s after T) | to (s after T) | seconds |",
+                  "|" + " --- |" * 4]  # fmt: skip
+        for rid, holes in sorted(an.gaps.items()):
+            lines += [f"| {rid} | {a - origin:.2f} | {b - origin:.2f} | {b - a:.2f} |"
+                      for a, b in holes]  # fmt: skip
+        lines.append("")
     if an.problems:
         lines += ["## Problems", ""] + [f"- {p}" for p in an.problems] + [""]
     else:

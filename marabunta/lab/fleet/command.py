@@ -3,6 +3,12 @@
 The laptop opens a bus of the swarm's backend (``comms:`` in the inventory), as
 issuer ``issuer`` (not a robot id), and sends each command ``repeat`` times:
 a lossy medium drops frames, and a robot treats repeats of one command as one.
+
+Commands go where every robot hears them, idle or running (:func:`command_settings`):
+with UDP per-sender groups, to the base group that every robot joins (the issuer has
+no per-sender group: 0xFFFE is past any group's range); over XBee DigiMesh, as a
+broadcast of the mesh's full radius (unless the inventory sets ``broadcast_radius``),
+so robots out of the lab radio's direct range hear them too.
 """
 
 from __future__ import annotations
@@ -20,6 +26,17 @@ log = logging.getLogger(__name__)
 DEFAULT_ISSUER = 0xFFFE
 REPEAT = 5
 INTERVAL = 0.2  # s between repeats
+
+
+def command_settings(backend: str, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The lab's bus settings for commands: what reaches every robot (module docstring)."""
+    if backend == "udp":
+        from marabunta.comms.udp import command_options
+
+        return command_options(dict(settings))
+    if backend == "xbee":
+        return {"broadcast_radius": 0, **settings}
+    return dict(settings)
 
 
 def broadcast(
@@ -40,7 +57,7 @@ def broadcast(
     imports and the bus's set-up (over a second on a busy machine)."""
     sender = CommandSender(key, issuer)
     sent = 0
-    with registry.open_bus(backend, issuer, dict(settings)) as bus:
+    with registry.open_bus(backend, issuer, command_settings(backend, settings)) as bus:
         if callable(commands):
             commands = commands()
         for n in range(repeat):
@@ -53,4 +70,4 @@ def broadcast(
     return sent
 
 
-__all__ = ["DEFAULT_ISSUER", "broadcast"]
+__all__ = ["DEFAULT_ISSUER", "broadcast", "command_settings"]

@@ -82,7 +82,15 @@ def confirm_run(
             return _fail(robot, res)
         svc = st.get("service") or {}
         state, current = svc.get("state"), svc.get("run_id")
-        last = (svc.get("last_run") or {}).get("run_id")
+        last_run = svc.get("last_run") or {}
+        last = last_run.get("run_id")
+        refusal = svc.get("refusal") or {}
+        # a START of this run refused after its last run of that id ended: not started now
+        refused = refusal.get("run_id") == run_id and (
+            last != run_id or float(refusal.get("t") or 0) >= float(last_run.get("t_end") or 0)
+        )
+        if want == "started" and refused:
+            break
         if want == "started" and (current == run_id or last == run_id):
             data = _summary(st)
             return Outcome(robot.id, robot.label(), "ok", f"{state} {run_id}", data=data)
@@ -92,15 +100,41 @@ def confirm_run(
         if time.monotonic() >= end:
             break
         time.sleep(0.5)
-    svc = (st or {}).get("service") or {}
-    counts = {k: v for k, v in (svc.get("commands") or {}).items() if v and k != "accepted"}
-    refused = {k: v for k, v in (svc.get("stats") or {}).items() if v and k != "scheduled"}
-    why = f"state {svc.get('state', 'unknown')}"
-    if counts:
-        why += f"; dropped commands {counts}"
-    if refused:
-        why += f"; refused {refused}"
-    return Outcome(robot.id, robot.label(), "failed", why, data=_summary(st or {}))
+    return Outcome(robot.id, robot.label(), "failed", why_not(st or {}, run_id, want),
+                   data=_summary(st or {}))  # fmt: skip
 
 
-__all__ = ["confirm_run", "remote_status", "status_one"]
+_DROPS = {
+    "tag": "with a wrong tag (another swarm key?)",
+    "stale": "stale (issued too far from the robot's clock)",
+    "replay": "replayed",
+}
+
+
+def why_not(st: dict[str, Any], run_id: str | None, want: str) -> str:
+    """Why a robot's status does not show ``run_id`` ``want`` ("started"/"stopped"): what
+    it heard of the commands, the START it refused and why, and its clock."""
+    svc = st.get("service") or {}
+    parts = [f"state {svc.get('state', 'unknown')}"]
+    last = svc.get("last_command")
+    if not last or (run_id and last.get("run_id") != run_id):
+        heard = f"; last heard: {last['op']} {last['run_id'] or '(any run)'}" if last else ""
+        parts.append(f"no command for run {run_id or '(any)'} heard{heard}")
+    cmds = svc.get("commands") or {}
+    drops = [f"{n} {_DROPS.get(k, k)}" for k, n in sorted(cmds.items()) if n and k != "accepted"]
+    if drops:
+        parts.append("commands dropped: " + ", ".join(drops))
+    clock = svc.get("clock") or {}
+    if clock.get("stale_offset") is not None:
+        parts.append(f"the robot's clock is {clock['stale_offset']:+.1f} s from the lab's")
+    if clock.get("synchronised") is False:
+        parts.append(f"its clock is not synchronised ({clock.get('source')})")
+    refusal = svc.get("refusal")
+    if want == "started" and refusal and refusal.get("run_id") == run_id:
+        parts.append(f"refused ({refusal.get('reason')}): {refusal.get('why')}")
+    if not svc:
+        parts.append("no service status (is marabunta@ running?)")
+    return "; ".join(parts)
+
+
+__all__ = ["confirm_run", "remote_status", "status_one", "why_not"]
