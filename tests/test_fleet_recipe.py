@@ -33,7 +33,7 @@ from marabunta import config
 from marabunta.body import open_body
 from marabunta.comms import keys, registry
 from marabunta.comms.codec import Command, CommandOp, CommandSender, parse_command
-from marabunta.lab.analysis.experiment import RobotTrack, RunData, gaps, response
+from marabunta.lab.analysis.experiment import RobotTrack, RunData, gaps, load_track, response
 from marabunta.lab.fleet.command import broadcast
 from marabunta.lab.fleet.ops import why_not
 from marabunta.logs.jsonl import read_records
@@ -432,3 +432,17 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         assert got == pytest.approx(ref, abs=0.01)
     finally:
         stop_all(procs)
+
+
+def test_a_restart_is_a_gap_however_short(tmp_path: Path) -> None:
+    """A rejoined robot's log: ticks every 0.1 s, a second header, ticks again 0.2 s later
+    (a restart faster than any stall threshold): the gap is where the header is."""
+    lines = [{"type": "header", "robot_id": 1, "role": "follower", "period": 0.1}]
+    lines += [{"type": "tick", "t_wall": 100 + i / 10, "heading": 0.0} for i in range(20)]
+    lines += [{"type": "header", "robot_id": 1, "role": "follower", "period": 0.1,
+               "rejoin": {"last_tick": 101.9, "incarnation": 1}}]  # fmt: skip
+    lines += [{"type": "tick", "t_wall": 102.1 + i / 10, "heading": 0.0} for i in range(20)]
+    path = tmp_path / "robot-1.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines))
+    tr = load_track(path)
+    assert gaps(tr) == [(pytest.approx(101.9), pytest.approx(102.1))]
