@@ -446,3 +446,36 @@ def test_a_restart_is_a_gap_however_short(tmp_path: Path) -> None:
     path.write_text("".join(json.dumps(r) + "\n" for r in lines))
     tr = load_track(path)
     assert gaps(tr) == [(pytest.approx(101.9), pytest.approx(102.1))]
+
+
+@pytest.mark.parametrize(
+    ("duration", "t_at", "manifest", "rejoined", "said"),
+    [
+        (60.0, WALL0 - 10, False, True, ""),  # killed 10 s into a 60 s run: rejoined
+        (60.0, WALL0 - 10, True, False, ""),  # the run ended cleanly (manifest): not again
+        (5.0, WALL0 - 10, False, False, "ended 5.0 s ago"),  # the run is over by now
+        (0.0, WALL0 - 10, False, False, "it has no duration"),  # a STOP meanwhile was missed
+    ],
+)
+def test_which_runs_a_restarted_robot_rejoins(
+    write_config, tmp_path: Path, caplog, duration, t_at, manifest, rejoined, said
+) -> None:
+    from marabunta.runtime.rejoin import find_rejoin
+    from marabunta.runtime.service import run_config
+
+    cfg = config.load(write_config(base_config(3)))
+    cmd = Command(CommandOp.START, "r9", int(t_at * 1e9), duration, sender=65534)
+    folder = cfg.log_dir / "r9"
+    folder.mkdir(parents=True)
+    head = {"type": "header", "robot_id": 3, "role": "follower", "service": True,
+            "command": cmd.to_json(), "t_at_ns": cmd.t_at_ns}  # fmt: skip
+    tick = {"type": "tick", "t_wall": t_at + 9.5, "heading": 0.0}
+    (folder / "robot-3.jsonl").write_text(json.dumps(head) + "\n" + json.dumps(tick) + "\n")
+    if manifest:
+        (folder / "robot-3.manifest.json").write_text("{}")
+    with caplog.at_level(logging.WARNING):
+        found = find_rejoin(cfg, WALL0, run_config)
+    assert (found is not None) == rejoined
+    assert said in caplog.text
+    if found is not None:
+        assert found.command.identity == cmd.identity and found.last_tick == t_at + 9.5
