@@ -89,7 +89,7 @@ def confirm_run(
         refused = refusal.get("run_id") == run_id and (
             last != run_id or float(refusal.get("t") or 0) >= float(last_run.get("t_end") or 0)
         )
-        if want == "started" and refused:
+        if want == "started" and current != run_id and refused:
             break
         if want == "started" and (current == run_id or last == run_id):
             data = _summary(st)
