@@ -1,12 +1,23 @@
 """marabunta: leader-follower heading consensus for robot swarms.
 
-Packages, in the direction data flows:
+The robot side, in the direction data flows (sensors and network, behaviour,
+actuators and logs); it never imports the lab side:
 
-- ``comms``      wire format, authenticated frames, pluggable buses (udp, virtual, ...)
-- ``behaviour``  heading consensus and leader rotation over the neighbour table
-- ``body``       what moves: the simulated differential drive (later the real driver)
-- ``runtime``    the fixed-rate robot loop, clocks, JSON-Lines logs, the mock swarm
-- ``analysis``   experimental response from logs and the linear consensus theory
+- ``comms``         the bus interface and registry, the wire format, freshness, keys,
+                    the neighbour table; buses ``udp``, ``virtual``, ``xbee``
+- ``body``          what moves: ``sim`` (a simulated differential drive) and ``ebot``
+                    (the real robot's serial protocol, driver and body)
+- ``localisation``  the eBot's Kalman pose estimate
+- ``control``       the heading PID and its relay (Ziegler–Nichols) tuning
+- ``behaviour``     heading consensus, the rotating leader, interaction networks, ``k: auto``
+- ``runtime``       clocks, the scheduler, the robot loop, the service, the CLI commands
+- ``logs``          the JSON-Lines log format, written here and read by the lab
+- ``config``        a robot's config (with ``schema``, ``yamlsafe``, ``defaults``)
+
+The lab side, ``lab``: ``swarm`` (the mock-swarm launcher and the emulated eBot
+firmware and XBee modules), ``fleet`` (deploy, start, collect over ssh),
+``analysis`` (response from logs, validity, clock offsets, plots) and ``theory``
+(the collective frequency response and the paper's figures).
 """
 
 from __future__ import annotations
