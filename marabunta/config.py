@@ -58,8 +58,17 @@ class SwarmSection:
     size: int = defaults.SWARM_SIZE
     ids: list[int] | None = None  # default: 0 .. size-1
     key_file: str = "swarm.key"
+    # the lab's command key, public half (the base64 line of lab.pub); `serve` needs it
+    lab_public_key: str | None = None
 
     def check(self) -> None:
+        if self.lab_public_key is not None:
+            from marabunta.comms.labkey import parse_public_key
+
+            try:
+                parse_public_key(self.lab_public_key)
+            except ValueError as err:
+                raise Invalid("lab_public_key", str(err)) from None
         if self.ids is None:
             if not 2 <= self.size <= 0xFFFF:
                 raise Invalid("size", f"must be an integer from 2 to 65535, got {self.size}")

@@ -1,8 +1,10 @@
-"""COMMAND frames (lab -> robots): layout, authentication, staleness, replay, fuzzing."""
+"""COMMAND frames (lab -> robots): layout, swarm tag and lab signature, staleness, replay,
+rate-limited logs, fuzzing."""
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import struct
 
@@ -14,48 +16,71 @@ from marabunta.comms import codec
 from marabunta.comms.codec import (
     ALL_ROBOTS,
     CMD_FRAME_SIZE,
+    COMMAND_CONTEXT,
     Command,
     CommandDecoder,
     CommandOp,
+    CommandReplay,
     CommandSender,
     Decoder,
     encode_command,
     parse_command,
 )
+from marabunta.comms.labkey import LabSigner
 from marabunta.comms.virtual import channel_size
 from marabunta.errors import CodecError, DecodeError
 
 KEY = bytes(range(32))
+LAB = LabSigner.generate()  # the lab's key pair: robots hold LAB.public_key only
+ROGUE = LabSigner.generate()  # a key pair that a robot (a holder of KEY) made itself
 T_ISSUE = 1_800_000_000_000_000_000  # ns
 START = Command(CommandOp.START, "r1", T_ISSUE + 3 * 10**9, 60.0, 0.04, 4, ALL_ROBOTS, 65534, 7,
                 T_ISSUE)  # fmt: skip
+STOP = Command(CommandOp.STOP, t_wall_ns=T_ISSUE)
 
 
-def test_layout_is_the_documented_64_bytes() -> None:
-    frame = encode_command(START, KEY)
-    assert len(frame) == CMD_FRAME_SIZE == 64
-    # independent reference: the table in codec.py / docs/wire-format.md, packed by hand
-    body = (
+def _body(cmd: Command = START) -> bytes:
+    """The 56-byte body, packed by hand from the table in docs/wire-format.md."""
+    return (
         bytes([codec.VERSION, 2])
-        + struct.pack("<H", 65534)
-        + struct.pack("<I", 7)
-        + struct.pack("<q", T_ISSUE)
-        + bytes([1, 4])
-        + struct.pack("<H", 0xFFFF)
-        + struct.pack("<q", T_ISSUE + 3 * 10**9)
-        + struct.pack("<f", 60.0)
-        + struct.pack("<f", 0.04)
-        + b"r1".ljust(20, b"\0")
+        + struct.pack("<H", cmd.sender)
+        + struct.pack("<I", cmd.seq)
+        + struct.pack("<q", cmd.t_wall_ns)
+        + bytes([int(cmd.op), cmd.k])
+        + struct.pack("<H", cmd.target)
+        + struct.pack("<q", cmd.t_at_ns)
+        + struct.pack("<f", cmd.duration)
+        + struct.pack("<f", cmd.frequency)
+        + cmd.run_id.encode().ljust(20, b"\0")
     )
-    tag = hashlib.blake2s(body, key=KEY, digest_size=8).digest()
-    assert frame == body + tag
+
+
+def _sealed(
+    body: bytes, signer: LabSigner = LAB, key: bytes = KEY, sig: bytes | None = None
+) -> bytes:
+    """A frame made by hand: ``body``, a signature by ``signer`` (or ``sig``), the swarm tag."""
+    signed = body + (sig if sig is not None else signer.sign(COMMAND_CONTEXT + body))
+    return signed + hashlib.blake2s(signed, key=key, digest_size=8).digest()
+
+
+def test_layout_is_the_documented_128_bytes() -> None:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+    frame = encode_command(START, KEY, LAB)
+    assert len(frame) == CMD_FRAME_SIZE == 128
+    assert frame[:56] == _body()
+    # Ed25519 over the context and the body, checked with the public half alone
+    Ed25519PublicKey.from_public_bytes(LAB.public_key).verify(
+        frame[56:120], b"marabunta command v1\0" + _body()
+    )
+    assert frame[120:] == hashlib.blake2s(frame[:120], key=KEY, digest_size=8).digest()
 
 
 def test_round_trip() -> None:
-    got = parse_command(encode_command(START, KEY), KEY)
+    got = parse_command(encode_command(START, KEY, LAB), KEY, LAB.public_key)
     assert got.run_id == "r1" and got.op == CommandOp.START and got.k == 4
     assert got.frequency == pytest.approx(0.04, rel=1e-7)
-    stop = parse_command(encode_command(Command(CommandOp.STOP, t_wall_ns=T_ISSUE), KEY), KEY)
+    stop = parse_command(encode_command(STOP, KEY, LAB), KEY, LAB.public_key)
     assert stop.op == CommandOp.STOP and stop.run_id == "" and math.isnan(stop.frequency)
 
 
@@ -73,21 +98,21 @@ def test_round_trip() -> None:
 )
 def test_bad_commands_are_not_encoded(cmd: Command, match: str) -> None:
     with pytest.raises(CodecError, match=match):
-        encode_command(cmd, KEY)
+        encode_command(cmd, KEY, LAB)
 
 
-def _decoder(now_ns: int = T_ISSUE) -> CommandDecoder:
-    return CommandDecoder(KEY, max_age=10.0, wall=lambda: now_ns * 1e-9)
+def _decoder(now_ns: int = T_ISSUE, **kw) -> CommandDecoder:
+    return CommandDecoder(KEY, LAB.public_key, max_age=10.0, wall=lambda: now_ns * 1e-9, **kw)
 
 
 def test_decoder_drops_forged_stale_and_replayed_commands() -> None:
-    frame = encode_command(START, KEY)
+    frame = encode_command(START, KEY, LAB)
     dec = _decoder()
     assert dec.decode(frame) is not None
     assert dec.decode(frame) is None and dec.stats["replay"] == 1  # the same frame again
-    forged = encode_command(START, bytes(32))  # a key we do not share
+    forged = encode_command(START, bytes(32), LAB)  # a swarm key we do not share
     assert dec.decode(forged) is None and dec.stats["tag"] == 1
-    flipped = bytearray(encode_command(START, KEY))
+    flipped = bytearray(encode_command(START, KEY, LAB))
     flipped[40] ^= 0x01  # a bit of the run id
     assert dec.decode(bytes(flipped)) is None and dec.stats["tag"] == 2
     old = _decoder(T_ISSUE + 11 * 10**9)  # received 11 s after issue: stale
@@ -98,9 +123,96 @@ def test_decoder_drops_forged_stale_and_replayed_commands() -> None:
     assert old.decode(frame + b"\0") is None and old.stats["oversized"] == 1
 
 
+def test_a_command_made_with_the_swarm_key_alone_is_refused() -> None:
+    """Every robot holds the swarm key: a frame it tags, unsigned or signed by a key of its
+    own, or the lab's signature moved onto another body, is no command (issue 21, item 10)."""
+    dec = _decoder()
+    forged_start = Command(CommandOp.START, "rogue", T_ISSUE + 3 * 10**9, sender=65534,
+                           t_wall_ns=T_ISSUE)  # fmt: skip
+    body = _body(forged_start)
+    assert dec.decode(_sealed(body, ROGUE)) is None  # a robot's own Ed25519 key
+    assert dec.decode(_sealed(body, sig=bytes(64))) is None  # no signature at all
+    genuine = encode_command(START, KEY, LAB)
+    assert dec.decode(_sealed(body, sig=genuine[56:120])) is None  # the lab's, of another body
+    wrong = bytearray(genuine[56:120])
+    wrong[5] ^= 0x40  # the lab's own signature, one bit altered, re-tagged with the swarm key
+    assert dec.decode(_sealed(genuine[:56], sig=bytes(wrong))) is None
+    # the old unsigned 64-byte format, tagged with the swarm key
+    old = body + hashlib.blake2s(body, key=KEY, digest_size=8).digest()
+    assert dec.decode(old) is None and dec.stats["truncated"] == 1
+    assert dec.stats["signature"] == 4 and dec.stats["accepted"] == 0
+    assert dec.decode(genuine) is not None  # and the lab's own frame is taken after all that
+    with pytest.raises(DecodeError) as err:
+        parse_command(_sealed(body, ROGUE), KEY, LAB.public_key)
+    assert err.value.reason == "signature"
+
+
+def test_a_future_stamp_holds_back_no_later_command() -> None:
+    """A frame stamped 9.5 s ahead, unsigned (a robot's) or signed (a lab clock that was ahead),
+    does not make the lab's next frames replays (issue 21, item 10)."""
+    now = [T_ISSUE]
+    dec = CommandDecoder(KEY, LAB.public_key, max_age=10.0, wall=lambda: now[0] * 1e-9)
+    ahead = T_ISSUE + 9_500_000_000
+    rogue = Command(CommandOp.STOP, sender=65534, t_wall_ns=ahead)
+    assert dec.decode(_sealed(_body(rogue), ROGUE)) is None and dec.stats["signature"] == 1
+    assert dec.decode(_sealed(_body(rogue), sig=bytes(64))) is None
+    lab_ahead = CommandSender(KEY, 65534, LAB, wall_ns=lambda: ahead)
+    assert dec.decode(lab_ahead.frame(STOP)) is not None  # genuine, from a clock 9.5 s ahead
+    lab = CommandSender(KEY, 65534, LAB, wall_ns=lambda: now[0])
+    now[0] += 10**9
+    got = dec.decode(lab.frame(START))
+    assert got is not None and got.run_id == "r1"  # 8.5 s before the ahead one: still taken
+    assert dec.stats["replay"] == 0
+
+
+def test_the_replay_record_survives_a_round_trip_and_refuses_bad_input() -> None:
+    rec = CommandReplay(seen_max=4)
+    for t in (5, 1, 3, 2, 4, 6):  # any order; the oldest beyond 4 are forgotten
+        assert rec.check(9, t) is None
+        rec.accept(9, t)
+    assert rec.seen[9] == [3, 4, 5, 6] and rec.forgotten[9] == 2
+    again = CommandReplay(seen_max=4)
+    again.load_json(rec.to_json())
+    for t in (1, 2, 3, 6):
+        assert again.check(9, t) is not None  # forgotten or seen
+    assert again.check(9, 7) is None and again.check(8, 1) is None
+    five = list(range(5))
+    for bad in ([], {"x": {}}, {"9": {"seen": [1.5], "forgotten": 0}},
+                {"9": {"seen": [1], "forgotten": True}}, {"9": {"seen": five, "forgotten": 0}},
+                {"9": {"seen": [1]}}, {"70000": {"seen": [], "forgotten": 0}}):  # fmt: skip
+        with pytest.raises(ValueError):
+            again.load_json(bad)
+        assert again.seen[9] == [3, 4, 5, 6]  # unchanged
+
+
+def test_a_replay_flood_logs_one_line_per_issuer_and_interval_and_counts_all(caplog) -> None:
+    """1000 replays of one frame over 100 s: every one counted, at most one log line per
+    60 s, and the next line says how many were held back (issue 21, item 11)."""
+    now = [T_ISSUE]
+    dec = CommandDecoder(KEY, LAB.public_key, wall=lambda: now[0] * 1e-9)
+    sender = CommandSender(KEY, 65534, LAB, wall_ns=lambda: now[0])
+    frame = sender.frame(START)
+    assert dec.decode(frame) is not None
+    with caplog.at_level(logging.INFO, logger="marabunta.comms.codec"):
+        for _ in range(1000):
+            now[0] += 100_000_000
+            assert dec.decode(frame) is None  # a replay, then stale after 10 s
+            forged = Command(CommandOp.STOP, sender=65534, t_wall_ns=now[0])
+            assert dec.decode(_sealed(_body(forged), ROGUE)) is None  # and a robot's forgery
+    lines = [r.getMessage() for r in caplog.records]
+    assert dec.stats["replay"] + dec.stats["stale"] == 1000 and dec.stats["signature"] == 1000
+    # three kinds of line (replay, stale, signature), each at most once per started minute
+    assert 3 <= len(lines) <= 3 * 2, lines
+    assert sum("(signature)" in m for m in lines) == 2
+    later = [m for m in lines if "(signature)" in m][1]
+    assert "more like it in the last 60 s not logged" in later
+    held = int(later.split("(")[-1].split()[0])
+    assert held == 599  # the 600 forgeries of the first 60 s, all but the one logged
+
+
 def test_sender_repeats_are_fresh_and_in_order() -> None:
     clock = [T_ISSUE]
-    sender = CommandSender(KEY, 65534, wall_ns=lambda: clock[0])  # a clock that does not move
+    sender = CommandSender(KEY, 65534, LAB, wall_ns=lambda: clock[0])  # a clock that stands still
     frames = [sender.frame(START) for _ in range(5)]
     dec = _decoder()
     got = [dec.decode(f) for f in frames]
@@ -112,16 +224,15 @@ def test_sender_repeats_are_fresh_and_in_order() -> None:
 
 def test_state_decoder_does_not_take_commands_for_states() -> None:
     dec = Decoder(KEY, known_ids=range(11))
-    assert dec.decode(encode_command(START, KEY)) is None
+    assert dec.decode(encode_command(START, KEY, LAB)) is None
     assert dec.stats["oversized"] + dec.stats["type"] == 1
 
 
 def test_stop_with_a_time_or_start_without_one_is_rejected() -> None:
-    body = bytearray(encode_command(Command(CommandOp.STOP, t_wall_ns=T_ISSUE), KEY))
+    body = bytearray(_body(STOP))
     struct.pack_into("<q", body, 20, 5)  # a STOP carrying t_at_ns
-    mac = hashlib.blake2s(bytes(body[:56]), key=KEY, digest_size=8).digest()
     with pytest.raises(DecodeError, match="out of range") as err:
-        parse_command(bytes(body[:56]) + mac, KEY)
+        parse_command(_sealed(bytes(body)), KEY, LAB.public_key)
     assert err.value.reason == "value"
 
 
@@ -137,8 +248,8 @@ def test_fuzzed_bytes_never_raise(data: bytes) -> None:
 @given(st.binary(min_size=56, max_size=56))
 def test_authenticated_garbage_is_checked_after_the_tag(body: bytes) -> None:
     body = bytes([codec.VERSION, 2]) + body[2:]
-    frame = body + hashlib.blake2s(body, key=KEY, digest_size=8).digest()
-    dec = CommandDecoder(KEY, max_age=math.inf)
+    frame = _sealed(body)
+    dec = CommandDecoder(KEY, LAB.public_key, max_age=math.inf)
     got = dec.decode(frame)
     if got is None:
         assert dec.stats["value"] + dec.stats["version"] + dec.stats["replay"] == 1
@@ -158,10 +269,10 @@ def test_broadcast_makes_deferred_commands_once_the_bus_is_open() -> None:
         made.append(channel_size(channel))  # the broadcaster's bus is on the channel by now
         return [Command(CommandOp.START, "late", 1_800_000_000_000_000_000)]
 
-    sent = broadcast(commands, key=KEY, backend="virtual", settings={"channel": channel},
-                     repeat=3, sleep=lambda _s: None)  # fmt: skip
+    sent = broadcast(commands, key=KEY, signer=LAB, backend="virtual",
+                     settings={"channel": channel}, repeat=3, sleep=lambda _s: None)  # fmt: skip
     assert made == [2] and sent == 3
-    dec = CommandDecoder(KEY, max_age=math.inf)
+    dec = CommandDecoder(KEY, LAB.public_key, max_age=math.inf)
     got = [dec.decode(f) for f in iter(lambda: listener.recv(0.0), None)]
     assert [c.run_id for c in got if c is not None] == ["late"] * 3
     assert len({c.identity for c in got if c is not None}) == 1  # repeats: one command

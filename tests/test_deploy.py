@@ -23,7 +23,7 @@ from robot_install import (
 )
 from test_notify import NotifySocket
 
-from marabunta.comms import keys
+from marabunta.comms import keys, labkey
 from marabunta.comms.codec import Command, CommandOp
 from marabunta.lab.fleet.command import broadcast
 from marabunta.logs.jsonl import read_records
@@ -33,8 +33,15 @@ EXAMPLE = REPO / "marabunta" / "examples" / "follower.yaml"
 
 
 def make_configs(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """tools/make_configs.py, with the lab key pair of ``out/lab/`` (made on first use)."""
+    lab = out / "lab" / "lab.key"
+    if not lab.exists():
+        lab.parent.mkdir(parents=True)
+        labkey.generate_lab_key(lab)
+    pub = lab.with_suffix(".pub")
+    tool = [sys.executable, str(REPO / "tools" / "make_configs.py")]
     return subprocess.run(
-        [sys.executable, str(REPO / "tools" / "make_configs.py"), "--out", str(out), *extra],
+        [*tool, "--out", str(out), "--lab-key", str(pub), *extra],
         capture_output=True,
         text=True,
         timeout=60,
@@ -52,6 +59,29 @@ def test_make_configs_writes_valid_ring_configs(tmp_path: Path) -> None:
     assert data["comms"]["settings"]["interface"] == "192.0.2.10"
     # the installed layout: key beside the config, logs in the unit's LogsDirectory
     assert data["swarm"]["key_file"] == "swarm.key" and "dir" not in data["log"]
+    # the lab's public key, as keygen wrote it, in every config (the robots obey only it)
+    pub = (tmp_path / "lab" / "lab.pub").read_text().strip()
+    for f in files:
+        assert yaml.safe_load(f.read_text())["swarm"]["lab_public_key"] == pub
+
+
+def test_make_configs_needs_the_lab_key_and_refuses_a_readable_private_one(tmp_path) -> None:
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_configs.py"), "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "--lab-key" in proc.stderr
+    lab = tmp_path / "lab.key"
+    labkey.generate_lab_key(lab)
+    lab.chmod(0o644)
+    proc = make_configs(tmp_path / "out", "--lab-key", str(lab))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"{lab}: key file is accessible by group or others" in proc.stderr
+    lab.chmod(0o600)  # the private key is accepted too: its public half is written
+    proc = make_configs(tmp_path / "out2", "--lab-key", str(lab), "--robots", "3", "--k", "2")
+    assert proc.returncode == 0, proc.stderr
+    data = yaml.safe_load((tmp_path / "out2" / "robot-1.yaml").read_text())
+    assert data["swarm"]["lab_public_key"] == labkey.load_lab_key(lab).public_text
 
 
 def test_make_configs_rejects_bad_k(tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ See ``docs/wire-format.md``.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import enum
 import hashlib
@@ -40,9 +41,10 @@ import secrets
 import struct
 import time
 from collections.abc import Callable, Collection
-from typing import Any
+from typing import Any, Protocol
 
 from marabunta.comms.freshness import DEFAULT_WINDOW, Freshness, Note
+from marabunta.comms.ratelimit import WARN_INTERVAL, WarnLimiter, held_note
 from marabunta.errors import CodecError, DecodeError
 
 log = logging.getLogger(__name__)
@@ -256,10 +258,13 @@ class Decoder:
     reach that check) and a strictly rising timestamp per sender.
 
     ``report(event, fields)`` is told, and the log warned, of: ``clock_skew``
-    (once per sender until it is heard in the window again, and only after its
-    tag checked out), ``clock_ok``, ``restart`` and ``duplicate_id`` (once per
-    sender).  Call :meth:`note_sent` with every frame we send, so that our own
-    frames are told apart from another robot's frames with our id.
+    (once per sender until it is heard in the window again, only after its tag
+    checked out, and at most once per sender per ``warn_interval`` s: a recorded
+    frame replayed between good ones would otherwise be a warning each time; the
+    next line says how many were held back), ``clock_ok`` (after a reported
+    ``clock_skew``), ``restart`` and ``duplicate_id`` (once per sender).
+    Call :meth:`note_sent` with every frame we send, so that our own frames are
+    told apart from another robot's frames with our id.
     """
 
     def __init__(
@@ -271,6 +276,7 @@ class Decoder:
         window: float = DEFAULT_WINDOW,
         wall_ns: Callable[[], int] = time.time_ns,
         report: Report | None = None,
+        warn_interval: float = WARN_INTERVAL,
     ) -> None:
         _check_key(key)
         self._proto = _mac(key)
@@ -291,6 +297,8 @@ class Decoder:
         self._probed: dict[int, int] = {}  # sender -> now_ns of the last skew tag check
         self._probe_ns = round(PROBE_INTERVAL * 1e9)
         self._clashed: set[int] = set()
+        self._warn = WarnLimiter(warn_interval)
+        self._quiet: set[int] = set()  # skewed senders whose warning was held back
 
     # -- the receive path --------------------------------------------------------------
 
@@ -362,6 +370,9 @@ class Decoder:
         if self._skewed and sender in self._skewed:
             del self._skewed[sender]
             self._probed.pop(sender, None)
+            if sender in self._quiet:  # its skew was not logged: neither is the all-clear
+                self._quiet.discard(sender)
+                return StateMessage(sender, epoch, seq, t_ns, heading, x, y)
             self._report(
                 "clock_ok",
                 logging.INFO,
@@ -391,14 +402,21 @@ class Decoder:
             return
         offset = (t_ns - now_ns) / 1e9
         self._skewed[sender] = offset
+        held = self._warn.allow(("clock_skew", sender), now_ns * 1e-9)
+        if held is None:
+            self._quiet.add(sender)
+            return
+        self._quiet.discard(sender)
         side = "ahead of" if offset > 0 else "behind"
         self._report(
             "clock_skew",
             logging.WARNING,
             f"robot {sender}'s clock is off by {_seconds(abs(offset))} s ({side} ours; "
-            f"window ±{self.freshness.window:g} s): its frames are dropped",
+            f"window ±{self.freshness.window:g} s), or a recording of it is replayed: "
+            f"its frames are dropped{held_note(held, self._warn.interval)}",
             robot=sender,
             offset_s=offset,
+            held_back=held,
         )
 
     def _clash(self, sender: int, message: str) -> None:
@@ -559,14 +577,14 @@ __all__ = [
 # -- COMMAND frames: the lab tells the swarm to start or stop a run ----------------------------
 #
 # Kept apart from the STATE code above on purpose (it only reuses the key and tag helpers).
-# One COMMAND frame is 64 bytes, little-endian, no padding::
+# One COMMAND frame is 128 bytes, little-endian, no padding::
 #
 #     offset size type  field      meaning
 #     0      1    u8    version    format version (VERSION, as for STATE)
 #     1      1    u8    type       2 = COMMAND
 #     2      2    u16   sender     issuer id (the lab laptop; not a robot id)
-#     4      4    u32   seq        issuer's counter (for logs; freshness uses t_wall_ns)
-#     8      8    i64   t_wall_ns  issuer wall clock at send, ns; strictly increasing per issuer
+#     4      4    u32   seq        issuer's counter (for logs)
+#     8      8    i64   t_wall_ns  issuer wall clock at send, ns; distinct per issuer
 #     16     1    u8    op         1 = START, 2 = STOP
 #     17     1    u8    k          START: ring degree for this run, 0 = as configured
 #     18     2    u16   target     robot id, 0xFFFF = every robot
@@ -574,23 +592,33 @@ __all__ = [
 #     28     4    f32   duration   START: s, 0 = until a STOP (read back to 7 digits)
 #     32     4    f32   frequency  START: leader frequency (Hz), NaN = as configured (7 digits)
 #     36     20   bytes run_id     ASCII [A-Za-z0-9._-], NUL-padded (STOP: empty = any run)
-#     56     8    bytes tag        BLAKE2s(key, digest_size=8) over bytes 0..55
+#     56     64   bytes signature  Ed25519 of the lab key over COMMAND_CONTEXT + bytes 0..55
+#     120    8    bytes tag        BLAKE2s(swarm key, digest_size=8) over bytes 0..119
 #
+# Two keys, two questions: the swarm tag says "from a member of this swarm" and costs one
+# MAC, so a stranger's frames are dropped before any signature check; the signature says
+# "from the lab", which no robot can say (a robot holds the lab key's public half only).
 # Receivers drop (and count) a frame that is not authentic, is *stale* (issued more than
 # ``max_age`` seconds away from the receiver's wall clock, which chrony keeps close to the
-# lab's) or is a *replay* (``t_wall_ns`` not after the newest accepted from that issuer).
-# The issuer repeats a command a few times (radio loss); each repeat is a new frame and the
-# robot treats an identical (op, run_id, t_at_ns) as one command.
+# lab's) or is a *replay* (see :class:`CommandReplay`).  The issuer repeats a command a few
+# times (radio loss); each repeat is a new frame and the robot treats an identical
+# (op, run_id, t_at_ns) as one command.
 
 _CMD = struct.Struct("<BBHIqBBHqff20s")
 CMD_BODY_SIZE = _CMD.size  # 56
-CMD_FRAME_SIZE = CMD_BODY_SIZE + TAG_SIZE  # 64
+SIGNATURE_SIZE = 64
+CMD_SIGNED_SIZE = CMD_BODY_SIZE + SIGNATURE_SIZE  # 120
+CMD_FRAME_SIZE = CMD_SIGNED_SIZE + TAG_SIZE  # 128
+COMMAND_CONTEXT = b"marabunta command v1\0"
+"""Prefix of what the lab signs: a lab-key signature over anything else is no command."""
 ALL_ROBOTS = 0xFFFF
 RUN_ID_MAX = 20
 _RUN_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._-")
 COMMAND_MAX_AGE = 10.0
 """Default staleness bound (s) between a command's issue time and its reception."""
 DURATION_LIMIT = 7 * 86400.0
+SEEN_MAX = 256
+"""Accepted command stamps remembered per issuer (the lab sends 5 frames per command)."""
 CMD_REASONS: tuple[str, ...] = (
     "truncated",
     "oversized",
@@ -600,8 +628,22 @@ CMD_REASONS: tuple[str, ...] = (
     "value",
     "stale",
     "replay",
+    "signature",
     "internal",
 )
+"""Rejection reasons, in check order: the signature, the costly check, comes last."""
+
+
+class Signer(Protocol):
+    """What signs commands (:class:`marabunta.comms.labkey.LabSigner`)."""
+
+    def sign(self, data: bytes) -> bytes: ...
+
+
+class Verifier(Protocol):
+    """What checks them (:class:`marabunta.comms.labkey.LabVerifier`)."""
+
+    def verify(self, signature: bytes, data: bytes) -> bool: ...
 
 
 class CommandOp(enum.IntEnum):
@@ -692,13 +734,19 @@ def _command_body(cmd: Command) -> bytes:
     )
 
 
-def encode_command(cmd: Command, key: bytes) -> bytes:
-    """Frame ``cmd``; raise :class:`CodecError` on a bad field."""
+def _seal(body: bytes, signature: bytes, mac: Any) -> bytes:
+    if len(signature) != SIGNATURE_SIZE:
+        raise CodecError(f"a signature is {SIGNATURE_SIZE} bytes, got {len(signature)}")
+    signed = body + bytes(signature)
+    mac.update(signed)
+    return signed + mac.digest()
+
+
+def encode_command(cmd: Command, key: bytes, signer: Signer) -> bytes:
+    """Frame ``cmd``: signed by ``signer`` (the lab key), tagged with the swarm ``key``."""
     _check_key(key)
     body = _command_body(cmd)
-    mac = _mac(key)
-    mac.update(body)
-    return body + mac.digest()
+    return _seal(body, signer.sign(COMMAND_CONTEXT + body), _mac(key))
 
 
 def is_command_frame(data: bytes) -> bool:
@@ -706,13 +754,31 @@ def is_command_frame(data: bytes) -> bool:
     return len(data) >= 2 and data[1] == MsgType.COMMAND
 
 
-def parse_command(data: bytes, key: bytes) -> Command:
-    """Check the length, version, type, tag and values of one COMMAND frame (no freshness)."""
+def _verifier(lab_key: bytes | Verifier) -> Verifier:
+    if hasattr(lab_key, "verify"):
+        return lab_key  # type: ignore[return-value]
+    from marabunta.comms.labkey import LabVerifier
+
+    return LabVerifier(bytes(lab_key))  # type: ignore[arg-type]
+
+
+def parse_command(data: bytes, key: bytes, lab_key: bytes | Verifier) -> Command:
+    """Check the length, version, type, tag, values and signature of one COMMAND frame
+    (no freshness); ``lab_key`` is the lab's public key (32 bytes) or a verifier."""
     _check_key(key)
-    return _parse_command(data, _mac(key))
+    cmd = _check_command(data, _mac(key))
+    if not _signed(data, _verifier(lab_key)):
+        raise DecodeError("signature", "not signed by the lab's key")
+    return cmd
 
 
-def _parse_command(data: bytes, mac: Any) -> Command:
+def _signed(data: bytes, verifier: Verifier) -> bool:
+    body = bytes(data[:CMD_BODY_SIZE])
+    return verifier.verify(bytes(data[CMD_BODY_SIZE:CMD_SIGNED_SIZE]), COMMAND_CONTEXT + body)
+
+
+def _check_command(data: bytes, mac: Any) -> Command:
+    """Everything but freshness and the signature (cheap checks; a bad frame costs a MAC)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise TypeError(f"frame must be bytes, got {type(data).__name__}")
     size = len(data)
@@ -724,11 +790,10 @@ def _parse_command(data: bytes, mac: Any) -> Command:
         raise DecodeError("version", f"version {data[0]}, expected {VERSION}")
     if data[1] != MsgType.COMMAND:
         raise DecodeError("type", f"message type {data[1]} is not COMMAND")
-    body = bytes(data[:CMD_BODY_SIZE])
-    mac.update(body)
-    if not hmac.compare_digest(mac.digest(), bytes(data[CMD_BODY_SIZE:])):
-        raise DecodeError("tag", "authentication tag mismatch")
-    fields = _CMD.unpack(body)
+    mac.update(bytes(data[:CMD_SIGNED_SIZE]))
+    if not hmac.compare_digest(mac.digest(), bytes(data[CMD_SIGNED_SIZE:])):
+        raise DecodeError("tag", "authentication tag mismatch (not from this swarm)")
+    fields = _CMD.unpack(bytes(data[:CMD_BODY_SIZE]))
     sender, seq, t_wall_ns, op, k, target, t_at_ns, duration, freq, raw_id = fields[2:]
     run_id_bytes = raw_id.rstrip(b"\0")
     try:
@@ -751,43 +816,143 @@ def _parse_command(data: bytes, mac: Any) -> Command:
     return Command(op, run_id, t_at_ns, duration, freq, k, target, sender, seq, t_wall_ns)
 
 
+class CommandReplay:
+    """Which COMMAND frames were accepted, so that each one is obeyed once.
+
+    A frame is a replay if its ``(issuer, t_wall_ns)`` was accepted before, if it is
+    not newer than the newest stamp forgotten (only the newest :data:`SEEN_MAX`
+    stamps per issuer are kept), or if it was issued before ``floor_ns()`` (for a
+    service: its start, on the current wall clock, so that a recording made before a
+    restart is refused even if the record of it was lost).  No order between frames
+    is required, so a frame stamped in the future takes one place in the record and
+    holds back no later command.  :meth:`to_json` / :meth:`from_json` let the record
+    outlive the process (:mod:`marabunta.runtime.ledger`); ``on_accept`` is called
+    after each change.
+    """
+
+    def __init__(
+        self, floor_ns: Callable[[], int] | None = None, *, seen_max: int = SEEN_MAX
+    ) -> None:
+        self.floor_ns = floor_ns
+        self.seen_max = seen_max
+        self.seen: dict[int, list[int]] = {}  # issuer -> accepted stamps, ascending
+        self.forgotten: dict[int, int] = {}  # issuer -> newest stamp dropped from ``seen``
+        self.on_accept: Callable[[], None] | None = None
+
+    def check(self, issuer: int, t_ns: int) -> str | None:
+        """Why ``(issuer, t_ns)`` is a replay, or ``None``; changes nothing."""
+        if self.floor_ns is not None and t_ns < (floor := self.floor_ns()):
+            return f"issued {(floor - t_ns) / 1e9:.3f} s before this robot's service started"
+        if t_ns <= self.forgotten.get(issuer, -1):
+            return "older than the commands this robot remembers"
+        stamps = self.seen.get(issuer)
+        if stamps:
+            i = bisect.bisect_left(stamps, t_ns)
+            if i < len(stamps) and stamps[i] == t_ns:
+                return "accepted before"
+        return None
+
+    def accept(self, issuer: int, t_ns: int) -> None:
+        """Record an accepted frame (one that :meth:`check` passed)."""
+        stamps = self.seen.setdefault(issuer, [])
+        bisect.insort(stamps, t_ns)
+        if len(stamps) > self.seen_max:
+            dropped = stamps[: len(stamps) - self.seen_max]
+            del stamps[: len(dropped)]
+            self.forgotten[issuer] = max(self.forgotten.get(issuer, -1), dropped[-1])
+        if self.on_accept is not None:
+            self.on_accept()
+
+    def to_json(self) -> dict[str, Any]:
+        issuers = set(self.seen) | set(self.forgotten)
+        return {
+            str(i): {"seen": list(self.seen.get(i, [])), "forgotten": self.forgotten.get(i, -1)}
+            for i in sorted(issuers)
+        }
+
+    def load_json(self, data: Any) -> None:
+        """Replace the record by ``data`` (from :meth:`to_json`); :class:`ValueError` if it
+        is not such a record (then nothing is changed)."""
+        if not isinstance(data, dict):
+            raise ValueError("issuers: not a mapping")
+        seen: dict[int, list[int]] = {}
+        forgotten: dict[int, int] = {}
+        for name, entry in data.items():
+            if not (isinstance(name, str) and name.isdigit() and int(name) <= U16_MAX):
+                raise ValueError(f"issuers: {name!r} is not an issuer id")
+            if not isinstance(entry, dict) or set(entry) != {"seen", "forgotten"}:
+                raise ValueError(f"issuers.{name}: not a record")
+            stamps, old = entry["seen"], entry["forgotten"]
+            if not isinstance(stamps, list) or len(stamps) > self.seen_max:
+                raise ValueError(f"issuers.{name}.seen: not a list of at most {self.seen_max}")
+            for v in (*stamps, old):
+                if isinstance(v, bool) or not isinstance(v, int) or not -1 <= v <= I64_MAX:
+                    raise ValueError(f"issuers.{name}: {v!r} is not a stamp")
+            seen[int(name)] = sorted(stamps)
+            forgotten[int(name)] = old
+        self.seen, self.forgotten = seen, forgotten
+
+
 class CommandDecoder:
     """Receive-side checks of COMMAND frames; :meth:`decode` never raises.
 
-    Rejects, in order: length, version, type, tag, values, ``stale`` (issued more
-    than ``max_age`` s from our wall clock ``wall()``), ``replay`` (``t_wall_ns``
-    not after the newest accepted from the same issuer).
+    Rejects, in order (:data:`CMD_REASONS`): length, version, type, ``tag`` (the swarm
+    key), values, ``stale`` (issued more than ``max_age`` s from our wall clock
+    ``wall()``), ``replay`` (:class:`CommandReplay`), ``signature`` (not signed by the
+    lab key ``lab_key``: its 32 public bytes, or a verifier).  A frame changes the
+    replay record only once its signature checked out, so no robot can make a frame
+    that holds back the lab's.  Drops are logged at most once per reason and issuer per
+    ``warn_interval`` s (``stale`` and ``signature`` as warnings: a wrong clock or a
+    wrong lab key), with the number held back; every drop is counted in :attr:`stats`.
     """
 
     def __init__(
         self,
         key: bytes,
+        lab_key: bytes | Verifier,
         *,
         max_age: float = COMMAND_MAX_AGE,
         wall: Callable[[], float] = time.time,
+        replay: CommandReplay | None = None,
+        warn_interval: float = WARN_INTERVAL,
     ) -> None:
         _check_key(key)
         self._proto = _mac(key)
+        self._verifier = _verifier(lab_key)
         self.max_age = float(max_age)
         self._wall = wall
+        self.replay = replay if replay is not None else CommandReplay()
         self.stats: dict[str, int] = {"accepted": 0, **dict.fromkeys(CMD_REASONS, 0)}
-        self._last: dict[int, int] = {}
+        self._warn = WarnLimiter(warn_interval)
 
     def decode(self, data: bytes, now: float | None = None) -> Command | None:
         """The command, or ``None`` (reason counted in :attr:`stats`)."""
+        sender: int | None = None
         try:
-            cmd = _parse_command(data, self._proto.copy())
+            cmd = _check_command(data, self._proto.copy())
+            sender = cmd.sender
             now = self._wall() if now is None else now
             age = now - cmd.t_wall_ns * 1e-9
             if not abs(age) <= self.max_age:
-                raise DecodeError("stale", f"issued {age:.3f} s from our clock")
-            last = self._last.get(cmd.sender)
-            if last is not None and cmd.t_wall_ns <= last:
-                raise DecodeError("replay", f"issuer {cmd.sender}: not after {last}")
-            self._last[cmd.sender] = cmd.t_wall_ns
+                side = "old" if age > 0 else "ahead of our clock"
+                raise DecodeError(
+                    "stale",
+                    f"issued {abs(age):.3f} s {side} (limit {self.max_age:g} s): is this robot's "
+                    f"clock synchronised?",
+                )
+            why = self.replay.check(cmd.sender, cmd.t_wall_ns)
+            if why is not None:
+                raise DecodeError("replay", why)
+            if not _signed(data, self._verifier):
+                raise DecodeError(
+                    "signature",
+                    "not signed by the lab key of swarm.lab_public_key (a wrong lab key, or a "
+                    "forgery by a holder of the swarm key)",
+                )
+            self.replay.accept(cmd.sender, cmd.t_wall_ns)
         except DecodeError as err:
             self.stats[err.reason] = self.stats.get(err.reason, 0) + 1
-            log.info("command dropped (%s): %s", err.reason, err)
+            self._log_drop(err, sender, now)
             return None
         except Exception:
             self.stats["internal"] += 1
@@ -796,15 +961,37 @@ class CommandDecoder:
         self.stats["accepted"] += 1
         return cmd
 
+    def _log_drop(self, err: DecodeError, sender: int | None, now: float | None) -> None:
+        held = self._warn.allow((err.reason, sender), self._wall() if now is None else now)
+        if held is None:
+            return
+        level = logging.WARNING if err.reason in ("stale", "signature") else logging.INFO
+        who = "" if sender is None else f" from issuer {sender}"
+        log.log(
+            level,
+            "command%s dropped (%s): %s%s",
+            who,
+            err.reason,
+            err,
+            held_note(held, self._warn.interval),
+        )
+
 
 class CommandSender:
-    """Builds successive COMMAND frames of one issuer with strictly increasing ``t_wall_ns``."""
+    """Builds successive COMMAND frames of one issuer with strictly increasing ``t_wall_ns``,
+    signed by ``signer`` (the lab key) and tagged with the swarm ``key``."""
 
     def __init__(
-        self, key: bytes, sender: int, *, wall_ns: Callable[[], int] = time.time_ns
+        self,
+        key: bytes,
+        sender: int,
+        signer: Signer,
+        *,
+        wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         _check_key(key)
-        self._key = bytes(key)
+        self._proto = _mac(key)
+        self._signer = signer
         self.sender = _check_int("sender", sender, 0, U16_MAX)
         self._wall_ns = wall_ns
         self._seq = 0
@@ -817,16 +1004,19 @@ class CommandSender:
         stamped = dataclasses.replace(
             cmd, sender=self.sender, seq=self._seq, t_wall_ns=self._last_ns
         )
-        return encode_command(stamped, self._key)
+        body = _command_body(stamped)
+        return _seal(body, self._signer.sign(COMMAND_CONTEXT + body), self._proto.copy())
 
 
 __all__ += [
     "ALL_ROBOTS",
     "CMD_FRAME_SIZE",
     "CMD_REASONS",
+    "COMMAND_CONTEXT",
     "Command",
     "CommandDecoder",
     "CommandOp",
+    "CommandReplay",
     "CommandSender",
     "check_run_id",
     "encode_command",

@@ -29,12 +29,12 @@ MAX_KEY_FILE_BYTES = 4096
 """A key file is 65 bytes; anything much larger is not a key (or is /dev/zero)."""
 
 
-def _check_private(path: str | os.PathLike[str], mode: int) -> None:
+def _check_private(path: str | os.PathLike[str], mode: int, what: str = "a swarm key") -> None:
     """Refuse a key its group or others may access, as OpenSSH refuses such a private key."""
     if os.name == "posix" and mode & 0o077:
         raise UserError(
             f"{path}: key file is accessible by group or others (mode "
-            f"{stat.S_IMODE(mode):04o}); a swarm key must be private: run chmod 600 {path}"
+            f"{stat.S_IMODE(mode):04o}); {what} must be private: run chmod 600 {path}"
         )
 
 

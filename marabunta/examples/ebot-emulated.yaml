@@ -11,6 +11,7 @@ robot:
 swarm:
   size: 11
   key_file: swarm.key    # marabunta keygen swarm.key
+  # lab_public_key: ...  # for `marabunta serve`: the line of lab.pub (see follower.yaml)
 leader:
   frequency: 0.04        # Hz
 control:

@@ -6,6 +6,9 @@ robot:
 swarm:
   size: 11               # robot ids are 0 .. size-1 (or list them: ids: [0, 2, 5, ...])
   key_file: swarm.key    # 32-byte hex key shared by the swarm (marabunta keygen swarm.key)
+  # lab_public_key: ...  # `marabunta serve` (the service) needs it: the line of lab.pub from
+                         # `marabunta keygen --lab lab.key`; the robot obeys only commands
+                         # signed by that key's private half, which stays with the lab
 leader:                  # the experiment's leader; required for the leader and for k: auto
   frequency: 0.04        # Hz
   initial_heading: 0.0   # degrees

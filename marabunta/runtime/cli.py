@@ -92,8 +92,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--json", action="store_true", help="one JSON object")
     st.set_defaults(handler=cmd_status)
 
-    g = sub.add_parser("keygen", help="write a new random swarm key file")
-    g.add_argument("path", type=Path)
+    g = sub.add_parser(
+        "keygen",
+        help="write a new random swarm key file (or, with --lab, the lab's command key pair)",
+        description="keygen swarm.key: the swarm key every robot and the lab share.  "
+        "keygen --lab lab.key: the lab's command key, private (lab.key, stays on the lab "
+        "laptop) and public (lab.pub, its line goes into every robot's swarm.lab_public_key).",
+    )
+    g.add_argument("path", type=Path, nargs="?", help="the swarm key file to write")
+    g.add_argument("--lab", type=Path, metavar="FILE", help="write the lab key pair instead")
     g.add_argument("--force", action="store_true", help="overwrite an existing key")
     g.set_defaults(handler=cmd_keygen)
 
@@ -202,8 +209,17 @@ def _start_time(value: float, what: str) -> float:
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
-    from marabunta.comms import keys
+    from marabunta.comms import keys, labkey
 
+    if (args.path is None) == (args.lab is None):
+        raise UsageError("keygen: give a swarm key file, or --lab FILE for the lab key pair")
+    if args.lab is not None:
+        signer = labkey.generate_lab_key(args.lab, overwrite=args.force)
+        pub = labkey.public_path(args.lab)
+        print(f"wrote the lab's private key to {args.lab} (keep it on the lab laptop, 0600)")
+        print(f"and its public half to {pub}; every robot's config needs:")
+        print(f"  swarm: {{lab_public_key: {signer.public_text}}}")
+        return 0
     keys.generate_key(args.path, overwrite=args.force)
     print(f"wrote a new swarm key to {args.path}")
     return 0

@@ -1,7 +1,7 @@
 """The robot as a service (``marabunta serve``): idle with comms and body up, runs on command.
 
 The service opens the key, the bus and the body once, tells systemd ``READY=1``
-and waits.  An authenticated START command from the lab ("start run R at wall
+and waits.  A START command signed by the lab (``swarm.lab_public_key``) ("start run R at wall
 time T with these parameters", :mod:`marabunta.comms.codec`) schedules run R; at
 T the fixed-rate loop of :class:`~marabunta.runtime.robot.RobotRuntime` runs it,
 on the same bus and body, until its duration or a STOP command; then the robot
@@ -10,7 +10,10 @@ starts at the same T (their clocks are kept together by chrony), so the swarm
 starts synchronously, like the wake-up of the original marabunta.
 
 Ignored, and counted in :attr:`RobotService.stats` / the decoder's stats:
-unauthenticated, stale or replayed frames (:class:`CommandDecoder`); a START while
+unauthenticated, unsigned, stale or replayed frames (:class:`CommandDecoder`; what
+was accepted, and which runs ended, is kept across restarts in
+``<log dir>/commands.json``, :mod:`marabunta.runtime.ledger`); a START of a run
+that ended here (``ended``: cancelled, stopped or finished); a START while
 another run is scheduled or running (``busy``); a repeat of the command already
 accepted (``duplicate``); a run whose log already exists here (``exists``: a
 replay after a restart cannot overwrite a run); a run already over (``late``);
@@ -28,6 +31,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,13 +43,16 @@ from marabunta.comms.codec import (
     Command,
     CommandDecoder,
     CommandOp,
+    CommandReplay,
     Decoder,
     is_command_frame,
 )
 from marabunta.config import RobotConfig
-from marabunta.errors import MarabuntaError
+from marabunta.errors import ConfigError, MarabuntaError
 from marabunta.logs.manifest import log_files
 from marabunta.runtime.clock import Clock
+from marabunta.runtime.ledger import STATE_FILE as LEDGER_FILE
+from marabunta.runtime.ledger import CommandLedger
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
 from marabunta.runtime.scheduler import settle_garbage
@@ -84,14 +91,20 @@ class RobotService:
         self.body = body
         self.key = key
         self.notifier = notifier or Notifier(None)
-        self.commands = CommandDecoder(key, max_age=max_age, wall=clock.wall)
+        self.ledger = CommandLedger.open(
+            cfg.log_dir / LEDGER_FILE, CommandReplay(started_floor(clock))
+        )
+        self.commands = CommandDecoder(
+            key, lab_public_key(cfg), max_age=max_age, wall=clock.wall, replay=self.ledger.replay
+        )
         # idle: state frames heard are checked and counted (each run has its own decoder and
         # sender: a new incarnation with a new random epoch, as after a restart)
         self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
         self.stats: dict[str, int] = dict.fromkeys(
             ("scheduled", "stopped", "duplicate", "busy", "exists", "late", "invalid", "failed"),
             0,
-        ) | {"other_robot": 0, "no_run": 0}
+        ) | {"other_robot": 0, "no_run": 0, "ended": 0}
+        self._refused: tuple[int, str, int] | None = None  # the last refused START, warned once
         self.pending: Command | None = None
         self.pending_cfg: RobotConfig | None = None
         self._scheduled_at: float | None = None  # wall clock of the pending START's acceptance
@@ -176,6 +189,10 @@ class RobotService:
                 )
             return
         now, t_at = self.clock.wall(), cmd.t_at_ns * 1e-9
+        ended = self.ledger.ended(cmd.run_id)
+        if ended is not None:
+            self._refuse("ended", cmd, f"run {cmd.run_id} was {ended} here")
+            return
         if cmd.duration > 0 and now >= t_at + cmd.duration:
             self._refuse("late", cmd, f"the run ended {now - t_at - cmd.duration:.1f} s ago")
             return
@@ -202,16 +219,24 @@ class RobotService:
 
     def _refuse(self, reason: str, cmd: Command, why: str) -> None:
         self.stats[reason] += 1
+        if self._refused == cmd.identity:  # a repeat of the command just refused
+            return
+        self._refused = cmd.identity
         rid = self.cfg.robot.id
         log.warning("robot %d: start of run %s refused (%s): %s", rid, cmd.run_id, reason, why)
 
     def _on_stop(self, cmd: Command) -> None:
+        # a STOP of a named run ends it here for good, even one this robot never heard start:
+        # a START of it that was missed, then replayed, is refused
+        self.ledger.end_run(cmd.run_id, "stopped")
         if self.pending is not None and cmd.run_id in ("", self.pending.run_id):
             log.info("robot %d: scheduled run %s cancelled", self.cfg.robot.id, self.pending.run_id)
+            self.ledger.end_run(self.pending.run_id, "cancelled")
             self.pending = self.pending_cfg = None
             self.stats["stopped"] += 1
             self._set_state("idle")
         elif self.runtime is not None and cmd.run_id in ("", self.runtime.run_id):
+            self.ledger.end_run(self.runtime.run_id, "stopped")
             if not self.runtime.stopping:
                 self.stats["stopped"] += 1
             self.runtime.request_stop("stop command")
@@ -273,6 +298,8 @@ class RobotService:
             for epoch, seq in rt.decoder.own_epochs().items():
                 self.decoder.note_own(epoch, seq)
             self.runtime = self.active = None
+            if summary is not None and summary.stop_reason == "duration reached":
+                self.ledger.end_run(cmd.run_id, "finished")
             self.last_run = {
                 "run_id": cmd.run_id,
                 "ticks": summary.ticks if summary else None,
@@ -317,6 +344,7 @@ class RobotService:
             "version": __version__,
             "stats": dict(self.stats),
             "commands": dict(self.commands.stats),
+            "ledger": dict(self.ledger.stats),
             "t_wall": time.time(),
         }
 
@@ -342,11 +370,39 @@ class RobotService:
         self.bus.close()
 
 
+def lab_public_key(cfg: RobotConfig) -> bytes:
+    """The lab's public key a config names; a config without one cannot serve."""
+    from marabunta.comms.labkey import parse_public_key
+
+    if cfg.swarm.lab_public_key is None:
+        raise ConfigError(
+            cfg.source,
+            "swarm.lab_public_key",
+            "is required to serve: the robot obeys only commands signed by the lab's key; "
+            "make a pair with 'marabunta keygen --lab lab.key' and put the line of lab.pub "
+            "here (docs/fleet.md)",
+        )
+    return parse_public_key(cfg.swarm.lab_public_key)
+
+
+def started_floor(clock: Clock) -> Callable[[], int]:
+    """Now, as a wall-clock stamp (ns) that follows later steps of the wall clock: a
+    command issued before it was issued before this service started."""
+    mono0 = clock.monotonic()
+
+    def floor_ns() -> int:
+        # the monotonic clock is never stepped: now minus the time since the start
+        return int((clock.wall() - (clock.monotonic() - mono0)) * 1e9)
+
+    return floor_ns
+
+
 def open_service(
     cfg: RobotConfig, *, clock: Clock, notifier: Notifier | None = None
 ) -> RobotService:
     """Open the key, the bus and the body a config names (as ``run`` and ``check`` do, with
     the same errors and exit statuses), check the log folder, and build the service."""
+    lab_public_key(cfg)  # before any device is opened: a config that cannot serve is exit 2
     key, bus, body = open_parts(cfg, clock)
     try:
         probe_log_dir(cfg)

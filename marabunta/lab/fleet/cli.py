@@ -116,7 +116,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
 
 def _broadcast(inv, commands) -> None:  # type: ignore[no-untyped-def]
-    from marabunta.comms import keys
+    from marabunta.comms import keys, labkey
     from marabunta.errors import ConfigError, UserError
     from marabunta.lab.fleet.command import broadcast
 
@@ -124,9 +124,18 @@ def _broadcast(inv, commands) -> None:  # type: ignore[no-untyped-def]
         key = keys.load_key(inv.key_path)
     except UserError as err:
         raise ConfigError(str(inv.path), "swarm.key", str(err)) from err
+    try:
+        signer = labkey.load_lab_key(inv.lab_key_path)
+    except UserError as err:
+        raise ConfigError(str(inv.path), "swarm.lab_key", str(err)) from err
     comms = inv.swarm.comms
     broadcast(
-        commands, key=key, backend=comms.backend, settings=comms.settings, issuer=inv.swarm.issuer
+        commands,
+        key=key,
+        signer=signer,
+        backend=comms.backend,
+        settings=comms.settings,
+        issuer=inv.swarm.issuer,
     )
 
 

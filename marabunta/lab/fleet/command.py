@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from marabunta.comms import registry
-from marabunta.comms.codec import Command, CommandSender
+from marabunta.comms.codec import Command, CommandSender, Signer
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +26,7 @@ def broadcast(
     commands: Sequence[Command] | Callable[[], Sequence[Command]],
     *,
     key: bytes,
+    signer: Signer,
     backend: str,
     settings: Mapping[str, Any],
     issuer: int = DEFAULT_ISSUER,
@@ -37,8 +38,9 @@ def broadcast(
 
     ``commands`` may be a function that makes them once the bus is open: a start time
     "in 2 s" is then counted from when the frames can go out, not from before the
-    imports and the bus's set-up (over a second on a busy machine)."""
-    sender = CommandSender(key, issuer)
+    imports and the bus's set-up (over a second on a busy machine).  ``signer`` is the lab
+    key (:func:`marabunta.comms.labkey.load_lab_key`), ``key`` the swarm key."""
+    sender = CommandSender(key, issuer, signer)
     sent = 0
     with registry.open_bus(backend, issuer, dict(settings)) as bus:
         if callable(commands):

@@ -20,7 +20,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from marabunta import config
-from marabunta.errors import ConfigError, UsageError
+from marabunta.comms import labkey
+from marabunta.errors import ConfigError, UsageError, UserError
 from marabunta.lab.fleet import ssh
 from marabunta.lab.fleet.inventory import Inventory, Robot
 from marabunta.lab.fleet.runner import Outcome
@@ -64,8 +65,18 @@ def check_robot_configs(inv: Inventory, robots: list[Robot]) -> None:
     """Validate every robot's config here, as the robot will (ConfigError: file and key)."""
     if not inv.key_path.exists():
         raise ConfigError(str(inv.path), "swarm.key", f"{inv.key_path}: key file not found")
+    lab_public = _lab_public_key(inv)
     for r in robots:
         cfg = config.load(r.config_path)
+        if cfg.swarm.lab_public_key is None or (
+            labkey.parse_public_key(cfg.swarm.lab_public_key) != lab_public
+        ):
+            raise ConfigError(
+                str(r.config_path),
+                "swarm.lab_public_key",
+                f"must be the public half of the inventory's lab key {inv.lab_key_path} "
+                f"({labkey.public_text(lab_public)}), or the robot will refuse every command",
+            )
         if cfg.robot.id != r.id:
             raise ConfigError(
                 str(r.config_path),
@@ -78,6 +89,13 @@ def check_robot_configs(inv: Inventory, robots: list[Robot]) -> None:
                 f"robots.{r.id}.role",
                 f"is {r.entry.role}, but {r.config_path} says {cfg.robot.role}",
             )
+
+
+def _lab_public_key(inv: Inventory) -> bytes:
+    try:
+        return labkey.load_lab_key(inv.lab_key_path).public_key
+    except UserError as err:
+        raise ConfigError(str(inv.path), "swarm.lab_key", str(err)) from err
 
 
 class Bundle:

@@ -4,6 +4,7 @@ Example (``docs/fleet.md`` has a commented one)::
 
     swarm:
       key: swarm.key                    # the swarm key (pushed to every robot, 0600)
+      lab_key: lab.key                  # the lab's private command key: never leaves the lab
       comms: {backend: udp, settings: {interface: 192.168.50.1, port: 47800}}
     lab:
       chrony_server: 192.168.50.1       # the laptop, the robots' time source
@@ -86,6 +87,7 @@ class CommsSection:
 @dataclass(frozen=True)
 class SwarmSection:
     key: str = "swarm.key"
+    lab_key: str = "lab.key"  # private half of the lab's command key (robots: its public half)
     comms: CommsSection = field(default_factory=CommsSection)
     issuer: int = 0xFFFE  # id of the lab in command frames (not a robot id)
 
@@ -156,6 +158,10 @@ class Inventory:
     @property
     def key_path(self) -> Path:
         return self.file(self.swarm.key)
+
+    @property
+    def lab_key_path(self) -> Path:
+        return self.file(self.swarm.lab_key)
 
     def select(self, ids: list[int] | None) -> list[Robot]:
         """The robots named by ``ids`` (all if None), in id order."""

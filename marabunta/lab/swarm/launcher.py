@@ -62,7 +62,7 @@ from typing import Any, Literal
 
 from marabunta import config as config_mod
 from marabunta import defaults
-from marabunta.comms import keys
+from marabunta.comms import keys, labkey
 from marabunta.errors import SwarmError, UsageError
 
 log = logging.getLogger(__name__)
@@ -322,6 +322,8 @@ class Swarm:
         (self.out / "configs").mkdir(exist_ok=True)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         keys.generate_key(self.out / "swarm.key", overwrite=True)
+        # the lab's command key too, so that each config also serves (marabunta serve)
+        lab = labkey.generate_lab_key(self.out / "lab.key", overwrite=True)
         if spec.backend == "udp":
             rng = random.Random(os.getpid() ^ time.time_ns())
             spec.comms_settings.setdefault("port", rng.randrange(20000, 60000))
@@ -337,6 +339,7 @@ class Swarm:
         for rid in range(spec.robots):
             path = self.out / "configs" / f"robot-{rid}.yaml"
             cfg = robot_config(spec, rid)
+            cfg["swarm"]["lab_public_key"] = lab.public_text
             if self.radios is not None:
                 cfg["comms"]["settings"].setdefault("port", self.radios.path(rid))
             config_mod.dump(cfg, path)
