@@ -356,13 +356,41 @@ def test_a_wrong_clock_is_reported_once_per_sender_with_its_offset() -> None:
     assert seen[1][1]["offset_s"] == pytest.approx(90.0)
     assert seen[0][1]["message"].startswith("robot 4's clock is off by 3600 s (behind ours")
     assert dec.stats["clock_skew"] == 60
-    # robot 4's clock is fixed: heard at once, and said so; a new error is a new report
+    # robot 4's clock is fixed: heard at once, and said so; a new error within the warning
+    # interval is counted, not reported; one after it is reported, with the count held back
     fixed = StateSender(KEY, 4, epoch=behind.epoch, wall_ns=lambda: now[0])
     assert dec.decode(fixed.next(0.0, 0.0, 0.0)) is not None
     assert seen[-1][0] == "clock_ok" and seen[-1][1]["robot"] == 4
     now[0] += 2 * SEC  # past the probe interval
     rejected(behind.next(0.0, 0.0, 0.0), "clock_skew", dec)
+    assert [e for e, f in seen if f["robot"] == 4] == ["clock_skew", "clock_ok"]
+    assert dec.decode(fixed.next(0.0, 0.0, 0.0)) is not None  # no all-clear for a quiet skew
+    now[0] += 60 * SEC
+    rejected(behind.next(0.0, 0.0, 0.0), "clock_skew", dec)
     assert [e for e, f in seen if f["robot"] == 4] == ["clock_skew", "clock_ok", "clock_skew"]
+    assert seen[-1][1]["held_back"] == 1 and "(1 more like it" in seen[-1][1]["message"]
+
+
+def test_a_recorded_frame_replayed_once_a_second_is_reported_once_per_interval(caplog) -> None:
+    """Issue 21, item 11: one recorded frame of robot 4 replayed once a second for 30 s,
+    among robot 4's own live frames, no key needed: every replay is counted, one warning."""
+    import logging
+
+    now = [NOW]
+    dec, seen = reporting(wall_ns=lambda: now[0])
+    live = StateSender(KEY, 4, wall_ns=lambda: now[0])
+    recorded = live.next(0.0, 0.0, 0.0)  # what an eavesdropper keeps
+    assert dec.decode(recorded) is not None
+    with caplog.at_level(logging.INFO, logger="marabunta.comms.codec"):
+        for _ in range(30 * 10):  # 30 s: live frames at 10 Hz, the recording once a second
+            now[0] += SEC // 10
+            assert dec.decode(live.next(0.0, 0.0, 0.0)) is not None
+            if now[0] % SEC == NOW % SEC:
+                assert dec.decode(recorded) is None
+    assert dec.stats["clock_skew"] + dec.stats["replay"] == 30  # every replay counted
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1, [r.getMessage() for r in warnings]
+    assert [e for e, _f in seen] == ["clock_skew", "clock_ok"]
 
 
 def test_skewed_forgeries_report_nothing_and_cost_one_mac_per_sender_per_second() -> None:
