@@ -29,7 +29,7 @@ from pathlib import Path
 
 import yaml
 
-from marabunta.comms import keys
+from marabunta.comms import keys, labkey
 from marabunta.comms.codec import Command, CommandOp
 from marabunta.lab.fleet.command import broadcast
 from marabunta.logs.jsonl import read_records
@@ -44,13 +44,18 @@ def main() -> int:
     args = p.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-sync-"))
     key = keys.generate_key(tmp / "swarm.key")
+    lab = labkey.generate_lab_key(tmp / "lab.key")
     port = 20000 + os.getpid() % 30000
     settings = {"port": port, "group": "239.255.94.9"}
     procs = []
     for rid in range(args.robots):
         cfg = {
             "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
-            "swarm": {"size": args.robots, "key_file": "swarm.key"},
+            "swarm": {
+                "size": args.robots,
+                "key_file": "swarm.key",
+                "lab_public_key": lab.public_text,
+            },
             "leader": {"frequency": 0.05},
             "network": {"kind": "all"},
             "comms": {"backend": "udp", "settings": settings},
@@ -71,7 +76,7 @@ def main() -> int:
                 time.sleep(0.05)
         t_at = time.time() + 2.0
         broadcast([Command(CommandOp.START, "bench", int(t_at * 1e9), args.seconds)], key=key,
-                  backend="udp", settings=settings)  # fmt: skip
+                  signer=lab, backend="udp", settings=settings)  # fmt: skip
         for rid in range(args.robots):
             manifest = tmp / f"logs-{rid}" / "bench" / f"robot-{rid}.manifest.json"
             while not manifest.exists():

@@ -30,6 +30,17 @@ from marabunta.logs.jsonl import read_records
 from marabunta.logs.manifest import log_files, verify
 
 EXAMPLE = REPO / "marabunta" / "examples" / "follower.yaml"
+LAB = labkey.LabSigner.generate()
+
+
+def example_with_lab_key(tmp_path: Path) -> Path:
+    """The shipped example with its ``lab_public_key`` line filled in, as its comment says."""
+    text = EXAMPLE.read_text()
+    line = "  # lab_public_key: ...  #"
+    assert line in text
+    out = tmp_path / "follower.yaml"
+    out.write_text(text.replace(line, f"  lab_public_key: {LAB.public_text}  #", 1))
+    return out
 
 
 def make_configs(out: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -128,7 +139,8 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     root = stage_root()
     key = tmp_path / "swarm.key"
     keys.generate_key(key)
-    proc = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
+    example = example_with_lab_key(tmp_path)
+    proc = install(root, 3, example, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
     assert proc.returncode == 0, proc.stderr + proc.stdout
     assert "ok: robot 3 installed" in proc.stdout
     uid, gid = passwd_entry(root, "marabunta")
@@ -137,7 +149,7 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     st = staged_key.stat()
     assert (st.st_mode & 0o777, st.st_uid) == (0o600, uid)
     cfg = root / "etc/marabunta/3.yaml"
-    assert cfg.read_bytes() == EXAMPLE.read_bytes() and cfg.stat().st_mode & 0o777 == 0o644
+    assert cfg.read_bytes() == example.read_bytes() and cfg.stat().st_mode & 0o777 == 0o644
     assert "server 192.0.2.1 iburst" in (root / "etc/chrony/conf.d/marabunta.conf").read_text()
     assert (root / "etc/udev/rules.d/99-marabunta.rules").exists()
     assert (root / "etc/sysusers.d/marabunta.conf").exists()
@@ -150,7 +162,7 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     assert lab_only <= extras_only and not lab_only & installed, lab_only & installed
 
     # idempotent: a second run changes nothing
-    again = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
+    again = install(root, 3, example, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
     assert again.returncode == 0 and "nothing changed" in again.stdout, again.stdout
 
     # the unit's sandbox really is read-only outside its logs folder (a check of the harness)
@@ -169,13 +181,14 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
         broadcast(
             [Command(CommandOp.START, "first", int(t_at * 1e9))],
             key=keys.load_key(key),
+            signer=LAB,
             backend=comms["backend"],
             settings=comms["settings"],
         )
         log = logs / "first" / "robot-3.jsonl"
         _wait(lambda: len(_ticks(log)) >= 1, what="the first tick")
         assert notify.wait_for("WATCHDOG")
-        broadcast([Command(CommandOp.STOP, "first")], key=keys.load_key(key),
+        broadcast([Command(CommandOp.STOP, "first")], key=keys.load_key(key), signer=LAB,
                   backend=comms["backend"], settings=comms["settings"])  # fmt: skip
         _wait(lambda: (logs / "first" / "robot-3.manifest.json").exists(), what="the manifest")
         assert verify(logs / "first", 3).status == "ok"

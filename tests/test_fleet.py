@@ -15,7 +15,7 @@ import yaml
 from robot_install import REPO, kill_sandboxed, sandboxed_pid, unit_sandbox
 from sshd_robots import SilentHost, free_port
 
-from marabunta.comms import keys
+from marabunta.comms import keys, labkey
 from marabunta.errors import ConfigError
 from marabunta.lab.fleet import inventory
 from marabunta.logs.jsonl import read_records
@@ -73,6 +73,45 @@ def test_inventory_defaults_and_paths(tmp_path: Path) -> None:
     assert inv.robots[1].logs_dir == "/var/log/marabunta/1"  # the unit's LogsDirectory
 
 
+def _lab_inventory(tmp_path: Path, public: str | None) -> Path:
+    """An inventory of one robot whose config names ``public`` as the lab's key."""
+    (tmp_path / "configs").mkdir(parents=True)
+    keys.generate_key(tmp_path / "swarm.key")
+    data = yaml.safe_load(EXAMPLE.read_text())
+    data["robot"] = {"id": 1, "role": "follower"}
+    if public is not None:
+        data["swarm"]["lab_public_key"] = public
+    (tmp_path / "configs" / "robot-1.yaml").write_text(yaml.safe_dump(data))
+    return write_inventory(tmp_path / "fleet.yaml", {"robots": {1: "192.0.2.7"}})
+
+
+def test_deploy_refuses_a_robot_config_without_the_inventorys_lab_key(tmp_path: Path) -> None:
+    lab = labkey.generate_lab_key(tmp_path / "lab.key")
+    other = labkey.LabSigner.generate().public_text
+    for public in (None, other):
+        inv = _lab_inventory(tmp_path / str(public is None), public)
+        (inv.parent / "lab.key").write_bytes(lab.pem())
+        (inv.parent / "lab.key").chmod(0o600)
+        proc = fleet("deploy", "--inventory", str(inv), "--wheel", str(inv))
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        cfg = inv.parent / "configs" / "robot-1.yaml"
+        assert f"{cfg}: swarm.lab_public_key: must be the public half of" in proc.stderr
+        assert lab.public_text in proc.stderr
+
+
+def test_start_without_a_usable_lab_key_is_exit_2_naming_it(tmp_path: Path) -> None:
+    inv = _lab_inventory(tmp_path, labkey.LabSigner.generate().public_text)
+    proc = fleet("start", "--inventory", str(inv), "--in", "2")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert f"{inv}: swarm.lab_key: {tmp_path / 'lab.key'}: lab key not found" in proc.stderr
+    labkey.generate_lab_key(tmp_path / "lab.key")
+    (tmp_path / "lab.key").chmod(0o640)
+    proc = fleet("stop", "--inventory", str(inv))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "swarm.lab_key" in proc.stderr and "accessible by group or others" in proc.stderr
+    assert "a lab key must be private" in proc.stderr
+
+
 def fleet(*args: str, timeout: float = 1200) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.run(
@@ -113,6 +152,7 @@ def test_deploy_start_stop_collect_over_real_ssh(
     ids = [0, 1, 2]
     key = tmp_path / "swarm.key"
     keys.generate_key(key)
+    lab_key = labkey.generate_lab_key(tmp_path / "lab.key")  # the inventory's default lab_key
     port = 20000 + (os.getpid() * 17) % 30000
     comms = {"mode": "multicast", "interface": "127.0.0.1", "port": port, "group": "239.255.93.5"}
     (tmp_path / "configs").mkdir()
@@ -121,6 +161,7 @@ def test_deploy_start_stop_collect_over_real_ssh(
         data = yaml.safe_load(EXAMPLE.read_text())  # the shipped example, made a 3-robot swarm
         data["robot"] = {"id": rid, "role": "leader" if rid == 0 else "follower"}
         data["swarm"]["size"] = 3
+        data["swarm"]["lab_public_key"] = lab_key.public_text  # as make_configs --lab-key does
         data["comms"]["settings"] = comms
         (tmp_path / "configs" / f"robot-{rid}.yaml").write_text(yaml.safe_dump(data))
         r = lab.start_robot(rid, stage_root())

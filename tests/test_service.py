@@ -141,6 +141,26 @@ def test_our_own_frames_after_a_run_are_not_a_duplicate_id(write_config, tmp_pat
     listener.close()
 
 
+def test_a_start_signed_by_another_lab_key_is_dropped_and_status_says_so(
+    write_config, tmp_path: Path
+) -> None:
+    """What `fleet start` reads when nothing started: the drop, in status.json at once."""
+    svc, key, clock = make_service(write_config, tmp_path)
+    other = CommandSender(key, 65534, LabSigner.generate(), wall_ns=lambda: int(clock.wall() * 1e9))
+    svc.on_command(other.frame(start()))
+    assert svc.pending is None and svc.commands.stats["signature"] == 1
+    assert json.loads(svc.status_path.read_text())["commands"]["signature"] == 1
+    before = svc.status_path.stat().st_mtime_ns
+    for _ in range(50):  # a flood within the same second: counted, status not rewritten
+        svc.on_command(other.frame(start()))
+    assert svc.commands.stats["signature"] == 51
+    assert svc.status_path.stat().st_mtime_ns == before
+    clock.advance(1.0)
+    svc.on_command(other.frame(start()))
+    assert json.loads(svc.status_path.read_text())["commands"]["signature"] == 52
+    _close(svc)
+
+
 def _close(svc: RobotService) -> None:
     svc.body.close()
     svc.bus.close()

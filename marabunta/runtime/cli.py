@@ -240,6 +240,8 @@ def cmd_check(args: argparse.Namespace) -> int:
                     "comms": cfg.comms.backend,
                     "body": cfg.body.backend,
                     "key_file": str(cfg.key_path),
+                    # what `serve` needs besides: the lab's public key (None: serve refuses)
+                    "lab_public_key": cfg.swarm.lab_public_key,
                     "log_dir": str(cfg.log_dir),
                     "devices": sorted(_device_paths(cfg)),
                 },
@@ -255,6 +257,11 @@ def cmd_check(args: argparse.Namespace) -> int:
         f"neighbours {sorted(cfg.neighbours)}, comms {cfg.comms.backend}, body {cfg.body.backend}, "
         f"logs in {cfg.log_dir} (key read, bus bound, body opened, log folder written)"
     )
+    if cfg.swarm.lab_public_key is None:
+        print(
+            f"{args.config}: note: no swarm.lab_public_key: 'marabunta serve' (the service) "
+            "refuses to start without the lab's public key; 'run' does not need it"
+        )
     return 0
 
 

@@ -105,6 +105,7 @@ class RobotService:
             0,
         ) | {"other_robot": 0, "no_run": 0, "ended": 0}
         self._refused: tuple[int, str, int] | None = None  # the last refused START, warned once
+        self._status_at = -math.inf  # wall clock of the last status.json
         self.pending: Command | None = None
         self.pending_cfg: RobotConfig | None = None
         self._scheduled_at: float | None = None  # wall clock of the pending START's acceptance
@@ -164,6 +165,10 @@ class RobotService:
         now = self.clock.wall() if stamp is None else stamp
         cmd = self.commands.decode(data, now=now)
         if cmd is None:
+            # status.json shows the drop counts (why `fleet start` found nothing started),
+            # refreshed at most once a second whatever a flood sends
+            if not 0 <= self.clock.wall() - self._status_at < 1.0:
+                self._write_status()
             return
         if not cmd.for_robot(self.cfg.robot.id):
             self.stats["other_robot"] += 1
@@ -351,6 +356,7 @@ class RobotService:
     def _write_status(self) -> None:
         """``status.json`` in the log folder, replaced atomically."""
         path = self.status_path
+        self._status_at = self.clock.wall()
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
