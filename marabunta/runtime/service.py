@@ -1,8 +1,8 @@
 """The robot as a service (``marabunta serve``): idle with comms and body up, runs on command.
 
 The service opens the key, the bus and the body once, tells systemd ``READY=1``
-and waits.  A START command signed by the lab (``swarm.lab_public_key``) ("start run R at wall
-time T with these parameters", :mod:`marabunta.comms.codec`) schedules run R; at
+and waits.  A START command signed by the lab's key ("start run R at wall time T
+with these parameters", :mod:`marabunta.comms.codec`) schedules run R; at
 T the fixed-rate loop of :class:`~marabunta.runtime.robot.RobotRuntime` runs it,
 on the same bus and body, until its duration or a STOP command; then the robot
 writes the run's manifest and waits again.  Every robot that heard the command
@@ -165,9 +165,7 @@ class RobotService:
         now = self.clock.wall() if stamp is None else stamp
         cmd = self.commands.decode(data, now=now)
         if cmd is None:
-            # status.json shows the drop counts (why `fleet start` found nothing started),
-            # refreshed at most once a second whatever a flood sends
-            if not 0 <= self.clock.wall() - self._status_at < 1.0:
+            if not 0 <= self.clock.wall() - self._status_at < 1.0:  # drop counts, ≤ 1 Hz
                 self._write_status()
             return
         if not cmd.for_robot(self.cfg.robot.id):
@@ -196,7 +194,7 @@ class RobotService:
         now, t_at = self.clock.wall(), cmd.t_at_ns * 1e-9
         ended = self.ledger.ended(cmd.run_id)
         if ended is not None:
-            self._refuse("ended", cmd, f"run {cmd.run_id} was {ended} here")
+            self._refuse("ended", cmd, f"it was {ended} here (start it under a new run id)")
             return
         if cmd.duration > 0 and now >= t_at + cmd.duration:
             self._refuse("late", cmd, f"the run ended {now - t_at - cmd.duration:.1f} s ago")
@@ -231,9 +229,7 @@ class RobotService:
         log.warning("robot %d: start of run %s refused (%s): %s", rid, cmd.run_id, reason, why)
 
     def _on_stop(self, cmd: Command) -> None:
-        # a STOP of a named run ends it here for good, even one this robot never heard start:
-        # a START of it that was missed, then replayed, is refused
-        self.ledger.end_run(cmd.run_id, "stopped")
+        self.ledger.end_run(cmd.run_id, "stopped")  # for good, even a run never heard to start
         if self.pending is not None and cmd.run_id in ("", self.pending.run_id):
             log.info("robot %d: scheduled run %s cancelled", self.cfg.robot.id, self.pending.run_id)
             self.ledger.end_run(self.pending.run_id, "cancelled")
