@@ -277,3 +277,41 @@ def test_broadcast_makes_deferred_commands_once_the_bus_is_open() -> None:
     assert [c.run_id for c in got if c is not None] == ["late"] * 3
     assert len({c.identity for c in got if c is not None}) == 1  # repeats: one command
     listener.close()
+
+
+def test_keygen_lab_writes_a_private_key_and_its_public_line(tmp_path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    from marabunta.comms import labkey
+    from marabunta.errors import UserError
+
+    run = [sys.executable, "-m", "marabunta", "keygen", "--lab", str(tmp_path / "lab.key")]
+    proc = subprocess.run(run, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    private, public = tmp_path / "lab.key", tmp_path / "lab.pub"
+    assert private.stat().st_mode & 0o777 == 0o600
+    assert private.read_text().startswith("-----BEGIN PRIVATE KEY-----")
+    line = public.read_text().strip()
+    assert f"lab_public_key: {line}" in proc.stdout
+    signer = labkey.load_lab_key(private)
+    assert labkey.parse_public_key(line) == signer.public_key
+    assert labkey.load_public_key(public) == labkey.load_public_key(private) == signer.public_key
+    again = subprocess.run(run, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "refusing to overwrite" in again.stderr
+    assert "Traceback" not in again.stderr and labkey.load_lab_key(private).pem() == signer.pem()
+    os.chmod(private, 0o644)
+    with pytest.raises(UserError, match="a lab key must be private: run chmod 600"):
+        labkey.load_lab_key(private)
+    for bad in (b"", b"-----BEGIN PRIVATE KEY-----\nAAAA\n-----END PRIVATE KEY-----\n", bytes(300)):
+        private.write_bytes(bad)
+        os.chmod(private, 0o600)
+        with pytest.raises(UserError, match=f"^{private}: not"):
+            labkey.load_lab_key(private)
+    os.mkfifo(tmp_path / "fifo")
+    with pytest.raises(UserError, match="FIFO"):
+        labkey.load_lab_key(tmp_path / "fifo")
+    for text, why in (("not base64!", "not base64"), ("c2hvcnQ=", "must be 32 bytes")):
+        with pytest.raises(ValueError, match=why):
+            labkey.parse_public_key(text)
