@@ -311,3 +311,33 @@ def test_two_robots_with_one_id_are_detected_and_reported(
     assert {r["epoch"] for r in listener.rx(2)} == {twin_a.epoch, twin_b.epoch}
     assert "two robots are sending frames with id 2" in caplog.text
     assert "another robot is sending frames with our id 2" in caplog.text
+
+
+def test_a_recording_replayed_among_live_frames_is_one_warning_not_one_a_second(
+    net: Net, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 21, item 11, over real UDP: one recorded frame of a live robot replayed every
+    0.25 s for 6 s (no key needed): every replay counted, one warning, one event."""
+    caplog.set_level(logging.WARNING, logger="marabunta.comms.codec")
+    tap = net.tap()
+    listener = net.robot(1, "listener")
+    net.robot(2, "live")
+    wait_for("robot 2 heard", lambda: len(listener.rx(2)) >= 3)
+    recorded = None
+    while recorded is None:
+        frame = tap.recv(timeout=0.5)
+        if frame is not None and sender_of(frame) == 2:
+            recorded = frame
+    stats = listener.rt.decoder.stats
+    before = stats["replay"] + stats["clock_skew"]
+    for _ in range(24):  # 6 s: past the window after 1 s, and six probe intervals
+        time.sleep(0.25)
+        tap.send(recorded)
+    wait_for("the replays handled", lambda: stats["replay"] + stats["clock_skew"] - before >= 24)
+    net.close()
+    assert stats["replay"] + stats["clock_skew"] - before == 24
+    assert stats["clock_skew"] >= 18  # all but the first second's are outside the window
+    assert [e["robot"] for e in listener.events("clock_skew")] == [2]
+    warned = [r for r in caplog.records if "robot 2's clock is off" in r.getMessage()]
+    assert len(warned) == 1, [r.getMessage() for r in warned]
+    assert len(listener.rx(2)) > 50  # the live robot was heard all along
