@@ -151,13 +151,14 @@ def test_a_start_signed_by_another_lab_key_is_dropped_and_status_says_so(
     assert svc.pending is None and svc.commands.stats["signature"] == 1
     assert json.loads(svc.status_path.read_text())["commands"]["signature"] == 1
     before = svc.status_path.stat().st_mtime_ns
-    for _ in range(50):  # a flood within the same second: counted, status not rewritten
+    for _ in range(50):  # a flood within 0.15 s: counted, status not rewritten
         svc.on_command(other.frame(start()))
     assert svc.commands.stats["signature"] == 51
     assert svc.status_path.stat().st_mtime_ns == before
-    clock.advance(1.0)
-    svc.on_command(other.frame(start()))
-    assert json.loads(svc.status_path.read_text())["commands"]["signature"] == 52
+    for n in range(4):  # the lab's other repeats, 0.2 s apart: each one shows
+        clock.advance(0.2)
+        svc.on_command(other.frame(start()))
+        assert json.loads(svc.status_path.read_text())["commands"]["signature"] == 52 + n
     _close(svc)
 
 

@@ -69,6 +69,9 @@ to 0.4 s (a process starved to an eighth of a core, on cold caches)."""
 MAX_LEAD = 86400.0
 """A START more than this many seconds ahead is refused (a typo in the lab, not a plan)."""
 STATUS_FILE = "status.json"
+STATUS_DROP_INTERVAL = 0.15
+"""Least time (s) between two rewrites of status.json for dropped commands: the lab's five
+repeats, 0.2 s apart, each show in it (what `fleet start` reads), a flood does not."""
 
 
 class RobotService:
@@ -165,7 +168,7 @@ class RobotService:
         now = self.clock.wall() if stamp is None else stamp
         cmd = self.commands.decode(data, now=now)
         if cmd is None:
-            if not 0 <= self.clock.wall() - self._status_at < 1.0:  # drop counts, ≤ 1 Hz
+            if not 0 <= self.clock.wall() - self._status_at < STATUS_DROP_INTERVAL:
                 self._write_status()
             return
         if not cmd.for_robot(self.cfg.robot.id):
