@@ -31,7 +31,8 @@ import numpy as np
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.geometry import wrap
 from marabunta.localisation.kalman import DiffDriveEKF, jacobian_matrix
-from marabunta.localisation.localiser import KalmanOptions, Localiser, transition
+from marabunta.localisation.localiser import KalmanOptions, Localiser
+from marabunta.localisation.model import transition
 
 
 def per_call_us(fn: Callable[[int], object], n: int, repeat: int = 5) -> float:

@@ -19,8 +19,8 @@ from scipy.stats import chi2
 
 from marabunta import schema
 from marabunta.geometry import Pose, wrap
-from marabunta.localisation.kalman import DiffDriveEKF, GyroBias, KalmanOptions, Localiser
-from marabunta.localisation.localiser import make_engine
+from marabunta.localisation.kalman import DiffDriveEKF, GyroBias, KalmanOptions
+from marabunta.localisation.localiser import Localiser, make_engine
 
 L = 0.1
 DT = 0.05

@@ -56,7 +56,8 @@ def test_import_linter_contracts_hold() -> None:
         [exe, "--no-cache"], cwd=root, capture_output=True, text=True, timeout=300, env=env
     )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    assert "Contracts: 2 kept, 0 broken" in proc.stdout
+    declared = (root / "pyproject.toml").read_text().count("[[tool.importlinter.contracts]]")
+    assert f"Contracts: {declared} kept, 0 broken" in proc.stdout
 
 
 @pytest.mark.parametrize("module", robot_modules())

@@ -1,7 +1,9 @@
 """Localisation: the Kalman pose estimate of a real robot (robot side).
 
-- :mod:`~marabunta.localisation.localiser`: the options, the motion model both engines
-  share, the start-up gyro bias, and ``Localiser``, which imports the engine it is given.
+- :mod:`~marabunta.localisation.model`: what both engines share: the options, the
+  motion model, the command schedule and the start-up gyro bias.
+- :mod:`~marabunta.localisation.localiser`: ``Localiser``, the façade, and the factory
+  that imports the engine its options name.
 - :mod:`~marabunta.localisation.kalman`: the ``filterpy`` engine, the reference.  It is
   the only module that imports filterpy (and so scipy).
 - :mod:`~marabunta.localisation.structured`: the ``structured`` engine, the default: the

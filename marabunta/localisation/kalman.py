@@ -58,12 +58,11 @@ from filterpy.kalman import ExtendedKalmanFilter
 from filterpy.kalman import update as kalman_update
 
 from marabunta.geometry import Pose, wrap
-from marabunta.localisation.localiser import (
+from marabunta.localisation.model import (
     EngineBase,
     GyroBias,
     Jacobian,
     KalmanOptions,
-    Localiser,
     State,
     check_sample,
 )
@@ -189,4 +188,4 @@ def jacobian_matrix(jac: Jacobian) -> np.ndarray:
     )
 
 
-__all__ = ["DiffDriveEKF", "GyroBias", "KalmanOptions", "Localiser", "jacobian_matrix"]
+__all__ = ["DiffDriveEKF", "GyroBias", "KalmanOptions", "jacobian_matrix"]

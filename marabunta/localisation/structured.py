@@ -4,7 +4,7 @@ The same filter as :class:`~marabunta.localisation.kalman.DiffDriveEKF` (the equ
 are in that module's docstring): the same f, F, Q = diag(q)·dt, H and R.  Three
 properties of the model make it cheap to write out:
 
-- F has nine free entries (:data:`~marabunta.localisation.localiser.Jacobian`);
+- F has nine free entries (:data:`~marabunta.localisation.model.Jacobian`);
   x, y and θ keep identity diagonals, and the wheel speeds depend only on themselves.
   So P⁻ = F P Fᵀ + Q takes about 90 multiply-adds instead of 250.
 - H reads only v_R and v_L, and R is diagonal.  So the joint update equals three scalar
@@ -25,7 +25,7 @@ import logging
 import math
 
 from marabunta.geometry import Pose, wrap
-from marabunta.localisation.localiser import EngineBase, State, check_sample
+from marabunta.localisation.model import EngineBase, State, check_sample
 
 log = logging.getLogger(__name__)
 
