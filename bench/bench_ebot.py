@@ -43,7 +43,7 @@ from marabunta.logs.jsonl import read_records
 from marabunta.logs.segments import find_logs
 from marabunta.runtime.clock import Clock
 
-EMULATOR = [sys.executable, "-m", "marabunta.lab.swarm.ebot_firmware"]
+EMULATOR = [sys.executable, "-m", "marabunta.emulators.ebot"]
 
 
 def start_emulator(link: Path) -> subprocess.Popen[bytes]:

@@ -41,7 +41,7 @@ from marabunta.comms.xbee import (
     XBeeOptions,
     air_time,
 )
-from marabunta.lab.swarm.xbee_radio import ModuleConfig, XBeeEmulator
+from marabunta.emulators.xbee import ModuleConfig, XBeeEmulator
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.robot import RobotRuntime
 

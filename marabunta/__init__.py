@@ -14,10 +14,12 @@ actuators and logs); it never imports the lab side:
 - ``logs``          the JSON-Lines log format, written here and read by the lab
 - ``config``        a robot's config (with ``schema``, ``yamlsafe``, ``defaults``)
 
-The lab side, ``lab``: ``swarm`` (the mock-swarm launcher and the emulated eBot
-firmware and XBee modules), ``fleet`` (deploy, start, collect over ssh),
-``analysis`` (response from logs, validity, clock offsets, plots) and ``theory``
-(the collective frequency response and the paper's figures).
+The hardware doubles, ``emulators``: the eBot firmware and XBee modules on
+pseudo-terminals, which the robot side starts as processes and never imports.
+
+The lab side, ``lab``: ``swarm`` (the mock-swarm launcher), ``fleet`` (deploy, start,
+collect over ssh), ``analysis`` (response from logs, validity, clock offsets, plots)
+and ``theory`` (the collective frequency response and the paper's figures).
 """
 
 from __future__ import annotations

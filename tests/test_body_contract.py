@@ -67,7 +67,7 @@ class SteppedClock(Clock):
 @contextlib.contextmanager
 def ebot_body() -> Iterator[tuple[Body, Callable[[float], None]]]:
     """The real driver, localiser and PID against the emulated firmware on a pty."""
-    from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+    from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 
     clock = SteppedClock(speedup=10.0)
     with tempfile.TemporaryDirectory() as tmp, FirmwareHost(clock=clock) as host:

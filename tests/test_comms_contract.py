@@ -55,7 +55,7 @@ def xbee_pair() -> Iterator[tuple[Bus, Bus]]:
     Room for a burst: the contract sends 50 frames at once, more than a real module's
     buffers (and the bus's default queue) hold; the radio's limits are tested elsewhere.
     """
-    from marabunta.lab.swarm.xbee_radio import ModuleConfig, XBeeEmulator
+    from marabunta.emulators.xbee import ModuleConfig, XBeeEmulator
 
     with (
         XBeeEmulator(2, ModuleConfig(tx_buffer=8192, serial_buffer=8192)) as emu,

@@ -41,8 +41,8 @@ from marabunta.comms.xbee import (
     link_load,
     slot_wait,
 )
+from marabunta.emulators.xbee import ModuleConfig, encode_frame
 from marabunta.errors import CommsError, ConfigError, DeviceMismatch, DeviceUnavailable
-from marabunta.lab.swarm.xbee_radio import ModuleConfig, encode_frame
 from marabunta.logs.jsonl import read_records
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.robot import RobotRuntime

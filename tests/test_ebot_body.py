@@ -15,9 +15,9 @@ from conftest import base_config, run_cli, run_python
 from marabunta import config, schema
 from marabunta.body import open_body
 from marabunta.body.ebot import EbotBody, EbotOptions
+from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 from marabunta.errors import BodyError, ConfigError
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.logs.jsonl import read_records
 from marabunta.runtime.clock import Clock
 

@@ -19,8 +19,8 @@ import serial
 
 from marabunta.body.ebot import protocol
 from marabunta.body.ebot.driver import DriverConfig, EbotDriver, HandshakeError
+from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 from marabunta.errors import DeviceUnavailable
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -16,7 +16,7 @@ import pytest
 import serial
 from scipy.integrate import solve_ivp
 
-from marabunta.lab.swarm.ebot_firmware import EmulatedEbot, FirmwareOptions, ray_to_walls
+from marabunta.emulators.ebot import EmulatedEbot, FirmwareOptions, ray_to_walls
 from marabunta.runtime.clock import Clock, ManualClock
 
 QUIET = {
@@ -209,7 +209,7 @@ def _handshake(port: str) -> serial.Serial:
 @pytest.mark.slow
 def test_process_mode_serves_several_ptys_and_drops_links_on_signal(tmp_path: Path) -> None:
     links = [tmp_path / "ebot-a", tmp_path / "ebot-b"]
-    cmd = [sys.executable, "-m", "marabunta.lab.swarm.ebot_firmware", "--speedup", "2"]
+    cmd = [sys.executable, "-m", "marabunta.emulators.ebot", "--speedup", "2"]
     cmd += ["--fault-duration", "1.0", "--robot-id", "7"]
     for link in links:
         cmd += ["--pty-link", str(link)]

@@ -334,7 +334,7 @@ def test_prediction_with_the_command_delay_matches_the_emulator_physics() -> Non
     # commands sent at each sample reach the motors 0.03 s later; first-order wheels
     # (τ_w = 0.05 s).  Predicting one sample ahead from the true state with the delay
     # modelled lands on the true next state; without it, the prior heading is off.
-    from marabunta.lab.swarm.ebot_firmware import DiffDrive, FirmwareOptions
+    from marabunta.emulators.ebot import DiffDrive, FirmwareOptions
 
     fw = FirmwareOptions(x=0.0, y=0.0, heading=0.0)
     rng = np.random.default_rng(2)
@@ -365,7 +365,7 @@ def test_a_command_sent_late_is_predicted_from_its_send_time() -> None:
     # The emulator's physics applies each command at its send time + 0.03 s, in send
     # order.  Given each command's lag, the prediction from the true state is exact;
     # assuming every command went out at the interval's start, it is not.
-    from marabunta.lab.swarm.ebot_firmware import DiffDrive, FirmwareOptions
+    from marabunta.emulators.ebot import DiffDrive, FirmwareOptions
 
     fw = FirmwareOptions(x=0.0, y=0.0, heading=0.0)
 

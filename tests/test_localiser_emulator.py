@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from marabunta.body import open_body
+from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.runtime.clock import Clock
 
 pytestmark = pytest.mark.slow

@@ -13,7 +13,7 @@ from conftest import base_config, run_cli
 from heading_model import discrete_crossover
 
 from marabunta import config
-from marabunta.lab.swarm.ebot_firmware import FirmwareOptions
+from marabunta.emulators.ebot import FirmwareOptions
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "marabunta" / "examples" / "ebot-emulated.yaml"
 

@@ -29,8 +29,8 @@ from heading_model import continuous_crossover, discrete_crossover
 from marabunta.body import open_body
 from marabunta.control.autotune import RelayResult, RelaySettings, loop_phase, relay_experiment
 from marabunta.control.pid import Gains, HeadingPID
+from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.tune import BodyPlant, step_response
 

@@ -88,3 +88,14 @@ def test_marabunta_run_with_k_auto_loads_no_lab_library(write_config, tmp_path: 
     for lib in ("scipy", *LAB_LIBRARIES):
         assert lib not in mods
     assert not {m for m in mods if m.startswith("marabunta.lab")}
+
+
+def test_the_ebot_body_starts_the_emulator_by_a_module_that_exists() -> None:
+    """The robot side names the eBot emulator in a string (it starts it as a process):
+    import-linter cannot follow a string, so the name is checked here."""
+    import importlib.util
+
+    from marabunta.body.ebot.body import EMULATOR_MODULE
+
+    assert EMULATOR_MODULE.startswith("marabunta.emulators."), EMULATOR_MODULE
+    assert importlib.util.find_spec(EMULATOR_MODULE) is not None, EMULATOR_MODULE

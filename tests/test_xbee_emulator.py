@@ -18,7 +18,7 @@ from digi.xbee.models.status import TransmitStatus
 from digi.xbee.serial import FlowControl
 from xbee_support import Lab, wait_for
 
-from marabunta.lab.swarm.xbee_radio import (
+from marabunta.emulators.xbee import (
     ChannelConfig,
     FrameParser,
     ModuleConfig,

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from marabunta.comms.xbee import XBeeBus, XBeeOptions
-from marabunta.lab.swarm.xbee_radio import ChannelConfig, ModuleConfig, XBeeEmulator
+from marabunta.emulators.xbee import ChannelConfig, ModuleConfig, XBeeEmulator
 
 
 class Lab:

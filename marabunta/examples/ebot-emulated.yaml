@@ -1,5 +1,5 @@
 # A robot on the `ebot` body backed by the emulated eBot firmware: the real eBot driver,
-# Kalman localiser and heading PID drive marabunta.lab.swarm.ebot_firmware, which the
+# Kalman localiser and heading PID drive marabunta.emulators.ebot, which the
 # body starts as a subprocess on a fresh pty (emulate: true); only the physics is simulated.
 #   marabunta keygen swarm.key
 #   marabunta tune --config ebot-emulated.yaml   # relay tuning; writes ebot-gains.yaml

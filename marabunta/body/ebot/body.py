@@ -53,7 +53,7 @@ from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
 
-EMULATOR_MODULE = "marabunta.lab.swarm.ebot_firmware"  # started as a process, never imported
+EMULATOR_MODULE = "marabunta.emulators.ebot"  # started as a process, never imported
 # s between samples beyond which the localiser re-synchronises its time (the robot
 # rebooted, or a long outage): shorter gaps (samples a busy link or host dropped) are
 # predicted through with the wheel command in force

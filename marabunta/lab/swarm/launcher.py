@@ -345,7 +345,7 @@ class Swarm:
 
     def _start_radios(self) -> None:
         """Host one emulated XBee module per robot, on the swarm's clock."""
-        from marabunta.lab.swarm.xbee_radio import ChannelConfig, ModuleConfig, XBeeEmulator
+        from marabunta.emulators.xbee import ChannelConfig, ModuleConfig, XBeeEmulator
 
         spec = self.spec
         unknown = set(spec.radio) - _MODULE_KEYS - _CHANNEL_KEYS
@@ -447,7 +447,7 @@ class Swarm:
 
     def _start_firmware(self) -> None:
         """One emulated eBot per robot on its own pty, served from a thread of this process."""
-        from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
+        from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
         from marabunta.runtime.clock import Clock
 
         spec = self.spec

@@ -1,4 +1,5 @@
-"""An emulator of XBee radio modules, each on its own pseudo-terminal (lab side only).
+"""An emulator of XBee radio modules, each on its own pseudo-terminal (a hardware double:
+robot-side code never imports it).
 
 Why: the ``xbee`` comms backend must be proven with Digi's real ``digi-xbee``
 code, unmodified, without radios.  Each virtual module is a pty pair: the robot

@@ -1,8 +1,9 @@
 """An emulated eBot: its firmware's serial protocol on a pseudo-terminal, over simulated physics.
 
-Lab side only: robot code never imports this module; a robot whose config says
+A hardware double (:mod:`marabunta.emulators`): robot-side code never imports this
+module (an import-linter contract); a robot whose config says
 ``body.settings.emulate: true`` starts it as a subprocess
-(``python -m marabunta.lab.swarm.ebot_firmware --pty-link PATH``) and opens PATH.
+(``python -m marabunta.emulators.ebot --pty-link PATH``) and opens PATH.
 One :class:`FirmwareHost` serves any number of emulated robots from one selector
 loop (one thread), each on its own pty, so the mock swarm hosts all of its eBots
 in the launcher.
@@ -752,7 +753,7 @@ def _option_args(ap: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m marabunta.lab.swarm.ebot_firmware",
+        prog="python -m marabunta.emulators.ebot",
         description="Emulated eBot firmware on pseudo-terminals (one per --pty-link). "
         "SIGUSR1 hangs the links up for --fault-duration s, SIGUSR2 mutes them.",
     )
