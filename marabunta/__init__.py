@@ -10,6 +10,7 @@ actuators and logs); it never imports the lab side:
 - ``localisation``  the eBot's Kalman pose estimate
 - ``control``       the heading PID and its relay (Ziegler–Nichols) tuning
 - ``behaviour``     heading consensus, the rotating leader, interaction networks, ``k: auto``
+- ``model``         the theory's numpy core that ``k: auto`` needs (ring response, phase locking)
 - ``runtime``       clocks, the scheduler, the robot loop, the service, the CLI commands
 - ``logs``          the JSON-Lines log format, written here and read by the lab
 - ``config``        a robot's config (with ``schema``, ``yamlsafe``, ``defaults``)

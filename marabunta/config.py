@@ -331,7 +331,7 @@ def _auto_k(cfg: RobotConfig) -> int:
             "robots",
         )
     from marabunta.behaviour.autok import choose_ring_k
-    from marabunta.behaviour.phase_lock import information_age
+    from marabunta.model.phase_lock import information_age
 
     choice = choose_ring_k(
         n_followers=len(cfg.ids) - 1,

@@ -21,10 +21,11 @@ import yaml
 from conftest import base_config
 
 from marabunta import config
-from marabunta.behaviour import autok, phase_lock
-from marabunta.behaviour.ring_response import ring_adjacency
+from marabunta.behaviour import autok
 from marabunta.errors import ConfigError
 from marabunta.lab.theory import response
+from marabunta.model import phase_lock
+from marabunta.model.ring_response import ring_adjacency
 from marabunta.schema import Invalid
 
 scipy_integrate = pytest.importorskip("scipy.integrate")

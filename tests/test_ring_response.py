@@ -12,9 +12,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from marabunta.behaviour import ring_response as rr
 from marabunta.errors import AnalysisError
 from marabunta.lab.theory import response
+from marabunta.model import ring_response as rr
 
 RTOL = 1e-9
 

@@ -18,7 +18,16 @@ import pytest
 
 import marabunta
 
-ROBOT_PACKAGES = ("behaviour", "body", "comms", "control", "localisation", "logs", "runtime")
+ROBOT_PACKAGES = (
+    "behaviour",
+    "body",
+    "comms",
+    "control",
+    "localisation",
+    "logs",
+    "model",
+    "runtime",
+)
 ROBOT_MODULES = ("config", "errors", "geometry", "plugins", "schema", "cli_base")
 LAB_LIBRARIES = ("matplotlib", "networkx")
 # filterpy imports scipy: only the modules of a real robot's body may load it

@@ -26,12 +26,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from marabunta.behaviour import phase_lock
-from marabunta.behaviour.autok import model_frequency
-from marabunta.behaviour.phase_lock import information_age
 from marabunta.errors import AnalysisError, LogFormatError
 from marabunta.lab.analysis.experiment import Response, load_run, response, run_start
 from marabunta.logs.segments import find_logs
+from marabunta.model import phase_lock
+from marabunta.model.phase_lock import information_age
+from marabunta.model.predict import model_frequency
 
 log = logging.getLogger(__name__)
 

@@ -43,8 +43,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from marabunta.behaviour import ring_response
 from marabunta.errors import AnalysisError
+from marabunta.model import ring_response
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ def ring_eigenvalues(n_followers: int, k: int) -> tuple[FloatArray, FloatArray]:
         μ_m = (2/k) Σ_{d=1}^{k/2} cos(dθ) − 1 = −(4/k) Σ_{d=1}^{k/2} sin²(dθ/2)
 
     in closed form, O(M) time and memory: the robot side's
-    :func:`marabunta.behaviour.ring_response.ring_eigenvalues`, the one implementation.
+    :func:`marabunta.model.ring_response.ring_eigenvalues`, the one implementation.
     """
     return ring_response.ring_eigenvalues(n_followers, k)
 

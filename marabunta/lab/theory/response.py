@@ -32,7 +32,7 @@ ring (:func:`h2_ring`, :func:`h2_ring_sweep`)
     The ring is circulant: ``p_m = 1/M``, μ_m in closed form for every k, folded by
     ``μ_m = μ_{M−m}``; O(N) per (k, ω) in real arithmetic and O(N) memory per k,
     blocked over k.  The ring closed form and the spectral kernel live on the robot
-    side, :mod:`marabunta.behaviour.ring_response` (``k: auto`` needs them without
+    side, :mod:`marabunta.model.ring_response` (``k: auto`` needs them without
     scipy); this module uses them, so there is one implementation.
 """
 
@@ -49,11 +49,11 @@ import scipy.linalg
 import scipy.linalg.lapack
 from numpy.typing import ArrayLike, NDArray
 
-from marabunta.behaviour import phase_lock, ring_response
-from marabunta.behaviour.ring_response import RowSweep, h2_spectral
-from marabunta.behaviour.ring_response import spectral_features as _features
 from marabunta.errors import AnalysisError
 from marabunta.lab.theory import graphs
+from marabunta.model import phase_lock, ring_response
+from marabunta.model.ring_response import RowSweep, h2_spectral
+from marabunta.model.ring_response import spectral_features as _features
 
 log = logging.getLogger(__name__)
 
@@ -357,7 +357,7 @@ def h2_ring_sweep(
 ) -> FloatArray:
     """H² of the ring for every k in ``ks`` and ω in ``omega``: shape (len(ks), len(ω)).
 
-    :func:`marabunta.behaviour.ring_response.h2_ring_sweep`: the eigenvalues in closed
+    :func:`marabunta.model.ring_response.h2_ring_sweep`: the eigenvalues in closed
     form a block of degrees at a time (bounded memory); for each k, q = 1/(ω² + μ²)
     is formed chunk by chunk of ω in a reused buffer (in cache) and contracted at once
     by a small GEMM.

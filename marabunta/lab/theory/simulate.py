@@ -43,9 +43,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from marabunta import defaults
-from marabunta.behaviour import phase_lock
 from marabunta.errors import AnalysisError
 from marabunta.lab.theory import graphs, response
+from marabunta.model import phase_lock
 
 log = logging.getLogger(__name__)
 
@@ -354,7 +354,7 @@ def predicted_H_i(
 
     * ``"phase"`` (default, best): steady phase lag of the nonlinear protocol,
       exact phase locking with x = 2 pi f (1/omega0 + latency), slip-averaged over
-      ``periods`` leader periods beyond it (:func:`marabunta.behaviour.phase_lock.phase_locked`,
+      ``periods`` leader periods beyond it (:func:`marabunta.model.phase_lock.phase_locked`,
       the robot side's implementation, numpy only);
     * ``"ramp"``: its linearisation, cos(x tau_hat_i), tau_hat = (I - P_F)^{-1} 1;
     * ``"phasor"``: cos(arg h_i(omega)), omega = 2 pi f / omega0_eff;
