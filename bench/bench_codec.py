@@ -9,22 +9,12 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable
+
+import machine
 
 from marabunta.comms.codec import Decoder, StateMessage, StateSender, encode, parse
 
 KEY = bytes(range(32))
-
-
-def per_frame_us(fn: Callable[[int], object], n: int, repeat: int = 5) -> float:
-    """Best of ``repeat`` runs of ``fn(i)`` for i in range(n), in µs per call."""
-    best = float("inf")
-    for _ in range(repeat):
-        start = time.perf_counter_ns()
-        for i in range(n):
-            fn(i)
-        best = min(best, (time.perf_counter_ns() - start) / n / 1000)
-    return best
 
 
 def main() -> None:
@@ -54,12 +44,12 @@ def main() -> None:
     replay.decode(frame)
     forged = frame[:-1] + bytes([frame[-1] ^ 1])
     rows = [
-        ("encode(msg, key)", per_frame_us(lambda i: encode(msg, KEY), n)),
-        ("StateSender.next(...)", per_frame_us(lambda i: sender.next(1.0, 2.5, -4.0, 7), n)),
-        ("parse(data, key)", per_frame_us(lambda i: parse(frame, KEY), n)),
+        ("encode(msg, key)", machine.per_call_us(lambda i: encode(msg, KEY), n)),
+        ("StateSender.next(...)", machine.per_call_us(lambda i: sender.next(1.0, 2.5, -4.0, 7), n)),
+        ("parse(data, key)", machine.per_call_us(lambda i: parse(frame, KEY), n)),
         ("Decoder.decode (accepted)", timed_decode()),
-        ("Decoder.decode (replay)", per_frame_us(lambda i: replay.decode(frame), n)),
-        ("Decoder.decode (bad tag)", per_frame_us(lambda i: replay.decode(forged), n)),
+        ("Decoder.decode (replay)", machine.per_call_us(lambda i: replay.decode(frame), n)),
+        ("Decoder.decode (bad tag)", machine.per_call_us(lambda i: replay.decode(forged), n)),
     ]
     print(f"codec, {len(frame)}-byte STATE frame, best of 5 x {n} frames")
     for name, us in rows:

@@ -35,17 +35,6 @@ from marabunta.localisation.localiser import KalmanOptions, Localiser
 from marabunta.localisation.model import transition
 
 
-def per_call_us(fn: Callable[[int], object], n: int, repeat: int = 5) -> float:
-    """Best of ``repeat`` runs of ``fn(i)`` for i in range(n), in µs per call."""
-    best = math.inf
-    for _ in range(repeat):
-        start = time.perf_counter_ns()
-        for i in range(n):
-            fn(i)
-        best = min(best, (time.perf_counter_ns() - start) / n / 1000)
-    return best
-
-
 class NumpyEKF:
     """The localiser's EKF step written out in numpy (no filterpy): the same f, F, Q, H, R
     and Joseph-form update, for the cost comparison only."""
@@ -111,7 +100,7 @@ def main() -> None:
 
     pid = HeadingPID(Gains.standard(12.0, 0.2, 0.05), output_limits=(-4.0, 4.0))
     ys = rng.uniform(-math.pi, math.pi, n)
-    pid_us = per_call_us(lambda i: pid.update(0.3, ys[i], dt=0.05), n)
+    pid_us = machine.per_call_us(lambda i: pid.update(0.3, ys[i], dt=0.05), n)
 
     opts = KalmanOptions(engine="filterpy")  # named: the default is the structured one
     loc = Localiser(opts)
@@ -119,13 +108,13 @@ def main() -> None:
         loc.step(0.05, 0.02, 0.0, 0.0)
     zs = rng.normal(0.0, 0.05, (n, 3)) + np.array([1.0, 0.15, 0.05])
     cmd = (0.15, 0.05)
-    ekf_us = per_call_us(lambda i: loc.step(0.05, *zs[i], command=cmd), n)
+    ekf_us = machine.per_call_us(lambda i: loc.step(0.05, *zs[i], command=cmd), n)
     plain = NumpyEKF(opts)
-    numpy_us = per_call_us(lambda i: plain.step(0.05, zs[i], cmd), n)
+    numpy_us = machine.per_call_us(lambda i: plain.step(0.05, zs[i], cmd), n)
     fast = Localiser(replace(opts, engine="structured"))
     for _ in range(opts.bias_samples):
         fast.step(0.05, 0.02, 0.0, 0.0)
-    fast_us = per_call_us(lambda i: fast.step(0.05, *zs[i], command=cmd), n)
+    fast_us = machine.per_call_us(lambda i: fast.step(0.05, *zs[i], command=cmd), n)
     cold = cold_us(
         {
             "filterpy": lambda i: loc.step(0.05, *zs[i % n], command=cmd),

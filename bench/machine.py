@@ -9,9 +9,12 @@ then took 6.7 ms); the speed index lets a reader compare figures at equal speed.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
+import time
 import timeit
+from collections.abc import Callable
 
 LOOP = "s = 0\nfor i in range(100_000):\n    s += i"
 
@@ -28,3 +31,14 @@ def describe() -> str:
         f"load {os.getloadavg()[0]:.2f}, speed index {speed_ms():.2f} ms "
         "(a 10^5-step Python loop; lower is faster)"
     )
+
+
+def per_call_us(fn: Callable[[int], object], n: int, repeat: int = 5) -> float:
+    """Best of ``repeat`` runs of ``fn(i)`` for i in range(n), in µs per call."""
+    best = math.inf
+    for _ in range(repeat):
+        start = time.perf_counter_ns()
+        for i in range(n):
+            fn(i)
+        best = min(best, (time.perf_counter_ns() - start) / n / 1000)
+    return best

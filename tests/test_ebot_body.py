@@ -178,6 +178,29 @@ def test_options_are_validated() -> None:
         schema.build(EbotOptions, {"localiser": {"q_xy": -1}})
 
 
+def test_driver_config_carries_every_link_setting_of_the_body_settings() -> None:
+    import dataclasses
+
+    from marabunta.body.ebot.driver import DriverConfig
+
+    link = (  # what docs/ebot.md lists as the link's settings, besides port
+        "baudrate", "handshake_interval", "handshake_attempts", "enable_wait", "open_wait",
+        "flush_wait", "keepalive", "stale_timeout", "reconnect_min", "reconnect_max", "max_line",
+    )  # fmt: skip
+    defaults = EbotOptions()
+    changed = {
+        n: getattr(defaults, n)
+        + (7 if n in ("baudrate", "handshake_attempts", "max_line") else 0.125)
+        for n in link
+    }
+    cfg = EbotOptions(**changed).driver_config("loop://")
+    assert cfg.port == "loop://"
+    assert {n: getattr(cfg, n) for n in link} == changed
+    for f in dataclasses.fields(DriverConfig):  # the rest keep the driver's defaults
+        if f.name not in (*link, "port"):
+            assert getattr(cfg, f.name) == f.default, f.name
+
+
 def test_gains_file_is_relative_to_the_config_and_checked(write_config, tmp_path) -> None:
     settings = {"gains_file": "tuned.yaml", "kp": 2.0, "ti": 9.0, "td": 0.0}
     path = write_config(base_config(body={"backend": "ebot", "settings": settings}))

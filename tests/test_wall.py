@@ -28,7 +28,7 @@ ROBOT_PACKAGES = (
     "model",
     "runtime",
 )
-ROBOT_MODULES = ("config", "errors", "geometry", "plugins", "schema", "cli_base")
+ROBOT_MODULES = ("config", "errors", "geometry", "plugins", "schema", "cli_base", "closeable")
 LAB_LIBRARIES = ("matplotlib", "networkx")
 # filterpy imports scipy: only the modules of a real robot's body may load it
 SCIPY_ALLOWED_PREFIXES = ("marabunta.localisation", "marabunta.body.ebot", "marabunta.runtime.tune")

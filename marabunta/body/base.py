@@ -11,15 +11,19 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from types import TracebackType
 from typing import Any, ClassVar
 
+from marabunta.closeable import Closeable
 from marabunta.errors import BodyError
 from marabunta.geometry import Pose
 
 
-class Body(ABC):
-    """A robot body: pose estimate in, heading/speed command out."""
+class Body(Closeable, ABC):
+    """A robot body: pose estimate in, heading/speed command out.
+
+    :meth:`close` (from :class:`~marabunta.closeable.Closeable`) stops the wheels, then
+    releases the body; safe to call twice.  A backend releases its resources in
+    ``_close``."""
 
     #: Frozen dataclass of the backend's settings (loaded with marabunta.schema.build).
     Options: ClassVar[type[Any]]
@@ -27,13 +31,13 @@ class Body(ABC):
     def __init__(
         self, robot_id: int, options: Any, clock: Callable[[], float] = time.monotonic
     ) -> None:
+        super().__init__()
         self.robot_id = robot_id
         self.options = options
         self.clock = clock
         self.stats: dict[str, int] = {}
-        self._closed = False
 
-    @classmethod  # noqa: B027 - an optional hook: most backends need nothing loaded
+    @classmethod
     def preload(cls, options: Any) -> None:
         """Import now what opening this body with ``options`` would import later.
 
@@ -54,34 +58,9 @@ class Body(ABC):
     def stop(self) -> None:
         """Stop the wheels now (safe to call at any time)."""
 
-    def _close(self) -> None:  # noqa: B027 - optional hook, most bodies hold nothing
-        """Release resources; called once by :meth:`close`."""
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    def close(self) -> None:
-        """Stop and release the body; safe to call twice."""
-        if self._closed:
-            return
-        try:
-            self.stop()
-        finally:
-            self._closed = True
-            self._close()
+    def _before_close(self) -> None:
+        self.stop()
 
     def _check_open(self) -> None:
         if self._closed:
             raise BodyError(f"body of robot {self.robot_id} is closed")
-
-    def __enter__(self) -> Body:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

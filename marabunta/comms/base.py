@@ -28,12 +28,11 @@ from __future__ import annotations
 import dataclasses
 import errno
 import logging
-import threading
 from abc import ABC, abstractmethod
 from collections.abc import Collection
-from types import TracebackType
 from typing import Any, ClassVar
 
+from marabunta.closeable import Closeable
 from marabunta.errors import CommsError, ConfigError, UsageError
 from marabunta.schema import Invalid, join
 
@@ -102,7 +101,7 @@ def is_transient(err: OSError) -> bool:
     )
 
 
-class Bus(ABC):
+class Bus(Closeable, ABC):
     """Broadcast medium shared by the robots of one swarm.
 
     A backend sets ``Options`` (a frozen dataclass, the schema of
@@ -116,14 +115,14 @@ class Bus(ABC):
     * ``_close()``: release resources; called once.
 
     The base owns the bookkeeping every backend would otherwise repeat: the closed
-    check, the ``stats`` counters, the idempotent :meth:`close` and the context
-    manager.
+    check and the ``stats`` counters; :class:`~marabunta.closeable.Closeable` gives
+    the idempotent, thread-safe :meth:`close` and the context manager.
     """
 
     Options: ClassVar[type[Any]] = NoOptions
     """Frozen dataclass of this backend's options."""
 
-    @classmethod  # noqa: B027 - an optional hook: most backends need nothing loaded
+    @classmethod
     def preload(cls, options: Any) -> None:
         """Import now what opening this backend with ``options`` would import later
         (see :meth:`marabunta.body.base.Body.preload`); the errors of opening it."""
@@ -141,11 +140,10 @@ class Bus(ABC):
                 f"got {type(options).__name__}"
             )
         check_options(options)
+        super().__init__()
         self.robot_id: int = robot_id
         self.options = options
         self.stats: dict[str, int] = {"sent": 0, "received": 0, "send_errors": 0, "recv_errors": 0}
-        self._closed = False
-        self._close_lock = threading.Lock()
         self._arrival: float | None = None
 
     # -- the public interface ------------------------------------------------------
@@ -204,31 +202,6 @@ class Bus(ABC):
     def rx_queue(self) -> RxQueue | None:
         """The receive queue's fill and drops, if the backend can tell (else ``None``)."""
         return None
-
-    def close(self) -> None:
-        """Close the bus; safe to call twice and from another thread than ``recv``."""
-        with self._close_lock:
-            if self._closed:
-                return
-            self._closed = True
-        log.debug("closing %r", self)
-        self._close()
-
-    @property
-    def closed(self) -> bool:
-        """True once :meth:`close` was called."""
-        return self._closed
-
-    def __enter__(self) -> Bus:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"

@@ -35,7 +35,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
@@ -171,20 +171,9 @@ class EbotOptions:
         return self.kp, self.ti, self.td
 
     def driver_config(self, port: str) -> DriverConfig:
-        return DriverConfig(
-            port=port,
-            baudrate=self.baudrate,
-            handshake_interval=self.handshake_interval,
-            handshake_attempts=self.handshake_attempts,
-            enable_wait=self.enable_wait,
-            open_wait=self.open_wait,
-            flush_wait=self.flush_wait,
-            keepalive=self.keepalive,
-            stale_timeout=self.stale_timeout,
-            reconnect_min=self.reconnect_min,
-            reconnect_max=self.reconnect_max,
-            max_line=self.max_line,
-        )
+        """The driver's link settings on ``port``: every :class:`DriverConfig` field these
+        options also have (:data:`LINK_SETTINGS`), the driver's defaults for the rest."""
+        return DriverConfig(port=port, **{name: getattr(self, name) for name in LINK_SETTINGS})
 
     def stream_format(self) -> StreamFormat:
         return StreamFormat(
@@ -193,6 +182,14 @@ class EbotOptions:
             no_echo_mm=self.no_echo_mm,
             max_wheel_mm_s=max(2000.0, 4000.0 * self.top_speed),
         )
+
+
+#: the DriverConfig fields that body.settings sets (the others keep the driver's defaults)
+LINK_SETTINGS = tuple(
+    f.name
+    for f in fields(DriverConfig)
+    if f.name != "port" and f.name in EbotOptions.__dataclass_fields__
+)
 
 
 def read_gains(path: Path) -> tuple[float, float, float] | None:
