@@ -46,10 +46,10 @@ class Registry(Generic[T]):
     """
 
     def __init__(
-        self, kind: str, base: type[T], entries: Mapping[str, str], options_path: str
+        self, kind: str, base: type[Any], entries: Mapping[str, str], options_path: str
     ) -> None:
         self.kind = kind
-        self.base = base
+        self.base: type[Any] = base  # T, usually abstract (mypy: only a concrete type[T])
         self.entries: dict[str, str] = dict(entries)
         self.options_path = options_path
         self._loaded: dict[str, type[T]] = {}
@@ -113,7 +113,7 @@ class Registry(Generic[T]):
 
     def options_class(self, name: str) -> type[Any]:
         """The frozen dataclass of ``name``'s settings."""
-        return self.get(name).Options  # type: ignore[attr-defined,no-any-return]
+        return self.get(name).Options  # type: ignore[attr-defined]
 
     def build_options(self, name: str, options: Any, file: str) -> Any:
         """``options`` as ``name``'s Options: a mapping (parsed YAML) is validated, and a

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import base_config, run_cli
+from conftest import base_config, run_cli, run_python
 from heading_model import discrete_crossover
 
 from marabunta import config
@@ -90,6 +90,34 @@ def test_tune_needs_an_ebot_body_and_a_gains_file(write_config) -> None:
     proc = run_cli("tune", "--config", str(bare))
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert "bare.yaml: body.settings.gains_file: must name the file tune writes" in proc.stderr
+
+
+def test_a_body_registered_as_ebot_without_a_heading_loop_is_one_line(tmp_path: Path) -> None:
+    """A plugin may register another class under ``ebot``; tune needs the heading loop
+    (``pid``, ``turn``, ...) and says so instead of failing inside the experiment."""
+    cfg_path = tmp_path / "ebot-emulated.yaml"
+    shutil.copy(EXAMPLE, cfg_path)
+    code = (
+        "import sys\n"
+        "from marabunta.body import registry\n"
+        "from marabunta.body.base import Body\n"
+        "from marabunta.body.ebot import EbotOptions\n"
+        "from marabunta.cli import main\n"
+        "class NoLoop(Body):\n"
+        "    Options = EbotOptions\n"
+        "    def pose(self): raise AssertionError('never read')\n"
+        "    def command(self, heading, speed): raise AssertionError('never driven')\n"
+        "    def stop(self): print('stopped', file=sys.stderr)\n"
+        "registry.register('ebot', NoLoop)\n"
+        f"sys.exit(main(['tune', '--config', {str(cfg_path)!r}]))\n"
+    )
+    proc = run_python(code)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0] == "stopped"  # the body was closed (stopped) before the error
+    assert len(lines) == 2 and "Traceback" not in proc.stderr
+    assert lines[1].endswith("body.backend: NoLoop has no heading loop to tune"), lines[1]
+    assert str(cfg_path) in lines[1]
 
 
 @pytest.mark.parametrize(

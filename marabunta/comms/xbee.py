@@ -425,7 +425,7 @@ def _count_status(frame: bytes, stats: dict[str, int]) -> None:
 def _make_port_class(base: type, operating_mode: Any) -> type:
     """digi-xbee's serial port with :class:`ApiFramer` reading frames (see module doc)."""
 
-    class RadioPort(base):  # type: ignore[misc,valid-type]
+    class RadioPort(base):
         def __init__(
             self,
             *args: Any,

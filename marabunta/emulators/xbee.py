@@ -46,6 +46,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import functools
 import heapq
 import itertools
 import logging
@@ -435,7 +436,7 @@ class XBeeEmulator:
         with contextlib.suppress(OSError):
             os.write(self._wake_w, b"x")
 
-    def _later(self, m: Module, when: float, fn: Callable[[float], None]) -> None:
+    def _later(self, m: Module, when: float, fn: Callable[[float], object]) -> None:
         """Run ``fn(when)`` at ``when`` unless ``m`` was unplugged (or replugged) meanwhile.
 
         Callbacks get their scheduled time, not the clock: the model stays exact when
@@ -518,7 +519,7 @@ class XBeeEmulator:
                     m.in_clock += bt
                     frame = m.parser.feed(b)
                     if frame is not None:
-                        self._later(m, m.in_clock, lambda t, f=frame: self._handle(m, f, t))
+                        self._later(m, m.in_clock, functools.partial(self._handle, m, frame))
             else:
                 m.in_clock += bt * len(data)
         if m.in_clock > now + LOOKAHEAD:
@@ -674,7 +675,7 @@ class XBeeEmulator:
                     p.stats["lost"] += 1
                     continue
                 heard += 1
-                self._later(p, at, lambda t, p=p: self._receive(p, m.address, payload, True, t))
+                self._later(p, at, functools.partial(self._receive, p, m.address, payload, True))
             if proto == "digimesh" and radius != 1 and heard:
                 # every receiver repeats the broadcast once (duplicates are not output)
                 t_air = air_time(len(payload), proto) * (m.config.multi_transmit + 1)

@@ -70,7 +70,7 @@ from marabunta.localisation.model import (
 log = logging.getLogger(__name__)
 
 
-class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
+class _MidpointEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the nonlinear state transition f(x) (filterpy: override
     predict_x), whose measurement model is linear (H constant), so the update is
     filterpy's own Kalman update function: the same Joseph form as ``EKF.update``, with
@@ -78,6 +78,8 @@ class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
     of z: 20–25% less per sample, measured beside the old update in one process."""
 
     f_x: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
 
     def predict_x(self, u: object = 0) -> None:
         self.x = self.f_x

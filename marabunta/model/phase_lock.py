@@ -92,7 +92,7 @@ def lag_profile(a: FloatArray, leader: int) -> tuple[FloatArray, FloatArray, Ind
     tau_hat = np.zeros(followers.size)
     if sub.size:
         tau_hat[reach] = np.linalg.solve(lap, np.ones(sub.size))
-        lam = np.linalg.eigvals(lap).real
+        lam = np.asarray(np.linalg.eigvals(lap).real, dtype=np.float64)
     else:
         lam = np.array([np.inf])
     return tau_hat, lam, sub

@@ -79,7 +79,7 @@ def clock_offset() -> float | None:
 
 def runs(log_dir: Path, robot_id: int) -> list[dict[str, Any]]:
     """The newest runs in ``log_dir`` that hold this robot's log."""
-    out = []
+    out: list[dict[str, Any]] = []
     if not log_dir.is_dir():
         return out
     for d in sorted((p for p in log_dir.iterdir() if p.is_dir()), key=lambda p: p.name)[-MAX_RUNS:]:

@@ -21,7 +21,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import yaml
@@ -38,6 +38,7 @@ from marabunta.geometry import Pose, wrap
 log = logging.getLogger(__name__)
 
 
+@runtime_checkable
 class TunableBody(Protocol):
     """What tuning needs from a body (the ``ebot`` body has it)."""
 
@@ -203,7 +204,7 @@ def sketch(
     """An ASCII plot of the error (``*``) with the relay's sign below it, ``width`` columns
     per sample."""
     e_arr = np.repeat(np.asarray(e, dtype=float), width)
-    u = np.repeat(np.asarray(u, dtype=float), width)
+    u_arr = np.repeat(np.asarray(u, dtype=float), width)
     if not len(e_arr):
         return ""
     top = float(np.abs(e_arr).max()) or 1.0
@@ -214,7 +215,7 @@ def sketch(
         row = "".join("*" if abs(v - level) <= half else ("-" if abs(level) < half else " ")
                       for v in e_arr)  # fmt: skip
         lines.append(f"{math.degrees(level):+6.2f}° |{row}")
-    lines.append("  relay |" + "".join("+" if v > 0 else "-" for v in u))
+    lines.append("  relay |" + "".join("+" if v > 0 else "-" for v in u_arr))
     lines.append(f"          {len(t)} samples over {t[-1] - t[0]:.2f} s")
     return "\n".join(lines)
 

@@ -84,7 +84,13 @@ def load_for_tuning(path: str) -> tuple[Any, Path]:
 def cmd_tune(args: argparse.Namespace) -> int:
     from marabunta.body import open_body
     from marabunta.control.autotune import RelaySettings, relay_experiment
-    from marabunta.runtime.tune import BodyPlant, gains_record, step_response, write_gains
+    from marabunta.runtime.tune import (
+        BodyPlant,
+        TunableBody,
+        gains_record,
+        step_response,
+        write_gains,
+    )
 
     if not (math.isfinite(args.amplitude) and args.amplitude > 0):
         raise UsageError(f"--amplitude must be a positive turn rate, got {args.amplitude}")
@@ -102,6 +108,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         max_time=args.max_time,
     )
     body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, time.monotonic)
+    if not isinstance(body, TunableBody):  # a plugin registered in the ebot body's place
+        body.close()
+        raise ConfigError(
+            str(args.config), "body.backend", f"{type(body).__name__} has no heading loop to tune"
+        )
     try:
         old = body.pid.gains
         plant = BodyPlant(body)

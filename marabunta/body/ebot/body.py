@@ -208,8 +208,13 @@ def read_gains(path: Path) -> tuple[float, float, float] | None:
     values = []
     for key in ("kp", "ti", "td"):
         v = data.get(key)
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        if not ok or v < 0 or (key != "td" and v == 0):
+        if (
+            not isinstance(v, (int, float))
+            or isinstance(v, bool)
+            or not math.isfinite(v)
+            or v < 0
+            or (key != "td" and v == 0)
+        ):
             raise Invalid("gains_file", f"{path}: {key} must be a positive number, got {v!r}")
         values.append(float(v))
     return values[0], values[1], values[2]

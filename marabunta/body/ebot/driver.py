@@ -78,7 +78,7 @@ class HandshakeError(DeviceUnavailable):
 class _Link:
     """An open port's bytes: its file descriptor if it has one, else pyserial's calls."""
 
-    def __init__(self, ser: serial.SerialBase) -> None:
+    def __init__(self, ser: serial.Serial) -> None:
         self.ser = ser
         try:
             self.fd: int | None = ser.fileno()
@@ -169,7 +169,7 @@ class EbotDriver:
         while not self._closing.is_set() and (left := end - self.clock()) > 0:
             time.sleep(min(0.005, left))
 
-    def _open(self) -> serial.SerialBase:
+    def _open(self) -> serial.Serial:
         c = self.config
         try:
             ser = serial.serial_for_url(

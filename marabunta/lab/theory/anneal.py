@@ -45,7 +45,7 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -140,21 +140,21 @@ def polish(
     A: ArrayLike, omega: float, omega0: float = 1.0, max_rounds: int = 1000
 ) -> tuple[NDArray[np.int8], float]:
     """Steepest ascent over single-edge toggles until no toggle improves F."""
-    A = _check_adjacency(A).copy()
-    n = A.shape[0]
+    adj = _check_adjacency(A).copy()
+    n = adj.shape[0]
     iu, ju = np.triu_indices(n, 1)
     e = np.arange(iu.size)
-    f = float(_objective(A[None], omega, omega0)[0])
+    f = float(_objective(adj[None], omega, omega0)[0])
     for _ in range(max_rounds):
-        B = np.repeat(A[None], iu.size, axis=0)
+        B = np.repeat(adj[None], iu.size, axis=0)
         B[e, iu, ju] = 1.0 - B[e, iu, ju]
         B[e, ju, iu] = B[e, iu, ju]
         fb = _objective(B, omega, omega0)
         best = int(np.argmax(fb))
         if fb[best] <= f * (1 + 1e-13):
             break
-        A, f = B[best], float(fb[best])
-    return A.astype(np.int8), f
+        adj, f = B[best], float(fb[best])
+    return adj.astype(np.int8), f
 
 
 def anneal(
@@ -360,7 +360,7 @@ def figure_2_bottom(
             for a, b in np.argwhere(np.triu(r.adjacency, 1)):
                 fe.write(f"{om:g},{a},{b}\n")
             s = cluster_summary(r.adjacency)
-            comps = "+".join(map(str, s["components"]))  # type: ignore[arg-type]
+            comps = "+".join(map(str, cast("list[int]", s["components"])))
             fs.write(
                 f"{om:g},{r.objective:.10g},{r.mean_degree:.6g},{s['edges']},{comps},"
                 f"{s['max_clique']},{int(bool(s['disjoint_cliques']))}\n"

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Literal, NamedTuple, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -270,6 +270,32 @@ def _jump(
     return min(roots) if roots else (float(hi), candidates[0])
 
 
+@overload
+def finite_size_jump(
+    model: str,
+    n: int,
+    *,
+    ks: ArrayLike | None = ...,
+    omega_range: tuple[float, float] = ...,
+    n_grid: int = ...,
+    seed: int = ...,
+    samples: int = ...,
+    omega0: float = ...,
+    with_k: Literal[False] = ...,
+) -> float: ...
+@overload
+def finite_size_jump(
+    model: str,
+    n: int,
+    *,
+    ks: ArrayLike | None = ...,
+    omega_range: tuple[float, float] = ...,
+    n_grid: int = ...,
+    seed: int = ...,
+    samples: int = ...,
+    omega0: float = ...,
+    with_k: Literal[True],
+) -> tuple[float, int]: ...
 def finite_size_jump(
     model: str,
     n: int,

@@ -215,7 +215,7 @@ def h2_circulant_grad(
     g_row = sfft.fft(g_mu).real
     d = _ring_offsets(n_followers)
     grad = np.bincount(d[1:] - 1, weights=g_row[1:], minlength=(n_followers + 1) // 2)
-    return h2, grad
+    return h2, np.asarray(grad, dtype=np.float64)  # weighted: floats (the stubs say ints)
 
 
 # --------------------------------------------------------------------------- dense reference
@@ -261,7 +261,7 @@ def ring_distance_gradient_dense(
     dist = np.minimum(dist, n - dist)
     off = dist > 0
     grad = np.bincount(dist[off] - 1, weights=g[off], minlength=(n_followers + 1) // 2)
-    return h2, grad
+    return h2, np.asarray(grad, dtype=np.float64)  # weighted: floats (the stubs say ints)
 
 
 # --------------------------------------------------------------------------- profiles
@@ -482,11 +482,11 @@ def figure_2_top_right(
             )
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    d = np.arange(1, (n_followers + 1) // 2 + 1)
+    distances = np.arange(1, (n_followers + 1) // 2 + 1)
     cmap = plt.get_cmap("viridis")
     for j, om in enumerate(profile_omegas):
         ax.step(
-            d,
+            distances,
             results[float(om)].c,
             where="mid",
             color=cmap(j / max(1, len(profile_omegas) - 1)),
