@@ -27,6 +27,7 @@ ROBOT_PACKAGES = (
     "logs",
     "model",
     "runtime",
+    "emulators",  # not robot code, but a robot with emulate: true runs the eBot one
 )
 ROBOT_MODULES = ("config", "errors", "geometry", "plugins", "schema", "cli_base", "closeable")
 LAB_LIBRARIES = ("matplotlib", "networkx")

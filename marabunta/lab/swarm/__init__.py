@@ -1,1 +1,2 @@
-"""The mock swarm: N robot processes on one machine, and the emulated hardware they drive."""
+"""The mock swarm: N robot processes on one machine (the hardware they drive is emulated by
+:mod:`marabunta.emulators`)."""
