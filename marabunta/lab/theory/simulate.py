@@ -405,6 +405,18 @@ def predicted_H2_per_n(
 # --------------------------------------------------------------------------- figures
 
 
+def _legend_right(ax: Any, title: str) -> None:
+    """A small legend titled ``title`` outside the axes, on their right, top-aligned."""
+    ax.legend(
+        fontsize=7,
+        title=title,
+        title_fontsize=7,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+    )
+
+
 def _figure_ks(n_followers: int) -> list[int]:
     return sorted({*range(2, n_followers + 1, 2), n_followers})
 
@@ -462,14 +474,7 @@ def figure_4c(
         title=f"Heading consensus simulation, N={n_followers}, ω0={omega0:g} rad/s",
     )
     # outside the axes, on the right: inside it covered the fast-leader curves
-    ax.legend(
-        fontsize=7,
-        title="leader f\n(dashed: phase\nmapping)",
-        title_fontsize=7,
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),
-        borderaxespad=0.0,
-    )
+    _legend_right(ax, "leader f\n(dashed: phase\nmapping)")
     fig.tight_layout()
     png = out / "fig4c.png"
     fig.savefig(png, dpi=120)
@@ -536,14 +541,7 @@ def figure_4b(
     )
     ax2.set(xlabel="k", title="Mapped: $\\sum\\cos^2\\phi_i/N$ (solid phase, dotted ramp)")
     # one legend for both panels, outside on the right: inside it covered the 0.1 Hz curve
-    ax2.legend(
-        fontsize=7,
-        title="leader f",
-        title_fontsize=7,
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),
-        borderaxespad=0.0,
-    )
+    _legend_right(ax2, "leader f")
     fig.tight_layout()
     png = out / "fig4b.png"
     fig.savefig(png, dpi=120)
