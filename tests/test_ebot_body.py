@@ -15,9 +15,9 @@ from conftest import base_config, run_cli, run_python
 from marabunta import config, schema
 from marabunta.body import open_body
 from marabunta.body.ebot import EbotBody, EbotOptions
+from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 from marabunta.errors import BodyError, ConfigError
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.logs.jsonl import read_records
 from marabunta.runtime.clock import Clock
 
@@ -176,6 +176,29 @@ def test_options_are_validated() -> None:
         schema.build(EbotOptions, {"wheel_base": 0.12, "localiser": {"wheel_base": 0.2}})
     with pytest.raises(schema.Invalid, match=r"localiser\.q_xy"):
         schema.build(EbotOptions, {"localiser": {"q_xy": -1}})
+
+
+def test_driver_config_carries_every_link_setting_of_the_body_settings() -> None:
+    import dataclasses
+
+    from marabunta.body.ebot.driver import DriverConfig
+
+    link = (  # what docs/ebot.md lists as the link's settings, besides port
+        "baudrate", "handshake_interval", "handshake_attempts", "enable_wait", "open_wait",
+        "flush_wait", "keepalive", "stale_timeout", "reconnect_min", "reconnect_max", "max_line",
+    )  # fmt: skip
+    defaults = EbotOptions()
+    changed = {
+        n: getattr(defaults, n)
+        + (7 if n in ("baudrate", "handshake_attempts", "max_line") else 0.125)
+        for n in link
+    }
+    cfg = EbotOptions(**changed).driver_config("loop://")
+    assert cfg.port == "loop://"
+    assert {n: getattr(cfg, n) for n in link} == changed
+    for f in dataclasses.fields(DriverConfig):  # the rest keep the driver's defaults
+        if f.name not in (*link, "port"):
+            assert getattr(cfg, f.name) == f.default, f.name
 
 
 def test_gains_file_is_relative_to_the_config_and_checked(write_config, tmp_path) -> None:

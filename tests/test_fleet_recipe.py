@@ -31,7 +31,7 @@ from robot_install import REPO
 
 from marabunta import config
 from marabunta.body import open_body
-from marabunta.comms import keys, registry
+from marabunta.comms import keys, labkey, registry
 from marabunta.comms.codec import Command, CommandOp, CommandSender, parse_command
 from marabunta.lab.analysis.experiment import RobotTrack, RunData, gaps, load_track, response
 from marabunta.lab.fleet.command import broadcast
@@ -42,6 +42,12 @@ from marabunta.runtime.service import RobotService
 from marabunta.runtime.timesync import ClockState
 
 WALL0 = 1.8e9
+LAB = labkey.LabSigner.generate()  # the lab's command key; robots' configs hold its public half
+
+
+def lab_config(data: dict) -> dict:
+    data["swarm"]["lab_public_key"] = LAB.public_text
+    return data
 
 
 def free_udp_port() -> int:
@@ -132,17 +138,17 @@ def test_the_lab_reaches_an_idle_per_sender_robot_as_issuer_0xFFFE(tmp_path: Pat
     robot = registry.open_bus("udp", 1, dict(settings))
     try:
         cmd = Command(CommandOp.START, "r1", int((time.time() + 5) * 1e9), 10.0)
-        broadcast([cmd], key=key, backend="udp", settings=settings, repeat=1)
+        broadcast([cmd], key=key, signer=LAB, backend="udp", settings=settings, repeat=1)
         got = robot.recv(timeout=5.0)
         assert got is not None, "an idle per-sender robot heard no command"
-        heard = parse_command(got, key)
+        heard = parse_command(got, key, LAB.public_key)
         assert (heard.run_id, heard.t_at_ns, heard.sender) == ("r1", cmd.t_at_ns, 0xFFFE)
     finally:
         robot.close()
 
 
 def test_a_robot_that_heard_nothing_says_so(write_config, tmp_path: Path) -> None:
-    cfg = config.load(write_config(base_config(3)))
+    cfg = config.load(write_config(lab_config(base_config(3))))
     clock = ManualClock(0.0, wall_start=WALL0)
     bus = registry.open_bus("virtual", 3, {"channel": uuid.uuid4().hex})
     body = open_body("sim", 3, cfg.body_options, clock=clock.monotonic)
@@ -151,7 +157,7 @@ def test_a_robot_that_heard_nothing_says_so(write_config, tmp_path: Path) -> Non
                        clock_probe=lambda: ClockState(True, "test"))  # fmt: skip
     why = why_not({"service": svc.status()}, "r1", "started")
     assert "no command for run r1 heard" in why
-    forger = CommandSender(bytes(32), 65534, wall_ns=lambda: int(clock.wall() * 1e9))
+    forger = CommandSender(bytes(32), 65534, LAB, wall_ns=lambda: int(clock.wall() * 1e9))
     svc.on_command(forger.frame(Command(CommandOp.START, "r1", int((WALL0 + 5) * 1e9))))
     why = why_not({"service": svc.status()}, "r1", "started")
     assert "1 with a wrong tag (another swarm key?)" in why
@@ -164,34 +170,33 @@ def test_a_robot_that_heard_nothing_says_so(write_config, tmp_path: Path) -> Non
 def test_an_unsynchronised_clock_and_stale_commands_are_said_once(
     write_config, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    cfg = config.load(write_config(base_config(3)))
+    cfg = config.load(write_config(lab_config(base_config(3))))
     clock = ManualClock(0.0, wall_start=WALL0)
     bus = registry.open_bus("virtual", 3, {"channel": uuid.uuid4().hex})
     body = open_body("sim", 3, cfg.body_options, clock=clock.monotonic)
     key = keys.load_key(cfg.key_path)
     svc = RobotService(cfg, clock=clock, bus=bus, body=body, key=key,
                        clock_probe=lambda: ClockState(False, "test probe"))  # fmt: skip
-    svc.clock_watch.monotonic = clock.monotonic
     caplog.set_level(logging.WARNING)
-    good = CommandSender(key, 65534, wall_ns=lambda: int(clock.wall() * 1e9))
+    good = CommandSender(key, 65534, LAB, wall_ns=lambda: int(clock.wall() * 1e9))
     svc.on_command(good.frame(Command(CommandOp.START, "r1", int((WALL0 + 5) * 1e9), 10.0)))
     unsync = [r for r in caplog.records if "NOT synchronised" in r.getMessage()]
     assert len(unsync) == 1 and "run r1" in unsync[0].getMessage()
     # a lab clock 30 s behind ours: 30 stale commands in 30 s, one line, with the offset
-    behind = CommandSender(key, 65534, wall_ns=lambda: int((clock.wall() - 30.0) * 1e9))
+    behind = CommandSender(key, 65534, LAB, wall_ns=lambda: int((clock.wall() - 30.0) * 1e9))
     caplog.clear()
     for _ in range(30):
         svc.on_command(behind.frame(Command(CommandOp.STOP, "r1")))
         clock.advance(1.0)
     stale = [r for r in caplog.records if "stale" in r.getMessage()]
     assert len(stale) == 1, [r.getMessage() for r in stale]
-    assert "30.0 s behind ours" in stale[0].getMessage()
+    assert "issued 30.000 s old" in stale[0].getMessage()
     assert svc.commands.stats["stale"] == 30
     assert svc.status()["clock"]["stale_offset"] == pytest.approx(30.0, abs=1e-6)
     clock.advance(31.0)  # a minute after the first line: the next one, counting the rest
     svc.on_command(behind.frame(Command(CommandOp.STOP, "r1")))
     stale = [r for r in caplog.records if "stale" in r.getMessage()]
-    assert len(stale) == 2 and "29 more since the last report" in stale[1].getMessage()
+    assert len(stale) == 2 and "29 more like it" in stale[1].getMessage()
     bus.close()
 
 
@@ -223,7 +228,9 @@ def _udp_configs(tmp_path: Path, robots: int) -> tuple[dict[int, Path], bytes, d
     """make_configs' files, on a port and group of this test's own (another test may use
     the defaults at the same time); the key beside them."""
     out = tmp_path / "configs"
-    paths = make_configs(out, "--robots", str(robots))
+    pub = tmp_path / "lab.pub"
+    pub.write_text(LAB.public_text + "\n")
+    paths = make_configs(out, "--robots", str(robots), "--lab-key", str(pub))
     port, group = free_udp_port(), f"239.{os.getpid() % 200 + 20}.{uuid.uuid4().int % 250}.0"
     for p in paths.values():
         data = yaml.safe_load(p.read_text())
@@ -245,7 +252,7 @@ def test_serve_journals_ready_run_started_and_run_ended(tmp_path: Path) -> None:
         wait(lambda: state(logs) == "idle", what="robot 0 idle")
         t_at = time.time() + 1.5
         broadcast([Command(CommandOp.START, "j1", int(t_at * 1e9), 1.0)], key=key,
-                  backend="udp", settings=settings)  # fmt: skip
+                  signer=LAB, backend="udp", settings=settings)  # fmt: skip
         wait(lambda: (logs / "j1" / "robot-0.manifest.json").exists(), what="run j1 ended")
     finally:
         stop_all({0: proc})
@@ -272,7 +279,7 @@ def test_robots_of_another_run_are_never_neighbours(tmp_path: Path) -> None:
         t_at = time.time() + 1.5
         cmds = [Command(CommandOp.START, "r2", int(t_at * 1e9), 4.0, target=2)]
         cmds += [Command(CommandOp.START, "r3", int(t_at * 1e9), 4.0, target=i) for i in (3, 4)]
-        broadcast(cmds, key=key, backend="udp", settings=settings)
+        broadcast(cmds, key=key, signer=LAB, backend="udp", settings=settings)
         for i, run in ((2, "r2"), (3, "r3"), (4, "r3")):
             wait(lambda i=i, run=run: (logs[i] / run / f"robot-{i}.manifest.json").exists(),
                  what=f"robot {i} ending {run}")  # fmt: skip
@@ -336,7 +343,10 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
     tmp_path: Path, lab, stage_root
 ) -> None:
     ids = [0, 1, 2]
-    paths = make_configs(tmp_path / "configs", "--robots", "3")
+    labkey.generate_lab_key(tmp_path / "lab.key")  # marabunta keygen --lab lab.key
+    paths = make_configs(
+        tmp_path / "configs", "--robots", "3", "--lab-key", str(tmp_path / "lab.pub")
+    )
     key = tmp_path / "configs" / "swarm.key"
     keys.generate_key(key)
     settings = yaml.safe_load(paths[0].read_text())["comms"]["settings"]
@@ -387,15 +397,15 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         proc = fleet("start", "--inventory", str(inv), "--run", "rec1", "--in", "2",
                      "--robots", "1")  # fmt: skip
         assert proc.returncode == 1
-        assert "refused (exists): this robot already has a log for it" in row(proc.stdout, 1)
+        assert "refused (ended): it was stopped here" in row(proc.stdout, 1), proc.stdout
 
         # -- kill -9 mid-run: the robot comes back, rejoins, collect reports its gap ----------
         proc = fleet("start", "--inventory", str(inv), "--run", "rec2", "--in", "2",
                      "--duration", "16")  # fmt: skip
         assert proc.returncode == 0 and "3/3 robots ok" in proc.stdout, proc.stdout + proc.stderr
-        t_at = json.loads((logs[2] / "status.json").read_text())["command"]["t_at"]
         victim = logs[2] / "rec2" / "robot-2.jsonl"
         wait(lambda: len(ticks(victim)) >= 30, what="robot 2 ticking")
+        t_at = next(iter(read_records(victim)))["command"]["t_at"]
         procs[2].send_signal(signal.SIGKILL)
         procs[2].wait(10)
         t_kill = time.time()
@@ -430,6 +440,9 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         ref = _reference_H(out / "rec2" / "robot-2", 2, out / "rec2" / "robot-0" / "robot-0.jsonl",
                            t_at, t_at + 16)  # fmt: skip
         assert got == pytest.approx(ref, abs=0.01)
+    except AssertionError as err:  # what the robots said, for the one reading the failure
+        tails = "".join(f"\n--- robot {r}:\n" + errs[r].read_text()[-3000:] for r in ids)
+        raise AssertionError(f"{err}{tails}") from err
     finally:
         stop_all(procs)
 

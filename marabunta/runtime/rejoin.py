@@ -12,8 +12,10 @@ previous incarnation's last tick was) follows what was written before, nothing i
 overwritten.  The time between the two incarnations is a gap in the robot's
 ticks, which ``fleet collect`` reports (robot, from, to, seconds).
 
-A run without a duration (until a STOP) is not rejoined: a STOP sent while this
-robot was down would never reach it, and it would run alone until the next STOP.
+Nor is a run the service recorded as ended (a STOP heard before the crash: the
+replay record, :mod:`marabunta.runtime.ledger`).  A run without a duration (until a
+STOP) is not rejoined: a STOP sent while this robot was down would never reach it,
+and it would run alone until the next STOP.
 """
 
 from __future__ import annotations
@@ -89,10 +91,15 @@ def _scan(lp: Path) -> tuple[dict[str, Any] | None, float | None, int]:
 
 
 def find_rejoin(
-    cfg: RobotConfig, now: float, run_config: Callable[[RobotConfig, Command], RobotConfig]
+    cfg: RobotConfig,
+    now: float,
+    run_config: Callable[[RobotConfig, Command], RobotConfig],
+    ended: Callable[[str], str | None] = lambda _run_id: None,
 ) -> Rejoin | None:
     """The robot's unfinished run in its log folder that has not ended by ``now``, if any,
-    with its config (``run_config``: the robot's config with the command's parameters)."""
+    with its config (``run_config``: the robot's config with the command's parameters);
+    ``ended(run_id)`` says how a run ended if the service recorded it (a STOP heard
+    before the crash): such a run is not rejoined."""
     log_dir, robot_id = cfg.log_dir, cfg.robot.id
     try:
         folders = [p for p in log_dir.iterdir() if p.is_dir() and not p.name.startswith(".")]
@@ -111,6 +118,11 @@ def find_rejoin(
         cmd = None if header is None else _command(header)
         if cmd is None:
             continue
+        how = ended(cmd.run_id)
+        if how is not None:
+            log.warning("robot %d: run %s was %s before a restart; not rejoined",
+                        robot_id, cmd.run_id, how)  # fmt: skip
+            return None
         if cmd.duration <= 0:
             log.warning(
                 "robot %d: run %s was cut short by a restart; not rejoined (it has no "

@@ -1,8 +1,8 @@
 """The robot as a service (``marabunta serve``): idle with comms and body up, runs on command.
 
 The service opens the key, the bus and the body once, tells systemd ``READY=1``
-and waits.  An authenticated START command from the lab ("start run R at wall
-time T with these parameters", :mod:`marabunta.comms.codec`) schedules run R; at
+and waits.  A START command signed by the lab's key ("start run R at wall time T
+with these parameters", :mod:`marabunta.comms.codec`) schedules run R; at
 T the fixed-rate loop of :class:`~marabunta.runtime.robot.RobotRuntime` runs it,
 on the same bus and body, until its duration or a STOP command; then the robot
 writes the run's manifest and waits again.  Every robot that heard the command
@@ -10,7 +10,10 @@ starts at the same T (their clocks are kept together by chrony), so the swarm
 starts synchronously, like the wake-up of the original marabunta.
 
 Ignored, and counted in :attr:`RobotService.stats` / the decoder's stats:
-unauthenticated, stale or replayed frames (:class:`CommandDecoder`); a START while
+unauthenticated, unsigned, stale or replayed frames (:class:`CommandDecoder`; what
+was accepted, and which runs ended, is kept across restarts in
+``<log dir>/commands.json``, :mod:`marabunta.runtime.ledger`); a START of a run
+that ended here (``ended``: cancelled, stopped or finished); a START while
 another run is scheduled or running (``busy``); a repeat of the command already
 accepted (``duplicate``); a run whose log already exists here (``exists``: a
 replay after a restart cannot overwrite a run); a run already over (``late``);
@@ -50,15 +53,18 @@ from marabunta.comms.codec import (
     Command,
     CommandDecoder,
     CommandOp,
+    CommandReplay,
     Decoder,
     is_command_frame,
 )
 from marabunta.comms.keys import run_key
 from marabunta.config import RobotConfig
-from marabunta.errors import MarabuntaError
+from marabunta.errors import ConfigError, MarabuntaError
 from marabunta.logs.manifest import log_files
 from marabunta.runtime import journal
 from marabunta.runtime.clock import Clock
+from marabunta.runtime.ledger import STATE_FILE as LEDGER_FILE
+from marabunta.runtime.ledger import CommandLedger
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.rejoin import Rejoin, find_rejoin
 from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
@@ -77,6 +83,9 @@ to 0.4 s (a process starved to an eighth of a core, on cold caches)."""
 MAX_LEAD = 86400.0
 """A START more than this many seconds ahead is refused (a typo in the lab, not a plan)."""
 STATUS_FILE = "status.json"
+STATUS_DROP_INTERVAL = 0.15
+"""Least time (s) between two rewrites of status.json for dropped commands: the lab's five
+repeats, 0.2 s apart, each show in it (what `fleet start` reads), a flood does not."""
 
 
 class RobotService:
@@ -100,14 +109,21 @@ class RobotService:
         self.body = body
         self.key = key
         self.notifier = notifier or Notifier(None)
-        self.commands = CommandDecoder(key, max_age=max_age, wall=clock.wall)
+        self.ledger = CommandLedger.open(
+            cfg.log_dir / LEDGER_FILE, CommandReplay(started_floor(clock))
+        )
+        self.commands = CommandDecoder(
+            key, lab_public_key(cfg), max_age=max_age, wall=clock.wall, replay=self.ledger.replay
+        )
         # idle: state frames heard are checked and counted (each run has its own decoder and
         # sender: a new incarnation with a new random epoch, as after a restart)
         self.decoder = Decoder(key, known_ids=cfg.ids, own_id=cfg.robot.id)
         self.stats: dict[str, int] = dict.fromkeys(
             ("scheduled", "stopped", "duplicate", "busy", "exists", "late", "invalid", "failed"),
             0,
-        ) | {"other_robot": 0, "no_run": 0}
+        ) | {"other_robot": 0, "no_run": 0, "ended": 0}
+        self._refused: tuple[int, str, int] | None = None  # the last refused START, warned once
+        self._status_at = -math.inf  # wall clock of the last status.json
         self.pending: Command | None = None
         self.pending_cfg: RobotConfig | None = None
         self._scheduled_at: float | None = None  # wall clock of the pending START's acceptance
@@ -178,7 +194,8 @@ class RobotService:
         cmd = self.commands.decode(data, now=now)
         if cmd is None:
             if self.commands.stats.get("stale", 0) > stale:
-                self.clock_watch.stale_frame(data, self.key, now, self.commands.max_age)
+                self.clock_watch.stale_frame(data, now)
+            if not 0 <= self.clock.wall() - self._status_at < STATUS_DROP_INTERVAL:
                 self._write_status()
             return
         self.last_command = {"op": cmd.op.name.lower(), "run_id": cmd.run_id, "t": now}
@@ -207,6 +224,10 @@ class RobotService:
                 )
             return
         now, t_at = self.clock.wall(), cmd.t_at_ns * 1e-9
+        ended = self.ledger.ended(cmd.run_id)
+        if ended is not None:
+            self._refuse("ended", cmd, f"it was {ended} here (start it under a new run id)")
+            return
         if cmd.duration > 0 and now >= t_at + cmd.duration:
             self._refuse("late", cmd, f"the run ended {now - t_at - cmd.duration:.1f} s ago")
             return
@@ -234,6 +255,9 @@ class RobotService:
 
     def _refuse(self, reason: str, cmd: Command, why: str) -> None:
         self.stats[reason] += 1
+        if self._refused == cmd.identity:  # a repeat of the command just refused
+            return
+        self._refused = cmd.identity
         self._note_refusal(reason, cmd, why)
         rid = self.cfg.robot.id
         log.warning("robot %d: start of run %s refused (%s): %s", rid, cmd.run_id, reason, why)
@@ -244,19 +268,22 @@ class RobotService:
 
     def _find_rejoin(self) -> None:
         """At start-up: a run this robot was in when it died, still going, is rejoined."""
-        found = find_rejoin(self.cfg, self.clock.wall(), run_config)
+        found = find_rejoin(self.cfg, self.clock.wall(), run_config, self.ledger.ended)
         if found is not None:
             self.rejoin, (self.pending, self.pending_cfg) = found, (found.command, found.cfg)
             self._scheduled_at = self.clock.wall()
             self._set_state("scheduled")
 
     def _on_stop(self, cmd: Command) -> None:
+        self.ledger.end_run(cmd.run_id, "stopped")  # for good, even a run never heard to start
         if self.pending is not None and cmd.run_id in ("", self.pending.run_id):
             log.info("robot %d: scheduled run %s cancelled", self.cfg.robot.id, self.pending.run_id)
+            self.ledger.end_run(self.pending.run_id, "cancelled")
             self.pending = self.pending_cfg = None
             self.stats["stopped"] += 1
             self._set_state("idle")
         elif self.runtime is not None and cmd.run_id in ("", self.runtime.run_id):
+            self.ledger.end_run(self.runtime.run_id, "stopped")
             if not self.runtime.stopping:
                 self.stats["stopped"] += 1
             self.runtime.request_stop("stop command")
@@ -281,18 +308,7 @@ class RobotService:
                 run_id=cmd.run_id,
                 notifier=self.notifier,
                 owns_devices=False,
-                header_extra={
-                    "command": cmd.to_json(),
-                    "service": True,
-                    # wall clock (s) when the START was accepted and when the run's set-up
-                    # began: a late first tick can be traced to one or the other
-                    "scheduled_at": self._scheduled_at,
-                    "prepared_at": prepared_at,
-                    "t_at_ns": cmd.t_at_ns,
-                    "frame_key": "run",
-                    "clock": self.clock_watch.status(),
-                    **({} if rejoin is None else {"rejoin": rejoin.header()}),
-                },
+                header_extra=run_header(self, cmd, prepared_at, rejoin),
                 on_command=self.on_command,
             )
         except MarabuntaError as err:
@@ -315,6 +331,8 @@ class RobotService:
             for epoch, seq in rt.decoder.own_epochs().items():
                 self.decoder.note_own(epoch, seq)
             self.runtime = self.active = None
+            if summary is not None and summary.stop_reason == "duration reached":
+                self.ledger.end_run(cmd.run_id, "finished")
             self.last_run = {
                 "run_id": cmd.run_id,
                 "ticks": summary.ticks if summary else None,
@@ -340,28 +358,12 @@ class RobotService:
         self._write_status()
 
     def status(self) -> dict[str, Any]:
-        cmd = self.pending or self.active
-        return {
-            "robot_id": self.cfg.robot.id,
-            "role": self.cfg.robot.role,
-            "state": self.state,
-            "since": self.since,
-            "run_id": cmd.run_id if cmd else None,
-            "command": cmd.to_json() if cmd else None,
-            "last_run": self.last_run,
-            "pid": os.getpid(),
-            "version": __version__,
-            "stats": dict(self.stats),
-            "commands": dict(self.commands.stats),
-            "refusal": self.refusal,
-            "last_command": self.last_command,
-            "clock": self.clock_watch.status(),
-            "t_wall": time.time(),
-        }
+        return service_status(self)
 
     def _write_status(self) -> None:
         """``status.json`` in the log folder, replaced atomically."""
         path = self.status_path
+        self._status_at = self.clock.wall()
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -381,6 +383,48 @@ class RobotService:
         self.bus.close()
 
 
+def service_status(svc: RobotService) -> dict[str, Any]:
+    """What ``status.json`` holds: the state, the run, the counters, the last command heard,
+    the last START refused and why, the clock."""
+    cmd = svc.pending or svc.active
+    return {
+        "robot_id": svc.cfg.robot.id,
+        "role": svc.cfg.robot.role,
+        "state": svc.state,
+        "since": svc.since,
+        "run_id": cmd.run_id if cmd else None,
+        "command": cmd.to_json() if cmd else None,
+        "last_run": svc.last_run,
+        "pid": os.getpid(),
+        "version": __version__,
+        "stats": dict(svc.stats),
+        "commands": dict(svc.commands.stats),
+        "refusal": svc.refusal,
+        "last_command": svc.last_command,
+        "clock": svc.clock_watch.status(),
+        "ledger": dict(svc.ledger.stats),
+        "t_wall": time.time(),
+    }
+
+
+def run_header(
+    svc: RobotService, cmd: Command, prepared_at: float, rejoin: Rejoin | None
+) -> dict[str, Any]:
+    """The header fields a service's run adds to its log (docs/log-format.md)."""
+    return {
+        "command": cmd.to_json(),
+        "service": True,
+        # wall clock (s) when the START was accepted and when the run's set-up
+        # began: a late first tick can be traced to one or the other
+        "scheduled_at": svc._scheduled_at,
+        "prepared_at": prepared_at,
+        "t_at_ns": cmd.t_at_ns,
+        "frame_key": "run",
+        "clock": svc.clock_watch.status(),
+        **({} if rejoin is None else {"rejoin": rejoin.header()}),
+    }
+
+
 def run_config(cfg: RobotConfig, cmd: Command) -> RobotConfig:
     """The robot's config with a START command's parameters, validated like the file."""
     data = cfg.to_dict()
@@ -393,11 +437,39 @@ def run_config(cfg: RobotConfig, cmd: Command) -> RobotConfig:
     )
 
 
+def lab_public_key(cfg: RobotConfig) -> bytes:
+    """The lab's public key a config names; a config without one cannot serve."""
+    from marabunta.comms.labkey import parse_public_key
+
+    if cfg.swarm.lab_public_key is None:
+        raise ConfigError(
+            cfg.source,
+            "swarm.lab_public_key",
+            "is required to serve: the robot obeys only commands signed by the lab's key; "
+            "make a pair with 'marabunta keygen --lab lab.key' and put the line of lab.pub "
+            "here (docs/fleet.md)",
+        )
+    return parse_public_key(cfg.swarm.lab_public_key)
+
+
+def started_floor(clock: Clock) -> Callable[[], int]:
+    """Now, as a wall-clock stamp (ns) that follows later steps of the wall clock: a
+    command issued before it was issued before this service started."""
+    mono0 = clock.monotonic()
+
+    def floor_ns() -> int:
+        # the monotonic clock is never stepped: now minus the time since the start
+        return int((clock.wall() - (clock.monotonic() - mono0)) * 1e9)
+
+    return floor_ns
+
+
 def open_service(
     cfg: RobotConfig, *, clock: Clock, notifier: Notifier | None = None
 ) -> RobotService:
     """Open the key, the bus and the body a config names (as ``run`` and ``check`` do, with
     the same errors and exit statuses), check the log folder, and build the service."""
+    lab_public_key(cfg)  # before any device is opened: a config that cannot serve is exit 2
     key, bus, body = open_parts(cfg, clock)
     try:
         probe_log_dir(cfg)

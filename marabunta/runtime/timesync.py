@@ -3,8 +3,10 @@
 A robot checks every command's issue time against its own wall clock (``max_age``,
 10 s by default) and logs wall times that the lab aligns across robots, so a clock
 that no time server set is worth a journal line at the default level: at start-up
-and at each run's start if the clock is not synchronised, and when commands are
-dropped as stale (at most once per :data:`STALE_REPORT_INTERVAL`, with the offset).
+and when a START is accepted, if the clock is not synchronised.  Commands dropped as
+stale are warned about by the command decoder (rate-limited, with the offset); this
+module keeps their count and the last offset for ``status.json``, where ``fleet
+start`` reads why a robot did not start.
 
 :func:`clock_state` asks, in order, what works inside the unit's sandbox:
 
@@ -24,20 +26,16 @@ import ctypes
 import ctypes.util
 import logging
 import shutil
+import struct
 import subprocess
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from marabunta.comms.codec import parse_command
-from marabunta.errors import MarabuntaError
-
 log = logging.getLogger(__name__)
 
 TIMESYNCD_FLAG = Path("/run/systemd/timesync/synchronized")
-STALE_REPORT_INTERVAL = 60.0
-"""Seconds between two journal lines about commands dropped as stale."""
+_ISSUED = struct.Struct("<q")  # a COMMAND frame's t_wall_ns, at offset 8 (docs/wire-format.md)
 _TIME_ERROR = 5  # adjtimex(2): the clock is not synchronised (STA_UNSYNC)
 
 
@@ -119,17 +117,13 @@ class ClockWatch:
         self,
         robot_id: int,
         probe: Callable[[], ClockState] = clock_state,
-        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self.robot_id = robot_id
         self.probe = probe
-        self.monotonic = monotonic
         self.state: ClockState | None = None
         self.stale = 0
         #: s, our clock minus the lab's (transit included), from the last stale command
         self.stale_offset: float | None = None
-        self._reported_at: float | None = None
-        self._unreported = 0
 
     def check(self, when: str) -> ClockState:
         """Ask the probe; warn if the clock is not synchronised (``when``: "at start-up")."""
@@ -144,36 +138,13 @@ class ClockWatch:
             )
         return state
 
-    def stale_frame(self, data: bytes, key: bytes, now: float, max_age: float) -> None:
-        """A COMMAND frame ``data`` was dropped as stale at our wall time ``now``."""
-        try:  # the tag checked out (stale is tested after it): its issue time is the lab's
-            issued = parse_command(data, key).t_wall_ns * 1e-9
-        except (MarabuntaError, ValueError, TypeError):
-            return
-        self.stale_command(now - issued, max_age)
-
-    def stale_command(self, age: float, max_age: float) -> None:
-        """A command was dropped as stale, issued ``age`` s before our clock (negative: after)."""
-        self.stale += 1
-        self.stale_offset = age
-        now = self.monotonic()
-        if self._reported_at is not None and now - self._reported_at < STALE_REPORT_INTERVAL:
-            self._unreported += 1
-            return
-        more = f" ({self._unreported} more since the last report)" if self._unreported else ""
-        self._reported_at, self._unreported = now, 0
-        side = "ahead of" if age < 0 else "behind"
-        state = self.state.describe() if self.state is not None else "clock state not checked"
-        log.warning(
-            "robot %d: dropped a command as stale: the lab's clock is %.1f s %s ours (at most "
-            "±%g s accepted)%s; %s",
-            self.robot_id,
-            abs(age),
-            side,
-            max_age,
-            more,
-            state,
-        )
+    def stale_frame(self, data: bytes, now: float) -> None:
+        """A COMMAND frame ``data`` was dropped as stale at our wall time ``now``: its issue
+        time (the swarm key's tag checked out; the lab's signature is not checked on a stale
+        frame) gives the offset of our clock from the issuer's."""
+        if len(data) >= 16:
+            self.stale += 1
+            self.stale_offset = now - _ISSUED.unpack_from(data, 8)[0] * 1e-9
 
     def status(self) -> dict[str, object]:
         """For ``status.json``: the last probe and the stale commands."""
@@ -187,4 +158,4 @@ class ClockWatch:
         }
 
 
-__all__ = ["STALE_REPORT_INTERVAL", "ClockState", "ClockWatch", "clock_state"]
+__all__ = ["ClockState", "ClockWatch", "clock_state"]
