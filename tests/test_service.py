@@ -28,6 +28,7 @@ from marabunta.logs.jsonl import read_records
 from marabunta.logs.manifest import verify
 from marabunta.runtime.clock import ManualClock
 from marabunta.runtime.service import RobotService
+from marabunta.runtime.timesync import ClockState
 
 WALL0 = 1.8e9
 LAB = LabSigner.generate()  # the lab's command key; the robots' configs name its public half
@@ -47,7 +48,10 @@ def make_service(
     bus = registry.open_bus("virtual", 3, {"channel": uuid.uuid4().hex})
     body = open_body("sim", 3, cfg.body_options, clock=clock.monotonic)
     key = keys.load_key(cfg.key_path)
-    return RobotService(cfg, clock=clock, bus=bus, body=body, key=key), key, clock
+    # a clock the probe calls synchronised: the machine's own may not be (a warning per START)
+    svc = RobotService(cfg, clock=clock, bus=bus, body=body, key=key,
+                       clock_probe=lambda: ClockState(True, "test"))  # fmt: skip
+    return svc, key, clock
 
 
 def start(run_id: str = "r1", t_at: float = WALL0 + 5, **kw) -> Command:
