@@ -24,7 +24,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,7 @@ class JsonlWriter:
     """Append-only JSON-Lines writer; one syscall per :meth:`flush`.
 
     ``segments``: rotate, compress and bound the log (None: one plain file, as is).
+    ``clock``: monotonic seconds that time the fsync interval and segment age.
     """
 
     def __init__(
@@ -79,13 +80,15 @@ class JsonlWriter:
         path: str | Path,
         fsync_interval: float = 1.0,
         segments: SegmentPolicy | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.path = Path(path)
+        self._clock = clock
         self.policy = segments
         self._fd: int | None = None
         self._pending: list[str] = []
         self.fsync_interval = fsync_interval
-        self._last_sync = time.monotonic()
+        self._last_sync = self._clock()
         self.lines = 0
         self.bytes_written = 0
         self._header: dict[str, Any] | None = None
@@ -103,7 +106,7 @@ class JsonlWriter:
     def _open(self) -> None:
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644)
         self._size = os.fstat(self._fd).st_size
-        self._opened = time.monotonic()
+        self._opened = self._clock()
         if self.policy is not None and not segments.try_lock(self._fd):
             os.close(self._fd)
             self._fd = None
@@ -154,7 +157,7 @@ class JsonlWriter:
         self.lines += n_lines
         self._size += len(data)
         self.bytes_written += len(data)
-        now = time.monotonic()
+        now = self._clock()
         if self.fsync_interval and now - self._last_sync >= self.fsync_interval:
             self._last_sync = now
             if self.policy is None:
