@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.integrate as scipy_integrate
+import scipy.optimize as scipy_optimize
 import yaml
 from conftest import base_config
 
@@ -26,9 +28,6 @@ from marabunta.behaviour.ring_response import ring_adjacency
 from marabunta.errors import ConfigError
 from marabunta.lab.theory import response
 from marabunta.schema import Invalid
-
-scipy_integrate = pytest.importorskip("scipy.integrate")
-scipy_optimize = pytest.importorskip("scipy.optimize")
 
 W0 = 6.5  # rad/s, about the simulated body's 1/τ
 TAU = 0.1  # s, ΔT

@@ -8,6 +8,7 @@ over every ω, python-control's own solver).
 
 from __future__ import annotations
 
+import control
 import networkx as nx
 import numpy as np
 import pytest
@@ -16,8 +17,6 @@ from hypothesis import strategies as st
 
 from marabunta.errors import AnalysisError
 from marabunta.lab import theory as th
-
-control = pytest.importorskip("control")
 
 RTOL = 1e-9
 
@@ -212,6 +211,24 @@ def test_circulant_weighted_matches_dense() -> None:
     om = random_frequencies(rng)
     assert rel_err(th.h2_circulant(c, om), th.h2_dense(full, om)) < RTOL
     assert rel_err(th.h2_circulant(c, om), th.h2_dense(full, om, leader=5)) < RTOL
+
+
+@pytest.mark.parametrize("c0", [0.5, 2.0])
+def test_circulant_self_weight_matches_dense(c0: float) -> None:
+    """c_0 > 0: a self-weight slows each agent (it counts in the normalisation Σc, as a
+    diagonal entry of A does in D⁻¹A); the dense solve on the full matrix is the reference."""
+    rng = np.random.default_rng(11)
+    m = 16
+    half = rng.uniform(0.2, 1, m // 2 - 1)
+    c = np.concatenate([[c0], half, [rng.uniform(0.2, 1)], half[::-1]])
+    full = np.array([np.roll(c, i) for i in range(m)])
+    om = np.concatenate([random_frequencies(rng), [0.0, 0.3]])
+    got = th.h2_circulant(c, om)
+    assert rel_err(got, th.h2_dense(full, om)) < RTOL
+    assert rel_err(got, th.h2_dense(full, om, leader=3)) < RTOL
+    no_self = c.copy()
+    no_self[0] = 0.0
+    assert abs(th.h2_circulant(no_self, 0.3) - got[-1]) > 0.1 * got[-1]  # c_0 matters here
 
 
 def test_high_frequency_keeps_relative_accuracy() -> None:
