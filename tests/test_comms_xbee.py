@@ -371,16 +371,52 @@ def runtime_on(bus: XBeeBus, tmp_path: Path, rid: int = 1) -> RobotRuntime:
     return RobotRuntime(cfg, clock=clock, bus=bus, body=body, key=key, run_id="x")
 
 
-def test_loop_keeps_its_schedule_with_a_100ms_radio(lab: Lab, tmp_path: Path) -> None:
+class BlockingXBeeBus(XBeeBus):
+    """The design docs/xbee.md rejects, for the test below to fail on: ``send`` waits for
+    the radio's Transmit Status (digi-xbee's ``send_data_broadcast``)."""
+
+    def _send(self, data: bytes) -> None:
+        self._device.send_data_broadcast(bytes(data))
+        self.stats["tx_written"] += 1
+
+
+def loop_on_a_100ms_radio(lab: Lab, tmp_path: Path, kind: type[XBeeBus]):
+    """Run a robot 3 s on a radio that confirms each transmit after 100 ms; the sorted send
+    times (what the loop spends in the bus per frame), sorted lateness, summary, bus."""
     emu = lab.radios(2, ModuleConfig(status_delay=0.1))
-    bus = lab.bus(1, emu.path(0))
+    bus = kind(1, XBeeOptions(port=emu.path(0)))
+    lab._closers.append(bus.close)
     lab.bus(2, emu.path(1))
+    took: list[float] = []
+    send = bus.send
+
+    def timed_send(data: bytes) -> None:
+        t0 = time.perf_counter()
+        send(data)
+        took.append(time.perf_counter() - t0)
+
+    bus.send = timed_send  # type: ignore[method-assign]
     summary = runtime_on(bus, tmp_path).run(3.0)
-    late = sorted(summary.lateness)
+    return sorted(took), sorted(summary.lateness), summary, bus
+
+
+def test_loop_keeps_its_schedule_with_a_100ms_radio(lab: Lab, tmp_path: Path) -> None:
+    """Queued, a send takes microseconds and the median tick starts well under 1 ms late.
+    Waiting for the status (the blocking design) spends the radio's 100 ms in every send,
+    and the loop, catching up, starts ticks 40-50 ms late at the median."""
+    took, late, summary, bus = loop_on_a_100ms_radio(lab, tmp_path, XBeeBus)
     assert summary.ticks + summary.overruns == 31  # deadlines 0, 0.1, ..., 3.0 s
-    # waiting for each status would make every tick about 100 ms late
-    assert late[len(late) // 2] < 0.05, late
+    assert len(took) >= 25
+    assert took[int(0.9 * len(took))] < 0.01, took
+    assert late[len(late) // 2] < 0.02, late
     assert bus.stats["tx_confirmed"] >= 25
+
+
+def test_the_blocking_design_fails_the_schedule_test(lab: Lab, tmp_path: Path) -> None:
+    """The test above can tell the designs apart: the blocking bus breaks both its bounds."""
+    took, late, _summary, _bus = loop_on_a_100ms_radio(lab, tmp_path, BlockingXBeeBus)
+    assert took[len(took) // 2] >= 0.09  # every send waited for the 100 ms status
+    assert late[len(late) // 2] >= 0.02
 
 
 def test_unplugged_radio_is_reported_and_reopened(lab: Lab, tmp_path: Path, caplog) -> None:
