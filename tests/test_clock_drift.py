@@ -27,6 +27,7 @@ from marabunta.logs.segments import find_logs
 PERIOD = 0.1  # control period ΔT of the mock robots
 A = {0: 0.2, 1: 0.5, 2: -0.5, 3: 0.5, 4: -0.5}  # s, clock minus true time at t_mid
 B = {0: 0.0, 1: 5e-3, 2: -5e-3, 3: -2e-3, 4: 3e-3}  # s/s: up to ±0.125 s over the 50 s run
+CLOCK_BOUND = 5e-3  # s; docs/log-format.md: recovered to within 2.6 ms (2.3 ms idle or loaded)
 
 
 def skew(src: Path, dst: Path, t_mid: float) -> None:
@@ -61,7 +62,7 @@ def swarm_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.slow
-def test_offsets_and_drift_are_recovered_within_one_control_period(
+def test_offsets_and_drift_are_recovered_within_a_few_ms(
     swarm_logs: Path, tmp_path: Path
 ) -> None:
     truth = load_run(swarm_logs, align="none")
@@ -81,7 +82,7 @@ def test_offsets_and_drift_are_recovered_within_one_control_period(
         err = np.abs(est.at(rid, t_ref) - want)
         worst = max(worst, float(err.max()))
         worst_const = max(worst_const, float(np.abs(const.offsets[rid] - want).max()))
-        assert err.max() < PERIOD, f"robot {rid}: off by up to {err.max():.3f} s"
+        assert err.max() < CLOCK_BOUND, f"robot {rid}: off by up to {err.max() * 1e3:.2f} ms"
         assert est.drift[rid] == pytest.approx(B[rid] - B[0], abs=1e-3)
     # the drift matters here: one constant offset per robot misses by more than a period
     assert worst_const > PERIOD > worst
