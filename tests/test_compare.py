@@ -268,15 +268,16 @@ def test_run_mapping_predicts_a_run_that_has_not_settled(unsettled_runs) -> None
         assert r.origin == 1.7e9
         got = np.array([r.start_lags[i] for i in range(1, r.n_followers + 1)])
         assert np.max(np.abs(np.angle(np.exp(1j * (got - lags0))))) < 1e-9
-        assert r.h2n == pytest.approx(h2n, abs=2e-3)  # the 0.1 s log ticks, trapezoid
+        # the analysis of the logs against the same trapezoid on the simulation's ticks
+        assert r.h2n == pytest.approx(h2n, abs=1e-5)
         settled = predict_h2n(r.n_followers, r.k, r.frequency, OMEGA0, latency=r.latency)
         settled_miss.append(abs(settled - r.h2n))
     predicted = predict_runs(results, OMEGA0, "run")
     for r, p in zip(results, predicted, strict=True):
-        # the model is the simulation's own equation: only the logging's 0.1 s
-        # sampling of the measured side differs (measured: < 1e-3)
-        print(f"N {r.n_followers} k {r.k} f {r.frequency}: measured {r.h2n:.4f} run {p:.4f}")
-        assert p == pytest.approx(r.h2n, abs=3e-3), (r.k, r.frequency)
+        # the model is the simulation's own equation, integrated by another method and
+        # averaged over its own samples (docs/experiment-vs-theory.md: within 1e-4)
+        print(f"N {r.n_followers} k {r.k} f {r.frequency}: measured {r.h2n:.6f} run {p:.6f}")
+        assert p == pytest.approx(r.h2n, abs=1e-4), (r.k, r.frequency)
     print("settled prediction misses by", [round(m, 3) for m in settled_miss])
     assert min(settled_miss) > 0.1  # the runs had not settled: the mapping matters
     fit = fit_omega0(results, mapping="run")
