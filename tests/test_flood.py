@@ -1,10 +1,10 @@
 """A follower under a datagram flood, over real loopback UDP with real robot processes.
 
 Three ``marabunta run`` processes (unicast, 127.0.0.1) and a flooder process that
-sends a known mix of junk to follower 1's port at a moderate rate (4,000/s for
-3 s, safe on a loaded 2-core machine).  The reference is the flooder's own count
-of what it sent, by kind.  Timing is not asserted here: ``bench/bench_flood.py``
-measures lateness and overruns at 20,000 and 100,000 datagrams/s.
+sends junk to follower 1's port: a known mix of every kind at 4,000/s for 3 s, and the
+README's two floods, 20,000 forged-tag frames/s and 100,000 random datagrams/s.  The
+reference is the flooder's own count of what it sent, by kind.  Timing is not asserted
+here: ``bench/bench_flood.py`` measures lateness and overruns at those rates.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 from conftest import base_config
 
 from marabunta.comms.codec import REASONS
@@ -32,7 +33,9 @@ FLOODER = textwrap.dedent(
     import json, random, struct, sys, time
     from marabunta.comms.codec import VERSION
     port, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+    mix = sys.argv[4].split(",")
     rng = random.Random(7)
+    pool = [rng.randbytes(40) for _ in range(4096)]  # fast enough for 100,000/s
     head = struct.Struct("<BBHIIqfff")
 
     def frame(version=VERSION, kind=1, sender=0, t_ns=None):
@@ -47,21 +50,31 @@ FLOODER = textwrap.dedent(
         "unknown_sender": lambda: frame(sender=77),
         "clock_skew": lambda: frame(sender=2, t_ns=time.time_ns() - 3600 * 10**9),
         "tag": lambda: frame(sender=rng.choice((0, 2))),  # plausible header, forged tag
+        "random": None,  # 40 random bytes from the pool
     }
-    names = list(kinds)
+    names = [k for k in kinds if k in mix]
     sock = __import__("socket").socket(2, 2)
     sock.connect(("127.0.0.1", port))  # loopback only
     sent = dict.fromkeys(names, 0)
+    makers = [kinds[name] for name in names]
+    send, total = sock.send, round(rate * seconds)
     t0 = time.monotonic()
     n = 0
-    while (now := time.monotonic()) < t0 + seconds:
-        while n < (now - t0) * rate:
-            name = names[n % len(names)]
-            sock.send(kinds[name]())
-            sent[name] += 1
-            n += 1
-        time.sleep(0.005)
-    print(json.dumps(sent), flush=True)
+    while n < total:  # every datagram is sent, paced at the rate (late only if starved)
+        due = min(total, (time.monotonic() - t0) * rate)
+        if len(makers) == 1 and names[0] == "random":
+            while n < due:
+                send(pool[n & 4095])
+                n += 1
+        else:
+            while n < due:
+                send(makers[n % len(makers)]())
+                n += 1
+        time.sleep(0.002)
+    elapsed = time.monotonic() - t0
+    for i, name in enumerate(names):
+        sent[name] = len(range(i, total, len(names)))
+    print(json.dumps({"sent": sent, "seconds": elapsed}), flush=True)
     """
 )
 
@@ -120,19 +133,32 @@ def stop(procs: list[subprocess.Popen]) -> list[str]:
     return outs
 
 
-def flood(port: int, rate: float, seconds: float) -> dict[str, int]:
+MIX = "truncated,oversized,version,type,unknown_sender,clock_skew,tag"
+
+
+def flood(port: int, rate: float, seconds: float, mix: str = MIX) -> dict[str, int]:
     proc = subprocess.run(
-        [sys.executable, "-c", FLOODER, str(port), str(rate), str(seconds)],
+        [sys.executable, "-c", FLOODER, str(port), str(rate), str(seconds), mix],
         capture_output=True,
         text=True,
         timeout=seconds + 60,
         check=True,
     )
-    return json.loads(proc.stdout)
+    out = json.loads(proc.stdout)
+    # the flood ran at its rate or at half of it at least: on a loaded 2-core machine a
+    # Python flooder starved of CPU sends 100,000 datagrams in up to 1.6 s (README: the
+    # flooder then takes most of one core), every one of them still sent and counted
+    assert out["seconds"] < 2.0 * seconds + 0.05, out
+    return out["sent"]
 
 
+@pytest.mark.parametrize(
+    ("mix", "rate", "seconds"),
+    [(MIX, RATE, SECONDS), ("tag", 20_000, 2.0), ("random", 100_000, 1.0)],
+    ids=["every-kind-4k", "badtag-20k", "random-100k"],
+)
 def test_a_follower_keeps_its_neighbours_and_counts_every_kind_of_junk(
-    write_config, tmp_path: Path
+    write_config, tmp_path: Path, mix: str, rate: int, seconds: float
 ) -> None:
     ports = free_ports(3)
     procs = [start_robot(write_config, rid, ports, "flood") for rid in range(3)]
@@ -145,7 +171,7 @@ def test_a_follower_keeps_its_neighbours_and_counts_every_kind_of_junk(
 
         wait_for("robot 1 hears both neighbours", both_heard)
         t_flood = time.time()
-        sent = flood(ports[1], RATE, SECONDS)
+        sent = flood(ports[1], rate, seconds, mix)
         time.sleep(0.5)
     finally:
         outs = stop(procs)
@@ -153,18 +179,28 @@ def test_a_follower_keeps_its_neighbours_and_counts_every_kind_of_junk(
     footer = recs[-1]
     assert footer["type"] == "footer"
     total = sum(sent.values())
-    assert total >= RATE * SECONDS * 0.99
-    # every datagram sent is either counted under its reason or a kernel drop
+    assert total == round(rate * seconds)
     decoder, drops = footer["decoder"], footer["bus"]["kernel_drops"]
-    for reason, n in sent.items():
-        assert n - drops <= decoder[reason] <= n, (reason, decoder[reason], n, drops)
-    junk = sum(decoder[r] for r in sent)
-    assert junk + drops == total
+    # README: no kernel drops on a quiet machine, up to 2.1 % at 100,000/s on a busy one;
+    # the reads keep pace with the flood, so no read finds the receive queue nearly full
+    # (measured: at most 0.42 full at 100,000/s on a loaded machine; one read per tick
+    # lets it fill up and drop)
+    assert drops <= 0.025 * total, (drops, total)
+    assert footer["rx"]["max_fill"] < 0.9, footer["rx"]
+    if "random" in sent:  # random bytes: whatever their reason, each one is counted once
+        junk = sum(decoder[r] for r in REASONS if r != "own")
+        assert total - drops <= junk <= total, (junk, drops, total)
+    else:
+        # every datagram sent is either counted under its reason or a kernel drop
+        for reason, n in sent.items():
+            assert n - drops <= decoder[reason] <= n, (reason, decoder[reason], n, drops)
+        junk = sum(decoder[r] for r in sent)
+        assert junk + drops == total
     for reason in ("replay", "value", "own", "duplicate_id", "internal"):
         assert decoder[reason] == 0, reason
     # the neighbour table never lost anyone: every tick from the flood on used both
     ticks = [r for r in recs if r["type"] == "tick" and r["t_wall"] >= t_flood]
-    assert len(ticks) >= 30
+    assert len(ticks) >= 10 * seconds
     assert all(r["nbrs"] == [0, 2] for r in ticks), [(r["n"], r["nbrs"]) for r in ticks]
     assert not [r for r in recs if r.get("event") == "neighbour_lost"]
     # forged skewed frames report no one's clock (their tags are wrong)

@@ -43,11 +43,12 @@ def test_tune_the_example_twice_json_gains_file_backup(tmp_path: Path) -> None:
     lag = written["command_lag_ms"]  # the loop's delay beyond the firmware's, as measured
     assert 0 <= lag < 25, lag  # a busy machine answers late, but within half a sample
     ku, tu = _crossover_at(lag)
-    # the relay method's 10 % (the bracketed estimate is within 1 % of this model when
-    # the delay is known: tests/test_autotune.py)
-    assert first["Ku"] == pytest.approx(ku, rel=0.10)
-    assert first["Tu"] == pytest.approx(tu, rel=0.10)
+    # the bracketed estimate (docs/control.md: within 0.8 % of this model on the emulator;
+    # the relay's own cycle is about 4 % low in Ku)
+    assert first["Ku"] == pytest.approx(ku, rel=0.025)
+    assert first["Tu"] == pytest.approx(tu, rel=0.02)
     assert written["bracketed_by"][0] == pytest.approx(written["relay_cycle"]["Tu"])
+    assert written["Ku"] != written["relay_cycle"]["Ku"]  # the bracketed one was written
     assert first["Kp"] == pytest.approx(0.6 * first["Ku"])
     assert first["Ti"] == pytest.approx(first["Tu"] / 2)
     assert first["Td"] == pytest.approx(first["Tu"] / 8)

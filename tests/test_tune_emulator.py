@@ -2,14 +2,15 @@
 
 The emulated firmware runs on a real pty at real time (speed-up 1: the link's own
 delay is part of the loop); the ``ebot`` body's driver, Kalman localiser and heading
-loop run as on a robot.  The relay experiment's Ku and Tu must come within 10% of
+loop run as on a robot.  The relay experiment's Ku and Tu must come within 2.5% (Ku) and
+2% (Tu) of
 
 (a) the phase crossover of the emulator's documented dynamics, worked out in closed
     form (tests/heading_model.py) with the loop's delay δ = the firmware's latency plus
     the link delay measured here (command receipt time − sample time, firmware clock);
 (b) the classic Ziegler–Nichols procedure on the same emulator: a proportional gain
     raised until the oscillation no longer decays, then the gain where its growth rate
-    crosses zero, fitted over trials around it.
+    crosses zero, fitted over trials around it (within 4% in Ku, 3% in Tu).
 
 Then the tuned gains' step response must settle; it is measured beside the original
 eBot hand gains (Kp = 3, Ti = 11 s, Td = 0.01 s).  Figures are printed (pytest -s).
@@ -207,6 +208,17 @@ def ziegler_nichols_procedure(
     return ku, tu, trials
 
 
+def doc_crossover(a: tuple[float, complex], b: tuple[float, complex]) -> tuple[float, float]:
+    """Ku, Tu where arg H = −180°, between two (period, H) points, as docs/control.md says:
+    arg H (in (−360°, 0]) linear in ω, log |H| linear in log ω; Ku = 1/|H(ω_u)|."""
+    (ta, ha), (tb, hb) = a, b
+    wa, wb = 2 * math.pi / ta, 2 * math.pi / tb
+    pa, pb = (float(np.angle(h)) - (2 * math.pi if np.angle(h) > 0 else 0.0) for h in (ha, hb))
+    w = wa + (-math.pi - pa) / (pb - pa) * (wb - wa)
+    mag = abs(ha) * (abs(hb) / abs(ha)) ** (math.log(w / wa) / math.log(wb / wa))
+    return 1.0 / mag, 2 * math.pi / w
+
+
 def test_relay_against_the_analytic_crossover_and_the_zn_procedure(rig, relay) -> None:
     bot, body = rig
     res, eps = relay
@@ -229,10 +241,16 @@ def test_relay_against_the_analytic_crossover_and_the_zn_procedure(rig, relay) -
         f"after {len(trials)} trials " + " ".join(f"{k:.1f}:{g:+.2f}" for k, g, _ in trials)
     )
     assert 0.0 <= eps < 0.01  # the pty adds well under one stream period
-    assert res.ku == pytest.approx(ku_a, rel=0.10)
-    assert res.tu == pytest.approx(tu_a, rel=0.10)
-    assert res.ku == pytest.approx(ku_z, rel=0.10)
-    assert res.tu == pytest.approx(tu_z, rel=0.10)
+    # the estimate is the crossover bracketed by two cycles (docs/control.md), not the
+    # relay's own cycle (4 % low in Ku here): interpolated as documented, from its points
+    assert res.bracketed
+    assert (res.ku, res.tu) == pytest.approx(doc_crossover(*res.points), rel=1e-9)
+    # docs/control.md: within 0.8 % of (a) and 0.5 % of (b) in Ku, 0.5 % in Tu
+    assert res.ku == pytest.approx(ku_a, rel=0.025)
+    assert res.tu == pytest.approx(tu_a, rel=0.02)
+    # the ZN procedure's own scatter: 1-2 % from (a) on a busy machine
+    assert res.ku == pytest.approx(ku_z, rel=0.04)
+    assert res.tu == pytest.approx(tu_z, rel=0.03)
     # the two references agree with each other more closely still, each at the delay of
     # its own loop (the relay's commands leave from this thread after each sample, the ZN
     # procedure's from the body's reader thread: on a busy machine the hand-over adds ms)
