@@ -88,7 +88,9 @@ def test_eleven_robots_over_radio_show_the_slow_fast_leader_contrast(tmp_path: P
     slow, fast = runs["slow"][2], runs["fast"][2]
     print(f"H2/N over xbee: slow {slow.H2_over_N:.3f}, fast {fast.H2_over_N:.3f}")
     # README, over UDP: 0.898 at 0.02 Hz with k = 10 (4 periods), 0.188 at 0.06 Hz
-    assert slow.H2_over_N > 0.7, slow.H_i  # measured 0.78 (load average 25) to 0.86
+    # theory (phase mapping, ω0 = 6.49, one period's latency): 0.899; measured 0.78 (load
+    # average 25) to 0.885 (load average 22).  The 0.7 this once was had no run below 0.78
+    assert slow.H2_over_N > 0.75, slow.H_i
     assert fast.H2_over_N < 0.3
     assert fast.H2_over_N < slow.H2_over_N / 3
 
