@@ -93,3 +93,20 @@ def test_rising_seqs_within_one_epoch_are_no_clash() -> None:
     for i in range(5):
         assert dec.decode(packed(5, 1234, 1 + i, NOW - (5 - i) * MS, 0.1)) is not None
     assert dec.stats["id_clash"] == 0 and events == []
+
+
+def test_echoes_of_our_earlier_runs_stay_ours() -> None:
+    """A robot's service notes the epochs of each run it hosted (runtime/service.py): a late
+    echo or a replay of any of those runs' frames is ``own``, and only a frame with our id
+    that we never sent is another robot's."""
+    events: list = []
+    dec = decoder(events)  # own_id 0
+    for epoch, last_seq in ((111, 900), (222, 40), (333, 7)):  # three runs, oldest first
+        dec.note_own(epoch, last_seq)
+    for i, (epoch, seq) in enumerate(((111, 900), (111, 3), (222, 40), (333, 1))):
+        assert dec.decode(packed(0, epoch, seq, NOW - (9 - i) * MS, 0.0)) is None
+    assert dec.stats["own"] == 4 and dec.stats["duplicate_id"] == 0 and events == []
+    # our id, but a frame we never sent: someone else configured with it
+    assert dec.decode(packed(0, 222, 41, NOW - 1 * MS, 0.0)) is None
+    assert dec.stats["duplicate_id"] == 1
+    assert [e for e, _f in events] == ["duplicate_id"]
