@@ -1,16 +1,20 @@
 """Tuning the heading loop on the emulated eBot, through the real driver and localiser.
 
-The emulated firmware runs on a real pty at real time (speed-up 1: the link's own
-delay is part of the loop); the ``ebot`` body's driver, Kalman localiser and heading
-loop run as on a robot.  The relay experiment's Ku and Tu must come within 2.5% (Ku) and
-2% (Tu) of
+The emulated firmware runs on a virtual clock (tests/vebot: the unmodified emulator served
+to the real driver through a pyserial URL, in lock step), so a command sent in answer to a
+sample reaches the firmware at the sample's instant and the loop's delay is exactly the
+firmware's documented latency δ = d: every run is the same, and the whole module takes
+seconds.  The ``ebot`` body's driver, Kalman localiser and heading loop run as on a robot.
+``tests/test_tune_cli.py`` runs ``marabunta tune`` end to end in real time over a pty.
+The relay experiment's Ku and Tu must come within 1% of
 
 (a) the phase crossover of the emulator's documented dynamics, worked out in closed
     form (tests/heading_model.py) with the loop's delay δ = the firmware's latency plus
-    the link delay measured here (command receipt time − sample time, firmware clock);
+    the link delay measured here (command receipt time − sample time, firmware clock:
+    zero on the virtual clock, and checked to be);
 (b) the classic Ziegler–Nichols procedure on the same emulator: a proportional gain
     raised until the oscillation no longer decays, then the gain where its growth rate
-    crosses zero, fitted over trials around it (within 4% in Ku, 3% in Tu).
+    crosses zero, fitted over trials around it.
 
 Then the tuned gains' step response must settle; it is measured beside the original
 eBot hand gains (Kp = 3, Ti = 11 s, Td = 0.01 s).  Figures are printed (pytest -s).
@@ -21,34 +25,34 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from heading_model import continuous_crossover, discrete_crossover
+from vebot import VirtualEbot
 
 from marabunta.body import open_body
 from marabunta.control.autotune import RelayResult, RelaySettings, loop_phase, relay_experiment
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
-from marabunta.runtime.clock import Clock
+from marabunta.lab.swarm.ebot_firmware import FirmwareOptions
 from marabunta.runtime.tune import BodyPlant, step_response
-
-pytestmark = pytest.mark.slow
 
 FW = FirmwareOptions(x=5.0, y=5.0, heading=0.0, seed=7)
 HAND = Gains.standard(3.0, 11.0, 0.01)  # the original eBot code's gains
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory: pytest.TempPathFactory):
-    host = FirmwareHost(clock=Clock(1.0)).start()
-    bot = host.add(FW, Path(tmp_path_factory.mktemp("ebot")) / "ebot")
-    body = open_body("ebot", 1, {"port": bot.port, "x": 5.0, "y": 5.0}, host.clock.monotonic)
-    yield bot, body
+def rig():
+    link = VirtualEbot(FW)
+    with link.free_running():  # the handshake and the gyro calibration
+        body = open_body("ebot", 1, {"port": link.url, "x": 5.0, "y": 5.0}, link.clock.monotonic)
+    # from here on time moves one stream line at a time, when the body is asked for one:
+    # BodyPlant, the trials below and step_response all wait for samples this way
+    body.wait_sample = lambda timeout: link.sample(body)  # type: ignore[method-assign]
+    yield link.bot, body
     body.close()
-    host.stop()
+    link.close()
 
 
 class DelayProbe:
@@ -240,22 +244,22 @@ def test_relay_against_the_analytic_crossover_and_the_zn_procedure(rig, relay) -
         f"\nZN procedure: Ku {ku_z:.2f} Tu {tu_z:.3f} s, ε {eps_z * 1e3:.1f} ms, "
         f"after {len(trials)} trials " + " ".join(f"{k:.1f}:{g:+.2f}" for k, g, _ in trials)
     )
-    assert 0.0 <= eps < 0.01  # the pty adds well under one stream period
+    # on the virtual clock a command reaches the firmware at its sample's instant: the
+    # probe sees only the sample times' truncation to whole ms (corrected by half a ms)
+    assert abs(eps) <= 0.0005 + 1e-9 and abs(eps_z) <= 0.0005 + 1e-9
+    # so the loop's delay is the documented latency d exactly: reference (a) is at δ = d
     # the estimate is the crossover bracketed by two cycles (docs/control.md), not the
-    # relay's own cycle (4 % low in Ku here): interpolated as documented, from its points
+    # relay's own cycle (7 % low in Ku here): interpolated as documented, from its points
     assert res.bracketed
     assert (res.ku, res.tu) == pytest.approx(doc_crossover(*res.points), rel=1e-9)
-    # docs/control.md: within 0.8 % of (a) and 0.5 % of (b) in Ku, 0.5 % in Tu
-    assert res.ku == pytest.approx(ku_a, rel=0.025)
-    assert res.tu == pytest.approx(tu_a, rel=0.02)
-    # the ZN procedure's own scatter: 1-2 % from (a) on a busy machine
-    assert res.ku == pytest.approx(ku_z, rel=0.04)
-    assert res.tu == pytest.approx(tu_z, rel=0.03)
-    # the two references agree with each other more closely still, each at the delay of
-    # its own loop (the relay's commands leave from this thread after each sample, the ZN
-    # procedure's from the body's reader thread: on a busy machine the hand-over adds ms)
-    ku_az, _tu_az = discrete_crossover(FW.wheel_tau, FW.stream_period, FW.latency + eps_z)
-    assert ku_z == pytest.approx(ku_az, rel=0.07)
+    # docs/control.md: the bracketed estimate within 0.9 % of the closed form in Ku
+    assert res.ku == pytest.approx(ku_0, rel=0.01)
+    assert res.tu == pytest.approx(tu_0, rel=0.01)
+    assert res.ku == pytest.approx(ku_z, rel=0.01)
+    assert res.tu == pytest.approx(tu_z, rel=0.01)
+    # and the ZN procedure, on the same loop, agrees with the closed form
+    assert ku_z == pytest.approx(ku_0, rel=0.01)
+    assert tu_z == pytest.approx(tu_0, rel=0.01)
 
 
 def test_tuned_step_response_settles_beside_the_hand_gains(rig, relay) -> None:
@@ -272,12 +276,13 @@ def test_tuned_step_response_settles_beside_the_hand_gains(rig, relay) -> None:
             f"\n{name}: overshoot {m.overshoot:.1%}, 2% settling {m.settling_time:.2f} s "
             f"(5%: {_settling(r, 0.05):.2f} s)"
         )
-    assert new.metrics.settled and new.metrics.settling_time < 3.0
-    assert old.metrics.settled
+    # docs/control.md (real time): tuned 22-51 % overshoot, 0.95-1.40 s to settle to 2 %;
+    # hand gains 3.1-4 %, 5.9-10.4 s.  On the virtual clock: 21.7 %, 0.95 s; 3.4 %, 7.6 s
+    assert new.metrics.settled and new.metrics.settling_time < 1.5
+    assert old.metrics.settled and 5.0 < old.metrics.settling_time < 11.0
     # ZN's quarter-decay design overshoots; the hand gains (Kp = 3: a slower loop) barely do
-    assert 0.1 < new.metrics.overshoot < 0.8
-    assert old.metrics.overshoot < 0.1
-    assert new.metrics.settling_time < old.metrics.settling_time
+    assert 0.15 < new.metrics.overshoot < 0.35
+    assert 0.02 < old.metrics.overshoot < 0.06
 
 
 def _settling(r, band: float) -> float:
