@@ -26,16 +26,15 @@ SHARED_GROUPS = {"test_deploy": "robot-install", "test_fleet": "robot-install"}
 #: started last would leave one worker idle while the other finishes it.  Only an order.
 LONGEST_FIRST = [
     "test_deploy", "test_fleet",  # 114 s together (one group)
-    "test_tune_emulator",  # 93
     "test_swarm_xbee",  # 80
     "test_compare",  # 72
-    "test_localiser_emulator",  # 62
     "test_swarm",  # 61
     "test_swarm_ebot",  # 49
     "test_comms_xbee",  # 35
     "test_ebot_body",  # 28
     "test_ebot_driver",  # 20
     "test_tune_cli",  # 20
+    "test_localiser_emulator",  # 20
     "test_hostile_config",  # 20
 ]  # fmt: skip
 
@@ -50,7 +49,7 @@ REALTIME = {
     "test_clock_drift", "test_comms_xbee", "test_ebot_body", "test_ebot_driver",
     "test_ebot_firmware", "test_flood", "test_lan", "test_localiser_emulator", "test_notify",
     "test_scale", "test_service", "test_swarm", "test_swarm_ebot", "test_swarm_xbee",
-    "test_tune_cli", "test_tune_emulator", "test_xbee_emulator",
+    "test_tune_cli", "test_xbee_emulator",
 }  # fmt: skip
 
 
