@@ -62,9 +62,7 @@ def swarm_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.slow
-def test_offsets_and_drift_are_recovered_within_a_few_ms(
-    swarm_logs: Path, tmp_path: Path
-) -> None:
+def test_offsets_and_drift_are_recovered_within_a_few_ms(swarm_logs: Path, tmp_path: Path) -> None:
     truth = load_run(swarm_logs, align="none")
     t_all = np.concatenate([tr.t for tr in truth.tracks.values()])
     t_mid = 0.5 * (t_all.min() + t_all.max())
