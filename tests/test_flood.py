@@ -181,12 +181,9 @@ def test_a_follower_keeps_its_neighbours_and_counts_every_kind_of_junk(
     total = sum(sent.values())
     assert total == round(rate * seconds)
     decoder, drops = footer["decoder"], footer["bus"]["kernel_drops"]
-    # README: no kernel drops on a quiet machine, up to 2.1 % at 100,000/s on a busy one;
-    # the reads keep pace with the flood, so no read finds the receive queue nearly full
-    # (measured: at most 0.42 full at 100,000/s on a loaded machine; one read per tick
-    # lets it fill up and drop)
+    # README: no kernel drops on a quiet machine, up to 2.1 % at 100,000/s on a busy one
+    # (how the reads keep pace with a flood: tests/test_flood_virtual.py, exactly)
     assert drops <= 0.025 * total, (drops, total)
-    assert footer["rx"]["max_fill"] < 0.9, footer["rx"]
     if "random" in sent:  # random bytes: whatever their reason, each one is counted once
         junk = sum(decoder[r] for r in REASONS if r != "own")
         assert total - drops <= junk <= total, (junk, drops, total)
