@@ -23,18 +23,36 @@ from robot_install import (
 )
 from test_notify import NotifySocket
 
-from marabunta.comms import keys
+from marabunta.comms import keys, labkey
 from marabunta.comms.codec import Command, CommandOp
 from marabunta.lab.fleet.command import broadcast
 from marabunta.logs.jsonl import read_records
 from marabunta.logs.manifest import log_files, verify
 
 EXAMPLE = REPO / "marabunta" / "examples" / "follower.yaml"
+LAB = labkey.LabSigner.generate()
+
+
+def example_with_lab_key(tmp_path: Path) -> Path:
+    """The shipped example with its ``lab_public_key`` line filled in, as its comment says."""
+    text = EXAMPLE.read_text()
+    line = "  # lab_public_key: ...  #"
+    assert line in text
+    out = tmp_path / "follower.yaml"
+    out.write_text(text.replace(line, f"  lab_public_key: {LAB.public_text}  #", 1))
+    return out
 
 
 def make_configs(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """tools/make_configs.py, with the lab key pair of ``out/lab/`` (made on first use)."""
+    lab = out / "lab" / "lab.key"
+    if not lab.exists():
+        lab.parent.mkdir(parents=True)
+        labkey.generate_lab_key(lab)
+    pub = lab.with_suffix(".pub")
+    tool = [sys.executable, str(REPO / "tools" / "make_configs.py")]
     return subprocess.run(
-        [sys.executable, str(REPO / "tools" / "make_configs.py"), "--out", str(out), *extra],
+        [*tool, "--out", str(out), "--lab-key", str(pub), *extra],
         capture_output=True,
         text=True,
         timeout=60,
@@ -52,6 +70,29 @@ def test_make_configs_writes_valid_ring_configs(tmp_path: Path) -> None:
     assert data["comms"]["settings"]["interface"] == "192.0.2.10"
     # the installed layout: key beside the config, logs in the unit's LogsDirectory
     assert data["swarm"]["key_file"] == "swarm.key" and "dir" not in data["log"]
+    # the lab's public key, as keygen wrote it, in every config (the robots obey only it)
+    pub = (tmp_path / "lab" / "lab.pub").read_text().strip()
+    for f in files:
+        assert yaml.safe_load(f.read_text())["swarm"]["lab_public_key"] == pub
+
+
+def test_make_configs_needs_the_lab_key_and_refuses_a_readable_private_one(tmp_path) -> None:
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_configs.py"), "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "--lab-key" in proc.stderr
+    lab = tmp_path / "lab.key"
+    labkey.generate_lab_key(lab)
+    lab.chmod(0o644)
+    proc = make_configs(tmp_path / "out", "--lab-key", str(lab))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"{lab}: key file is accessible by group or others" in proc.stderr
+    lab.chmod(0o600)  # the private key is accepted too: its public half is written
+    proc = make_configs(tmp_path / "out2", "--lab-key", str(lab), "--robots", "3", "--k", "2")
+    assert proc.returncode == 0, proc.stderr
+    data = yaml.safe_load((tmp_path / "out2" / "robot-1.yaml").read_text())
+    assert data["swarm"]["lab_public_key"] == labkey.load_lab_key(lab).public_text
 
 
 def test_make_configs_rejects_bad_k(tmp_path: Path) -> None:
@@ -98,7 +139,8 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     root = stage_root()
     key = tmp_path / "swarm.key"
     keys.generate_key(key)
-    proc = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
+    example = example_with_lab_key(tmp_path)
+    proc = install(root, 3, example, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
     assert proc.returncode == 0, proc.stderr + proc.stdout
     assert "ok: robot 3 installed" in proc.stdout
     uid, gid = passwd_entry(root, "marabunta")
@@ -107,7 +149,7 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     st = staged_key.stat()
     assert (st.st_mode & 0o777, st.st_uid) == (0o600, uid)
     cfg = root / "etc/marabunta/3.yaml"
-    assert cfg.read_bytes() == EXAMPLE.read_bytes() and cfg.stat().st_mode & 0o777 == 0o644
+    assert cfg.read_bytes() == example.read_bytes() and cfg.stat().st_mode & 0o777 == 0o644
     assert "server 192.0.2.1 iburst" in (root / "etc/chrony/conf.d/marabunta.conf").read_text()
     assert (root / "etc/udev/rules.d/99-marabunta.rules").exists()
     assert (root / "etc/sysusers.d/marabunta.conf").exists()
@@ -120,7 +162,7 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
     assert lab_only <= extras_only and not lab_only & installed, lab_only & installed
 
     # idempotent: a second run changes nothing
-    again = install(root, 3, EXAMPLE, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
+    again = install(root, 3, example, key, robot_wheel, wheelhouse, "--chrony-server", "192.0.2.1")
     assert again.returncode == 0 and "nothing changed" in again.stdout, again.stdout
 
     # the unit's sandbox really is read-only outside its logs folder (a check of the harness)
@@ -139,13 +181,14 @@ def test_staged_install_of_the_example_reaches_its_first_tick_in_the_units_sandb
         broadcast(
             [Command(CommandOp.START, "first", int(t_at * 1e9))],
             key=keys.load_key(key),
+            signer=LAB,
             backend=comms["backend"],
             settings=comms["settings"],
         )
         log = logs / "first" / "robot-3.jsonl"
         _wait(lambda: len(_ticks(log)) >= 1, what="the first tick")
         assert notify.wait_for("WATCHDOG")
-        broadcast([Command(CommandOp.STOP, "first")], key=keys.load_key(key),
+        broadcast([Command(CommandOp.STOP, "first")], key=keys.load_key(key), signer=LAB,
                   backend=comms["backend"], settings=comms["settings"])  # fmt: skip
         _wait(lambda: (logs / "first" / "robot-3.manifest.json").exists(), what="the manifest")
         assert verify(logs / "first", 3).status == "ok"

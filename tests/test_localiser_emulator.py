@@ -21,8 +21,8 @@ import pytest
 from vebot import VirtualEbot
 
 from marabunta.body import open_body
+from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareHost, FirmwareOptions
 from marabunta.runtime.clock import Clock
 
 SPEEDUP = 1.0  # real time: a stall of the test process cannot trip the 0.5 s dead-man

@@ -34,8 +34,8 @@ from vebot import VirtualEbot
 from marabunta.body import open_body
 from marabunta.control.autotune import RelayResult, RelaySettings, loop_phase, relay_experiment
 from marabunta.control.pid import Gains, HeadingPID
+from marabunta.emulators.ebot import FirmwareOptions
 from marabunta.geometry import wrap
-from marabunta.lab.swarm.ebot_firmware import FirmwareOptions
 from marabunta.runtime.tune import BodyPlant, step_response
 
 FW = FirmwareOptions(x=5.0, y=5.0, heading=0.0, seed=7)

@@ -1,6 +1,6 @@
 """The emulated eBot on a virtual clock, served to the real driver through a pyserial URL.
 
-The firmware emulator (:class:`~marabunta.lab.swarm.ebot_firmware.EmulatedEbot`: its
+The firmware emulator (:class:`~marabunta.emulators.ebot.EmulatedEbot`: its
 protocol, physics and sensors, unmodified) runs without its pty and without its host's
 thread.  The ``ebot`` body's driver, localiser and heading loop open ``vebot://NAME``
 (:mod:`vebot.protocol_vebot`) as they would a device: what the driver writes reaches the
@@ -28,7 +28,7 @@ from typing import Any
 
 import serial
 
-from marabunta.lab.swarm.ebot_firmware import EmulatedEbot, FirmwareOptions
+from marabunta.emulators.ebot import EmulatedEbot, FirmwareOptions
 from marabunta.runtime.clock import ManualClock
 
 if __name__ not in serial.protocol_handler_packages:
