@@ -204,16 +204,17 @@ def test_an_unsynchronised_clock_and_stale_commands_are_said_once(
 
 
 def test_the_H_i_of_a_robot_with_a_gap_is_over_the_time_it_ran() -> None:
-    """A follower in phase with the leader for 10 s, then gone for 20 s, then a quarter turn
-    behind for 30 s: by the definition H_i = (1/T)∫cos(θ_i − θ_L)dt over the 40 s it ran,
-    H_i = (10·1 + 30·0)/40 = 0.25 (interpolating across the gap gave 20/60)."""
+    """A follower in phase with the leader for 10 s, then restarted (gone 20 s), then a
+    quarter turn behind for 30 s: by the definition H_i = (1/T)∫cos(θ_i − θ_L)dt over the
+    40 s it ran, H_i = (10·1 + 30·0)/40 = 0.25 (interpolating across the gap gave 20/60)."""
     dt, f = 0.1, 0.05
     tl = np.linspace(0.0, 60.0, 601)
     lead = RobotTrack(0, "leader", tl, 2 * math.pi * f * tl, header={"period": dt})
     t1, t2 = np.linspace(0.0, 10.0, 101), np.linspace(30.0, 60.0, 301)
     t = np.concatenate([t1, t2])
     heading = 2 * math.pi * f * t - np.where(t >= 30.0, math.pi / 2, 0.0)
-    follower = RobotTrack(1, "follower", t, heading, header={"period": dt})
+    restarted = t == 30.0  # its log's second header is before the tick at 30 s
+    follower = RobotTrack(1, "follower", t, heading, header={"period": dt}, restarted=restarted)
     assert gaps(follower) == [(10.0, 30.0)]
     run = RunData(tracks={0: lead, 1: follower}, leader_id=0, frequency=f, run_id="g")
     r = response(run, 0.0, 60.0)

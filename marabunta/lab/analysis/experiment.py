@@ -9,12 +9,13 @@ The default window is the longest stretch that every robot covers, cut to a
 whole number of leader periods and ending at the end of that stretch (so the
 start-up transient is what gets dropped).
 
-A robot that stopped ticking for a while (a restart mid-run: a later header in
-its log, or :data:`GAP_PERIODS` periods or more between two ticks) has a *gap*:
-nothing is known of its heading there, so its H_i integrates only over the
-stretches it ran and divides by their total length, and :func:`gaps` says where
-the gaps are.  Follower times inside a gap of the leader's are left out too (the
-leader's heading is not interpolated across it).
+A robot restarted mid-run that rejoined it (a later header in its log) has a
+*gap* between its last tick before the restart and its first after: the process
+that commanded it was gone, so nothing is known of its heading there.  Its H_i
+integrates only over the stretches it ran and divides by their total length, and
+:func:`gaps` says where the gaps are.  Follower times inside a gap of the leader's
+are left out too (the leader's heading is not interpolated across it).  A stall of
+one process (ticks missing, no restart) is still integrated across by the trapezoid.
 """
 
 from __future__ import annotations
@@ -93,28 +94,13 @@ class RunData:
         return len(self.followers)
 
 
-GAP_PERIODS = 5.0
-"""Two consecutive ticks further apart than this many control periods bound a gap (a
-starved loop skips a few deadlines; a restart takes seconds)."""
-
-
-def track_period(tr: RobotTrack) -> float | None:
-    """The control period ΔT a robot logged (s, its clock), if its header says."""
-    return _header_period(tr.header)
-
-
 def gaps(tr: RobotTrack) -> list[tuple[float, float]]:
-    """The (from, to) tick times that bound each gap of a track: a restart (the log's next
-    header), or :data:`GAP_PERIODS` periods or more without a tick."""
-    t, period = tr.t, track_period(tr)
-    if len(t) < 2:
+    """The (from, to) tick times that bound each restart of a track (its log's later
+    headers): the last tick before it and the first after."""
+    t, restarted = tr.t, tr.restarted
+    if len(t) < 2 or restarted is None or len(restarted) != len(t):
         return []
-    cut = np.zeros(len(t) - 1, dtype=bool)
-    if period is not None and period > 0:
-        cut |= np.diff(t) > GAP_PERIODS * period
-    if tr.restarted is not None and len(tr.restarted) == len(t):
-        cut |= tr.restarted[1:]
-    return [(float(t[i]), float(t[i + 1])) for i in np.flatnonzero(cut)]
+    return [(float(t[i]), float(t[i + 1])) for i in np.flatnonzero(restarted[1:])]
 
 
 def _pieces(t: np.ndarray, holes: list[tuple[float, float]]) -> list[np.ndarray]:

@@ -213,7 +213,7 @@ def analyse(
         for a, b in holes:
             an.problems.append(
                 f"robot {rid}: gap from T+{a - origin:.1f} s to T+{b - origin:.1f} s "
-                f"({b - a:.1f} s without a tick: restarted mid-run?); its H_i is over the "
+                f"({b - a:.1f} s without a tick: restarted mid-run); its H_i is over the "
                 f"time it ran"
             )
     for rid, h in an.response.H_i.items():
