@@ -15,18 +15,25 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
 key path and what was expected, e.g.
 ``robot3.yaml: network.k: must be an even integer from 2 to 10, got 3``.
-Unknown keys are errors.  Relative paths are relative to the config file.
+Unknown keys are errors.  Relative paths are relative to the config file.  A section
+left out gets its defaults; one written as ``null`` (``control:`` with nothing under it)
+is an error, as for any mapping, except ``leader``, where null means no leader section.
 
 The file itself is untrusted input: it is read with a size bound and only if it
 is a regular file (:mod:`marabunta.files`), must be UTF-8, and is parsed by a
 YAML loader with depth, alias-expansion and duplicate-key limits
 (:mod:`marabunta.yamlsafe`).  Every number has a range: a value that validates
-must also run (no hang from a microscopic step, no crash from a huge one).
+must also run (no hang from a microscopic step, no crash from a huge one, no start-up
+wait of days).  What the config names is untrusted too: a backend's files are read the
+same way (the eBot's ``gains_file``), a symbolic-link loop as ``swarm.key_file`` or
+``log.dir`` is an error naming the key, and rules over the whole swarm (per-sender UDP
+groups of every robot id) are checked here, so ``check`` refuses what ``run`` would.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -368,6 +375,12 @@ def _resolve_backends(cfg: RobotConfig) -> None:
                 opts = resolve(cfg.base_dir)
             except Invalid as err:
                 raise Invalid(schema.join(path, err.key), err.message) from None
+        check_swarm = getattr(opts, "check_swarm", None)  # rules over the swarm's robot ids
+        if check_swarm is not None:
+            try:
+                check_swarm(cfg.ids)
+            except Invalid as err:
+                raise Invalid(schema.join(path, err.key), err.message) from None
         _set(cfg, attr, opts)
 
 
@@ -379,13 +392,22 @@ def _check_outside_package(cfg: RobotConfig, source: str) -> None:
     """Keys and logs never land inside the package, e.g. beside a shipped example, where a
     ``git add .`` would commit a swarm key or a pip upgrade would delete the logs."""
     for key, path in (("swarm.key_file", cfg.key_path), ("log.dir", cfg.log_dir)):
-        resolved = path.expanduser().resolve()
+        try:
+            resolved = path.expanduser().resolve()
+        except (OSError, RuntimeError) as err:  # RuntimeError: a symlink loop before 3.13
+            raise Invalid(key, f"cannot resolve {path}: {_resolve_problem(err)}") from None
         if resolved == PACKAGE_DIR or PACKAGE_DIR in resolved.parents:
             raise Invalid(
                 key,
                 f"resolves to {resolved}, inside the marabunta package; copy the example out "
                 f"first (cp {source} robot.yaml) or give an absolute path",
             )
+
+
+def _resolve_problem(err: OSError | RuntimeError) -> str:
+    if isinstance(err, RuntimeError) or err.errno == errno.ELOOP:
+        return "it is a loop of symbolic links"
+    return err.strerror or str(err)
 
 
 def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = None) -> RobotConfig:
@@ -421,7 +443,7 @@ def load(path: str | Path) -> RobotConfig:
     p = Path(path)
     name = str(path)
     try:
-        data = yamlsafe.load(files.read_small_file(p, MAX_CONFIG_BYTES).data)
+        data = yamlsafe.load_file(p, MAX_CONFIG_BYTES)
     except files.FileProblem as err:
         raise ConfigError(name, "", f"cannot use the config file: it {err}") from None
     except yamlsafe.YamlError as err:

@@ -12,6 +12,11 @@ from dataclasses import dataclass
 
 TAU = 2.0 * math.pi
 
+POSITION_LIMIT = 1.0e5
+"""Largest ``|x|`` and ``|y|`` of a robot's position in metres: what the wire format
+carries (:mod:`marabunta.comms.codec`, exactly representable in float32), so every
+body's start pose (``x``, ``y`` of its settings) is refused beyond it."""
+
 
 @dataclass(frozen=True, slots=True)
 class Pose:

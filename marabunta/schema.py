@@ -65,6 +65,17 @@ def join_user(path: str, key: Any) -> str:
     return f"{path}[{describe(text)}]"
 
 
+def check_seconds(name: str, value: float, high: float, *, zero: bool = False) -> None:
+    """A duration option: ``value`` in (0, ``high``] s, or [0, ``high``] if ``zero`` is allowed.
+
+    Every duration and timeout a backend waits on has an upper bound, so a value that
+    validates cannot stall a robot's start-up for days (``open_wait: 1e9``)."""
+    low_ok = value >= 0 if zero else value > 0
+    if not (low_ok and value <= high):
+        span = f"[0, {high:g}]" if zero else f"(0, {high:g}]"
+        raise Invalid(name, f"must be a number of seconds in {span}, got {describe(value)}")
+
+
 def describe(value: Any) -> str:
     """Short repr of a user value for error messages (never fails, never long)."""
     if isinstance(value, int) and not INT_MIN <= value <= INT_MAX:
@@ -218,9 +229,13 @@ def _run_check(obj: Any, path: str) -> None:
 
 
 def build(cls: type[T], data: Any, path: str = "") -> T:
-    """Build dataclass ``cls`` from mapping ``data``; :class:`Invalid` names the full key path."""
+    """Build dataclass ``cls`` from mapping ``data``; :class:`Invalid` names the full key path.
+
+    ``null`` is not a mapping: a section written as ``control:`` with nothing under it (or
+    ``control: null``) is refused, not taken as the defaults, as a ``null`` number would
+    be; a section left out is what gives the defaults."""
     if data is None:
-        data = {}
+        raise Invalid(path, "must be a mapping, got null (leave the key out for its defaults)")
     if not isinstance(data, Mapping):
         raise Invalid(path, f"must be a mapping, got {describe(data)}")
     hints, fields = _fields(cls)
@@ -250,4 +265,4 @@ def to_plain(obj: Any) -> Any:
     return obj
 
 
-__all__ = ["Invalid", "build", "describe", "join", "join_user", "to_plain"]
+__all__ = ["Invalid", "build", "check_seconds", "describe", "join", "join_user", "to_plain"]

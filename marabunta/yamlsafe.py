@@ -17,10 +17,15 @@ as it is known) and a message that says where in the file, e.g.
 ``network.k: is a duplicate key (line 7, column 3)``.  Values the constructor
 cannot build (a 5000-digit integer, the date 2001-13-45) are errors too, not a
 ``ValueError`` traceback.
+
+:func:`load_file` is the one way a robot reads a YAML file a config names (the config
+itself, the eBot's ``gains_file``): a bounded read of a regular file
+(:func:`marabunta.files.read_small_file`) under these limits.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -29,6 +34,7 @@ from yaml.composer import Composer
 from yaml.events import AliasEvent
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
+from marabunta import files
 from marabunta.schema import join, join_user
 
 MAX_DEPTH = 32
@@ -278,4 +284,14 @@ def load(data: bytes) -> Any:
         loader.dispose()
 
 
-__all__ = ["MAX_DEPTH", "MAX_NODES", "LimitedLoader", "YamlError", "load"]
+def load_file(path: str | os.PathLike[str], limit: int) -> Any:
+    """Parse the YAML file ``path`` of at most ``limit`` bytes under the limits.
+
+    Raises :class:`marabunta.files.FileProblem` (:class:`~marabunta.files.FileMissing`
+    if there is no such file) when the file cannot be read, :class:`YamlError` when its
+    text is not a YAML document within the limits: nothing else, and never blocks.
+    """
+    return load(files.read_small_file(path, limit).data)
+
+
+__all__ = ["MAX_DEPTH", "MAX_NODES", "LimitedLoader", "YamlError", "load", "load_file"]

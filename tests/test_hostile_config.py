@@ -235,7 +235,7 @@ CASES: dict[str, tuple[Case, str]] = {
     "overflowing-float": (_setting("control", "cruise_speed", 10**400), "64 bits"),
     "tiny-substep": (_setting("body", "substep", 1e-9, time_constant=0.15), "from 0.001 to 1 s"),
     "infinite-arena": (_setting("body", "arena", 1e308), "from 0.001 to 10000 m"),
-    "far-start": (_setting("body", "y", 1e300), "from -1e+06 to 1e+06 m"),
+    "far-start": (_setting("body", "y", 1e300), "from -100000 to 100000 m"),
     "microscopic-wheel-base": (_setting("body", "wheel_base", 1e-300), "from 0.001 to 10 m"),
     "negative-seed": (_setting("body", "seed", -1), "from 0 to 9223372036854775807, got -1"),
     "negative-virtual-seed": (_setting("comms", "seed", -5), "got -5"),
@@ -250,6 +250,171 @@ CASES: dict[str, tuple[Case, str]] = {
     "group-readable-key": (_key_file(_open_key(0o640), "(mode 0640)"), ""),
     "missing-key": (_key_file(lambda f: "absent.key", "marabunta keygen "), ""),
 }
+
+
+# -- input reached from a config: the files and values it names (issue 21, items 12-17) ----
+
+
+def _ebot(key: str, value: Any, **settings: Any) -> Case:
+    """An emulated eBot body with ``key: value`` (emulated: a start-up wait really runs)."""
+
+    def case(folder: Path) -> tuple[Path, str, str]:
+        data = _valid(folder)
+        data["body"] = {"backend": "ebot", "settings": {"emulate": True, **settings, key: value}}
+        return _write(folder, data), f"body.settings.{key}", ""
+
+    return case
+
+
+def _xbee(key: str, value: Any) -> Case:
+    def case(folder: Path) -> tuple[Path, str, str]:
+        data = _valid(folder)
+        data["comms"] = {"backend": "xbee", "settings": {key: value}}
+        return _write(folder, data), f"comms.settings.{key}", ""
+
+    return case
+
+
+def _gains_file(make: Callable[[Path], str], fragment: str) -> Case:
+    """``gains_file`` naming what ``make`` puts in the folder (an emulated eBot)."""
+
+    def case(folder: Path) -> tuple[Path, str, str]:
+        data = _valid(folder)
+        settings = {"emulate": True, "gains_file": make(folder)}
+        data["body"] = {"backend": "ebot", "settings": settings}
+        return _write(folder, data), "body.settings.gains_file", fragment
+
+    return case
+
+
+def _gains_text(data: bytes | str) -> Callable[[Path], str]:
+    def make(folder: Path) -> str:
+        _write(folder, data, "gains.yaml")
+        return "gains.yaml"
+
+    return make
+
+
+def _gains_fifo(folder: Path) -> str:
+    os.mkfifo(folder / "gains.yaml")
+    return "gains.yaml"
+
+
+GAINS = "kp: 2.0\nti: 9.0\ntd: 0.1\n"
+_BOMB_ROWS = ['a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]'] + [
+    f"{name}: &{name} [{','.join([f'*{prev}'] * 9)}]"
+    for prev, name in zip("abcdefgh", "bcdefghi", strict=True)
+]
+
+
+def _symlink_loop(name: str) -> Callable[[Path], str]:
+    def make(folder: Path) -> str:
+        (folder / name).symlink_to(folder / f"{name}.2")
+        (folder / f"{name}.2").symlink_to(folder / name)
+        return name
+
+    return make
+
+
+def _log_dir_loop(folder: Path) -> tuple[Path, str, str]:
+    data = _valid(folder)
+    data["log"]["dir"] = _symlink_loop("logs.loop")(folder)
+    return _write(folder, data), "log.dir", "is a loop of symbolic links"
+
+
+def _per_sender_past_the_range(folder: Path) -> tuple[Path, str, str]:
+    """Robot 3's own group (…253) exists, robot 10's (…260) would not: the whole swarm's."""
+    data = _valid(folder)
+    settings = {"groups": "per_sender", "group": "239.255.255.250"}
+    data["comms"] = {"backend": "udp", "settings": settings}
+    return _write(folder, data), "comms.settings.group", "robot id 10 is past 239.255.255.255"
+
+
+def _port(section: str, make: Callable[[Path], str]) -> Case:
+    """A serial port (eBot body or XBee radio) that names something no restart makes a device."""
+
+    def case(folder: Path) -> tuple[Path, str, str]:
+        data = _valid(folder)
+        backend = "ebot" if section == "body" else "xbee"
+        data[section] = {"backend": backend, "settings": {"port": make(folder)}}
+        return _write(folder, data), f"{section}.settings.port", "not a serial device"
+
+    return case
+
+
+def _port_fifo(folder: Path) -> str:
+    os.mkfifo(folder / "port")
+    return str(folder / "port")
+
+
+PORTS: dict[str, Callable[[Path], str]] = {
+    "directory": lambda f: str(f),
+    "regular-file": lambda f: str(f / "swarm.key"),
+    "fifo": _port_fifo,
+    "dev-null": lambda f: "/dev/null",
+}
+
+
+def _null_section(folder: Path) -> tuple[Path, str, str]:
+    data = _valid(folder)
+    data["control"] = None
+    return _write(folder, data), "control", "must be a mapping, got null"
+
+
+CASES.update(
+    {
+        # 12: the eBot's gains file is read as the config file is
+        "gains-file-fifo": (_gains_file(_gains_fifo, "is a FIFO (named pipe)"), ""),
+        "gains-file-dev-zero": (_gains_file(lambda f: "/dev/zero", "is a character device"), ""),
+        "gains-file-alias-bomb": (
+            _gains_file(_gains_text("\n".join(_BOMB_ROWS) + "\n" + GAINS), "expands to more"),
+            "",
+        ),
+        "gains-file-nested-1000": (
+            _gains_file(_gains_text("kp: " + "[" * 1000 + "]" * 1000 + "\n"), "nests deeper"),
+            "",
+        ),
+        "gains-file-not-utf8": (
+            _gains_file(_gains_text(GAINS.encode() + b"# caf\xe9\n"), "is not UTF-8 text"),
+            "",
+        ),
+        "gains-file-huge-ti": (
+            _gains_file(_gains_text("kp: 2\nti: 1.0e+9\ntd: 0\n"), "ti: must be"),
+            "",
+        ),
+        # 13: every wait has an upper bound (the census test below covers every option)
+        "ebot-open-wait": (_ebot("open_wait", 1e9), "in [0, 10], got 1000000000.0"),
+        "ebot-flush-wait": (_ebot("flush_wait", 1e9), "in [0, 10]"),
+        "ebot-calibration-timeout": (_ebot("calibration_timeout", 1e9), "in (0, 600]"),
+        "ebot-handshake-too-long": (
+            _ebot("handshake_attempts", 1000, handshake_interval=10),
+            "must be at most 600 s, got 10000 s",
+        ),
+        "xbee-timeout": (_xbee("timeout", 1e9), "in (0, 60]"),
+        # 14: symbolic link loops
+        "key-file-symlink-loop": (
+            _key_file(_symlink_loop("swarm.key.loop"), "is a loop of symbolic links"),
+            "",
+        ),
+        "log-dir-symlink-loop": (_log_dir_loop, ""),
+        # 15: what check passed and run refused
+        "sim-start-beyond-the-wire": (
+            _setting("body", "x", 2e5),
+            "from -100000 to 100000 m, got 200000.0",
+        ),
+        "ebot-start-beyond-the-wire": (_ebot("y", -2e5), "from -100000 to 100000 m"),
+        "per-sender-groups-past-the-range": (_per_sender_past_the_range, ""),
+        # 16: the emulated eBot that does not start
+        "ebot-emulator-fails": (
+            _ebot("emulator_args", ["--no-such-option"]),
+            "the emulated eBot did not start (exit 2)",
+        ),
+        # 17: a port that is no serial device, and a section written as null
+        **{f"ebot-port-{k}": (_port("body", make), "") for k, make in PORTS.items()},
+        **{f"xbee-port-{k}": (_port("comms", make), "") for k, make in PORTS.items()},
+        "null-section": (_null_section, ""),
+    }
+)
 
 
 def _k_auto_huge(folder: Path) -> tuple[Path, str, str]:
@@ -273,6 +438,26 @@ def test_hostile_config_is_one_line_exit_2(tmp_path: Path, name: str, command: s
     assert len(line) < 400
     assert elapsed < HANG_TIMEOUT
     assert not (tmp_path / "logs").exists()  # refused before anything was written
+
+
+@pytest.mark.parametrize("command", ["check", "run"])
+@pytest.mark.parametrize(("section", "backend"), [("body", "ebot"), ("comms", "xbee")])
+def test_a_device_not_there_yet_is_75_naming_its_port(
+    tmp_path: Path, section: str, backend: str, command: str
+) -> None:
+    """The one port case a restart can fix (an RFCOMM link or a USB radio that appears
+    later): exit 75, still one line, and it names ``.port``, not the whole settings."""
+    data = _valid(tmp_path)
+    port = tmp_path / "rfcomm7"  # not there (yet)
+    data[section] = {"backend": backend, "settings": {"port": str(port)}}
+    path = _write(tmp_path, data)
+    extra = ("--duration", "1") if command == "run" else ()
+    proc, _ = marabunta(command, "--config", str(path), *extra, cwd=tmp_path)
+    assert proc.returncode == 75, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(f"marabunta: {path}: {section}.settings.port: "), lines[0]
+    assert str(port) in lines[0] and lines[0].endswith("(temporary; retry)")
 
 
 @pytest.mark.parametrize(
@@ -358,6 +543,98 @@ def test_nan_and_infinity_refused_in_every_float_field(
     with pytest.raises(ConfigError, match=r"must be a finite number, got -?(nan|inf)$") as info:
         config.load(path)
     assert info.value.key == key
+
+
+# -- every duration has an upper bound ------------------------------------------------------
+
+DURATION = re.compile(r"wait|timeout|interval|period|delay|keepalive|reconnect|time_constant"
+                      r"|substep|hours|ttl|window|^ti$|^td$")  # fmt: skip
+"""Names of the options that are seconds (or hours) to wait, sleep or integrate over."""
+
+
+def _nested_float_fields(cls: type, prefix: str = "") -> list[str]:
+    """:func:`_float_fields` of ``cls`` and of the dataclasses nested in it (the eBot's
+    ``localiser``), as key paths."""
+    hints = typing.get_type_hints(cls)
+    names = [prefix + name for name in _float_fields(cls)]
+    for f in dataclasses.fields(cls):
+        if f.init and dataclasses.is_dataclass(hints[f.name]):
+            names += _nested_float_fields(hints[f.name], f"{prefix}{f.name}.")
+    return names
+
+
+def _every_duration() -> list[tuple[str, str, str]]:
+    cases = [
+        (section, "", name)
+        for section, cls in _sections()
+        for name in _float_fields(cls)
+        if DURATION.search(name)
+    ]
+    for section, reg in (("comms", comms_registry), ("body", body_registry)):
+        for backend in reg.names():
+            for name in _nested_float_fields(reg.options_class(backend)):
+                if DURATION.search(name.rsplit(".", 1)[-1]):
+                    cases.append((section, backend, name))
+    return cases
+
+
+DURATIONS = _every_duration()
+
+
+def test_the_duration_census_is_complete() -> None:
+    names = {(b, n) for _s, b, n in DURATIONS}
+    assert {("ebot", "open_wait"), ("ebot", "flush_wait"), ("ebot", "calibration_timeout")} <= names
+    assert {("ebot", "localiser.command_delay"), ("xbee", "timeout")} <= names
+    assert {("", "period"), ("", "ttl"), ("", "fsync_interval"), ("sim", "substep")} <= names
+    assert len(DURATIONS) >= 24
+
+
+@pytest.mark.parametrize(("section", "backend", "name"), DURATIONS)
+def test_every_duration_has_an_upper_bound(
+    tmp_path: Path, section: str, backend: str, name: str
+) -> None:
+    """A billion seconds validates nowhere: no start-up sleeps or waits that long."""
+    data = base_config(3)
+    if backend:
+        settings: dict[str, Any] = {}
+        head, _, leaf = name.rpartition(".")
+        (settings.setdefault(head, {}) if head else settings)[leaf] = 1e9
+        data[section] = {"backend": backend, "settings": settings}
+        key = f"{section}.settings.{name}"
+    else:
+        data[section][name] = 1e9
+        key = f"{section}.{name}"
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as info:
+        config.load(path)
+    assert info.value.key == key, str(info.value)
+    assert "1000000000" in str(info.value) or "1e+09" in str(info.value)
+
+
+def test_null_is_not_a_section(tmp_path: Path) -> None:
+    """``SECTION:`` with nothing under it is refused for every section (a section left out
+    gives the defaults); only ``leader``, whose absence is its meaning, may be null."""
+    names = [name for name, _cls in _sections()]
+    assert {"swarm", "control", "network", "log", "leader"} <= set(names)
+    for section in [*names, "comms", "body"]:
+        data = base_config(3)
+        data[section] = None
+        if section == "leader":
+            data["leader"] = None  # a follower needs none: null is the same as absent
+        path = tmp_path / "robot.yaml"
+        path.write_text(yaml.safe_dump(data))
+        if section == "leader":
+            assert config.load(path).leader is None
+            continue
+        with pytest.raises(ConfigError, match=r"must be a mapping, got null") as info:
+            config.load(path)
+        assert info.value.key == section
+    data = base_config(3, body={"backend": "ebot", "settings": {"localiser": None}})
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"got null") as info:
+        config.load(path)
+    assert info.value.key == "body.settings.localiser"
 
 
 def test_yaml_float_literals_of_nan_and_infinity(tmp_path: Path) -> None:

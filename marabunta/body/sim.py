@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from marabunta.body.base import Body
-from marabunta.geometry import Pose, wrap
+from marabunta.geometry import POSITION_LIMIT, Pose, wrap
 from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
@@ -73,8 +73,8 @@ _RANGES: dict[str, tuple[float, float, str]] = {
     "heading_measurement_noise": (0.0, math.pi, "rad"),
     "substep": (1e-3, 1.0, "s"),
     "arena": (1e-3, 1e4, "m"),
-    "x": (-1e6, 1e6, "m"),
-    "y": (-1e6, 1e6, "m"),
+    "x": (-POSITION_LIMIT, POSITION_LIMIT, "m"),  # what the wire format carries
+    "y": (-POSITION_LIMIT, POSITION_LIMIT, "m"),
     "heading": (-360.0, 360.0, "degrees"),
     "seed": (0, SEED_MAX, ""),
 }

@@ -42,6 +42,7 @@ import time
 from collections.abc import Callable, Collection
 from typing import Any
 
+from marabunta import geometry
 from marabunta.comms.freshness import DEFAULT_WINDOW, Freshness, Note
 from marabunta.errors import CodecError, DecodeError
 
@@ -63,7 +64,7 @@ U32_MAX = 0xFFFF_FFFF
 I64_MIN = -(2**63)
 I64_MAX = 2**63 - 1
 
-POSITION_LIMIT = 1.0e5
+POSITION_LIMIT = geometry.POSITION_LIMIT
 """Largest accepted ``|x|`` and ``|y|`` in metres (exactly representable in float32)."""
 
 

@@ -79,6 +79,7 @@ _SO_MEMINFO = 55  # Linux <asm-generic/socket.h>; not exported by Python's socke
 _MEMINFO = struct.Struct("9I")  # SK_MEMINFO_*: rmem_alloc, rcvbuf, ..., drops (index 8)
 
 Mode = Literal["multicast", "broadcast", "unicast"]
+_LAST_MULTICAST = int(ipaddress.IPv4Address("239.255.255.255"))
 
 MAX_RCVBUF = 1 << 28
 """Largest ``rcvbuf`` accepted (256 MiB); Linux caps the buffer at ``net.core.rmem_max``."""
@@ -156,10 +157,25 @@ class UdpOptions:
         if self.groups == "per_sender" and self.mode != "multicast":
             raise Invalid("groups", f"per_sender needs mode: multicast, not {self.mode}")
 
+    def check_swarm(self, robot_ids: Collection[int]) -> None:
+        """What depends on the whole swarm (config.py calls this with its robot ids): with
+        per-sender groups, every robot's group ``group + id`` must be a multicast address."""
+        if self.groups != "per_sender" or not robot_ids:
+            return
+        top = max(robot_ids)
+        last = int(ipaddress.IPv4Address(self.group)) + top
+        if last > _LAST_MULTICAST:
+            highest = ipaddress.IPv4Address(_LAST_MULTICAST - top)
+            raise Invalid(
+                "group",
+                f"{self.group} + robot id {top} is past 239.255.255.255 (per_sender: robot i "
+                f"sends to group + i); choose a group of at most {highest}",
+            )
+
     def sender_group(self, robot_id: int) -> str:
         """The multicast group robot ``robot_id`` sends to with per-sender groups."""
         address = int(ipaddress.IPv4Address(self.group)) + robot_id
-        if address > int(ipaddress.IPv4Address("239.255.255.255")):
+        if address > _LAST_MULTICAST:
             raise CommsError(
                 f"udp per_sender groups: group {self.group} + robot id {robot_id} "
                 "is past 239.255.255.255; choose a lower group"

@@ -54,6 +54,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Literal
 
+from marabunta import files
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import FRAME_SIZE
 from marabunta.errors import (
@@ -62,7 +63,7 @@ from marabunta.errors import (
     DeviceMismatch,
     DeviceUnavailable,
 )
-from marabunta.schema import Invalid
+from marabunta.schema import Invalid, check_seconds
 
 log = logging.getLogger(__name__)
 
@@ -244,8 +245,7 @@ class XBeeOptions:
             raise Invalid("queue_depth", f"must be at least 1, got {self.queue_depth!r}")
         if self.rx_queue < 1:
             raise Invalid("rx_queue", f"must be at least 1, got {self.rx_queue!r}")
-        if not (math.isfinite(self.slot_period) and self.slot_period >= 0):
-            raise Invalid("slot_period", f"must be >= 0 s (0 = no slots), got {self.slot_period!r}")
+        check_seconds("slot_period", self.slot_period, 60.0, zero=True)  # 0 = no slots
         if self.slot_period > 0 and not 0 <= self.slot_start < self.slot_end <= self.slot_period:
             raise Invalid(
                 "slot_end",
@@ -258,10 +258,8 @@ class XBeeOptions:
             math.isfinite(self.send_rate) and self.send_rate > 0
         ):
             raise Invalid("send_rate", f"must be a positive rate in Hz, got {self.send_rate!r}")
-        if not (math.isfinite(self.timeout) and self.timeout > 0):
-            raise Invalid("timeout", f"must be positive, got {self.timeout!r}")
-        if not (math.isfinite(self.reopen_interval) and self.reopen_interval > 0):
-            raise Invalid("reopen_interval", f"must be positive, got {self.reopen_interval!r}")
+        check_seconds("timeout", self.timeout, 60.0)
+        check_seconds("reopen_interval", self.reopen_interval, 600.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -528,8 +526,17 @@ class XBeeBus(Bus):
     # -- start-up -------------------------------------------------------------------------
 
     def _open_device(self) -> tuple[Any, Any, RadioInfo]:
-        """Open the module and read what it is; close it again on any failure."""
+        """Open the module and read what it is; close it again on any failure.
+
+        A port path that names no serial device (a directory, a regular file, /dev/null)
+        is CommsError (exit 2: no restart fixes it); a missing or busy one is
+        DeviceUnavailable (exit 75: the radio may be plugged in later)."""
         lib, opts = self._lib, self.options
+        if "://" not in opts.port:  # a device path, not a pyserial URL
+            try:
+                files.check_serial_device(opts.port)
+            except files.FileProblem as err:
+                raise CommsError(f"radio port {opts.port} {err}", key="port") from None
         flow = {
             "none": lib.FlowControl.NONE,
             "hardware": lib.FlowControl.HARDWARE_RTS_CTS,
@@ -571,7 +578,12 @@ class XBeeBus(Bus):
                     ) from err
                 raise DeviceUnavailable(f"{where}: {err}") from err
             except OSError as err:  # serial.SerialException: no such port, or locked
-                raise DeviceUnavailable(f"cannot open {where}: {err}") from err
+                if files.not_a_terminal(err):
+                    raise CommsError(
+                        f"radio port {opts.port} is not a serial device (not a terminal)",
+                        key="port",
+                    ) from err
+                raise DeviceUnavailable(f"cannot open {where}: {err}", key="port") from err
             info = self._read_info(device, where)
         except BaseException:
             _close_quietly(device)

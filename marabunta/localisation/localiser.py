@@ -31,7 +31,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from marabunta.geometry import Pose, wrap
-from marabunta.schema import Invalid
+from marabunta.schema import Invalid, check_seconds
 
 log = logging.getLogger(__name__)
 
@@ -73,10 +73,12 @@ class KalmanOptions:
                 continue
             if not (math.isfinite(value) and value > 0):
                 raise Invalid(name, f"must be a positive number, got {value!r}")
-        if self.wheel_time_constant is not None and not self.wheel_time_constant > 0:
-            raise Invalid("wheel_time_constant", "must be a positive number of seconds or null")
-        if not (math.isfinite(self.command_delay) and self.command_delay >= 0):
-            raise Invalid("command_delay", f"must be >= 0 s, got {self.command_delay!r}")
+        if self.wheel_time_constant is not None and not 0 < self.wheel_time_constant <= 10:
+            raise Invalid(
+                "wheel_time_constant",
+                f"must be a number of seconds in (0, 10] or null, got {self.wheel_time_constant!r}",
+            )
+        check_seconds("command_delay", self.command_delay, 10.0, zero=True)
         if self.bias_samples < 1:
             raise Invalid("bias_samples", f"must be at least 1, got {self.bias_samples}")
         if not self.stationary_speed >= 0:

@@ -39,17 +39,16 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
-import yaml
-
+from marabunta import files, yamlsafe
 from marabunta.body.base import Body
 from marabunta.body.ebot import protocol
 from marabunta.body.ebot.driver import DriverConfig, EbotDriver
 from marabunta.body.ebot.protocol import Sample, StreamFormat
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.errors import BodyError, DeviceUnavailable
-from marabunta.geometry import Pose
+from marabunta.geometry import POSITION_LIMIT, Pose
 from marabunta.localisation.localiser import KalmanOptions, Localiser, engine_class
-from marabunta.schema import Invalid
+from marabunta.schema import Invalid, check_seconds
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +89,34 @@ class LinkClock:
         return None if offset == math.inf else t_local - offset
 
 
+#: every wait and timeout of the eBot's settings: (upper bound in clock s, 0 allowed).
+#: The sleeps of a (re)connect (enable, open, flush) are short; the others bound how long
+#: start-up or a dead link may take before it is reported.
+WAITS: dict[str, tuple[float, bool]] = {
+    "handshake_interval": (10.0, False),
+    "enable_wait": (10.0, False),
+    "open_wait": (10.0, True),
+    "flush_wait": (10.0, True),
+    "keepalive": (0.5, False),  # and under the firmware's 0.5 s dead-man: check() below
+    "stale_timeout": (600.0, False),
+    "reconnect_min": (600.0, False),
+    "reconnect_max": (600.0, False),
+    "calibration_timeout": (600.0, False),
+}
+MAX_HANDSHAKE = 600.0
+"""Longest the handshake may wait for an answer, ``handshake_interval × handshake_attempts``."""
+MAX_TI = 1e4
+"""Largest integral time Ti (s): beyond, the integral term is nil at any eBot's time scale."""
+MAX_TD = 100.0
+"""Largest derivative time Td (s)."""
+
+
+def check_gains(ti: float, td: float) -> None:
+    """Ti in (0, MAX_TI] and Td in [0, MAX_TD] s, from the settings or a gains file."""
+    check_seconds("ti", ti, MAX_TI)
+    check_seconds("td", td, MAX_TD, zero=True)
+
+
 @dataclass(frozen=True)
 class EbotOptions:
     """``body.settings`` of an eBot (SI units and radians unless the name says otherwise)."""
@@ -128,20 +155,35 @@ class EbotOptions:
 
     def check(self) -> None:
         positive = (
-            "handshake_interval", "enable_wait", "keepalive", "stale_timeout", "reconnect_min",
-            "reconnect_max", "gyro_scale", "accel_scale", "wheel_base", "top_speed",
-            "max_turn_rate", "kp", "ti", "calibration_timeout",
+            "gyro_scale", "accel_scale", "wheel_base", "top_speed", "max_turn_rate", "kp",
         )  # fmt: skip
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise Invalid(name, f"must be a positive number, got {value!r}")
-        for name in ("open_wait", "flush_wait", "td"):
-            if not getattr(self, name) >= 0:
-                raise Invalid(name, f"must be >= 0, got {getattr(self, name)!r}")
-        if self.handshake_attempts < 1:
+        for name, (high, zero) in WAITS.items():
+            check_seconds(name, getattr(self, name), high, zero=zero)
+        check_gains(self.ti, self.td)
+        for name in ("x", "y"):  # a start the wire format cannot carry
+            value = getattr(self, name)
+            if not -POSITION_LIMIT <= value <= POSITION_LIMIT:
+                span = f"{-POSITION_LIMIT:g} to {POSITION_LIMIT:g} m"
+                raise Invalid(name, f"must be from {span}, got {value!r}")
+        if not 1 <= self.handshake_attempts <= 1000:
             raise Invalid(
-                "handshake_attempts", f"must be at least 1, got {self.handshake_attempts}"
+                "handshake_attempts", f"must be from 1 to 1000, got {self.handshake_attempts}"
+            )
+        limit = self.handshake_interval * self.handshake_attempts
+        if limit > MAX_HANDSHAKE:
+            raise Invalid(
+                "handshake_attempts",
+                f"times handshake_interval must be at most {MAX_HANDSHAKE:g} s, got {limit:g} s",
+            )
+        if self.reconnect_min > self.reconnect_max:
+            raise Invalid(
+                "reconnect_min",
+                f"must not exceed reconnect_max ({self.reconnect_max:g} s), "
+                f"got {self.reconnect_min!r}",
             )
         if self.max_line < 32:
             raise Invalid("max_line", f"must be at least 32 bytes, got {self.max_line}")
@@ -195,17 +237,24 @@ class EbotOptions:
         )
 
 
+MAX_GAINS_BYTES = 64 << 10
+"""A gains file ``marabunta tune`` writes is a few hundred bytes."""
+
+
 def read_gains(path: Path) -> tuple[float, float, float] | None:
     """(Kp, Ti, Td) from a gains file, None if it does not exist (yet: ``marabunta tune``
-    writes it); Invalid("gains_file", ...) when it exists but is unusable."""
+    writes it); Invalid("gains_file", ...) when it exists but is unusable.
+
+    Read as the config file is (:func:`marabunta.yamlsafe.load_file`): a FIFO, a device,
+    a huge file, an alias bomb or deep nesting is refused, never read or walked."""
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
+        data = yamlsafe.load_file(path, MAX_GAINS_BYTES)
+    except files.FileMissing:
         return None
-    except OSError as err:
-        raise Invalid("gains_file", f"cannot read {path} ({err.strerror or err})") from err
-    except yaml.YAMLError as err:
-        raise Invalid("gains_file", f"{path} is not valid YAML") from err
+    except files.FileProblem as err:
+        raise Invalid("gains_file", f"cannot use {path}: it {err}") from None
+    except yamlsafe.YamlError as err:
+        raise Invalid("gains_file", f"{path} is not valid YAML: {err}") from None
     if not isinstance(data, dict):
         raise Invalid("gains_file", f"{path} must hold a mapping with kp, ti and td")
     values = []
@@ -215,6 +264,10 @@ def read_gains(path: Path) -> tuple[float, float, float] | None:
         if not ok or v < 0 or (key != "td" and v == 0):
             raise Invalid("gains_file", f"{path}: {key} must be a positive number, got {v!r}")
         values.append(float(v))
+    try:
+        check_gains(values[1], values[2])
+    except Invalid as err:
+        raise Invalid("gains_file", f"{path}: {err}") from None
     return values[0], values[1], values[2]
 
 
@@ -234,16 +287,24 @@ class _Emulator:
         self.proc = subprocess.Popen(
             cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE
         )
-        assert self.proc.stdout is not None
+        assert self.proc.stdout is not None and self.proc.stderr is not None
         ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
-        line = self.proc.stdout.readline() if ready else b""
+        line = self.proc.stdout.readline(256) if ready else b""
         if not line.startswith(b"ready"):
+            self._stop()  # ended: its stderr is at EOF, read before the pipes are closed
+            err = self.proc.stderr.read(1 << 16).decode(errors="replace")
+            status = self.proc.returncode
             self.close()
-            err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
-            tail = (err.strip().splitlines() or ["no output"])[-1]
-            raise BodyError(f"the emulated eBot did not start: {tail}")
+            tail = (err.strip().splitlines() or ["no output"])[-1][:200]
+            if not ready:
+                raise DeviceUnavailable(
+                    f"the emulated eBot did not start within {timeout:g} s", key="emulate"
+                )
+            # status 2: it refused its arguments (emulator_args, or the pose it was given)
+            key = "emulator_args" if status == 2 and o.emulator_args else "emulate"
+            raise BodyError(f"the emulated eBot did not start (exit {status}): {tail}", key=key)
 
-    def close(self) -> None:
+    def _stop(self) -> None:
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -251,6 +312,9 @@ class _Emulator:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+
+    def close(self) -> None:
+        self._stop()
         for stream in (self.proc.stdout, self.proc.stderr):
             if stream is not None:
                 stream.close()

@@ -36,9 +36,10 @@ from dataclasses import dataclass
 
 import serial
 
+from marabunta import files
 from marabunta.body.ebot import protocol
 from marabunta.body.ebot.protocol import LineSplitter, Rejected, Sample, StreamFormat
-from marabunta.errors import DeviceUnavailable
+from marabunta.errors import BodyError, DeviceUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -170,15 +171,28 @@ class EbotDriver:
             time.sleep(min(0.005, left))
 
     def _open(self) -> serial.SerialBase:
+        """Open the port: DeviceUnavailable (exit 75) if it is missing or busy, BodyError
+        (exit 2) if what the path names is no serial device, which no retry can fix."""
         c = self.config
+        if "://" not in c.port:  # a device path, not a pyserial URL
+            try:
+                files.check_serial_device(c.port)
+            except files.FileProblem as err:
+                raise BodyError(f"eBot port {c.port} {err}", key="port") from None
         try:
             ser = serial.serial_for_url(
                 c.port, baudrate=c.baudrate, timeout=c.poll, write_timeout=c.write_timeout
             )
         except (serial.SerialException, OSError, ValueError) as err:
+            if files.not_a_terminal(err):
+                raise BodyError(
+                    f"eBot port {c.port} is not a serial device (not a terminal)", key="port"
+                ) from err
             inner = err.__context__ if isinstance(err.__context__, OSError) else err
             why = getattr(inner, "strerror", None) or (str(inner).splitlines() or ["?"])[0]
-            raise DeviceUnavailable(f"eBot port {c.port} cannot be opened: {why}") from err
+            raise DeviceUnavailable(
+                f"eBot port {c.port} cannot be opened: {why}", key="port"
+            ) from err
         return ser
 
     def _read_until(
@@ -206,11 +220,14 @@ class EbotDriver:
         if ident is None:
             raise HandshakeError(
                 f"eBot on {c.port} did not answer the handshake within "
-                f"{c.handshake_limit:g} s ({c.handshake_attempts} queries)"
+                f"{c.handshake_limit:g} s ({c.handshake_attempts} queries)",
+                key="port",
             )
         link.write(protocol.ENABLE)
         if self._read_until(link, self.clock() + c.enable_wait, protocol.is_enable_reply) is None:
-            raise HandshakeError(f"eBot on {c.port} did not confirm <<1E within {c.enable_wait} s")
+            raise HandshakeError(
+                f"eBot on {c.port} did not confirm <<1E within {c.enable_wait} s", key="port"
+            )
         link.write(protocol.OPEN)
         self._sleep(c.open_wait)
         link.write(protocol.FLUSH)
@@ -230,7 +247,9 @@ class EbotDriver:
             raise
         except (serial.SerialException, OSError) as err:
             link.close()
-            raise DeviceUnavailable(f"eBot on {self.config.port}: link failed: {err}") from err
+            raise DeviceUnavailable(
+                f"eBot on {self.config.port}: link failed: {err}", key="port"
+            ) from err
         self._attach(link)
         log.info("eBot on %s: %s", self.config.port, ident)
         return ident
@@ -267,7 +286,7 @@ class EbotDriver:
         while not self._closing.is_set():
             try:
                 link = _Link(self._open())
-            except DeviceUnavailable as err:
+            except (DeviceUnavailable, BodyError) as err:  # mid-run: keep trying, motors stopped
                 log.debug("%s", err)
             else:
                 try:
