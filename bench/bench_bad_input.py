@@ -72,10 +72,11 @@ def main() -> None:
         measure(name, lambda t: [*cli, str(t), *extra], lambda f, c=case: c(f)[0])
 
     print(f"marabunta {args.command}: wall time from spawn to exit, {args.repeats} runs each")
-    print(f"{'case':28} {'median':>8} {'max':>8}  exit")
+    width = max(len(name) for name, _t, _c in rows)
+    print(f"{'case':{width}} {'median':>8} {'max':>8}  exit")
     for name, times, codes in rows:
         print(
-            f"{name:28} {statistics.median(times):7.3f}s {max(times):7.3f}s  "
+            f"{name:{width}} {statistics.median(times):7.3f}s {max(times):7.3f}s  "
             f"{','.join(map(str, sorted(codes)))}"
         )
     hostile = [t for n, t, _ in rows if not n.startswith("(")]
