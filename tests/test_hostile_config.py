@@ -1,6 +1,7 @@
 """Hostile input through the real CLI: every class is one line naming the file and key, exit 2.
 
-Each case writes a config (and key) as an attacker or a careless user would, then runs
+Each case writes a config (and what it names: a key, a gains file, a serial port, a log
+folder) as an attacker or a careless user would, then runs
 ``python -m marabunta check`` and ``run`` as a user does.  What must hold for each
 (README "Bad input"): exit status 2, nothing on stdout, exactly one line on stderr
 that starts ``marabunta: error: FILE: KEY: `` and says what is wrong, no traceback,

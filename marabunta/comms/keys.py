@@ -46,11 +46,11 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     """
     try:
         found = files.read_small_file(path, MAX_KEY_FILE_BYTES)
+    except files.FileMissing:
+        raise UserError(
+            f"{path}: key file not found; create one with: marabunta keygen {path}"
+        ) from None
     except files.FileProblem as err:
-        if str(err) == "not found":
-            raise UserError(
-                f"{path}: key file not found; create one with: marabunta keygen {path}"
-            ) from None
         raise UserError(f"{path}: cannot use the key file: it {err}") from None
     _check_private(path, found.mode)
     try:

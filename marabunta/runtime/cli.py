@@ -18,8 +18,9 @@ from marabunta.errors import EXIT_RETRY, EXIT_USER, UsageError
 EXIT_STATUSES = f"""exit statuses:
   0    the run ended as asked (--duration reached, SIGINT or SIGTERM)
   1    the run failed after start-up (the bus, body or log failed); a restart may help
-  {EXIT_USER}    a mistake a restart cannot fix: a bad config, key file or argument;
-       one line on stderr names the file and the key
+  {EXIT_USER}    a mistake a restart cannot fix: a bad config, a file it names (key, gains,
+       log folder), a serial port that is no device (a folder, a file, /dev/null) or
+       an argument; one line on stderr names the file and the key
   {EXIT_RETRY}   start-up failed for a reason a restart may fix: the bus's port is in use,
        its interface address or a device is not there (yet); systemd restarts it
   130  interrupted before the run started
