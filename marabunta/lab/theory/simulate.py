@@ -43,9 +43,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from marabunta import defaults
-from marabunta.behaviour import phase_lock
 from marabunta.errors import AnalysisError
 from marabunta.lab.theory import graphs, response
+from marabunta.model import phase_lock
 
 log = logging.getLogger(__name__)
 
@@ -354,7 +354,7 @@ def predicted_H_i(
 
     * ``"phase"`` (default, best): steady phase lag of the nonlinear protocol,
       exact phase locking with x = 2 pi f (1/omega0 + latency), slip-averaged over
-      ``periods`` leader periods beyond it (:func:`marabunta.behaviour.phase_lock.phase_locked`,
+      ``periods`` leader periods beyond it (:func:`marabunta.model.phase_lock.phase_locked`,
       the robot side's implementation, numpy only);
     * ``"ramp"``: its linearisation, cos(x tau_hat_i), tau_hat = (I - P_F)^{-1} 1;
     * ``"phasor"``: cos(arg h_i(omega)), omega = 2 pi f / omega0_eff;
@@ -403,6 +403,18 @@ def predicted_H2_per_n(
 
 
 # --------------------------------------------------------------------------- figures
+
+
+def _legend_right(ax: Any, title: str) -> None:
+    """A small legend titled ``title`` outside the axes, on their right, top-aligned."""
+    ax.legend(
+        fontsize=7,
+        title=title,
+        title_fontsize=7,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+    )
 
 
 def _figure_ks(n_followers: int) -> list[int]:
@@ -462,14 +474,7 @@ def figure_4c(
         title=f"Heading consensus simulation, N={n_followers}, ω0={omega0:g} rad/s",
     )
     # outside the axes, on the right: inside it covered the fast-leader curves
-    ax.legend(
-        fontsize=7,
-        title="leader f\n(dashed: phase\nmapping)",
-        title_fontsize=7,
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),
-        borderaxespad=0.0,
-    )
+    _legend_right(ax, "leader f\n(dashed: phase\nmapping)")
     fig.tight_layout()
     png = out / "fig4c.png"
     fig.savefig(png, dpi=120)
@@ -536,14 +541,7 @@ def figure_4b(
     )
     ax2.set(xlabel="k", title="Mapped: $\\sum\\cos^2\\phi_i/N$ (solid phase, dotted ramp)")
     # one legend for both panels, outside on the right: inside it covered the 0.1 Hz curve
-    ax2.legend(
-        fontsize=7,
-        title="leader f",
-        title_fontsize=7,
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),
-        borderaxespad=0.0,
-    )
+    _legend_right(ax2, "leader f")
     fig.tight_layout()
     png = out / "fig4b.png"
     fig.savefig(png, dpi=120)
