@@ -20,7 +20,7 @@ import serial
 from marabunta.body.ebot import protocol
 from marabunta.body.ebot.driver import DriverConfig, EbotDriver, HandshakeError
 from marabunta.emulators.ebot import FirmwareHost, FirmwareOptions
-from marabunta.errors import DeviceUnavailable
+from marabunta.errors import BodyError, DeviceUnavailable
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -193,6 +193,37 @@ def test_nonexistent_port_is_device_unavailable(drivers, tmp_path: Path) -> None
     d = drivers(str(tmp_path / "rfcomm9"))
     with pytest.raises(DeviceUnavailable, match=r"rfcomm9 cannot be opened: No such file"):
         d.connect()
+
+
+@pytest.mark.parametrize("kind", ["directory", "regular-file", "dev-null"])
+def test_a_port_that_is_no_device_is_a_mistake_naming_port(drivers, tmp_path, kind) -> None:
+    """Exit 2 (BodyError), not 75: no restart turns a folder or /dev/null into a serial port."""
+    port = {"directory": tmp_path, "regular-file": tmp_path / "f", "dev-null": "/dev/null"}[kind]
+    if kind == "regular-file":
+        (tmp_path / "f").write_text("")
+    d = drivers(str(port))
+    with pytest.raises(BodyError, match=r"is (a directory|a regular file|not a serial)") as info:
+        d.connect()
+    assert not isinstance(info.value, DeviceUnavailable) and info.value.key == "port"
+
+
+def test_reconnect_keeps_trying_a_port_that_became_no_device(drivers, tmp_path) -> None:
+    """Mid-run, a port path replaced by a regular file is retried like a missing device
+    (the motors are already stopped), not an exception that ends the reader thread."""
+    (tmp_path / "rfcomm0").write_text("")
+    d = drivers(str(tmp_path / "rfcomm0"), reconnect_min=0.01, reconnect_max=0.01)
+    opened = []
+    real_open = d._open
+
+    def counting_open():
+        opened.append(1)
+        if len(opened) == 3:
+            d._closing.set()
+        return real_open()
+
+    d._open = counting_open  # type: ignore[method-assign]
+    d._reconnect()  # returns once closing; must not raise
+    assert len(opened) == 3 and d._link is None
 
 
 def test_silent_device_fails_the_handshake_in_its_time_limit(host, drivers, tmp_path) -> None:
