@@ -21,11 +21,17 @@ pytest_plugins = ["robot_install", "sshd_robots"]
 #: one group, so its module-scoped fixtures (swarm runs, emulators) are built once; the
 #: modules that install marabunta as on a robot share one group, so their session fixtures
 #: (the wheel, the wheelhouse in the user's cache) are built once and never raced.
-SHARED_GROUPS = {"test_deploy": "robot-install", "test_fleet": "robot-install"}
+SHARED_GROUPS = {
+    "test_deploy": "robot-install",
+    "test_fleet": "robot-install",
+    # the robot under a real systemd (systemd-nspawn): the same wheel and wheelhouse; on the
+    # worker that does not run the real-time group, so it adds nothing to the critical path
+    "test_boot": "robot-install",
+}
 #: Modules handed out first, longest first (seconds measured on 2 cores, idle): a long module
 #: started last would leave one worker idle while the other finishes it.  Only an order.
 LONGEST_FIRST = [
-    "test_deploy", "test_fleet",  # 114 s together (one group)
+    "test_deploy", "test_fleet", "test_boot",  # one group: 114 s + the boot test
     "test_tune_emulator",  # 93
     "test_swarm_xbee",  # 80
     "test_compare",  # 72

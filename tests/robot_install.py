@@ -66,6 +66,18 @@ def wheelhouse(robot_wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> P
             [*pip, *req, str(robot_wheel)], capture_output=True, text=True, timeout=1200
         )
         assert online.returncode == 0, online.stderr
+    # the filterpy localiser's extra: only for a config naming that engine (filterpy
+    # without the matplotlib it declares but never imports)
+    for extra in (["scipy>=1.10"], ["--no-deps", "filterpy>=1.4"]):
+        got = subprocess.run(
+            [*pip, "--no-index", "--find-links", str(house), *extra],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        if got.returncode != 0:
+            got = subprocess.run([*pip, *extra], capture_output=True, text=True, timeout=1200)
+            assert got.returncode == 0, got.stderr
     for stale in house.glob("marabunta-*.whl"):
         stale.unlink()
     return house

@@ -30,6 +30,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from marabunta.errors import DependencyError
 from marabunta.geometry import Pose, wrap
 from marabunta.schema import Invalid
 
@@ -280,8 +281,13 @@ def engine_class(name: str) -> Callable[[KalmanOptions, Pose], Engine]:
         from marabunta.localisation.structured import StructuredEKF
 
         return StructuredEKF
-    from marabunta.localisation.kalman import DiffDriveEKF
-
+    try:
+        from marabunta.localisation.kalman import DiffDriveEKF
+    except ImportError as err:
+        raise DependencyError(
+            f"localiser.engine: filterpy needs the filterpy and scipy packages ({err}); "
+            "deploy/install-robot.sh installs them on a robot whose config names this engine"
+        ) from err
     return DiffDriveEKF
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from types import FrameType
 
 from marabunta import defaults
-from marabunta.errors import EXIT_RETRY, EXIT_USER, UsageError
+from marabunta.errors import EXIT_RETRY, EXIT_USER, RetryableError, UsageError
 
 EXIT_STATUSES = f"""exit statuses:
   0    the run ended as asked (--duration reached, SIGINT or SIGTERM)
@@ -156,19 +156,37 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from marabunta.runtime.clock import Clock
     from marabunta.runtime.notify import Notifier
     from marabunta.runtime.service import RobotService, open_service
+    from marabunta.runtime.waiting import open_when_available
 
     cfg = config.load(args.config)
     if args.max_age is not None and not args.max_age > 0:
         raise UsageError(f"--max-age must be positive, got {args.max_age}")
-    service: RobotService = open_service(cfg, clock=Clock(), notifier=Notifier.from_env())
-    if args.max_age is not None:
-        service.commands.max_age = args.max_age
+    notifier = Notifier.from_env()
+    stop: list[str] = []
+    service: RobotService | None = None
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
-        service.request_stop(signal.Signals(signum).name)
+        stop.append(signal.Signals(signum).name)
+        if service is not None:
+            service.request_stop(stop[-1])
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # a device that is not there yet (exit 75 for run and check) is waited for here
+    service = open_when_available(
+        cfg,
+        lambda: open_service(cfg, clock=Clock(), notifier=notifier),
+        notifier,
+        lambda: bool(stop),
+    )
+    if service is None:
+        notifier.stopping(f"stopping: {stop[-1]}")
+        print(f"robot {cfg.robot.id}: service stopped while waiting for its devices ({stop[-1]})")
+        return 0
+    if args.max_age is not None:
+        service.commands.max_age = args.max_age
+    if stop:
+        service.request_stop(stop[-1])
     service.serve()
     print(f"robot {cfg.robot.id}: service stopped ({service._stop_reason or 'done'})")
     return 0
@@ -214,22 +232,25 @@ def cmd_check(args: argparse.Namespace) -> int:
     from marabunta.runtime.robot import check_startup
 
     cfg = config.load(args.config)
-    check_startup(cfg)
+    summary = {
+        "robot_id": cfg.robot.id,
+        "role": cfg.robot.role,
+        "comms": cfg.comms.backend,
+        "body": cfg.body.backend,
+        "key_file": str(cfg.key_path),
+        "log_dir": str(cfg.log_dir),
+        "devices": sorted(_device_paths(cfg)),
+    }
+    try:
+        check_startup(cfg)
+    except RetryableError as err:
+        # a device not there yet: the config itself is good (the installer goes on, and
+        # the service waits for the device); exit 75 all the same
+        if args.json:
+            print(json.dumps(summary | {"not_there_yet": str(err)}, sort_keys=True))
+        raise
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "robot_id": cfg.robot.id,
-                    "role": cfg.robot.role,
-                    "comms": cfg.comms.backend,
-                    "body": cfg.body.backend,
-                    "key_file": str(cfg.key_path),
-                    "log_dir": str(cfg.log_dir),
-                    "devices": sorted(_device_paths(cfg)),
-                },
-                sort_keys=True,
-            )
-        )
+        print(json.dumps(summary, sort_keys=True))
         return 0
     role = cfg.robot.role
     extra = f", leader at {cfg.leader.frequency:g} Hz" if cfg.is_leader and cfg.leader else ""
