@@ -178,6 +178,11 @@ put_text() {  # put_text DEST MODE <<<content
     rm -f "$tmp"
 }
 
+# several robots of one computer (tests, a bench) installed at once share the venv: one at a time
+mkdir -p "$opt"
+exec 9>"$opt/.install.lock"
+flock 9
+
 # -- 1. system packages -----------------------------------------------------------------------
 if ((packages)) && [[ -z "$root" ]] && command -v apt-get >/dev/null; then
     need=()

@@ -132,12 +132,12 @@ def install(root: Path, rid: int, config: Path, key: Path, wheel: Path, house: P
     )
 
 
-def read_unit(path: Path) -> dict[str, list[str]]:
-    """The [Service] section of a unit, every value of repeated keys kept in order."""
+def read_unit(path: Path, section: str = "Service") -> dict[str, list[str]]:
+    """One section of a unit ([Service]), every value of repeated keys kept in order."""
     cp = configparser.ConfigParser(strict=False, interpolation=None, dict_type=_MultiDict)
     cp.optionxform = str  # type: ignore[assignment,method-assign]
     cp.read_string(path.read_text())
-    return {k: v.split("\n") for k, v in cp["Service"].items()}
+    return {k: v.split("\n") for k, v in cp[section].items()}
 
 
 class _MultiDict(dict):

@@ -555,7 +555,10 @@ def test_a_robot_whose_ebot_appears_late_comes_up_by_itself(
         "systemd-run --unit=marabunta-ebot4-emulator /opt/marabunta/venv/bin/python -m "
         "marabunta.lab.swarm.ebot_firmware --pty-link /dev/ebot4 --robot-id 4 --seed 4"
     )
-    t1 = time.monotonic()
+    # as udev gives a serial device: group dialout, 0660 (the service's supplementary group)
+    wait_for(lambda: box.sh("test -L /dev/ebot4", check=False).returncode == 0, 30, "the pty")
+    box.sh('p=$(readlink -f /dev/ebot4) && chgrp dialout "$p" && chmod 0660 "$p"')
+    t1 = time.monotonic()  # the device is there and usable
     wait_for(lambda: box.show("marabunta@4.service", "StatusText")["StatusText"].startswith("idle"),
              60, "robot 4 up once its eBot appeared")  # fmt: skip
     recovery = time.monotonic() - t1
@@ -591,7 +594,8 @@ def test_fleet_deploy_start_collect_over_real_sshd_with_make_configs_output(
         "swarm": {"key": "configs/swarm.key", "comms": comms},
         "lab": {"wheelhouse": str(wheelhouse)},
         "defaults": {"user": "root", "key": str(ident), "known_hosts": str(lab / "known_hosts")},
-        "robots": {rid: {"host": "127.0.0.1", "config": f"configs/robot-{rid}.yaml"}
+        # three robots on this one computer: three loopback addresses of its one sshd
+        "robots": {rid: {"host": f"127.0.0.{rid + 1}", "config": f"configs/robot-{rid}.yaml"}
                    for rid in range(3)},
     }))  # fmt: skip
     marabunta = [sys.executable, "-m", "marabunta", "fleet"]
@@ -621,7 +625,7 @@ def test_a_boot_on_a_network_never_online_without_time_server_starts_the_robot_p
     d = box.path("/etc/systemd/system/chrony.service.d/90-test.conf")
     d.parent.mkdir(parents=True, exist_ok=True)
     d.write_text("[Unit]\nConditionCapability=\n[Service]\nExecStart=\n"
-                 "ExecStart=/usr/sbin/chronyd -x $DAEMON_OPTS\n")  # fmt: skip
+                 "ExecStart=!/usr/sbin/chronyd -x $DAEMON_OPTS\n")  # fmt: skip
     box.path("/etc/chrony/conf.d/marabunta.conf").write_text("server 192.0.2.1 iburst\n")
     box.poweroff()
     phase("second boot", box.boot())

@@ -19,6 +19,7 @@ REPO = Path(__file__).resolve().parent.parent
 SYSTEMD = REPO / "systemd"
 UNIT = SYSTEMD / "marabunta@.service"
 RFCOMM = SYSTEMD / "marabunta-rfcomm@.service"
+TIME_WAIT = SYSTEMD / "marabunta-time-wait.service"
 MAX_EXPOSURE = 2.5
 
 
@@ -34,12 +35,15 @@ def staged_units(tmp_path: Path) -> Path:
         if not Path(tool).exists():
             rf = rf.replace(tool, "/bin/true")
     (tmp_path / RFCOMM.name).write_text(rf)
+    (tmp_path / TIME_WAIT.name).write_text(TIME_WAIT.read_text())
     if not Path("/lib/systemd/system/bluetooth.service").exists():
         (tmp_path / "bluetooth.service").write_text("[Service]\nExecStart=/bin/true\n")
     return tmp_path
 
 
-@pytest.mark.parametrize("unit", ["marabunta@3.service", "marabunta-rfcomm@3.service"])
+@pytest.mark.parametrize(
+    "unit", ["marabunta@3.service", "marabunta-rfcomm@3.service", "marabunta-time-wait.service"]
+)
 def test_units_pass_systemd_analyze_verify(tmp_path: Path, unit: str) -> None:
     d = staged_units(tmp_path)
     proc = subprocess.run(
@@ -49,7 +53,9 @@ def test_units_pass_systemd_analyze_verify(tmp_path: Path, unit: str) -> None:
     assert proc.stderr.strip() == "", proc.stderr  # no unknown keys, no bad values
 
 
-@pytest.mark.parametrize("unit", ["marabunta@3.service", "marabunta-rfcomm@3.service"])
+@pytest.mark.parametrize(
+    "unit", ["marabunta@3.service", "marabunta-rfcomm@3.service", "marabunta-time-wait.service"]
+)
 def test_units_exposure_is_at_most_2_5(tmp_path: Path, unit: str) -> None:
     d = staged_units(tmp_path)
     proc = subprocess.run(
@@ -78,8 +84,15 @@ def test_unit_matches_the_runtime() -> None:
     assert svc["CapabilityBoundingSet"] == [""] and svc["DevicePolicy"] == ["closed"]
     allowed = {v.split()[0] for v in svc["DeviceAllow"]}
     assert {"char-ttyUSB", "char-rfcomm"} <= allowed
+    assert svc["InaccessiblePaths"] == ["/dev/shm"]  # ProtectSystem= leaves /dev writable
+    # never held by network-online.target (120 s on a network that is never online) or
+    # time-sync.target (chrony-wait: 180 s without a time server); a bounded wait instead
+    unit = read_unit(UNIT, "Unit")
+    after = " ".join(unit["After"] + unit["Wants"])
+    assert "network-online" not in after and "time-sync" not in after, after
+    assert "marabunta-time-wait.service" in " ".join(unit["Wants"]).split()
     unit = UNIT.read_text()
-    for after in ("time-sync.target", "marabunta-rfcomm@%i.service", "dev-xbee.device"):
+    for after in ("marabunta-time-wait.service", "marabunta-rfcomm@%i.service"):
         assert re.search(rf"^After=.*{re.escape(after)}", unit, re.M), after
     assert re.search(r"^StartLimitBurst=\d+", unit, re.M)
     # the user the unit names is the one sysusers.d creates
@@ -90,6 +103,6 @@ def test_unit_matches_the_runtime() -> None:
     assert 'SYMLINK+="xbee"' in rules and 'KERNEL=="rfcomm[0-9]*"' in rules
     # deploy/install-robot.sh installs exactly these files
     deploy = (REPO / "deploy" / "install-robot.sh").read_text()
-    for f in ("marabunta@.service", "marabunta-rfcomm@.service", "99-marabunta.rules",
-              "sysusers.d/marabunta.conf"):  # fmt: skip
+    for f in ("marabunta@.service", "marabunta-rfcomm@.service", "marabunta-time-wait.service",
+              "99-marabunta.rules", "sysusers.d/marabunta.conf"):  # fmt: skip
         assert f in deploy
