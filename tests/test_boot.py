@@ -69,20 +69,33 @@ def wait_for(pred: Callable[[], object], timeout: float, what: str, step: float 
 
 
 def debian_mirror() -> str:
-    """The Debian mirror of this machine's apt sources (deb.debian.org if none)."""
-    for src in [Path("/etc/apt/sources.list"), *Path("/etc/apt/sources.list.d").glob("*")]:
+    """The mirror of this machine's apt sources that serves Debian's SUITE (one-line
+    ``.list`` or deb822 ``.sources``; deb.debian.org if none does)."""
+    apt = Path("/etc/apt")
+    files = [apt / "sources.list", *sorted((apt / "sources.list.d").glob("*.list")),
+             *sorted((apt / "sources.list.d").glob("*.sources"))]  # fmt: skip
+    for src in files:
         try:
             text = src.read_text()
         except OSError:
             continue
+        if src.suffix == ".sources":
+            for stanza in text.split("\n\n"):
+                fields = dict(
+                    line.split(":", 1) for line in stanza.splitlines()
+                    if ":" in line and not line.startswith("#")
+                )  # fmt: skip
+                if (
+                    "deb" in fields.get("Types", "").split()
+                    and SUITE in fields.get("Suites", "").split()
+                    and "main" in fields.get("Components", "").split()
+                ):
+                    return fields["URIs"].split()[0]
+            continue
         for line in text.splitlines():
-            words = line.split()
-            if words[:1] == ["deb"] and "debian-security" not in line:
-                url = next((w for w in words[1:] if w.startswith("http")), None)
-                if url:
-                    return url
-            if line.startswith("URIs:") and "security" not in line:
-                return line.split()[1]
+            words = [w for w in line.split() if not w.startswith("[") and not w.endswith("]")]
+            if words[:1] == ["deb"] and len(words) >= 4 and words[2] == SUITE and "main" in words:
+                return words[1]
     return "http://deb.debian.org/debian"
 
 
@@ -637,6 +650,15 @@ def test_a_boot_on_a_network_never_online_without_time_server_starts_the_robot_p
     assert box.show("chrony.service", "ActiveState")["ActiveState"] == "active"
     journal = box.sh("journalctl -b -u marabunta-time-wait --no-pager -o cat").stdout
     assert "NOT synchronised" in journal, journal
-    assert up < 20 + 15, (
-        up
-    )  # the bounded 20 s wait, not 120 s (network-online) or 180 s (chrony-wait)
+    # the bounded 20 s wait, not 120 s (network-online) or 180 s (chrony-wait)
+    assert up < 20 + 15, up
+
+    # the installer pointing chrony at the lab: chrony restarted, the clock wait not re-armed
+    t0 = time.monotonic()
+    robots.install(1, shared_config(configs, 1), "--chrony-server", "192.0.2.1")
+    took = time.monotonic() - t0
+    phase("install with --chrony-server (no time server)", took)
+    assert took < 15, took  # chrony-wait (which the old installer enabled) held it 180 s
+    journal = box.sh("journalctl -b -u marabunta-time-wait --no-pager -o cat").stdout
+    assert journal.count("NOT synchronised") == 1, journal
+    assert box.show("marabunta@1.service", "ActiveState")["ActiveState"] == "active"

@@ -62,7 +62,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "serve",
         help="the robot's service: wait for start/stop commands from the lab, run on command",
         description="Open comms and body, notify systemd READY, then run each run the lab "
-        "starts with 'marabunta fleet start' (at its start time) until SIGTERM.",
+        "starts with 'marabunta fleet start' (at its start time) until SIGTERM.  A device "
+        "that is not there yet (what run and check exit 75 for) is waited for: READY with "
+        "a 'waiting' status, the watchdog fed, another try every 2 s.",
     )
     s.add_argument("--config", required=True, metavar="FILE", help="the robot's YAML config")
     s.add_argument(
