@@ -94,8 +94,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--json", action="store_true", help="one JSON object")
     st.set_defaults(handler=cmd_status)
 
-    g = sub.add_parser("keygen", help="write a new random swarm key file")
-    g.add_argument("path", type=Path)
+    g = sub.add_parser(
+        "keygen",
+        help="write a new random swarm key file (or, with --lab, the lab's command key pair)",
+        description="keygen swarm.key: the swarm key every robot and the lab share.  "
+        "keygen --lab lab.key: the lab's command key, private (lab.key, stays on the lab "
+        "laptop) and public (lab.pub, its line goes into every robot's swarm.lab_public_key).",
+    )
+    g.add_argument("path", type=Path, nargs="?", help="the swarm key file to write")
+    g.add_argument("--lab", type=Path, metavar="FILE", help="write the lab key pair instead")
     g.add_argument("--force", action="store_true", help="overwrite an existing key")
     g.set_defaults(handler=cmd_keygen)
 
@@ -222,8 +229,17 @@ def _start_time(value: float, what: str) -> float:
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
-    from marabunta.comms import keys
+    from marabunta.comms import keys, labkey
 
+    if (args.path is None) == (args.lab is None):
+        raise UsageError("keygen: give a swarm key file, or --lab FILE for the lab key pair")
+    if args.lab is not None:
+        signer = labkey.generate_lab_key(args.lab, overwrite=args.force)
+        pub = labkey.public_path(args.lab)
+        print(f"wrote the lab's private key to {args.lab} (keep it on the lab laptop, 0600)")
+        print(f"and its public half to {pub}; every robot's config needs:")
+        print(f"  swarm: {{lab_public_key: {signer.public_text}}}")
+        return 0
     keys.generate_key(args.path, overwrite=args.force)
     print(f"wrote a new swarm key to {args.path}")
     return 0
@@ -240,6 +256,8 @@ def cmd_check(args: argparse.Namespace) -> int:
         "comms": cfg.comms.backend,
         "body": cfg.body.backend,
         "key_file": str(cfg.key_path),
+        # what `serve` needs besides: the lab's public key (None: serve refuses)
+        "lab_public_key": cfg.swarm.lab_public_key,
         "log_dir": str(cfg.log_dir),
         "devices": sorted(_device_paths(cfg)),
     }
@@ -262,6 +280,11 @@ def cmd_check(args: argparse.Namespace) -> int:
         f"neighbours {sorted(cfg.neighbours)}, comms {cfg.comms.backend}, body {cfg.body.backend}, "
         f"logs in {cfg.log_dir} (key read, bus bound, body opened, log folder written)"
     )
+    if cfg.swarm.lab_public_key is None:
+        print(
+            f"{args.config}: note: no swarm.lab_public_key: 'marabunta serve' (the service) "
+            "refuses to start without the lab's public key; 'run' does not need it"
+        )
     return 0
 
 
