@@ -226,9 +226,10 @@ class Container:
 class Robots:
     """The container as a robot computer: the checkout, wheelhouse and key copied in."""
 
-    def __init__(self, box: Container, wheel: Path, wheelhouse: Path, key: Path) -> None:
+    def __init__(self, box: Container, wheel: Path, wheelhouse: Path, key: Path, lab: Path) -> None:
         self.box = box
         self.key = key
+        self.lab_key = lab
         self.src = box.path("/root/marabunta")
         self.src.mkdir(parents=True)
         for part in ("deploy", "systemd"):
@@ -261,14 +262,17 @@ class Robots:
         """START/STOP from the lab (this machine's marabunta) on the container's loopback."""
         code = (
             "import sys, time\n"
-            "from marabunta.comms import keys\n"
+            "from marabunta.comms import keys, labkey\n"
             "from marabunta.comms.codec import Command, CommandOp\n"
             "from marabunta.lab.fleet.command import broadcast\n"
-            "cmds = [eval(c) for c in sys.argv[2:]]\n"
-            "broadcast(cmds, key=keys.load_key(sys.argv[1]), backend='udp', settings="
+            "cmds = [eval(c) for c in sys.argv[3:]]\n"
+            "broadcast(cmds, key=keys.load_key(sys.argv[1]),"
+            " signer=labkey.load_lab_key(sys.argv[2]), backend='udp', settings="
             f"{{'interface': '127.0.0.1', 'port': {PORT}, 'group': '{GROUP}', 'ttl': 1}})\n"
         )
-        proc = self.box.netns(sys.executable, "-c", code, str(self.key), *commands, timeout=60)
+        proc = self.box.netns(
+            sys.executable, "-c", code, str(self.key), str(self.lab_key), *commands, timeout=60
+        )
         assert proc.returncode == 0, proc.stderr
 
 
@@ -283,9 +287,15 @@ def shared_config(make_configs_dir: Path, rid: int) -> dict:
 @pytest.fixture(scope="module")
 def configs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("configs")
+    # the lab's command key pair, as the README says: marabunta keygen --lab lab.key
+    lab = subprocess.run(
+        [sys.executable, "-m", "marabunta", "keygen", "--lab", str(out / "lab.key")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert lab.returncode == 0, lab.stderr
     proc = subprocess.run(
         [sys.executable, str(REPO / "tools/make_configs.py"), "--robots", "3", "--out", str(out),
-         "--backend", "udp", "--interface", "127.0.0.1"],
+         "--backend", "udp", "--interface", "127.0.0.1", "--lab-key", str(out / "lab.pub")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -318,7 +328,7 @@ def tempfile_dir() -> str:
 
 @pytest.fixture(scope="module")
 def robots(box: Container, robot_wheel: Path, wheelhouse: Path, configs: Path) -> Robots:
-    return Robots(box, robot_wheel, wheelhouse, configs / "swarm.key")
+    return Robots(box, robot_wheel, wheelhouse, configs / "swarm.key", configs / "lab.key")
 
 
 def site_size(box: Container) -> int:
@@ -604,7 +614,7 @@ def test_fleet_deploy_start_collect_over_real_sshd_with_make_configs_output(
     comms = yaml.safe_load((configs / "robot-0.yaml").read_text())["comms"]
     inv = lab / "fleet.yaml"
     inv.write_text(yaml.safe_dump({
-        "swarm": {"key": "configs/swarm.key", "comms": comms},
+        "swarm": {"key": "configs/swarm.key", "lab_key": "configs/lab.key", "comms": comms},
         "lab": {"wheelhouse": str(wheelhouse)},
         "defaults": {"user": "root", "key": str(ident), "known_hosts": str(lab / "known_hosts")},
         # three robots on this one computer: three loopback addresses of its one sshd
