@@ -540,7 +540,11 @@ def test_a_config_mistake_exit_2_is_not_restarted(
     data["network"]["k"] = 3
     box.path("/etc/marabunta/3.yaml").write_text(yaml.safe_dump(data))
     box.sh("systemctl start marabunta@3.service", check=False)
-    time.sleep(3 * 3 + 2)  # several RestartSec=3 periods: a restart would have come by now
+    # failed at once (a restart would show as activating, auto-restart), and stays so past
+    # RestartSec=3, when a restart would have come
+    wait_for(lambda: box.show("marabunta@3.service", "ActiveState")["ActiveState"] == "failed",
+             30, "robot 3's exit")  # fmt: skip
+    time.sleep(3 + 2)
     st = box.show("marabunta@3.service", "ActiveState", "Result", "ExecMainStatus", "NRestarts")
     assert st == {"ActiveState": "failed", "Result": "exit-code", "ExecMainStatus": "2",
                   "NRestarts": "0"}, st  # fmt: skip
@@ -550,7 +554,7 @@ def test_a_config_mistake_exit_2_is_not_restarted(
 def test_a_robot_whose_ebot_appears_late_comes_up_by_itself(
     box: Container, robots: Robots, configs: Path
 ) -> None:
-    late = 25.0  # beyond the 13 s after which 5 quick restarts used to fail the unit for good
+    late = 18.0  # beyond the 13 s after which 5 quick restarts used to fail the unit for good
     data = shared_config(configs, 2)
     data["robot"] = {"id": 4, "role": "follower"}
     data["swarm"]["size"] = 5
