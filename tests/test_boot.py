@@ -580,7 +580,7 @@ def test_a_robot_whose_ebot_appears_late_comes_up_by_itself(
     # the eBot appears (the emulated firmware on a pty linked at /dev/ebot4)
     box.sh(
         "systemd-run --unit=marabunta-ebot4-emulator /opt/marabunta/venv/bin/python -m "
-        "marabunta.lab.swarm.ebot_firmware --pty-link /dev/ebot4 --robot-id 4 --seed 4"
+        "marabunta.emulators.ebot --pty-link /dev/ebot4 --robot-id 4 --seed 4"
     )
     # as udev gives a serial device: group dialout, 0660 (the service's supplementary group)
     wait_for(lambda: box.sh("test -L /dev/ebot4", check=False).returncode == 0, 30, "the pty")

@@ -18,8 +18,18 @@ import pytest
 
 import marabunta
 
-ROBOT_PACKAGES = ("behaviour", "body", "comms", "control", "localisation", "logs", "runtime")
-ROBOT_MODULES = ("config", "errors", "geometry", "plugins", "schema", "cli_base")
+ROBOT_PACKAGES = (
+    "behaviour",
+    "body",
+    "comms",
+    "control",
+    "localisation",
+    "logs",
+    "model",
+    "runtime",
+    "emulators",  # not robot code, but a robot with emulate: true runs the eBot one
+)
+ROBOT_MODULES = ("config", "errors", "geometry", "plugins", "schema", "cli_base", "closeable")
 LAB_LIBRARIES = ("matplotlib", "networkx")
 # filterpy imports scipy: only the modules of a real robot's body may load it
 SCIPY_ALLOWED_PREFIXES = ("marabunta.localisation", "marabunta.body.ebot", "marabunta.runtime.tune")
@@ -56,7 +66,8 @@ def test_import_linter_contracts_hold() -> None:
         [exe, "--no-cache"], cwd=root, capture_output=True, text=True, timeout=300, env=env
     )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    assert "Contracts: 2 kept, 0 broken" in proc.stdout
+    declared = (root / "pyproject.toml").read_text().count("[[tool.importlinter.contracts]]")
+    assert f"Contracts: {declared} kept, 0 broken" in proc.stdout
 
 
 @pytest.mark.parametrize("module", robot_modules())
@@ -87,3 +98,14 @@ def test_marabunta_run_with_k_auto_loads_no_lab_library(write_config, tmp_path: 
     for lib in ("scipy", *LAB_LIBRARIES):
         assert lib not in mods
     assert not {m for m in mods if m.startswith("marabunta.lab")}
+
+
+def test_the_ebot_body_starts_the_emulator_by_a_module_that_exists() -> None:
+    """The robot side names the eBot emulator in a string (it starts it as a process):
+    import-linter cannot follow a string, so the name is checked here."""
+    import importlib.util
+
+    from marabunta.body.ebot.body import EMULATOR_MODULE
+
+    assert EMULATOR_MODULE.startswith("marabunta.emulators."), EMULATOR_MODULE
+    assert importlib.util.find_spec(EMULATOR_MODULE) is not None, EMULATOR_MODULE
