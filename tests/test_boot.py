@@ -630,15 +630,16 @@ def test_fleet_deploy_start_collect_over_real_sshd_with_make_configs_output(
     dep = box.netns(*marabunta, "deploy", "--inventory", str(inv), "--wheel", str(robot_wheel),
                     timeout=900)  # fmt: skip
     phase("fleet deploy (3 robots)", time.monotonic() - t0)
-    assert dep.returncode == 0, dep.stdout + dep.stderr
+    assert dep.returncode == 0 and "3/3 robots ok" in dep.stdout, dep.stdout + dep.stderr
     start = box.netns(*marabunta, "start", "--inventory", str(inv), "--run", "fleet1",
                       "--in", "3", "--duration", "8")  # fmt: skip
-    assert start.returncode == 0 and "3/3" in start.stdout, start.stdout + start.stderr
+    assert start.returncode == 0 and "3/3 robots ok" in start.stdout, start.stdout + start.stderr
     wait_for(lambda: all(box.path(f"/var/log/marabunta/{r}/fleet1/robot-{r}.manifest.json").exists()
                          for r in range(3)), 60, "the three manifests")  # fmt: skip
     col = box.netns(*marabunta, "collect", "--inventory", str(inv), "--run", "fleet1",
                     "--out", str(lab / "collected"), "--no-plot")  # fmt: skip
-    assert col.returncode == 0 and "3/3" in col.stdout, col.stdout + col.stderr
+    assert col.returncode == 0 and "3/3 robots ok" in col.stdout, col.stdout + col.stderr
+    assert "H2/N = " in col.stdout and "problem:" not in col.stdout, col.stdout
 
 
 # -- a boot with no online network and no time server ---------------------------------------------
