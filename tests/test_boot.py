@@ -18,6 +18,7 @@ bpftool assertion).  Each phase's duration is printed (``-s``) and kept in the r
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shlex
@@ -100,7 +101,15 @@ def debian_mirror() -> str:
 
 
 def ensure_tree() -> Path:
-    """The cached bootstrapped tree; debootstrapped now when this machine has none."""
+    """The cached bootstrapped tree; debootstrapped now when this machine has none (one
+    session at a time: a lock beside the cache)."""
+    CACHE.parent.mkdir(parents=True, exist_ok=True)
+    with open(CACHE.parent / f".{CACHE.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _bootstrap()
+
+
+def _bootstrap() -> Path:
     if (CACHE / "usr/lib/systemd/systemd").exists():
         return CACHE
     for tool in ("debootstrap", "systemd-nspawn", "bpftool"):
