@@ -24,8 +24,8 @@ pytest_plugins = ["robot_install", "sshd_robots"]
 SHARED_GROUPS = {
     "test_deploy": "robot-install",
     "test_fleet": "robot-install",
-    # the robot under a real systemd (systemd-nspawn): the same wheel and wheelhouse; on the
-    # worker that does not run the real-time group, so it adds nothing to the critical path
+    # the robot under a real systemd (systemd-nspawn): the same wheel and wheelhouse; not
+    # real-time, so it runs on the other worker beside the real-time group
     "test_boot": "robot-install",
 }
 #: Modules handed out first, longest first (seconds measured on 2 cores, idle): a long module
