@@ -66,6 +66,18 @@ def wheelhouse(robot_wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> P
             [*pip, *req, str(robot_wheel)], capture_output=True, text=True, timeout=1200
         )
         assert online.returncode == 0, online.stderr
+    # the filterpy localiser's extra: only for a config naming that engine (filterpy
+    # without the matplotlib it declares but never imports)
+    for extra in (["scipy>=1.10"], ["--no-deps", "filterpy>=1.4"]):
+        got = subprocess.run(
+            [*pip, "--no-index", "--find-links", str(house), *extra],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        if got.returncode != 0:
+            got = subprocess.run([*pip, *extra], capture_output=True, text=True, timeout=1200)
+            assert got.returncode == 0, got.stderr
     for stale in house.glob("marabunta-*.whl"):
         stale.unlink()
     return house
@@ -120,12 +132,12 @@ def install(root: Path, rid: int, config: Path, key: Path, wheel: Path, house: P
     )
 
 
-def read_unit(path: Path) -> dict[str, list[str]]:
-    """The [Service] section of a unit, every value of repeated keys kept in order."""
+def read_unit(path: Path, section: str = "Service") -> dict[str, list[str]]:
+    """One section of a unit ([Service]), every value of repeated keys kept in order."""
     cp = configparser.ConfigParser(strict=False, interpolation=None, dict_type=_MultiDict)
     cp.optionxform = str  # type: ignore[assignment,method-assign]
     cp.read_string(path.read_text())
-    return {k: v.split("\n") for k, v in cp["Service"].items()}
+    return {k: v.split("\n") for k, v in cp[section].items()}
 
 
 class _MultiDict(dict):

@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
+from marabunta.errors import DependencyError
 from marabunta.geometry import Pose
 from marabunta.localisation.model import ENGINES, ORIGIN, Engine, GyroBias, KalmanOptions
 
@@ -38,8 +39,13 @@ def engine_class(name: str) -> Callable[[KalmanOptions, Pose], Engine]:
         from marabunta.localisation.structured import StructuredEKF
 
         return StructuredEKF
-    from marabunta.localisation.kalman import DiffDriveEKF
-
+    try:
+        from marabunta.localisation.kalman import DiffDriveEKF
+    except ImportError as err:
+        raise DependencyError(
+            f"localiser.engine: filterpy needs the filterpy and scipy packages ({err}); "
+            "deploy/install-robot.sh installs them on a robot whose config names this engine"
+        ) from err
     return DiffDriveEKF
 
 
