@@ -1,5 +1,9 @@
 """XBee radio bus: each 40-byte state frame is the payload of one DigiMesh or 802.15.4 broadcast.
 
+A frame larger than the module's payload (NP: a 128-byte signed command) goes as
+fragments, back to back, and is put back together on the receiving bus before
+``recv`` (``fragment``): the codec sees the whole frame, as over UDP.
+
 Built on Digi's official ``digi-xbee`` library, imported only when a bus opens
 (a robot on ``udp`` never loads it; without it, opening gives a
 :class:`~marabunta.errors.DependencyError` naming the pip package).
@@ -14,6 +18,7 @@ Threads, so that a slow radio never stalls the control loop:
 
 * ``send`` only appends the frame to a bounded queue (the oldest is dropped and
   counted in ``tx_dropped`` when full: a controller wants the newest state).
+  ``close`` lets what was queued go out first (waiting at most ``timeout``).
   A sender thread writes Transmit Requests to the serial port, inside the TDMA
   slot if one is set, and never waits for the Transmit Status.  (digi-xbee's
   ``send_data_broadcast`` blocks until that status arrives.)  Statuses are
@@ -49,11 +54,13 @@ import dataclasses
 import errno
 import logging
 import math
+import secrets
 import threading
 import time
 from collections.abc import Callable
 from typing import Any, Literal
 
+from marabunta.comms import fragment
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import FRAME_SIZE
 from marabunta.errors import (
@@ -409,6 +416,11 @@ def data_payload(frame: bytes) -> bytes | None:
     return bytes(frame[offset:-1])
 
 
+def data_source(frame: bytes) -> bytes:
+    """The sender's radio address in a received-data API frame (64-bit, or 16 for 0x81)."""
+    return bytes(frame[4:6] if frame[3] == 0x81 else frame[4:12])
+
+
 def _count_status(frame: bytes, stats: dict[str, int]) -> None:
     """Count a Transmit Status (0x8B or 0x89) as it passes: cheaper than a library callback,
     which costs a thread hand-off for every frame received."""
@@ -431,7 +443,7 @@ def _make_port_class(base: type, operating_mode: Any) -> type:
             *args: Any,
             stats: dict[str, int],
             on_lost: Callable[[BaseException], None],
-            on_data: Callable[[bytes], None],
+            on_data: Callable[[bytes, bytes], None],
             **kwargs: Any,
         ) -> None:
             super().__init__(*args, **kwargs)
@@ -454,7 +466,7 @@ def _make_port_class(base: type, operating_mode: Any) -> type:
                     if frame is not None:
                         payload = data_payload(frame)
                         if payload is not None:
-                            self._on_data(payload)  # the order frames came in
+                            self._on_data(payload, data_source(frame))  # the order they came
                         else:
                             _count_status(frame, framer.stats)
                         return bytearray(frame)
@@ -505,16 +517,20 @@ class XBeeBus(Bus):
             rx_garbage_bytes=0,
             disconnects=0,
             reconnects=0,
+            tx_fragmented=0,
         )
+        self._reassembler = fragment.Reassembler(stats=self.stats)
+        self._msg_id = secrets.randbits(16)  # a restarted sender does not reuse recent ids
         self._wall = wall
         self._lib = _library()
         self._tx: collections.deque[bytes] = collections.deque()
         self._tx_cond = threading.Condition()
         self._rx: collections.deque[tuple[bytes, float]] = collections.deque()
-        self._expected: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._expected: collections.deque[tuple[float, bytes, bytes]] = collections.deque()
         self._arrived: dict[bytes, collections.deque[float]] = {}
         self._rx_cond = threading.Condition()
         self._stop = threading.Event()
+        self._busy = False  # the sender thread is writing a frame taken from the queue
         self._lost: BaseException | None = None
         self._device: Any = None
         self._port: Any = None
@@ -657,10 +673,13 @@ class XBeeBus(Bus):
 
     def _send(self, data: bytes) -> None:
         """Queue one frame for the sender thread; never waits for the radio."""
-        if len(data) > self.info.max_payload:
+        np_ = self.info.max_payload
+        if len(data) > fragment.capacity(np_):
             raise OSError(
                 errno.EMSGSIZE,
-                f"{len(data)} bytes exceed the radio's maximum payload NP={self.info.max_payload}",
+                f"{len(data)} bytes exceed the {fragment.capacity(np_)} that "
+                f"{fragment.MAX_FRAGMENTS} fragments of the radio's maximum payload NP={np_} "
+                f"carry",
             )
         with self._tx_cond:
             if self._lost is not None:
@@ -669,7 +688,7 @@ class XBeeBus(Bus):
                 self._tx.popleft()
                 self.stats["tx_dropped"] += 1
             self._tx.append(bytes(data))
-            self._tx_cond.notify()
+            self._tx_cond.notify_all()  # the sender (a close may be waiting too)
 
     def _packet(self, data: bytes) -> Any:
         lib, device = self._lib, self._device
@@ -684,32 +703,50 @@ class XBeeBus(Bus):
             rf_data=data,
         )
 
+    def _payloads(self, data: bytes) -> list[bytes]:
+        """``[data]`` if it fits one payload, else its fragments (see ``fragment``)."""
+        np_ = self.info.max_payload
+        if len(data) <= np_:
+            return [data]
+        self._msg_id = (self._msg_id + 1) & 0xFFFF
+        self.stats["tx_fragmented"] += 1
+        return fragment.split(data, np_, self._msg_id)
+
     def _run_sender(self) -> None:
-        opts = self.options
         while True:
             with self._tx_cond:
+                self._busy = False
+                self._tx_cond.notify_all()  # a close waiting for the queue to drain
                 while not self._tx and self._lost is None and not self._stop.is_set():
                     self._tx_cond.wait()
                 if self._stop.is_set():
                     return
                 lost = self._lost
                 data = self._tx.popleft() if lost is None else None
+                self._busy = data is not None
             if lost is not None:
                 self._recover(lost)
                 continue
             assert data is not None
-            if opts.slot_period > 0:
-                wait = slot_wait(self._wall(), opts.slot_period, opts.slot_start, opts.slot_end)
-                if wait > 0 and self._stop.wait(wait):
-                    return
-            try:
-                self._device.send_packet(self._packet(data), sync=False)
-            except (self._lib.exception.XBeeException, OSError) as err:
-                if self._stop.is_set():
-                    return
+            for payload in self._payloads(data):  # a frame's fragments go back to back
+                if not self._transmit(payload):
+                    break
+
+    def _transmit(self, payload: bytes) -> bool:
+        """Write one Transmit Request, in the TDMA slot if set; False if the radio failed."""
+        opts = self.options
+        if opts.slot_period > 0:
+            wait = slot_wait(self._wall(), opts.slot_period, opts.slot_start, opts.slot_end)
+            if wait > 0 and self._stop.wait(wait):
+                return False
+        try:
+            self._device.send_packet(self._packet(payload), sync=False)
+        except (self._lib.exception.XBeeException, OSError) as err:
+            if not self._stop.is_set():
                 self._mark_lost(err)
-            else:
-                self.stats["tx_written"] += 1
+            return False
+        self.stats["tx_written"] += 1
+        return True
 
     # -- losing and regaining the radio ------------------------------------------------------
 
@@ -755,12 +792,13 @@ class XBeeBus(Bus):
 
     # -- receiving -----------------------------------------------------------------------------
 
-    def _on_serial_data(self, payload: bytes) -> None:
-        """The reader thread saw a data frame: remember its place in the order."""
+    def _on_serial_data(self, payload: bytes, source: bytes = b"") -> None:
+        """The reader thread saw a data frame (from radio address ``source``): remember its
+        place in the order."""
         with self._rx_cond:
             if len(self._expected) >= self.options.rx_queue:
                 self._expected.popleft()
-            self._expected.append((time.monotonic(), payload))
+            self._expected.append((time.monotonic(), source, payload))
 
     def _on_data(self, message: Any) -> None:
         """digi-xbee's data callback (one of its worker threads): queue the payload."""
@@ -768,14 +806,21 @@ class XBeeBus(Bus):
         with self._rx_cond:
             if self._stop.is_set():
                 return
-            if any(p == data for _, p in self._expected):
+            if any(p == data for _, _, p in self._expected):
                 self._arrived.setdefault(data, collections.deque()).append(stamp)
             else:  # came by a path the framer does not order (or given up on): as it is
-                self._ready(data, stamp)
+                self._ready(data, stamp, _message_source(message))
             self._release()
             self._rx_cond.notify()
 
-    def _ready(self, data: bytes, stamp: float) -> None:
+    def _ready(self, data: bytes, stamp: float, source: bytes) -> None:
+        """Queue one payload for ``recv``; a fragment goes to the reassembler instead, and
+        the frame it completes (if any) is queued, stamped with its last fragment's arrival."""
+        if fragment.is_fragment(data):
+            whole = self._reassembler.feed(source, data, time.monotonic())
+            if whole is None:
+                return
+            data = whole
         if len(self._rx) >= self.options.rx_queue:
             self._rx.popleft()
             self.stats["rx_overflow"] += 1
@@ -786,13 +831,13 @@ class XBeeBus(Bus):
         expected, arrived = self._expected, self._arrived
         now = time.monotonic()
         while expected:
-            seen, payload = expected[0]
+            seen, source, payload = expected[0]
             stamps = arrived.get(payload)
             if stamps:
                 stamp = stamps.popleft()
                 if not stamps:
                     del arrived[payload]
-                self._ready(payload, stamp)
+                self._ready(payload, stamp, source)
             elif now - seen > RELEASE_HOLD:  # the library dropped it: stop waiting
                 self.stats["rx_unclaimed"] += 1
             else:
@@ -828,6 +873,11 @@ class XBeeBus(Bus):
         return self._lost is None
 
     def _close(self) -> None:
+        with self._tx_cond:  # what was sent before close still goes out (a bounded wait)
+            self._tx_cond.wait_for(
+                lambda: (not self._tx and not self._busy) or self._lost is not None,
+                timeout=self.options.timeout,
+            )
         self._stop.set()
         with self._tx_cond:
             self._tx_cond.notify_all()
@@ -842,6 +892,14 @@ class XBeeBus(Bus):
         with self._rx_cond:
             self._rx.clear()
             self._rx_cond.notify_all()
+
+
+def _message_source(message: Any) -> bytes:
+    """The sender's 64-bit radio address in a digi-xbee message, or ``b""`` if it has none."""
+    try:
+        return bytes(message.remote_device.get_64bit_addr().address)
+    except Exception:  # no remote device, or an address the library could not make
+        return b""
 
 
 def _close_quietly(device: Any) -> None:
