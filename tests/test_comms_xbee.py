@@ -10,6 +10,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import re
 import subprocess
 import sys
@@ -25,11 +26,13 @@ import yaml
 from conftest import base_config, run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from xbee_support import Lab, drain, wait_for
+from xbee_support import Lab, drain, reference_split, wait_for
 
 from marabunta import config
 from marabunta.body import open_body
 from marabunta.comms import FRAME_SIZE, Decoder, StateSender, keys, registry
+from marabunta.comms.codec import CMD_FRAME_SIZE, Command, CommandDecoder, CommandOp, CommandSender
+from marabunta.comms.labkey import LabSigner
 from marabunta.comms.xbee import (
     API_RX_OVERHEAD,
     API_STATUS_SIZE,
@@ -42,7 +45,7 @@ from marabunta.comms.xbee import (
     slot_wait,
 )
 from marabunta.errors import CommsError, ConfigError, DeviceMismatch, DeviceUnavailable
-from marabunta.lab.swarm.xbee_radio import ModuleConfig, encode_frame
+from marabunta.lab.swarm.xbee_radio import FrameParser, ModuleConfig, encode_frame
 from marabunta.logs.jsonl import read_records
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.robot import RobotRuntime
@@ -250,11 +253,16 @@ def test_broadcast_frames_reach_every_other_robot(lab: Lab, protocol: str) -> No
     assert all(b.stats["tx_confirmed"] == 3 and b.stats["tx_failed"] == 0 for b in buses)
 
 
-def test_payload_above_np_raises_and_oversized_module_limit_is_refused(lab: Lab) -> None:
+def test_a_frame_beyond_eight_fragments_raises_and_a_small_module_limit_is_refused(
+    lab: Lab,
+) -> None:
     emu = lab.radios(modules=[ModuleConfig(), ModuleConfig(max_payload=FRAME_SIZE - 1)])
     bus = lab.bus(1, emu.path(0))
-    with pytest.raises(CommsError, match="74 bytes exceed the radio's maximum payload NP=73"):
-        bus.send(bytes(74))
+    bus.send(bytes(8 * (73 - 5)))  # eight fragments of 73 bytes: the most one frame takes
+    with pytest.raises(
+        CommsError, match="545 bytes exceed the 544 that 8 fragments of the radio's maximum"
+    ):
+        bus.send(bytes(8 * (73 - 5) + 1))
     with pytest.raises(DeviceMismatch, match=r"carries at most 39 bytes per frame \(NP\), a state"):
         lab.bus(2, emu.path(1))
     # the refused start-up closed the port: another process can open it
@@ -340,6 +348,112 @@ def test_frames_reach_recv_in_serial_order_whatever_order_callbacks_run(lab: Lab
     bus._on_data(SimpleNamespace(data=bytearray(p4), timestamp=4.0))  # p3's never comes
     assert bus.recv_timed(5.0) == (p4, 4.0)  # given up on p3 after RELEASE_HOLD
     assert bus.stats["rx_unclaimed"] == 1 and bus.recv(0.0) is None
+
+
+# -- frames larger than one payload: fragments ------------------------------------------------
+
+LAB_KEY = LabSigner.generate()
+
+
+def commands(n: int) -> list[bytes]:
+    """``n`` signed START frames of the lab (128 bytes each), issued now."""
+    sender = CommandSender(KEY, 65534, LAB_KEY)
+    t_at = int((time.time() + 5) * 1e9)
+    return [sender.frame(Command(CommandOp.START, f"r{i}", t_at)) for i in range(n)]
+
+
+def air_payloads(fd: int, n: int, timeout: float = 10.0) -> list[bytes]:
+    """The first ``n`` radio payloads a module put on its host line, read as plain bytes from
+    its pty and parsed by the emulator's own framer (digi-xbee and the bus play no part)."""
+    parser, out = FrameParser(2, collections.Counter()), []
+    deadline = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < deadline:
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            time.sleep(0.01)
+            continue
+        for b in data:
+            frame = parser.feed(b)
+            if frame is not None and frame[0] in (0x90, 0x80):  # Receive Packet, RX 64-bit
+                out.append(frame[12:] if frame[0] == 0x90 else frame[11:])
+    return out
+
+
+@pytest.mark.parametrize("protocol", ["digimesh", "802.15.4"])
+def test_a_signed_command_crosses_as_fragments_and_state_frames_keep_their_bytes(
+    lab: Lab, protocol: str
+) -> None:
+    emu = lab.radios(3, ModuleConfig(protocol=protocol))
+    tx = lab.bus(1, emu.path(0), protocol=protocol)
+    rx = lab.bus(2, emu.path(1), protocol=protocol)
+    air = os.open(emu.path(2), os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)  # a third radio
+    try:
+        state = frames(StateSender(KEY, 1, epoch=3), 2)
+        (cmd,) = commands(1)
+        assert len(cmd) == CMD_FRAME_SIZE == 128
+        for f in (state[0], cmd, state[1]):
+            tx.send(f)
+        assert wait_for(lambda: rx.pending() == 3)
+        # recv sees the whole command, between the state frames, as a UDP bus would give it
+        assert [d for d, _ in drain(rx)] == [state[0], cmd, state[1]]
+        decoder = CommandDecoder(KEY, LAB_KEY.verifier())
+        assert decoder.decode(cmd) is not None and decoder.stats["accepted"] == 1
+        # the air: a state frame is its own 40 bytes, the command two fragments within NP
+        got = air_payloads(air, 4)
+    finally:
+        os.close(air)
+    np_ = {"digimesh": 73, "802.15.4": 100}[protocol]
+    assert got[0] == state[0] and got[3] == state[1] and len(got[0]) == FRAME_SIZE
+    msg_id = got[1][1] | got[1][2] << 8
+    assert got[1:3] == reference_split(cmd, np_, msg_id) and len(got[1]) == np_
+    assert tx.stats["sent"] == 3 and tx.stats["tx_written"] == 4 and tx.stats["tx_fragmented"] == 1
+    assert wait_for(lambda: tx.stats["tx_confirmed"] == 4)
+    assert rx.stats["frag_reassembled"] == 1 and rx.stats["frag_received"] == 2
+    assert all(rx.stats[k] == 0 for k in ("frag_malformed", "frag_duplicate",
+                                           "frag_out_of_order", "frag_incomplete"))  # fmt: skip
+
+
+def test_lost_duplicated_reordered_and_garbage_fragments_are_counted_and_dropped(
+    lab: Lab,
+) -> None:
+    emu = lab.radios(2, ModuleConfig(serial_buffer=4096))  # room for the whole injection
+    rx = lab.bus(2, emu.path(1))
+    c1, c2, c3, c4, c5 = commands(5)
+    s1 = emu.modules[0].address.to_bytes(8, "big")
+    s2 = (0x0013A20041B7FFFF).to_bytes(8, "big")  # another radio, not emulated
+
+    def heard(src: bytes, payload: bytes) -> bytes:  # a Receive Packet on the host line
+        return encode_frame(b"\x90" + src + b"\xff\xfe\xc2" + payload, 2)
+
+    m1, m2 = reference_split(c1, 73, 1), reference_split(c2, 73, 2)
+    m3 = reference_split(c3, 50, 3)  # a sender with NP 50: three fragments
+    m4, m5 = reference_split(c4, 73, 4), reference_split(c5, 73, 4)  # one id, two sources
+    assert len(m1) == len(m2) == 2 and len(m3) == 3
+    line = [
+        (s1, m1[0]), (s1, m1[0]), (s1, m1[1]),  # a duplicate: delivered once
+        (s1, m2[1]), (s1, m2[0]),  # swapped: both dropped
+        (s1, m3[0]), (s1, m3[2]), (s1, m3[1]),  # the middle one lost (then late)
+        (s1, b"\xf1"), (s1, b"\xf1\x09\x00\x00\x01xyz"), (s1, b"\xf1\x09\x00\x05\x02" + bytes(60)),
+        (s2, m4[0]), (s1, m5[0]), (s2, m4[1]), (s1, m5[1]),  # two sources interleaved
+    ]  # fmt: skip
+    (barrier,) = frames(StateSender(KEY, 1, epoch=3), 1)  # a state frame last: all came
+    emu.inject(1, b"".join(heard(src, p) for src, p in [*line, (s1, barrier)]))
+    got: list[bytes] = []
+    assert wait_for(lambda: got.extend(d for d, _ in drain(rx)) or barrier in got)
+    assert got == [c1, c4, c5, barrier]
+    decoder = CommandDecoder(KEY, LAB_KEY.verifier())
+    assert all(decoder.decode(c) is not None for c in got[:3])  # each one whole and signed
+    stats = {k: v for k, v in rx.stats.items() if k.startswith("frag_")}
+    assert stats == {
+        "frag_received": 15,
+        "frag_reassembled": 3,
+        "frag_malformed": 3,
+        "frag_duplicate": 1,
+        "frag_out_of_order": 4,  # m2: both; m3: the one after the gap, and the late one
+        "frag_incomplete": 2,  # m2, m3
+    }
+    assert rx.stats["rx_bad_frames"] == 0 and rx.recv(0.0) is None
 
 
 def test_a_slow_radio_never_makes_send_wait(lab: Lab) -> None:

@@ -77,3 +77,17 @@ def drain(bus: XBeeBus) -> list[tuple[bytes, float | None]]:
     while (got := bus.recv_timed(0.0)) is not None:
         out.append(got)
     return out
+
+
+def reference_split(frame: bytes, np_: int, msg_id: int) -> list[bytes]:
+    """The radio payloads of ``frame``, packed by hand from docs/xbee.md (not by the code
+    under test): the frame itself if it fits NP, else fragments of 0xF1, msg_id (u16
+    little-endian), index, count, then NP - 5 bytes of the frame (the last chunk shorter)."""
+    if len(frame) <= np_:
+        return [frame]
+    size = np_ - 5
+    count = -(-len(frame) // size)
+    return [
+        bytes([0xF1, msg_id & 0xFF, msg_id >> 8, i, count]) + frame[i * size : i * size + size]
+        for i in range(count)
+    ]

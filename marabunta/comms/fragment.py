@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import struct
 from collections.abc import Hashable
 
@@ -142,6 +143,7 @@ class Reassembler:
         for name in STATS:
             self.stats.setdefault(name, 0)
         self._sources: collections.OrderedDict[Hashable, _Source] = collections.OrderedDict()
+        self._next_sweep = -math.inf
 
     def feed(self, source: Hashable, payload: bytes, now: float) -> bytes | None:
         """Take one fragment from ``source``; the whole frame if this one completes it."""
@@ -152,7 +154,8 @@ class Reassembler:
             if frag is None:
                 stats["frag_malformed"] += 1
                 return None
-            self.expire(now)
+            if now >= self._next_sweep:  # other sources' old messages, now and then
+                self.expire(now)
             return self._take(self._source(source, now), frag, now)
         except Exception:  # a bug must cost one fragment, never the receive loop
             stats["frag_malformed"] += 1
@@ -173,9 +176,18 @@ class Reassembler:
 
     def _take(self, src: _Source, frag: Fragment, now: float) -> bytes | None:
         stats = self.stats
+        horizon = now - self.timeout
         part = src.partial.get(frag.msg_id)
+        if part is not None and part.started < horizon:  # too late for its message
+            del src.partial[frag.msg_id]
+            stats["frag_incomplete"] += 1
+            self._close(src, frag.msg_id, False, now)
+            part = None
         if part is None:
             closed = src.closed.get(frag.msg_id)
+            if closed is not None and closed[1] < horizon:  # long ago: a new message
+                del src.closed[frag.msg_id]
+                closed = None
             if closed is not None:
                 stats["frag_duplicate" if closed[0] else "frag_out_of_order"] += 1
                 return None
@@ -220,6 +232,7 @@ class Reassembler:
     def expire(self, now: float) -> None:
         """Give up messages older than the timeout; forget sources long silent."""
         horizon = now - self.timeout
+        self._next_sweep = now + self.timeout / 4
         for key in list(self._sources):
             src = self._sources[key]
             for msg_id in [i for i, p in src.partial.items() if p.started < horizon]:
