@@ -456,6 +456,22 @@ def test_lost_duplicated_reordered_and_garbage_fragments_are_counted_and_dropped
     assert rx.stats["rx_bad_frames"] == 0 and rx.recv(0.0) is None
 
 
+def test_closing_a_bus_lets_what_it_queued_go_out_first(lab: Lab) -> None:
+    """The lab's ``broadcast`` closes its bus right after its last repeat: that repeat (two
+    fragments) and the frames queued before it must still leave."""
+    emu = lab.radios(2, ModuleConfig(baud=9600))  # 9600 baud: ~0.1 s a fragment on the line
+    tx = lab.bus(1, emu.path(0), baud=9600)
+    rx = lab.bus(2, emu.path(1), baud=9600)
+    state = frames(StateSender(KEY, 1, epoch=3), 3)
+    (cmd,) = commands(1)
+    for f in (*state, cmd):
+        tx.send(f)
+    tx.close()
+    assert wait_for(lambda: rx.pending() == 4)
+    assert [d for d, _ in drain(rx)] == [*state, cmd]
+    assert tx.stats["tx_written"] == 5 and tx.stats["tx_dropped"] == 0
+
+
 def test_a_slow_radio_never_makes_send_wait(lab: Lab) -> None:
     emu = lab.radios(2, ModuleConfig(status_delay=2.0))  # 2 s to confirm each transmit
     tx, rx = lab.bus(1, emu.path(0)), lab.bus(2, emu.path(1))

@@ -507,3 +507,52 @@ def test_serve_with_a_truncated_command_record_starts_and_obeys_the_lab(tmp_path
     assert procs[0].returncode == 0 and "Traceback" not in errs[0], errs[0]
     assert errs[0].count("command record unreadable") == 1
     assert json.loads((logs / "commands.json").read_text())["ended"] == {"after": "finished"}
+
+
+@pytest.mark.slow
+def test_a_start_signed_by_the_lab_over_xbee_starts_a_serve_robot_on_xbee(tmp_path: Path) -> None:
+    """The paper's robots talk XBee: the lab's ``broadcast`` over its own (emulated) module
+    reaches a ``marabunta serve`` robot on another, as two fragments per 128-byte command,
+    and the robot runs from T and stops on the lab's STOP (digi-xbee on both sides)."""
+    from xbee_support import Lab
+
+    key = keys.generate_key(tmp_path / "swarm.key")
+    with Lab() as radios:
+        emu = radios.radios(2)
+        robot = {"backend": "xbee", "settings": {"port": emu.path(1)}}
+        lab_radio = {"port": emu.path(0)}
+        cfg, logs = _udp_robot(tmp_path, 1, robot)
+        procs = [_serve(cfg)]
+        try:
+            _wait(lambda: _state(logs) == "idle", what="robot idle")
+            t_at = time.time() + 2.0
+            sent = broadcast([Command(CommandOp.START, "radio", int(t_at * 1e9))], key=key,
+                             signer=LAB, backend="xbee", settings=lab_radio)  # fmt: skip
+            assert sent == 5
+            _wait(lambda: _state(logs) == "running", what="robot running")
+            log = logs / "radio" / "robot-1.jsonl"
+            _wait(lambda: sum(r["type"] == "tick" for r in read_records(log)) >= 5,
+                  what="five ticks")  # fmt: skip
+            broadcast([Command(CommandOp.STOP, "radio")], key=key, signer=LAB, backend="xbee",
+                      settings=lab_radio)  # fmt: skip
+            _wait(lambda: _state(logs) == "idle", what="robot idle again")
+        finally:
+            errs = _stop_all(procs)
+    assert procs[0].returncode == 0 and "Traceback" not in errs[0], errs[0]
+    status = _status(logs)  # written as the service stopped: every counter is final
+    assert status["state"] == "stopped"
+    # every START repeat crossed whole and signed, the last one too (closing the lab's bus
+    # lets its queue go out), and the repeats were one command; then at least one STOP
+    assert status["stats"]["scheduled"] == 1 and status["stats"]["duplicate"] == 4, status
+    assert status["stats"]["stopped"] == 1 and status["commands"]["accepted"] >= 6, status
+    assert status["commands"]["tag"] == status["commands"]["signature"] == 0, status
+    recs = list(read_records(log))
+    ticks = [r for r in recs if r["type"] == "tick"]
+    assert len(ticks) >= 5 and min(r["t_wall"] for r in ticks) >= t_at
+    for r in ticks:  # every tick counts from the lab's T
+        assert r["t_wall"] - r["t"] == pytest.approx(t_at, abs=0.02)
+    footer = recs[-1]
+    assert footer["type"] == "footer" and footer["stop_reason"] == "stop command"
+    assert recs[0]["command"]["run_id"] == "radio"
+    bus = footer["bus"]
+    assert bus["frag_reassembled"] >= 2 and bus["frag_malformed"] == 0, bus
