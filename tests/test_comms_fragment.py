@@ -190,6 +190,11 @@ def test_sources_and_messages_interleave_and_state_stays_bounded() -> None:
     assert flood.sources() <= fragment.MAX_SOURCES
     assert flood.held() <= fragment.MAX_SOURCES * fragment.PENDING_PER_SOURCE
     assert flood.stats["frag_incomplete"] == 5000 - flood.held()
+    one = Reassembler(timeout=2.0)  # one source starting message after message
+    for n in range(100):
+        one.feed(b"s", reference_split(bytes(100), 73, n)[0], 0.0)
+    assert one.held() == fragment.PENDING_PER_SOURCE and one.sources() == 1
+    assert one.stats["frag_incomplete"] == 100 - fragment.PENDING_PER_SOURCE
 
 
 def test_the_timeout_gives_a_message_up_and_a_late_fragment_is_dropped() -> None:
@@ -200,6 +205,7 @@ def test_the_timeout_gives_a_message_up_and_a_late_fragment_is_dropped() -> None
     assert r.feed(b"s", b, 11.9) == frame  # within the timeout
     c, d = reference_split(frame, 73, 10)
     assert r.feed(b"s", c, 20.0) is None
+    assert r.feed(b"t", a, 21.9) is None  # another source, just before
     assert r.feed(b"s", d, 22.1) is None  # its message was given up at 22.0
     assert r.stats["frag_incomplete"] == 1 and r.stats["frag_out_of_order"] == 1
     # a sender that restarted reuses ids: long after, id 9 is a new message again
