@@ -63,6 +63,7 @@ from typing import Any, Literal
 from marabunta.comms import fragment
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import FRAME_SIZE
+from marabunta.comms.xbee_rx import ReceiveQueue
 from marabunta.errors import (
     CommsError,
     DependencyError,
@@ -519,16 +520,12 @@ class XBeeBus(Bus):
             reconnects=0,
             tx_fragmented=0,
         )
-        self._reassembler = fragment.Reassembler(stats=self.stats)
         self._msg_id = secrets.randbits(16)  # a restarted sender does not reuse recent ids
         self._wall = wall
         self._lib = _library()
         self._tx: collections.deque[bytes] = collections.deque()
         self._tx_cond = threading.Condition()
-        self._rx: collections.deque[tuple[bytes, float]] = collections.deque()
-        self._expected: collections.deque[tuple[float, bytes, bytes]] = collections.deque()
-        self._arrived: dict[bytes, collections.deque[float]] = {}
-        self._rx_cond = threading.Condition()
+        self._rx = ReceiveQueue(self.options.rx_queue, self.stats, RELEASE_HOLD)
         self._stop = threading.Event()
         self._busy = False  # the sender thread is writing a frame taken from the queue
         self._lost: BaseException | None = None
@@ -782,8 +779,8 @@ class XBeeBus(Bus):
                     return
                 self._device, self._port, self.info = device, port, info
                 self._lost = None
-            with self._rx_cond:  # frames of the old port will never be claimed
-                self._release()
+            with self._rx.cond:  # frames of the old port will never be claimed
+                self._rx.release()
             self.stats["reconnects"] += 1
             log.warning(
                 "robot %d: radio on %s is back (%s)", self.robot_id, opts.port, info.address
@@ -793,79 +790,21 @@ class XBeeBus(Bus):
     # -- receiving -----------------------------------------------------------------------------
 
     def _on_serial_data(self, payload: bytes, source: bytes = b"") -> None:
-        """The reader thread saw a data frame (from radio address ``source``): remember its
-        place in the order."""
-        with self._rx_cond:
-            if len(self._expected) >= self.options.rx_queue:
-                self._expected.popleft()
-            self._expected.append((time.monotonic(), source, payload))
+        """The reader thread saw a data frame (from radio address ``source``)."""
+        self._rx.seen(payload, source)
 
     def _on_data(self, message: Any) -> None:
         """digi-xbee's data callback (one of its worker threads): queue the payload."""
-        data, stamp = bytes(message.data), float(message.timestamp)
-        with self._rx_cond:
-            if self._stop.is_set():
-                return
-            if any(p == data for _, _, p in self._expected):
-                self._arrived.setdefault(data, collections.deque()).append(stamp)
-            else:  # came by a path the framer does not order (or given up on): as it is
-                self._ready(data, stamp, _message_source(message))
-            self._release()
-            self._rx_cond.notify()
-
-    def _ready(self, data: bytes, stamp: float, source: bytes) -> None:
-        """Queue one payload for ``recv``; a fragment goes to the reassembler instead, and
-        the frame it completes (if any) is queued, stamped with its last fragment's arrival."""
-        if fragment.is_fragment(data):
-            whole = self._reassembler.feed(source, data, time.monotonic())
-            if whole is None:
-                return
-            data = whole
-        if len(self._rx) >= self.options.rx_queue:
-            self._rx.popleft()
-            self.stats["rx_overflow"] += 1
-        self._rx.append((data, stamp))
-
-    def _release(self) -> None:
-        """Move frames whose callbacks came to the ready queue, in serial-line order."""
-        expected, arrived = self._expected, self._arrived
-        now = time.monotonic()
-        while expected:
-            seen, source, payload = expected[0]
-            stamps = arrived.get(payload)
-            if stamps:
-                stamp = stamps.popleft()
-                if not stamps:
-                    del arrived[payload]
-                self._ready(payload, stamp, source)
-            elif now - seen > RELEASE_HOLD:  # the library dropped it: stop waiting
-                self.stats["rx_unclaimed"] += 1
-            else:
-                break
-            expected.popleft()
+        if not self._stop.is_set():
+            data, stamp = bytes(message.data), float(message.timestamp)
+            self._rx.arrived(data, stamp, lambda: _message_source(message))
 
     def _recv(self, timeout: float | None) -> tuple[bytes, float | None] | None:
-        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
-        with self._rx_cond:
-            while True:
-                self._require_open()
-                if self._expected:
-                    self._release()
-                if self._rx:
-                    return self._rx.popleft()
-                if deadline is None:
-                    self._rx_cond.wait(RELEASE_HOLD if self._expected else None)
-                    continue
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._rx_cond.wait(min(remaining, RELEASE_HOLD) if self._expected else remaining)
+        return self._rx.get(timeout, self._require_open)
 
     def pending(self) -> int:
         """Frames ready for :meth:`recv`."""
-        with self._rx_cond:
-            self._release()
-            return len(self._rx)
+        return self._rx.pending()
 
     @property
     def connected(self) -> bool:
@@ -889,9 +828,7 @@ class XBeeBus(Bus):
         with self._tx_cond:
             device = self._device
         _close_quietly(device)
-        with self._rx_cond:
-            self._rx.clear()
-            self._rx_cond.notify_all()
+        self._rx.clear()
 
 
 def _message_source(message: Any) -> bytes:
