@@ -30,10 +30,12 @@ Threads, so that a slow radio never stalls the control loop:
   reject the older one as a replay.  The framer therefore notes the order in
   which data frames came off the serial line, and frames are released to
   ``recv`` in that order (a frame whose callback never comes is given up after
-  ``RELEASE_HOLD`` seconds and counted in ``rx_unclaimed``).
+  ``RELEASE_HOLD`` seconds and counted in ``rx_unclaimed``); fragments are
+  reassembled per source address as they are released (``xbee_rx``).
 
 The radio's addresses are never used for identity: the sender is whoever the
-authenticated frame says it is (see ``codec``).
+authenticated frame says it is (see ``codec``); they only keep apart the
+fragments of different senders.
 
 Serial input goes through :class:`ApiFramer` (the library's ``comm_iface``
 extension point): it reads every byte waiting at once, bounds the frame length,
