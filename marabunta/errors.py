@@ -33,6 +33,10 @@ from __future__ import annotations
 EXIT_USER = 2
 """Exit status of a user mistake (bad config or argument): restarting cannot help."""
 
+EXIT_INVALID = 3
+"""Exit status of a measurement that ran but cannot be trusted (``marabunta swarm``: a run
+that did not hold its clock, docs/experiment-vs-theory.md, "Valid runs")."""
+
 EXIT_RETRY = 75
 """Exit status (``EX_TEMPFAIL``) of a start-up failure that a restart may fix."""
 

@@ -46,6 +46,10 @@ class RobotTrack:
     rx: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     #: per sender: how many frames each of those entries stands for (an ``rxs`` summary: n)
     rx_frames: dict[int, np.ndarray] = field(default_factory=dict)
+    #: per sender: (epoch, first seq, last seq, frames) of every logged rx/rxs record
+    rx_seq: dict[int, list[tuple[int, int, int, int]]] = field(default_factory=dict)
+    #: every ``event`` record: (t_wall, event, robot it concerns or None)
+    events: list[tuple[float, str, int | None]] = field(default_factory=list)
 
     @property
     def span(self) -> tuple[float, float]:
@@ -117,6 +121,8 @@ def load_track(path: str | Path) -> RobotTrack:
     rx = 0
     rx_times: dict[int, tuple[list[float], list[float]]] = {}
     rx_n: dict[int, list[int]] = {}
+    rx_seq: dict[int, list[tuple[int, int, int, int]]] = {}
+    events: list[tuple[float, str, int | None]] = []
     for rec in read_records(p):
         kind = rec["type"]
         if kind == "tick":
@@ -128,12 +134,21 @@ def load_track(path: str | Path) -> RobotTrack:
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
             rx_n.setdefault(int(rec["from"]), []).append(1)
+            seq = int(rec.get("seq", 0))
+            rx_seq.setdefault(int(rec["from"]), []).append((int(rec.get("epoch", 0)), seq, seq, 1))
         elif kind == "rxs":  # a summary: its frame of least delay is all the clocks need
             rx += int(rec["n"])
             sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
             rx_n.setdefault(int(rec["from"]), []).append(int(rec["n"]))
+            rx_seq.setdefault(int(rec["from"]), []).append(
+                (int(rec.get("epoch", 0)), int(rec["seq0"]), int(rec["seq1"]), int(rec["n"]))
+            )
+        elif kind == "event":
+            who = rec.get("robot")
+            who = who if isinstance(who, int) else None
+            events.append((float(rec.get("t_wall", math.nan)), str(rec.get("event")), who))
         elif kind == "header":
             header = rec
         elif kind == "footer":
@@ -155,6 +170,8 @@ def load_track(path: str | Path) -> RobotTrack:
         path=p,
         rx={j: (np.asarray(a), np.asarray(b)) for j, (a, b) in rx_times.items()},
         rx_frames={j: np.asarray(n, dtype=float) for j, n in rx_n.items()},
+        rx_seq=rx_seq,
+        events=events,
     )
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from marabunta import defaults
+from marabunta.errors import EXIT_INVALID
 
 #: the default k: the paper's all-to-all for 11 robots, and a ring of 10 for big swarms
 #: (all-to-all among hundreds would make every robot handle hundreds of frames a tick)
@@ -73,11 +74,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument(
         "--speedup",
-        type=float,
+        type=_speedup_arg,
         default=None,
         metavar="S",
         help="time acceleration (default 10; 2 with --comms xbee, whose library costs a robot "
-        "~0.5 ms of CPU per frame)",
+        "~0.5 ms of CPU per frame); auto: the fastest this machine holds for this swarm, "
+        "found by short probes and by backing off when a run is not valid",
     )
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated bodies")
     s.add_argument(
@@ -135,6 +137,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(handler=cmd_swarm)
 
 
+def _speedup_arg(text: str) -> float | str:
+    """``--speedup``: a number, or ``auto``."""
+    if text == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or auto, got {text!r}") from None
+
+
 def _progress_printer() -> object:
     tty = sys.stderr.isatty()
     state = {"last": -1.0}
@@ -166,7 +178,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         frequency=frequency,
         periods=args.periods,
         settle=args.settle,
-        speedup=args.speedup if args.speedup is not None else SPEEDUP[args.comms],
+        speedup=_fixed_speedup(args),
         period=args.period,
         seed=args.seed,
         workers=args.workers,
@@ -178,6 +190,15 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     )
     spec.check()
     return spec
+
+
+def _fixed_speedup(args: argparse.Namespace) -> float:
+    """The speed-up asked for (``auto``: the first of its ladder, replaced when it runs)."""
+    if args.speedup == "auto":
+        from marabunta.lab.swarm.launcher import AUTO_LADDER
+
+        return AUTO_LADDER[0]
+    return args.speedup if args.speedup is not None else SPEEDUP[args.comms]
 
 
 def _body_settings(args: argparse.Namespace) -> dict[str, object]:
@@ -219,21 +240,45 @@ def _radio_settings(args: argparse.Namespace) -> dict[str, float]:
     return radio
 
 
-def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -> dict:
+def _swarm_once(
+    args: argparse.Namespace, out: Path, k: int, frequency: float, held: dict[int, float]
+) -> dict:
+    """One run of the grid; ``held``: the speed-up ``auto`` settled on for each k so far."""
     from marabunta.lab.analysis.plots import plot_headings
-    from marabunta.lab.swarm.launcher import run_swarm
+    from marabunta.lab.analysis.validity import swarm_fix
+    from marabunta.lab.swarm.launcher import auto_ladder, run_swarm, run_swarm_auto
 
     spec = _swarm_spec(args, out, k, frequency)
+    auto = args.speedup == "auto"
     if not args.json:
+        pace = (
+            "speed-up auto"
+            if auto
+            else (f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s")
+        )
         print(
             f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}) over {spec.backend}, "
             f"ring k = {spec.k}, leader "
-            f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, "
-            f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s",
+            f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, {pace}",
             file=sys.stderr,
         )
-    swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+    attempts = None
+    if auto:
+        ladder = auto_ladder(spec)
+        if k in held:  # another frequency of this k: start where the last one held
+            ladder = [s for s in ladder if s <= held[k]]
+        swarm, run, resp, attempts = run_swarm_auto(
+            spec,
+            progress=_progress_printer(),  # type: ignore[arg-type]
+            say=lambda line: print(line, file=sys.stderr),
+            ladder=ladder,
+        )
+        spec = swarm.spec
+        held[k] = spec.speedup
+    else:
+        swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
     png = plot_headings(run, resp, out / "headings.png")
+    verdict = swarm.verdict
     result = {
         "run_id": swarm.run_id,
         "robots": spec.robots,
@@ -244,9 +289,23 @@ def _swarm_once(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         "period": spec.period,
         **resp.to_json(),
         "receive": _receive_summary(run),
+        **verdict.to_json(),
         "logs": str(swarm.log_dir),
         "plot": str(png),
     }
+    if attempts is not None:
+        result["speedup_auto"] = {
+            "chosen": spec.speedup,
+            "attempts": [a.to_json() for a in attempts],
+        }
+    if not verdict.valid:
+        result["fix"] = swarm_fix(verdict.kinds, spec.speedup)
+        print(
+            f"swarm: warning: run {swarm.run_id} (k = {spec.k}, {spec.frequency:g} Hz) is not "
+            f"valid: {'; '.join(verdict.problems)}; its H^2/N is not the swarm's response. "
+            f"Fix: {result['fix']}",
+            file=sys.stderr,
+        )
     (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 
@@ -257,11 +316,13 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     grid = [(k, f) for f in args.frequency for k in ks]
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
+    held: dict[int, float] = {}
     if len(grid) == 1:
-        result = _swarm_once(args, out, *grid[0])
+        result = _swarm_once(args, out, *grid[0], held)
+        code = 0 if result["valid"] else EXIT_INVALID
         if args.json:
             print(json.dumps(result))
-            return 0
+            return code
         print(f"run {result['run_id']}: logs in {result['logs']}")
         print("follower   H_i")
         for rid, h in result["H_i"].items():
@@ -275,18 +336,53 @@ def cmd_swarm(args: argparse.Namespace) -> int:
             f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
             f"{rx['overruns']} overruns over {result['robots']} robots"
         )
+        if "speedup_auto" in result:
+            print(f"speedup auto: x{result['speedup']:g} ({_attempts_line(result)})")
+        if result["valid"]:
+            print("valid: the robots held their clock")
+        else:
+            print(f"NOT VALID: {'; '.join(result['problems'])}")
+            print(f"fix: {result['fix']}")
         print(f"plot: {result['plot']}")
-        return 0
-    results = [_swarm_once(args, out / f"k{k}-f{f:g}", k, f) for k, f in grid]
-    summary = {"runs": results, "out": str(out)}
+        return code
+    results = [_swarm_once(args, out / f"k{k}-f{f:g}", k, f, held) for k, f in grid]
+    bad = [r for r in results if not r["valid"]]
+    summary = {"runs": results, "out": str(out), "valid": not bad}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    code = EXIT_INVALID if bad else 0
     if args.json:
         print(json.dumps(summary))
-        return 0
+        return code
     ks = sorted(set(ks))
-    print("H^2/N      " + "".join(f"  k={k:<5}" for k in ks))
+    print("H^2/N      " + "".join(f"  k={k:<14}" for k in ks))
     for f in args.frequency:
-        row = {r["k"]: r["H2_over_N"] for r in results if r["frequency_hz"] == f}
-        print(f"{f:>7g} Hz" + "".join(f"  {row[k]:<7.3f}" for k in ks))
+        row = {r["k"]: r for r in results if r["frequency_hz"] == f}
+        print(f"{f:>7g} Hz" + "".join(f"  {_cell(row[k]):<16}" for k in ks))
+    print(
+        "cell: H^2/N, ok or NOT VALID, worst robot's overrun % / frames rejected % / "
+        "window coverage %"
+    )
+    if bad:
+        print(
+            f"{len(bad)} of {len(results)} runs NOT VALID (their figures are not the swarm's "
+            f"response): {'; '.join(bad[0]['problems'])}. Fix: {bad[0]['fix']}"
+        )
     print(f"runs in {out}; compare with the theory: marabunta analyse {out}")
-    return 0
+    return code
+
+
+def _cell(r: dict) -> str:
+    """One grid cell: H²/N, the flag and the key counters (worst robot)."""
+    c = r["checks"]
+    flag = "ok" if r["valid"] else "NOT VALID"
+    return (
+        f"{r['H2_over_N']:.3f} {flag} {c['overrun_share']['worst']:.0%}/"
+        f"{c['rejected_share']['worst']:.0%}/{c['coverage']['worst']:.0%}"
+    )
+
+
+def _attempts_line(result: dict) -> str:
+    return ", ".join(
+        f"{a['kind']} x{a['speedup']:g} {'valid' if a['valid'] else 'not valid'}"
+        for a in result["speedup_auto"]["attempts"]
+    )

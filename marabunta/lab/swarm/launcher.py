@@ -55,7 +55,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -64,6 +64,7 @@ from marabunta import config as config_mod
 from marabunta import defaults
 from marabunta.comms import keys
 from marabunta.errors import SwarmError, UsageError
+from marabunta.lab.analysis.validity import LIMITS
 
 log = logging.getLogger(__name__)
 
@@ -82,8 +83,8 @@ PROCESS_PER_ROBOT_MAX = 32
 ALIGNED_HEADING = 0.0
 """The leader's initial heading (degrees), where ``start="aligned"`` puts every robot."""
 
-LATE_TICKS = 10
-LATE_REAL = 0.5
+LATE_TICKS = LIMITS.late_ticks
+LATE_REAL = LIMITS.late_real
 """Every robot must have ticked by the measured window's start plus LATE_TICKS control
 periods or LATE_REAL s of real time, whichever is longer (a busy machine's hiccup)."""
 
@@ -310,6 +311,7 @@ class Swarm:
         self.config_paths: dict[int, Path] = {}
         self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
         self.radios: Any = None  # the XBee emulator of an xbee run
+        self.verdict: Any = None  # the run's validity.Verdict, once run_swarm has judged it
 
     @property
     def log_dir(self) -> Path:
@@ -607,18 +609,15 @@ class Swarm:
     def late_starts(self, run: Any) -> dict[int, float]:
         """Robots whose first tick came well after the measured window began (by more
         than :data:`LATE_TICKS` control periods and :data:`LATE_REAL` s of real time),
-        each with its clock s after the origin.
+        each with its clock s after the origin (:func:`validity.late_starts`).
 
         Robots tick from the origin once ready, so only a process that needed longer than
         the lead plus the settle to open its parts (or was stopped meanwhile) is here.
         """
+        from marabunta.lab.analysis.validity import late_starts
+
         t0, _ = self.window()
-        late = t0 + max(LATE_TICKS * self.spec.period, LATE_REAL * self.spec.speedup)
-        return {
-            rid: float(tr.t[0]) - self.start_at
-            for rid, tr in sorted(run.tracks.items())
-            if len(tr.t) and float(tr.t[0]) > late
-        }
+        return {rid: t - self.start_at for rid, t in late_starts(run, t0).items()}
 
     def check_starts(self, run: Any) -> None:
         """SwarmError if a robot began inside the measured window (:meth:`late_starts`):
@@ -641,8 +640,14 @@ class Swarm:
 def run_swarm(
     spec: SwarmSpec, progress: Callable[[float, int], None] | None = None
 ) -> tuple[Swarm, Any, Any]:
-    """Run a whole mock swarm and return (swarm, run data, response)."""
+    """Run a whole mock swarm and return (swarm, run data, response).
+
+    ``swarm.verdict`` is the run's :func:`~marabunta.lab.analysis.validity.judge`: a run
+    that did not hold its clock (or began inside its window) is measured anyway, and
+    the verdict names its problems.
+    """
     from marabunta.lab.analysis.experiment import load_run, response
+    from marabunta.lab.analysis.validity import judge_run_dir
 
     swarm = Swarm(spec)
     try:
@@ -658,5 +663,99 @@ def run_swarm(
     finally:
         swarm.close()
     run = load_run(swarm.log_dir)
-    swarm.check_starts(run)
+    swarm.verdict = judge_run_dir(run, t0, t1, swarm.log_dir)
     return swarm, run, response(run, t0, t1)
+
+
+AUTO_LADDER = (100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0)
+"""Speed-ups ``--speedup auto`` tries, fastest first."""
+
+AUTO_CEILING = {"sim": 50.0, "ebot": 20.0, "xbee": 20.0}
+"""The fastest speed-up ``auto`` tries for a body or comms backend (the lower one applies):
+an eBot's firmware and PID and an XBee radio's library cost a robot far more CPU a tick."""
+
+PROBE_REAL = 3.0
+"""Real seconds a probe of ``--speedup auto`` runs the swarm (its lead and start-up aside)."""
+
+
+@dataclass
+class Attempt:
+    """One run ``--speedup auto`` made: a short probe or the measurement itself."""
+
+    speedup: float
+    kind: Literal["probe", "run"]
+    valid: bool
+    problems: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def auto_ladder(spec: SwarmSpec) -> list[float]:
+    """The speed-ups ``auto`` may use for ``spec``'s body and comms, fastest first."""
+    top = min(AUTO_CEILING.get(spec.body, 50.0), AUTO_CEILING.get(spec.backend, 50.0))
+    return [s for s in AUTO_LADDER if s <= top]
+
+
+def probe_spec(spec: SwarmSpec, speedup: float, out: Path) -> SwarmSpec:
+    """A short run of the same swarm (robots, k, body, comms, ΔT) at ``speedup`` into
+    ``out``: :data:`PROBE_REAL` s of real time, a fifth of it settling."""
+    duration = PROBE_REAL * speedup
+    settle = min(spec.settle, 0.2 * duration)
+    return dataclasses.replace(
+        spec,
+        out=out,
+        speedup=speedup,
+        settle=settle,
+        periods=(duration - settle) * spec.frequency,
+        run_id="",
+        comms_settings=dict(spec.comms_settings),
+    )
+
+
+def run_swarm_auto(
+    spec: SwarmSpec,
+    progress: Callable[[float, int], None] | None = None,
+    say: Callable[[str], None] | None = None,
+    ladder: Sequence[float] | None = None,
+) -> tuple[Swarm, Any, Any, list[Attempt]]:
+    """:func:`run_swarm` at the fastest speed-up of ``ladder`` this machine holds.
+
+    Short probes (:func:`probe_spec`) from the fastest speed-up down find the first
+    whose run is valid; the measurement runs there, and if it is not valid either it
+    backs off down the ladder and reruns.  Returns the last run (valid, unless even
+    the slowest speed-up was not) and every attempt.  ``spec.speedup`` is ignored.
+    The probes run in a temporary folder (their verdicts are in the attempts); a
+    measurement that was not valid keeps its logs in ``spec.out``, where ``marabunta
+    analyse`` names it and leaves it out of the fit.
+    """
+    import tempfile
+
+    steps = list(ladder if ladder is not None else auto_ladder(spec))
+    attempts: list[Attempt] = []
+
+    def note(a: Attempt) -> None:
+        attempts.append(a)
+        if say is not None:
+            state = "valid" if a.valid else "not valid: " + "; ".join(a.problems)
+            say(f"speedup auto: {a.kind} at x{a.speedup:g}: {state}")
+
+    i = 0
+    while i < len(steps) - 1:  # the slowest step needs no probe: it is the last resort
+        with tempfile.TemporaryDirectory(prefix="marabunta-probe-") as tmp:
+            try:
+                swarm, _run, _resp = run_swarm(probe_spec(spec, steps[i], Path(tmp)))
+                ok, problems = swarm.verdict.valid, list(swarm.verdict.problems)
+            except SwarmError as err:
+                ok, problems = False, [f"the probe failed: {err}"]
+        note(Attempt(steps[i], "probe", ok, problems))
+        if ok:
+            break
+        i += 1
+    while True:
+        full = dataclasses.replace(spec, speedup=steps[i], comms_settings=dict(spec.comms_settings))
+        swarm, run, resp = run_swarm(full, progress)
+        note(Attempt(steps[i], "run", swarm.verdict.valid, list(swarm.verdict.problems)))
+        if swarm.verdict.valid or i == len(steps) - 1:
+            return swarm, run, resp, attempts
+        i += 1
