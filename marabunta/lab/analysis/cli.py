@@ -8,7 +8,7 @@ import math
 import sys
 from pathlib import Path
 
-from marabunta.errors import UsageError
+from marabunta.errors import EXIT_INVALID, UsageError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +47,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="remove clock offsets estimated from rx records (auto: when robots ran on "
         "several hosts)",
     )
+    p.add_argument(
+        "--include-invalid",
+        action="store_true",
+        help="fit omega0 over runs that did not hold their clock too (by default they are "
+        "named and left out; docs/experiment-vs-theory.md, Valid runs)",
+    )
     p.add_argument("--out", type=Path, help="folder for compare.png and analysis.json")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=cmd_analyse)
@@ -62,7 +68,23 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     for path in args.paths:
         if not path.exists():
             raise UsageError(f"{path}: no such run folder or log file")
-    results = compare.analyse_runs(args.paths, transient=args.transient, align=args.align)
+    measured = compare.analyse_runs(args.paths, transient=args.transient, align=args.align)
+    invalid = [r for r in measured if not r.valid]
+    for r in invalid:
+        use = "fitted anyway (--include-invalid)" if args.include_invalid else "left out of the fit"
+        print(
+            f"analyse: warning: run {r.run_id} ({r.path}) is not valid, {use}: "
+            f"{'; '.join(r.verdict.problems if r.verdict else [])}",
+            file=sys.stderr,
+        )
+    results = measured if args.include_invalid else [r for r in measured if r.valid]
+    if not results:
+        print(
+            f"analyse: none of the {len(measured)} run(s) is valid: nothing to fit "
+            "(--include-invalid fits them anyway)",
+            file=sys.stderr,
+        )
+        return EXIT_INVALID
     if args.omega0 is None:
         print(
             f"analyse: fitting omega0 to {len(results)} run(s), {args.mapping} mapping ...",
@@ -95,9 +117,24 @@ def cmd_analyse(args: argparse.Namespace) -> int:
                 "clock_offsets": None
                 if r.clock_offsets is None
                 else {str(i): o for i, o in sorted(r.clock_offsets.items())},
+                **(r.verdict.to_json() if r.verdict else {"valid": True, "problems": []}),
+                "fitted": True,
             }
         )
-    result = {"runs": runs, "fit": fit.to_json(), "plot": str(png)}
+    left_out = [
+        {
+            "path": str(r.path),
+            "run_id": r.run_id,
+            "k": r.k,
+            "frequency_hz": r.frequency,
+            **r.response.to_json(),
+            **(r.verdict.to_json() if r.verdict else {}),
+            "fitted": False,
+        }
+        for r in measured
+        if r not in results
+    ]
+    result = {"runs": runs, "left_out": left_out, "fit": fit.to_json(), "plot": str(png)}
     (out / "analysis.json").write_text(json.dumps(result, indent=2) + "\n")
     if args.json:
         print(json.dumps(result))
@@ -111,7 +148,12 @@ def cmd_analyse(args: argparse.Namespace) -> int:
             f"{row['run_id'][:28]:<28} {row['k']:>3} {row['frequency_hz']:>8g} "
             f"{row['period']:>7g} "
             f"{row['H2']:>7.3f} {row['H2_over_N']:>7.3f} {row['predicted_H2_over_N']:>7.3f} "
-            f"{row['lti_H2_over_N']:>7.3f}"
+            f"{row['lti_H2_over_N']:>7.3f}" + ("" if row["valid"] else "  NOT VALID")
+        )
+    for row in left_out:
+        print(
+            f"{row['run_id'][:28]:<28} {row['k']:>3} {row['frequency_hz']:>8g} {'':>7} "
+            f"{row['H2']:>7.3f} {row['H2_over_N']:>7.3f}  NOT VALID, left out of the fit"
         )
     if args.omega0 is None:
         print(

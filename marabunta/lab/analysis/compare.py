@@ -31,6 +31,7 @@ from marabunta.behaviour.autok import model_frequency
 from marabunta.behaviour.phase_lock import information_age
 from marabunta.errors import AnalysisError, LogFormatError
 from marabunta.lab.analysis.experiment import Response, load_run, response, run_start
+from marabunta.lab.analysis.validity import Verdict, judge_run_dir
 from marabunta.logs.segments import find_logs
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,11 @@ class RunResult:
     leader_id: int = 0
     origin: float = math.nan  # clock s at which the run started (run_start)
     start_lags: dict[int, float] = field(default_factory=dict)  # θ_L − θ_i there (rad)
+    verdict: Verdict | None = None  # did the run hold its clock (validity.judge)
+
+    @property
+    def valid(self) -> bool:
+        return self.verdict is None or self.verdict.valid
 
     @property
     def h2n(self) -> float:
@@ -111,7 +117,8 @@ def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
 def analyse_runs(
     paths: Iterable[str | Path], transient: float = 0.0, align: str = "auto"
 ) -> list[RunResult]:
-    """Load and measure every run found below ``paths`` (``align``: see :func:`load_run`)."""
+    """Load, measure and judge (:func:`validity.judge`, over the measured window) every
+    run found below ``paths`` (``align``: see :func:`load_run`)."""
     out = []
     for d in find_run_dirs(paths):
         run = load_run(d, align=align)
@@ -127,6 +134,7 @@ def analyse_runs(
                 f"{d}: the follower logs' headers give no control period (period or "
                 "config.control.period); the prediction needs each run's ΔT"
             )
+        resp = response(run, transient=transient)
         out.append(
             RunResult(
                 d,
@@ -134,13 +142,14 @@ def analyse_runs(
                 int(run.k),
                 run.frequency,
                 run.n_followers,
-                response(run, transient=transient),
+                resp,
                 None if run.offsets is None else run.offsets.offsets,
                 run.period,
                 1.0 if run.speedup is None else run.speedup,
                 run.leader_id,
                 origin,
                 lags,
+                judge_run_dir(run, resp.t_start, resp.t_end, d),
             )
         )
     if not out:

@@ -64,6 +64,8 @@ class Verdict:
     checks: dict[str, Any] = field(default_factory=dict)
     #: the problems' check names, in order (``overruns``, ``stall``, ...)
     kinds: list[str] = field(default_factory=list)
+    #: what could not be checked (no footer: a robot killed mid-run, or synthetic logs)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def valid(self) -> bool:
@@ -74,7 +76,12 @@ class Verdict:
         self.problems.append(message)
 
     def to_json(self) -> dict[str, Any]:
-        return {"valid": self.valid, "problems": list(self.problems), "checks": self.checks}
+        return {
+            "valid": self.valid,
+            "problems": list(self.problems),
+            "notes": list(self.notes),
+            "checks": self.checks,
+        }
 
 
 def read_radio_report(log_dir: Path) -> dict[str, Any] | None:
@@ -150,8 +157,9 @@ def judge(
     """Judge a run over its measured window [t_start, t_end] (the tracks' clock).
 
     ``radio``: the emulated XBee modules' report (:func:`read_radio_report`); without
-    it, only what the robots logged is used.  A robot without a footer (killed or
-    crashed) is judged on its ticks alone, and named.
+    it, only what the robots logged is used.  A robot without a footer (killed, crashed,
+    or a log not written by a robot) is judged on its ticks alone (coverage, stalls, late
+    start) and named in :attr:`Verdict.notes`: its overruns and frame counts are unknown.
     """
     v = Verdict()
     checks = v.checks
@@ -275,10 +283,9 @@ def judge(
     checks["coverage_by_robot"] = {str(k): round(c, 4) for k, c in sorted(coverage.items())}
     checks["no_footer"] = no_footer
     if no_footer:
-        v.add(
-            "no_footer",
+        v.notes.append(
             f"no footer: robot(s) {', '.join(map(str, no_footer))} did not end cleanly; "
-            "their overruns and frame counts are unknown",
+            "their overruns and frame counts are unknown (judged on their ticks alone)"
         )
     return v
 

@@ -226,6 +226,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
     if an.response is not None:
         r = an.response
         print(f"H2 = {r.H2:.4f}, H2/N = {r.H2_over_N:.4f} over {r.t_end - r.t_start:.1f} s")
+    if an.verdict is not None:
+        if an.verdict.valid:
+            print("valid: every robot held its clock over the window")
+        else:
+            print(f"NOT VALID: {'; '.join(an.verdict.problems)}")
     for p in an.problems:
         print(f"problem: {p}")
     print(f"report: {report}")

@@ -29,6 +29,7 @@ from typing import Any
 from marabunta.errors import LogFormatError
 from marabunta.lab.analysis.clocks import Offsets, estimate_clock_models
 from marabunta.lab.analysis.experiment import RobotTrack, RunData, load_track, response
+from marabunta.lab.analysis.validity import Verdict, judge
 from marabunta.lab.fleet import ssh
 from marabunta.lab.fleet.inventory import Robot
 from marabunta.lab.fleet.runner import Outcome
@@ -109,6 +110,8 @@ class Analysis:
     command: dict[str, Any] | None = None
     problems: list[str] = field(default_factory=list)
     ends: dict[int, float] = field(default_factory=dict)  # last tick, reference clock
+    #: did the robots hold their clock over the window (validity.judge), once measured
+    verdict: Verdict | None = None
 
 
 def _command(tracks: Iterable[RobotTrack]) -> dict[str, Any] | None:
@@ -191,6 +194,7 @@ def analyse(
         return an
     an.window = (t0, t1)
     an.response = response(an.run, t0, t1)
+    an.verdict = judge(an.run, t0, t1)
     for rid, h in an.response.H_i.items():
         outcomes[rid].data["H_i"] = round(h, 4)
         cov = an.response.coverage.get(rid, 0.0)
@@ -240,6 +244,14 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
         lines += ["## Problems", ""] + [f"- {p}" for p in an.problems] + [""]
     else:
         lines += ["No problems: every robot's log is complete and verified.", ""]
+    if an.verdict is not None:
+        v = an.verdict
+        if v.valid:
+            lines += ["Valid: every robot held its clock over the window.", ""]
+        else:
+            lines += ["## NOT VALID: the robots did not hold their clock", ""]
+            lines += [f"- {p}" for p in v.problems] + [""]
+        lines += [f"Note: {n}" for n in v.notes] + ([""] if v.notes else [])
     if plot and an.response is not None and an.run is not None:
         from marabunta.lab.analysis.plots import plot_headings
 
@@ -249,6 +261,7 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
             json.dumps(
                 {
                     **an.response.to_json(),
+                    **(an.verdict.to_json() if an.verdict else {}),
                     "run_id": an.run_id,
                     "clock_offsets": {str(k): v for k, v in sorted(an.offsets.offsets.items())}
                     if an.offsets
