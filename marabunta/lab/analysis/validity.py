@@ -290,15 +290,22 @@ def judge(
     return v
 
 
-def swarm_fix(kinds: list[str], speedup: float) -> str:
-    """What to try when a mock-swarm run is not valid."""
-    lower = max(1.0, speedup / 2)
-    fix = (
-        f"rerun with a lower --speedup (this run: {speedup:g}; try --speedup {lower:g} or "
-        "--speedup auto) or on a less loaded machine"
-    )
+def swarm_fix(kinds: list[str], speedup: float, backend: str = "udp") -> str:
+    """What to try when a mock-swarm run is not valid (its problems' ``kinds``)."""
+    radio = backend == "xbee" and bool({"rejected", "lost", "radio_drops"} & set(kinds))
+    if speedup > 1:
+        lower = max(1.0, speedup / 2)
+        fix = (
+            f"rerun with a lower --speedup (this run: {speedup:g}; try --speedup {lower:g} or "
+            "--speedup auto) or on a less loaded machine"
+        )
+    else:
+        fix = "this machine cannot run this swarm in real time: fewer robots, a smaller --k "
+        fix += "or a less loaded machine"
+    if radio:
+        fix += "; the radios may lack capacity: a higher --xbee-baud or a smaller --k"
     if "late_start" in kinds:
-        fix += ", or with a longer --settle"
+        fix += "; or a longer --settle"
     return fix
 
 

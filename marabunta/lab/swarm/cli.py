@@ -299,7 +299,7 @@ def _swarm_once(
             "attempts": [a.to_json() for a in attempts],
         }
     if not verdict.valid:
-        result["fix"] = swarm_fix(verdict.kinds, spec.speedup)
+        result["fix"] = swarm_fix(verdict.kinds, spec.speedup, spec.backend)
         print(
             f"swarm: warning: run {swarm.run_id} (k = {spec.k}, {spec.frequency:g} Hz) is not "
             f"valid: {'; '.join(verdict.problems)}; its H^2/N is not the swarm's response. "
