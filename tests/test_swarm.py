@@ -13,6 +13,7 @@ from conftest import run_cli
 
 from marabunta.errors import SwarmError, UsageError
 from marabunta.lab.analysis.experiment import load_run, run_start
+from marabunta.lab.analysis.validity import judge
 from marabunta.lab.swarm.launcher import (
     LATE_REAL,
     Swarm,
@@ -80,13 +81,16 @@ def test_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path: Path
         "--settle",
         "10",
         "--speedup",
-        "20",
+        "5",
         "--out",
         str(out),
         "--json",
     )
+    # x5: at x20 a busy machine made the robots overrun (a figure the swarm did not
+    # hold is not valid, exit 3), and that alone lowers H²/N
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
+    assert result["valid"] is True and result["problems"] == []
     assert set(result) >= {"H2", "H2_over_N", "H_i"}
     assert len(result["H_i"]) == 10
     assert result["H2_over_N"] < 0.3
@@ -172,6 +176,12 @@ def test_a_robot_that_begins_inside_the_measured_window_fails_the_run(tmp_path: 
     ):
         swarm.check_starts(run)
     assert swarm.late_starts(run).keys() == {1}
+    # the run's verdict names the late start (the launcher measures such a run and
+    # reports it not valid rather than refusing it)
+    verdict = judge(run, *swarm.window())
+    assert not verdict.valid and "late_start" in verdict.kinds
+    assert verdict.checks["late_starts"].keys() == {"1"}
+    assert verdict.checks["late_starts"]["1"] == pytest.approx(first[1] - spec.settle, abs=1e-3)
 
 
 def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path) -> None:
@@ -240,6 +250,15 @@ def test_grid_then_analyse_end_to_end(tmp_path: Path) -> None:
         assert proc.returncode == 0, proc.stderr
         assert "k=2" in proc.stdout and "k=4" in proc.stdout
         summary = json.loads((out / "summary.json").read_text())
+        # each cell shows its flag and its worst robot's overruns / rejected / coverage
+        row = next(line for line in proc.stdout.splitlines() if line.startswith("   0.05 Hz"))
+        for r in summary["runs"]:
+            c = r["checks"]
+            cell = (
+                f"{r['H2_over_N']:.3f} ok {c['overrun_share']['worst']:.0%}/"
+                f"{c['rejected_share']['worst']:.0%}/{c['coverage']['worst']:.0%}"
+            )
+            assert r["valid"] and cell in row, (cell, row)
         assert sorted(r["k"] for r in summary["runs"]) == [2, 4]
         assert all(len(r["H_i"]) == 4 and r["period"] == float(period) for r in summary["runs"])
         proc = run_cli("analyse", str(out), "--json")
