@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from conftest import run_cli
 
+from marabunta.lab.analysis.validity import Limits, judge
+from marabunta.lab.swarm import launcher
 from marabunta.lab.swarm.launcher import AUTO_LADDER, SwarmSpec, run_swarm_auto
 from marabunta.logs.jsonl import read_records
 from marabunta.logs.segments import find_logs
@@ -147,3 +149,34 @@ def test_speedup_auto_from_the_command_line_reports_the_speedup_it_used(tmp_path
     headers = [next(read_records(log)) for log in find_logs(Path(result["logs"]))]
     assert {h["speedup"] for h in headers} == {result["speedup"]}
     assert max(overrun_shares(Path(result["logs"])).values()) <= 0.02
+
+
+def test_speedup_auto_reruns_slower_when_the_measurement_itself_is_not_valid(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a probe can pass where the longer measurement then fails (the machine got busier):
+    # here the first measurement is judged with a limit no run meets (overruns < 0), so
+    # auto must rerun it one step down and report both; every run is a real swarm
+    real = launcher.run_swarm
+    measured = []
+
+    def run(spec, progress=None):  # type: ignore[no-untyped-def]
+        swarm, run_data, resp = real(spec, progress)
+        if Path(spec.out) == tmp_path:
+            measured.append(spec.speedup)
+            if len(measured) == 1:
+                swarm.verdict = judge(run_data, *swarm.window(), limits=Limits(overrun_share=-1))
+        return swarm, run_data, resp
+
+    monkeypatch.setattr(launcher, "run_swarm", run)
+    spec = SwarmSpec(out=tmp_path, robots=3, k=2, frequency=0.5, periods=1, settle=1)
+    swarm, _run, _resp, attempts = run_swarm_auto(spec, ladder=[1.0, 1.0])
+    assert [(a.kind, a.speedup, a.valid) for a in attempts] == [
+        ("probe", 1.0, True),
+        ("run", 1.0, False),
+        ("run", 1.0, True),
+    ]
+    assert measured == [1.0, 1.0] and swarm.verdict.valid
+    assert attempts[1].problems[0].startswith("overruns: ")
+    # the rejected measurement keeps its logs beside the one that counts
+    assert len(list((tmp_path / "logs").iterdir())) == 2
