@@ -295,3 +295,22 @@ def test_analyse_leaves_runs_that_are_not_valid_out_of_the_fit(tmp_path: Path) -
     proc = run_cli("analyse", str(bad), "--out", str(tmp_path / "d"))
     assert proc.returncode == 3
     assert "none of the 1 run(s) is valid: nothing to fit" in proc.stderr
+
+
+def test_fleet_collect_reports_the_same_verdict(tmp_path: Path) -> None:
+    from marabunta.lab.fleet import collect
+
+    folder = tmp_path / "r1"
+    ticks = [write_log(folder, rid, overruns=100 if rid == 1 else 0) for rid in range(3)]
+    outcomes = collect.local_outcomes(tmp_path, "r1")
+    an = collect.analyse(tmp_path, "r1", outcomes)
+    share = 100 / (ticks[1] + 100)
+    assert an.verdict is not None and an.verdict.kinds == ["overruns"]
+    assert an.verdict.problems == [
+        f"overruns: robot 1 skipped {share:.1%} of its deadlines (limit 2%)"
+    ]
+    report = collect.write_report(an, tmp_path).read_text()
+    assert "## NOT VALID: the robots did not hold their clock" in report
+    assert f"- overruns: robot 1 skipped {share:.1%}" in report
+    saved = json.loads((folder / "response.json").read_text())
+    assert saved["valid"] is False and saved["problems"] == an.verdict.problems
