@@ -303,7 +303,8 @@ def swarm_fix(kinds: list[str], speedup: float, backend: str = "udp") -> str:
         fix = "this machine cannot run this swarm in real time: fewer robots, a smaller --k "
         fix += "or a less loaded machine"
     if radio:
-        fix += "; the radios may lack capacity: a higher --xbee-baud or a smaller --k"
+        when = "; " if speedup <= 1 else "; if frames still go missing at --speedup 1, "
+        fix += f"{when}the radios lack capacity: a higher --xbee-baud or a smaller --k"
     if "late_start" in kinds:
         fix += "; or a longer --settle"
     return fix
