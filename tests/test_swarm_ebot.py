@@ -62,11 +62,14 @@ def test_ebot_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path:
     # compute the same filter, so the contrast holds across them
     proc = run_cli(
         "swarm", "--robots", "11", "--k", "10", "--frequency", "0.1", "--periods", "2",
-        "--settle", "10", "--speedup", str(SPEEDUP), "--body", "ebot",
+        "--settle", "10", "--speedup", "2", "--body", "ebot",
         "--ebot-localiser", "filterpy", "--out", str(out), "--json",
     )  # fmt: skip
+    # x2: filterpy costs about twice the CPU, and a run the machine did not hold (exit 3)
+    # reads a lower H²/N whatever the leader does
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
+    assert result["valid"] is True
     assert len(result["H_i"]) == 10
     assert result["H2_over_N"] < 0.3
     assert result["H2_over_N"] < slow.H2_over_N / 3

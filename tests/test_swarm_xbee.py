@@ -99,7 +99,9 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
         "--frequency", "0.05", "--periods", "1", "--settle", "2", "--speedup", "4",
         "--out", str(tmp_path), "--json",
     )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    # this test counts frames, not H²/N: a busy machine's overruns may make the run not
+    # valid (exit 3), which changes nothing below
+    assert proc.returncode == (0 if json.loads(proc.stdout)["valid"] else 3), proc.stderr
     log_dir = Path(json.loads(proc.stdout)["logs"])
     robots = range(5)
     missing = collections.Counter()
