@@ -9,7 +9,9 @@ Errors become exit statuses here: a :class:`~marabunta.errors.UserError` (bad
 config, bad argument, missing dependency) prints one line and exits 2 with no
 traceback; a :class:`~marabunta.errors.RetryableError` (a port in use, a device
 not there yet) exits 75 (``EX_TEMPFAIL``) so systemd may restart; any other
-:class:`~marabunta.errors.MarabuntaError` prints one line and exits 1.
+:class:`~marabunta.errors.MarabuntaError` prints one line and exits 1.  ``swarm`` and
+``analyse`` return 3 (:data:`~marabunta.errors.EXIT_INVALID`) themselves for a
+measurement that ran but did not hold its clock.
 """
 
 from __future__ import annotations

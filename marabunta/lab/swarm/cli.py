@@ -30,7 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "swarm",
         help="run a mock swarm of robots over loopback UDP or emulated XBee radios",
         description="Run N robots (robot 0 leads), several per worker process (one per core) "
-        "on the robot runtime's own code, then print the collective response.",
+        "on the robot runtime's own code, then print the collective response and whether "
+        "the robots held their clock (exit status 3 when a run did not: see "
+        "docs/experiment-vs-theory.md, Valid runs).",
     )
     s.add_argument(
         "--robots",
