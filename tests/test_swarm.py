@@ -47,6 +47,8 @@ def test_all_to_all_follows_a_slow_leader(slow_all_to_all) -> None:
     assert sorted(run.tracks) == list(range(11))
     assert run.leader_id == 0 and run.k == 10
     assert len(resp.H_i) == 10
+    # the figure is the swarm's only if the robots held their clock (else it names why)
+    assert swarm.verdict.valid, swarm.verdict.problems
     assert resp.H2_over_N > 0.9, resp.H_i
     assert pytest.approx(sum(h * h for h in resp.H_i.values())) == resp.H2
     # two worker processes hosted the robots, which talked over UDP

@@ -33,6 +33,8 @@ def test_ebot_swarm_follows_a_slow_leader(slow_all_to_all) -> None:
     swarm, run, resp = slow_all_to_all
     assert sorted(run.tracks) == list(range(11))
     assert len(resp.H_i) == 10
+    # the figure is the swarm's only if the robots held their clock (else it names why)
+    assert swarm.verdict.valid, swarm.verdict.problems
     assert resp.H2_over_N > 0.9, resp.H_i
     # every robot ticked within the settle: its libraries were loaded before the launcher
     # set the origin (fb86cd4 imported filterpy after "ready", and its robots began 30-48 s
