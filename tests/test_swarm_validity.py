@@ -180,3 +180,20 @@ def test_speedup_auto_reruns_slower_when_the_measurement_itself_is_not_valid(
     assert attempts[1].problems[0].startswith("overruns: ")
     # the rejected measurement keeps its logs beside the one that counts
     assert len(list((tmp_path / "logs").iterdir())) == 2
+
+
+def test_a_grid_flags_each_cell_that_did_not_hold_its_clock(tmp_path: Path) -> None:
+    proc = run_cli(
+        "swarm", "--robots", "3", "--k", "2", "--frequency", "0.5", "1", "--periods", "1",
+        "--settle", "1", "--period", "0.001", "--speedup", "100", "--out", str(tmp_path),
+    )  # fmt: skip
+    assert proc.returncode == 3, proc.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["valid"] is False and [r["valid"] for r in summary["runs"]] == [False, False]
+    lines = proc.stdout.splitlines()
+    for r in summary["runs"]:
+        shares = overrun_shares(Path(r["logs"]))
+        row = next(line for line in lines if line.startswith(f"{r['frequency_hz']:>7g} Hz"))
+        assert f"{r['H2_over_N']:.3f} NOT VALID {max(shares.values()):.0%}/" in row, row
+    assert "2 of 2 runs NOT VALID" in proc.stdout
+    assert sum("is not valid" in line for line in proc.stderr.splitlines()) == 2
