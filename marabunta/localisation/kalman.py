@@ -58,12 +58,11 @@ from filterpy.kalman import ExtendedKalmanFilter
 from filterpy.kalman import update as kalman_update
 
 from marabunta.geometry import Pose, wrap
-from marabunta.localisation.localiser import (
+from marabunta.localisation.model import (
     EngineBase,
     GyroBias,
     Jacobian,
     KalmanOptions,
-    Localiser,
     State,
     check_sample,
 )
@@ -71,7 +70,7 @@ from marabunta.localisation.localiser import (
 log = logging.getLogger(__name__)
 
 
-class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
+class _MidpointEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the nonlinear state transition f(x) (filterpy: override
     predict_x), whose measurement model is linear (H constant), so the update is
     filterpy's own Kalman update function: the same Joseph form as ``EKF.update``, with
@@ -79,6 +78,8 @@ class _MidpointEKF(ExtendedKalmanFilter):  # type: ignore[misc]
     of z: 20–25% less per sample, measured beside the old update in one process."""
 
     f_x: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
 
     def predict_x(self, u: object = 0) -> None:
         self.x = self.f_x
@@ -189,4 +190,4 @@ def jacobian_matrix(jac: Jacobian) -> np.ndarray:
     )
 
 
-__all__ = ["DiffDriveEKF", "GyroBias", "KalmanOptions", "Localiser", "jacobian_matrix"]
+__all__ = ["DiffDriveEKF", "GyroBias", "KalmanOptions", "jacobian_matrix"]
