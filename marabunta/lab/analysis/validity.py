@@ -209,38 +209,38 @@ def judge(
     checks["totals"] = totals
 
     def record(name: str, values: dict[int, float], high: bool = True) -> tuple[float, int | None]:
-        worst, rid = _worst(values, high)
-        checks[name] = {"worst": round(worst, 4), "robot": rid}
-        return worst, rid
+        worst, who = _worst(values, high)
+        checks[name] = {"worst": round(worst, 4), "robot": who}
+        return worst, who
 
-    worst, rid = record("overrun_share", overrun)
+    worst, who = record("overrun_share", overrun)
     if worst > limits.overrun_share:
         v.add(
             "overruns",
-            f"overruns: robot {rid} skipped {worst:.1%} of its deadlines "
+            f"overruns: robot {who} skipped {worst:.1%} of its deadlines "
             f"(limit {limits.overrun_share:.0%})",
         )
-    worst, rid = record("stall_periods", stall)
+    worst, who = record("stall_periods", stall)
     if worst > limits.stall_periods:
         v.add(
             "stall",
-            f"stall: robot {rid} went {worst:.0f} control periods without a tick in the "
+            f"stall: robot {who} went {worst:.0f} control periods without a tick in the "
             f"window (limit {limits.stall_periods:g})",
         )
-    worst, rid = record("rejected_share", rejected)
+    worst, who = record("rejected_share", rejected)
     if worst > limits.rejected_share:
         v.add(
             "rejected",
-            f"rejected frames: robot {rid}'s decoder rejected {worst:.1%} of the frames it "
+            f"rejected frames: robot {who}'s decoder rejected {worst:.1%} of the frames it "
             f"got (limit {limits.rejected_share:.0%})",
         )
     channel_loss = float(((radio or {}).get("channel") or {}).get("loss", 0.0) or 0.0)
-    worst, rid = record("lost_share", lost)
+    worst, who = record("lost_share", lost)
     if worst > channel_loss + limits.lost_share:
         beyond = f" beyond the channel's {channel_loss:.0%}" if channel_loss else ""
         v.add(
             "lost",
-            f"lost frames: robot {rid} never got {worst:.1%} of its neighbours' frames"
+            f"lost frames: robot {who} never got {worst:.1%} of its neighbours' frames"
             f"{beyond} (limit {limits.lost_share:.0%})",
         )
     radio_drop = dict(bus_drop)
@@ -250,18 +250,18 @@ def judge(
         dropped = sum(int(stats.get(k, 0)) for k in _RADIO_DROPS)
         if asked:
             radio_drop[int(key)] = max(radio_drop.get(int(key), 0.0), dropped / asked)
-    worst, rid = record("radio_drop_share", radio_drop)
+    worst, who = record("radio_drop_share", radio_drop)
     if worst > limits.radio_drop_share:
         v.add(
             "radio_drops",
-            f"radio drops: robot {rid}'s radio dropped {worst:.1%} of its transmit requests "
+            f"radio drops: robot {who}'s radio dropped {worst:.1%} of its transmit requests "
             f"(limit {limits.radio_drop_share:.0%})",
         )
-    worst, rid = record("coverage", coverage, high=False)
+    worst, who = record("coverage", coverage, high=False)
     if worst < limits.coverage:
         v.add(
             "coverage",
-            f"coverage: robot {rid} ticked {worst:.0%} of the window's control periods "
+            f"coverage: robot {who} ticked {worst:.0%} of the window's control periods "
             f"(limit {limits.coverage:.0%})",
         )
     checks["clock_skew_events"] = {str(k): n for k, n in sorted(skew.items())}
