@@ -288,7 +288,10 @@ def test_aligned_start_puts_every_robot_at_the_leaders_initial_heading(tmp_path:
             "swarm", "--robots", "7", "--k", "2", "--frequency", "0.05", "--periods", "0.2",
             "--settle", "1", "--speedup", "5", "--start", start, "--out", str(out),
         )  # fmt: skip
-        assert proc.returncode == 0, proc.stderr
+        # this test reads start headings, not H²/N: two overruns of a busy machine in this
+        # 5 s run make it not valid (exit 3), which changes nothing below
+        valid = json.loads((out / "response.json").read_text())["valid"]
+        assert proc.returncode == (0 if valid else 3), proc.stderr
         (log_dir,) = (p.parent for p in out.rglob("run.json"))
         assert json.loads((log_dir / "run.json").read_text())["start"] == start
         headings[start] = {}
