@@ -83,6 +83,7 @@ _SO_MEMINFO = 55  # Linux <asm-generic/socket.h>; not exported by Python's socke
 _MEMINFO = struct.Struct("9I")  # SK_MEMINFO_*: rmem_alloc, rcvbuf, ..., drops (index 8)
 
 Mode = Literal["multicast", "broadcast", "unicast"]
+_LAST_MULTICAST = int(ipaddress.IPv4Address("239.255.255.255"))
 
 MAX_RCVBUF = 1 << 28
 """Largest ``rcvbuf`` accepted (256 MiB); Linux caps the buffer at ``net.core.rmem_max``."""
@@ -160,11 +161,28 @@ class UdpOptions:
         if self.groups == "per_sender" and self.mode != "multicast":
             raise Invalid("groups", f"per_sender needs mode: multicast, not {self.mode}")
 
+    def check_swarm(self, robot_ids: Collection[int]) -> None:
+        """What depends on the whole swarm (config.py calls this with its robot ids): with
+        per-sender groups, every robot's group ``group + 1 + id`` must be a multicast address
+        (:meth:`sender_group`)."""
+        if self.groups != "per_sender" or not robot_ids:
+            return
+        top = max(robot_ids)
+        last = int(ipaddress.IPv4Address(self.group)) + 1 + top
+        if last > _LAST_MULTICAST:
+            highest = ipaddress.IPv4Address(_LAST_MULTICAST - 1 - top)
+            raise Invalid(
+                "group",
+                f"{self.group} + 1 + robot id {top} is past 239.255.255.255 (per_sender: robot i "
+                f"sends to group + 1 + i, the group itself carries the lab's commands); choose "
+                f"a group of at most {highest}",
+            )
+
     def sender_group(self, robot_id: int) -> str:
         """The multicast group robot ``robot_id`` sends to with per-sender groups:
         ``group + 1 + robot_id`` (``group`` itself carries the lab's commands)."""
         address = int(ipaddress.IPv4Address(self.group)) + 1 + robot_id
-        if address > int(ipaddress.IPv4Address("239.255.255.255")):
+        if address > _LAST_MULTICAST:
             raise CommsError(
                 f"udp per_sender groups: group {self.group} + 1 + robot id {robot_id} "
                 "is past 239.255.255.255; choose a lower group"

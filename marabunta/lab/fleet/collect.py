@@ -40,6 +40,7 @@ from marabunta.lab.analysis.experiment import (
     load_track,
     response,
 )
+from marabunta.lab.analysis.validity import Verdict, judge
 from marabunta.lab.fleet import ssh
 from marabunta.lab.fleet.inventory import Robot
 from marabunta.lab.fleet.runner import Outcome
@@ -122,6 +123,8 @@ class Analysis:
     ends: dict[int, float] = field(default_factory=dict)  # last tick, reference clock
     #: per robot: (from, to) reference-clock times of each gap in its ticks, in the window
     gaps: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
+    #: did the robots hold their clock over the window (validity.judge), once measured
+    verdict: Verdict | None = None
 
 
 def _command(tracks: Iterable[RobotTrack]) -> dict[str, Any] | None:
@@ -216,6 +219,7 @@ def analyse(
                 f"({b - a:.1f} s without a tick: restarted mid-run); its H_i is over the "
                 f"time it ran"
             )
+    an.verdict = judge(an.run, t0, t1)
     for rid, h in an.response.H_i.items():
         outcomes[rid].data["H_i"] = round(h, 4)
         cov = an.response.coverage.get(rid, 0.0)
@@ -273,6 +277,14 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
         lines += ["## Problems", ""] + [f"- {p}" for p in an.problems] + [""]
     else:
         lines += ["No problems: every robot's log is complete and verified.", ""]
+    if an.verdict is not None:
+        v = an.verdict
+        if v.valid:
+            lines += ["Valid: every robot held its clock over the window.", ""]
+        else:
+            lines += ["## NOT VALID: the robots did not hold their clock", ""]
+            lines += [f"- {p}" for p in v.problems] + [""]
+        lines += [f"Note: {n}" for n in v.notes] + ([""] if v.notes else [])
     if plot and an.response is not None and an.run is not None:
         from marabunta.lab.analysis.plots import plot_headings
 
@@ -282,6 +294,7 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
             json.dumps(
                 {
                     **an.response.to_json(),
+                    **(an.verdict.to_json() if an.verdict else {}),
                     "run_id": an.run_id,
                     "clock_offsets": {str(k): v for k, v in sorted(an.offsets.offsets.items())}
                     if an.offsets
