@@ -1,10 +1,9 @@
 """The machine line every benchmark prints first: cores, Python, load, and a speed index.
 
 The speed index is the best of five runs of one fixed pure-Python loop (10⁵ additions).
-The load average cannot show a virtual machine's host being busy; this can.  On the
-2-core VM of the README's figures, the capacity benchmark's CPU per robot-tick at 100
-robots was 292 µs on 2026-12-22 and 641 µs on 2026-12-24 with the same code (the loop
-then took 6.7 ms); the speed index lets a reader compare figures at equal speed.
+The load average cannot show a virtual machine's host being busy; this can.  The
+same code can measure twice as slow on a slow hour of the same VM, so the speed index
+lets a reader compare figures at equal speed (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -63,8 +63,8 @@ NOISE_BLOCK = 512
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 #: every numeric option's range: a value inside runs.  The floor on substep bounds the
-#: work: a sub-step costs 1.5-7 µs (idle to loaded machine), so 1 ms sub-steps keep an
-#: 11-robot mock swarm at speedup 20 within about one core; a 1 ns step used to hang.
+#: work a tick can ask for (a sub-step costs microseconds, and a nanosecond step would
+#: hang the loop), so that an accelerated mock swarm stays within its cores.
 _RANGES: dict[str, tuple[float, float, str]] = {
     "time_constant": (1e-3, 100.0, "s"),
     "wheel_base": (1e-3, 10.0, "m"),
@@ -109,8 +109,8 @@ class SimBody(Body):
         # wheel noise still to use, flat and reversed: pop() gives n_R then n_L.  The
         # first block is drawn now, before any tick, and its length is spread over
         # robot ids, so that robots started together (the hundreds of one mock-swarm
-        # worker) do not all draw their next block in the same tick: in lockstep, a
-        # 500-robot swarm's two workers fell 20-80 ms behind every 5.12 s.  Blocks are
+        # worker) do not all draw their next block in the same tick (in lockstep, a large
+        # swarm's workers fell behind at every block boundary).  Blocks are
         # consecutive values of one generator, so the noise of each sub-step does not
         # depend on where they split.
         self._noise: list[float] = []

@@ -36,9 +36,8 @@ response of the loop at both fundamentals, over whole cycles::
 
 The crossover is interpolated between the two points, the phase linear in ω and
 log |H| linear in log ω; there Ku = 1/|H| and Tu = 2π/ω_u.  On the emulator's model
-(τ_w = T = 50 ms, delay δ = 30-49 ms) this is within 0.9 % of the closed-form crossover
-of the sampled loop, with or without 1 mrad of heading noise, where the relay's own
-8-sample cycle is off by up to 23 % in Ku and 15 % in Tu (tests/test_autotune.py).  The
+this lands near the closed-form crossover of the sampled loop, where the relay's own
+cycle can be far off (tests/test_autotune.py bounds both; docs/control.md).  The
 relay's own estimate is kept in the result (``ku_relay``, ``tu_relay``).
 
 Ziegler–Nichols (frequency response, classic PID): Kp = 0.6·Ku, Ti = Tu/2, Td = Tu/8.

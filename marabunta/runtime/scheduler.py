@@ -145,14 +145,12 @@ def settle_garbage() -> None:
 
     Everything allocated while opening the robots (configs, modules, sockets, log
     writers) lives as long as the process.  Left in the collector's oldest
-    generation, every full collection walks it again: measured in a worker hosting
-    250 robots, 40-105 ms pauses every few seconds, each one a late tick for every
-    robot due meanwhile.  Frozen, a full collection sees only what the loop itself
-    allocated.  Even so, with 250 robots in each of two workers the automatic full
-    collections (about every 5 s) took 1-30 ms each, and found nothing to free: the
-    loop's garbage is acyclic and refcounting frees it.  So they run
+    generation, every full collection walks it again, a pause that makes a late tick
+    for every robot due meanwhile in a worker hosting hundreds.  Frozen, a full
+    collection sees only what the loop itself allocated.  Even those find nothing to
+    free (the loop's garbage is acyclic and refcounting frees it), so they run
     :data:`FULL_COLLECTION_EVERY` / 10 times less often than CPython's default (young
-    collections unchanged): about once a minute in a 250-robot worker.
+    collections unchanged).
     """
     gc.collect()
     gc.freeze()

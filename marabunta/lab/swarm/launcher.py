@@ -287,9 +287,9 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         # the robots' own network only: what the consensus and the clock offsets use.
         # No fsync: every tick's lines still reach the kernel at once (they survive kill -9
         # of a robot, a worker or the launcher), but a laptop's power loss ends the run
-        # anyway, and 500 robots syncing once a second are 500 fsyncs a second on one
-        # disk, which blocked the workers' writes for 20-90 ms (bench/bench_capacity.py:
-        # p99 lateness 24 ms with them, 4.5 ms without).  A robot's service keeps them.
+        # anyway, and hundreds of robots syncing once a second on one disk block the
+        # workers' writes (bench/bench_capacity.py shows the lateness it costs).  A
+        # robot's service keeps them.
         "log": {"dir": "../logs", "rx": "neighbours", "fsync_interval": 0, **spec.log_settings},
     }
 
