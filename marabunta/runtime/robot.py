@@ -11,26 +11,9 @@ deadlines instead of bursting):
 
 Between ticks the loop sleeps in :class:`~marabunta.runtime.scheduler.Scheduler`
 (the same code drives one robot in ``marabunta run`` and hundreds in a mock-swarm
-worker); at each deadline it drains the frames queued on the bus, stamped with
-their arrival time (the kernel's on UDP), so ``rx`` records and TTLs are exact
-with one wake-up per tick.  Malformed frames are counted by the decoder and
-dropped; frames of robots outside the configured network are dropped by sender
-id before any MAC when ``log.rx: neighbours`` (and not even delivered with
-per-sender multicast groups, see ``comms/udp.py``).
-
-Under a flood one read per tick is not enough: the socket's buffer fills and the
-kernel drops real frames with the junk.  So before each read the loop looks at
-how full the receive queue is (:meth:`Bus.rx_queue`) and how fast it filled
-since the last read, and wakes that much more often in the next periods, so
-that a read finds the queue at most :data:`TARGET_FILL` full (never more often
-than every :data:`MIN_GAP` of a period; back to one read per tick when the
-flood stops; the scheduler wakes the robot for these reads, :meth:`RobotRuntime.wake`).
-Reads are bounded by time, not by frame count: a read between
-ticks stops at the next deadline, the reads of one period together use at most
-:data:`DRAIN_SHARE` of it in CPU time, and the read just before a tick at most
-:data:`FINAL_SHARE` (under a flood only :data:`CHECK_EVERY` frames: the reads
-between ticks do the work), so ticks stay on time.  A read cut short is counted
-(``rx.cut_short`` in the footer) and the next one follows at once.
+worker); at each deadline, and more often under a flood, it drains the frames
+queued on the bus (:mod:`marabunta.runtime.receive`: one frame dispatch and the
+flood-adaptive reads).
 """
 
 from __future__ import annotations
@@ -61,8 +44,6 @@ from marabunta.comms.codec import (
     Decoder,
     StateMessage,
     StateSender,
-    is_command_frame,
-    sender_of,
 )
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
@@ -80,21 +61,14 @@ from marabunta.logs.manifest import write_manifest
 from marabunta.logs.records import RxLog, tick_line
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
+from marabunta.runtime.receive import TARGET_FILL, Receiver
 from marabunta.runtime.scheduler import Scheduler, peak_rss_kb
 from marabunta.schema import join
 
 log = logging.getLogger(__name__)
 
-DRAIN_SHARE = 0.5
-"""Most CPU time reads may take, as a share of each period (a flood cannot starve the robot)."""
-FINAL_SHARE = 0.02
-"""Most of a period the read just before a tick may take (so that the tick is on time)."""
-MIN_GAP = 1 / 50
-"""Shortest time between two reads, as a share of the period."""
-TARGET_FILL = 0.1
-"""Read often enough that the receive queue is at most this full when read."""
-CHECK_EVERY = 32
-"""Frames read between two looks at the clock while draining."""
+__all__ = ["GOLDEN", "TARGET_FILL", "RobotRuntime", "RunSummary", "open_runtime"]
+
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
 PHASE_SLOTS = 50
@@ -179,14 +153,28 @@ class RobotRuntime:
         self.body = body
         self.run_id = run_id
         self.behaviour = make_behaviour(cfg)
+        # the configured network: heard and logged (the leader uses none of it, but its
+        # rx records give the clock-offset estimate its two-way pairs)
+        self.graph = cfg.neighbours
+        self.log_all_rx = cfg.log.rx == "all"
+        self.receiver = Receiver(
+            bus,
+            clock,
+            cfg.control.period,
+            self._accept,
+            accept_ids=None if self.log_all_rx else self.graph,
+            on_command=on_command,
+        )
+        self.rx_stats = self.receiver.stats
         self.decoder = Decoder(
             key,
             known_ids=cfg.ids,
             own_id=cfg.robot.id,
             window=cfg.network.clock_window,
-            wall_ns=self._arrival_wall_ns,
+            wall_ns=self.receiver.arrival_wall_ns,
             report=self._on_report,
         )
+        self.receiver.decode = self.decoder.decode
         self.sender = StateSender(key, cfg.robot.id)  # a random epoch: this incarnation
         self.table = NeighbourTable(ttl=cfg.network.ttl, clock=clock.monotonic)
         self.period = cfg.control.period
@@ -203,28 +191,13 @@ class RobotRuntime:
         self._stop = False
         self._stop_reason = ""
         self._t0 = 0.0
-        self.log_all_rx = cfg.log.rx == "all"
-        self.rx_stats: dict[str, float] = {
-            "not_a_neighbour": 0,
-            "reads": 0,
-            "cut_short": 0,
-            "max_fill": 0.0,
-        }
-        self._gap = self.period  # clock seconds between reads (shorter under a flood)
-        self._drained_at: float | None = None  # when the last read emptied the queue
-        self._drops = 0
-        self._backlog = False  # the last read was cut short: frames are waiting
-        self._times: tuple[float, float] | None = None  # the frame being handled: (mono, wall)
         self.notifier = notifier
         self.owns_devices = owns_devices
         self.header_extra = dict(header_extra or {})
         self.on_command = on_command
         self.rxlog = RxLog(self.writer, cfg.log.rx_records, cfg.log.rx_interval)
-        # the configured network: heard and logged (the leader uses none of it, but its
-        # rx records give the clock-offset estimate its two-way pairs)
-        self.graph = cfg.neighbours
-        self._accept_ids = None if self.log_all_rx else self.graph
-        heard = self.graph if self._accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
+        accept_ids = self.receiver.accept_ids
+        heard = self.graph if accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
         self.bus_filters = self.bus.subscribe(heard)
         self._process: dict[str, Any] = {}
         # the deadline grid t0 + offset + n·ΔT (see begin) and this period's read budget
@@ -232,7 +205,6 @@ class RobotRuntime:
         self._offset = 0.0
         self._end: float | None = None
         self._deadline = 0.0
-        self._cpu_left = 0.0
 
     # -- control ---------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -246,6 +218,7 @@ class RobotRuntime:
 
     def _header(self) -> dict[str, Any]:
         c = self.clock
+        accepting = self.receiver.accept_ids
         return {
             "type": "header",
             "format": LOG_FORMAT,
@@ -256,7 +229,7 @@ class RobotRuntime:
             "config": self.cfg.to_dict(),
             "config_file": self.cfg.source,
             "neighbours": sorted(self.cfg.neighbours),
-            "rx_filter": "bus" if self.bus_filters else ("sender" if self._accept_ids else "none"),
+            "rx_filter": "bus" if self.bus_filters else ("sender" if accepting else "none"),
             "k": self.cfg.k_resolved,
             "k_auto": self.cfg.k_auto,
             "period": self.period,
@@ -272,41 +245,9 @@ class RobotRuntime:
             **self.header_extra,
         }
 
-    def _frame_times(self) -> tuple[float, float]:
-        """(monotonic, wall) clock times of the frame being handled: its arrival if known.
-
-        Asked lazily: the kernel's arrival time costs a system call, which junk that
-        fails the cheap header checks never pays.
-        """
-        times = self._times
-        if times is None:
-            stamp = self.bus.arrival()
-            if stamp is None:
-                times = self.clock.monotonic(), self.clock.wall()
-            else:
-                times = self.clock.at_real_wall(stamp)
-            self._times = times
-        return times
-
-    def _arrival_wall_ns(self) -> int:
-        return int(self._frame_times()[1] * 1e9)
-
-    def _on_frame(self, data: bytes, stamp: float | None = None) -> None:
-        """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
-        if self.on_command is not None and is_command_frame(data):
-            self.on_command(data, stamp)
-            return
-        if self._accept_ids is not None and sender_of(data) not in self._accept_ids:
-            self.rx_stats["not_a_neighbour"] += 1  # before any MAC: we do not listen to it
-            return
-        self._times = None if stamp is None else self.clock.at_real_wall(stamp)
-        msg = self.decoder.decode(data)
-        if msg is not None:
-            self._accept(msg)
-
     def _accept(self, msg: StateMessage) -> None:
         """An accepted frame: into the neighbour table (if a neighbour) and the log."""
-        t_mono, t_wall = self._frame_times()
+        t_mono, t_wall = self.receiver.frame_times()
         if msg.sender in self.behaviour.neighbours:
             joined = msg.sender not in self.table
             self.table.update(msg, t_rx=t_mono)
@@ -337,98 +278,17 @@ class RobotRuntime:
         self._event(event, self.clock.monotonic(), **fields)
 
     def poll(self) -> int:
-        """Handle the frames queued on the bus, for at most :data:`DRAIN_SHARE` of a period."""
-        share = DRAIN_SHARE * self.period
-        return self._drain(self.clock.monotonic() + share, share / self.clock.speedup)
-
-    def _drain(self, until: float, cpu: float) -> int:
-        """Handle queued frames until the queue is empty, the clock passes ``until`` or
-        ``cpu`` seconds of this thread's CPU time are spent; return how many."""
-        mono, cpu_time = self.clock.monotonic, time.thread_time
-        start, cpu_end = mono(), cpu_time() + cpu
-        # The queue's fill costs system calls (one per socket): measured before the read
-        # only while the reads are adapting to a flood; otherwise at the first check of the
-        # clock (CHECK_EVERY frames: a flood's first read) and never in a calm read, which
-        # empties a queue far too short to drop frames.
-        flooded = self._gap < self.period or self._backlog
-        queue = self.bus.rx_queue() if flooded else None
-        recv, decode, accept = self.bus.recv_nowait, self.decoder.decode, self._accept
-        ids = self._accept_ids
-        n = 0
-        # after a read cut short, the queue holds leftovers: its fill says nothing of the rate
-        measured = not self._backlog
-        self._backlog = False
-        on_command = self.on_command
-        while (data := recv()) is not None:
-            if on_command is not None and is_command_frame(data):
-                on_command(data, None)  # a STOP from the lab during the run
-                n += 1
-                continue
-            if ids is not None and sender_of(data) not in ids:
-                self.rx_stats["not_a_neighbour"] += 1  # before any MAC: not our network
-            else:
-                self._times = None
-                msg = decode(data)
-                if msg is not None:
-                    accept(msg)
-            n += 1
-            if n % CHECK_EVERY == 0:
-                if queue is None:
-                    queue = self.bus.rx_queue()
-                if mono() >= until or cpu_time() >= cpu_end:
-                    self.rx_stats["cut_short"] += 1
-                    self._backlog = True
-                    break
-        self.rx_stats["reads"] += 1
-        end = mono()
-        if self._drained_at is not None:
-            # a calm read (queue not probed): as if the queue had been found empty
-            fill, drops = (0.0, self._drops) if queue is None else (queue.fill, queue.drops)
-            self._adapt(fill, drops, start - self._drained_at if measured else 0.0)
-        self._drained_at = end
-        return n
-
-    def _adapt(self, fill: float, drops: int, idle: float) -> None:
-        """Choose the gap to the next read from the last one, which found the queue
-        ``fill`` full, with ``drops`` kernel drops so far, after ``idle`` s (0: not a
-        measure of the rate).
-
-        The fill rate is fill / idle, so a read finds the queue at most TARGET_FILL
-        full if  gap <= TARGET_FILL · idle / fill,  within [MIN_GAP·ΔT, ΔT], growing
-        at most 2× per read.  New kernel drops mean the gap was too long: the
-        shortest gap.
-        """
-        if fill > self.rx_stats["max_fill"]:
-            self.rx_stats["max_fill"] = fill
-        low, high = MIN_GAP * self.period, self.period
-        if drops > self._drops:
-            self._drops = drops
-            self._gap = low
-            return
-        if idle <= 0:
-            return
-        wanted = high if fill <= 0 else TARGET_FILL * idle / fill
-        self._gap = min(high, max(low, min(wanted, 2.0 * self._gap)))
+        """Handle the frames queued on the bus, for at most a share of a period (receive.py)."""
+        return self.receiver.poll()
 
     def wake(self) -> float:
         """When this robot next needs the CPU (clock time): its deadline, or before it a
-        read of the bus when a flood makes one read per tick too few (``_gap``)."""
-        deadline = self._deadline
-        if self._stop or self._cpu_left <= 0:
-            return deadline
-        now = self.clock.monotonic()
-        if self._backlog:  # the last read was cut short: at once
-            return min(now, deadline)
-        nxt = now + self._gap
-        return nxt if nxt < deadline else deadline
+        read of the bus when a flood makes one read per tick too few."""
+        return self.receiver.wake(self._deadline, self._stop)
 
     def read(self) -> None:
-        """A read between ticks (the scheduler calls it at :meth:`wake`'s time): it stops
-        at the deadline and, with the others of this period, uses at most
-        :data:`DRAIN_SHARE` of it in CPU time."""
-        start = time.thread_time()
-        self._drain(self._deadline, self._cpu_left)
-        self._cpu_left -= time.thread_time() - start
+        """A read between ticks (the scheduler calls it at :meth:`wake`'s time)."""
+        self.receiver.read(self._deadline)
 
     def tick(self, now: float, lateness: float) -> None:
         """One control step at monotonic time ``now``."""
@@ -508,7 +368,7 @@ class RobotRuntime:
         self._n = max(0, math.ceil((now - t0 - self._offset) / period))
         self._end = None if duration is None else t0 + duration
         self._deadline = t0 + self._offset + self._n * period
-        self._cpu_left = DRAIN_SHARE * period / self.clock.speedup
+        self.receiver.new_period()
         return self._deadline
 
     @property
@@ -522,11 +382,7 @@ class RobotRuntime:
         period late skips the missed deadlines (each counted as an overrun) instead of
         bursting through them."""
         period, deadline = self.period, self._deadline
-        # the read before the tick: everything (but at most FINAL_SHARE of a period) when
-        # one read per period suffices; under a flood the reads between ticks did the work,
-        # so only a glance (CHECK_EVERY frames) and the tick is on time
-        final = FINAL_SHARE * period if self._gap >= period else 0.0
-        self._drain(max(self.clock.monotonic(), deadline) + final, final / self.clock.speedup)
+        self.receiver.before_tick(deadline)
         now = self.clock.monotonic()
         lateness = now - deadline
         if lateness > period:
@@ -537,7 +393,7 @@ class RobotRuntime:
             lateness -= missed * period
         self.tick(now, lateness)
         self._n += 1
-        self._cpu_left = DRAIN_SHARE * period / self.clock.speedup
+        self.receiver.new_period()
         if self._end is not None and deadline + period > self._end + 1e-9:
             self._stop_reason = self._stop_reason or "duration reached"
             return None
