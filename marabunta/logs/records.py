@@ -1,4 +1,8 @@
-"""The hot records of a robot log, formatted compactly: ``tick``, ``rx`` and ``rxs``.
+"""Every record a robot log holds: ``header``, ``tick``, ``rx``/``rxs``, ``event``, ``footer``.
+
+The header, event and footer records are built here as dicts from the values the
+runtime hands over (docs/log-format.md names their fields); the hot records,
+``tick``, ``rx`` and ``rxs``, are formatted compactly as lines.
 
 Why: a robot writes a tick record ten times a second and, per received frame,
 an ``rx`` record; in format 1 these were ~95 % of a log.  Format 2 writes
@@ -18,8 +22,15 @@ value raises ``ValueError`` as ``json.dumps(allow_nan=False)`` would.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Protocol
+import os
+import platform
+import resource
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol
+
+from marabunta import __version__
+from marabunta.logs.jsonl import LOG_FORMAT
 
 
 class LineSink(Protocol):
@@ -30,6 +41,84 @@ def _finite(line: str) -> str:
     if "nan" in line or "inf" in line:  # no key of these records contains either
         raise ValueError(f"non-finite value in a log record: {line}")
     return line
+
+
+class RunClock(Protocol):
+    """The run's clock as the header records it (:class:`marabunta.runtime.clock.Clock`)."""
+
+    speedup: float
+    origin_wall: float
+
+    def monotonic(self) -> float: ...
+
+    def wall(self) -> float: ...
+
+
+def header_record(
+    run: Mapping[str, Any], clock: RunClock, extra: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The ``header`` record: the ``run``'s fields (run id, robot, config, network), the
+    clock's readings, the process's (version, host, pid, real clocks), then ``extra``."""
+    return {
+        "type": "header",
+        "format": LOG_FORMAT,
+        "run_id": run["run_id"],
+        "robot_id": run["robot_id"],
+        "role": run["role"],
+        "version": __version__,
+        **{k: v for k, v in run.items() if k not in ("run_id", "robot_id", "role")},
+        "t_mono": clock.monotonic(),
+        "t_wall": clock.wall(),
+        "speedup": clock.speedup,
+        "clock_origin_wall": clock.origin_wall,
+        "real_t_wall": time.time(),
+        "real_t_mono": time.monotonic(),
+        "host": platform.node(),
+        "pid": os.getpid(),
+        "python": platform.python_version(),
+        **extra,
+    }
+
+
+def event_record(name: str, t_mono: float, t_wall: float, fields: Mapping[str, Any]) -> dict:
+    """An ``event`` record (a neighbour joined or lost, the motors stopped, a clock warning)."""
+    return {
+        "type": "event",
+        "event": name,
+        # to the tick records' resolution (1 µs), so that times compare across them
+        "t_mono": round(t_mono, 6),
+        "t_wall": round(t_wall, 6),
+        **fields,
+    }
+
+
+def footer_record(
+    clock: RunClock,
+    counts: Mapping[str, Any],
+    process: Mapping[str, Any],
+    *,
+    vm_hwm_kb: int,
+    stats: Mapping[str, Mapping[str, Any]],
+) -> dict[str, Any]:
+    """The ``footer`` record: the run's ``counts`` (ticks, overruns, CPU s, lateness, stop
+    reason, in that order), the process's robots and CPU time, its peak memory
+    ``vm_hwm_kb`` (its own VmHWM) and the parts' ``stats``."""
+    cpu_s = counts["cpu_s"]
+    return {
+        "type": "footer",
+        "t_mono": clock.monotonic(),
+        "t_wall": clock.wall(),
+        "ticks": counts["ticks"],
+        "overruns": counts["overruns"],
+        "cpu_s": cpu_s,
+        # ru_maxrss includes the parent's peak (Linux keeps it across fork and exec)
+        "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+        "vm_hwm_kb": vm_hwm_kb,
+        "process": {"robots": 1, "cpu_s": cpu_s, **process},
+        "lateness_real_s": counts["lateness_real_s"],
+        "stop_reason": counts["stop_reason"],
+        **{name: dict(values) for name, values in stats.items()},
+    }
 
 
 def tick_line(
@@ -139,4 +228,12 @@ class RxLog:
             del self._acc[sender]
 
 
-__all__ = ["RxLog", "rx_line", "tick_line"]
+__all__ = [
+    "RunClock",
+    "RxLog",
+    "event_record",
+    "footer_record",
+    "header_record",
+    "rx_line",
+    "tick_line",
+]

@@ -22,8 +22,6 @@ import contextlib
 import logging
 import math
 import os
-import platform
-import resource
 import tempfile
 import time
 from collections import deque
@@ -34,7 +32,6 @@ from typing import Any
 
 import numpy as np
 
-from marabunta import __version__
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
 from marabunta.body import Body, get_body, open_body
 from marabunta.comms import keys, registry
@@ -56,9 +53,15 @@ from marabunta.errors import (
     RetryableError,
 )
 from marabunta.geometry import Pose
-from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter, wait_for_compression
+from marabunta.logs.jsonl import JsonlWriter, wait_for_compression
 from marabunta.logs.manifest import write_manifest
-from marabunta.logs.records import RxLog, tick_line
+from marabunta.logs.records import (
+    RxLog,
+    event_record,
+    footer_record,
+    header_record,
+    tick_line,
+)
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.receive import TARGET_FILL, Receiver
@@ -217,33 +220,21 @@ class RobotRuntime:
         return self._stop
 
     def _header(self) -> dict[str, Any]:
-        c = self.clock
+        cfg = self.cfg
         accepting = self.receiver.accept_ids
-        return {
-            "type": "header",
-            "format": LOG_FORMAT,
+        run = {
             "run_id": self.run_id,
-            "robot_id": self.cfg.robot.id,
-            "role": self.cfg.robot.role,
-            "version": __version__,
-            "config": self.cfg.to_dict(),
-            "config_file": self.cfg.source,
-            "neighbours": sorted(self.cfg.neighbours),
+            "robot_id": cfg.robot.id,
+            "role": cfg.robot.role,
+            "config": cfg.to_dict(),
+            "config_file": cfg.source,
+            "neighbours": sorted(cfg.neighbours),
             "rx_filter": "bus" if self.bus_filters else ("sender" if accepting else "none"),
-            "k": self.cfg.k_resolved,
-            "k_auto": self.cfg.k_auto,
+            "k": cfg.k_resolved,
+            "k_auto": cfg.k_auto,
             "period": self.period,
-            "t_mono": c.monotonic(),
-            "t_wall": c.wall(),
-            "speedup": c.speedup,
-            "clock_origin_wall": c.origin_wall,
-            "real_t_wall": time.time(),
-            "real_t_mono": time.monotonic(),
-            "host": platform.node(),
-            "pid": os.getpid(),
-            "python": platform.python_version(),
-            **self.header_extra,
         }
+        return header_record(run, self.clock, self.header_extra)
 
     def _accept(self, msg: StateMessage) -> None:
         """An accepted frame: into the neighbour table (if a neighbour) and the log."""
@@ -262,16 +253,7 @@ class RobotRuntime:
             )
 
     def _event(self, name: str, t_mono: float, **fields: Any) -> None:
-        self.writer.write(
-            {
-                "type": "event",
-                "event": name,
-                # to the tick records' resolution (1 µs), so that times compare across them
-                "t_mono": round(t_mono, 6),
-                "t_wall": round(self.clock.wall(), 6),
-                **fields,
-            }
-        )
+        self.writer.write(event_record(name, t_mono, self.clock.wall(), fields))
 
     def _on_report(self, event: str, fields: dict[str, Any]) -> None:
         """The decoder noticed something about a sender (a wrong clock, a duplicate id)."""
@@ -424,25 +406,22 @@ class RobotRuntime:
         s.kernel_drops = None if queue is None else queue.drops
         s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
         self.rxlog.flush()
+        counts = {
+            "ticks": s.ticks,
+            "overruns": s.overruns,
+            "cpu_s": s.cpu_s,
+            "lateness_real_s": s.lateness_stats(self.clock.speedup),
+            "stop_reason": s.stop_reason,
+        }
+        stats = {
+            "decoder": self.decoder.stats,
+            "rx": self.rx_stats,
+            "bus": self.bus.stats,
+            "body": self.body.stats,
+        }
+        hwm = self._process.get("vm_hwm_kb") or peak_rss_kb()
         self.writer.write(
-            {
-                "type": "footer",
-                "t_mono": self.clock.monotonic(),
-                "t_wall": self.clock.wall(),
-                "ticks": s.ticks,
-                "overruns": s.overruns,
-                "cpu_s": s.cpu_s,
-                # ru_maxrss includes the parent's peak (Linux keeps it across fork and exec)
-                "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-                "vm_hwm_kb": self._process.get("vm_hwm_kb") or peak_rss_kb(),
-                "process": {"robots": 1, "cpu_s": s.cpu_s, **self._process},
-                "lateness_real_s": s.lateness_stats(self.clock.speedup),
-                "stop_reason": s.stop_reason,
-                "decoder": dict(self.decoder.stats),
-                "rx": dict(self.rx_stats),
-                "bus": dict(self.bus.stats),
-                "body": dict(self.body.stats),
-            }
+            footer_record(self.clock, counts, self._process, vm_hwm_kb=hwm, stats=stats)
         )
         self.writer.close()
         if s.log_path is not None:
