@@ -112,8 +112,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from marabunta import config
     from marabunta.runtime.clock import Clock
     from marabunta.runtime.notify import Notifier
-    from marabunta.runtime.robot import open_runtime, preload_parts
     from marabunta.runtime.scheduler import settle_garbage
+    from marabunta.runtime.startup import open_runtime, preload_parts
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -250,7 +250,7 @@ def cmd_keygen(args: argparse.Namespace) -> int:
 
 def cmd_check(args: argparse.Namespace) -> int:
     from marabunta import config
-    from marabunta.runtime.robot import check_startup
+    from marabunta.runtime.startup import check_startup
 
     cfg = config.load(args.config)
     summary = {

@@ -18,12 +18,8 @@ flood-adaptive reads).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import os
-import tempfile
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,8 +29,7 @@ from typing import Any
 import numpy as np
 
 from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
-from marabunta.body import Body, get_body, open_body
-from marabunta.comms import keys, registry
+from marabunta.body import Body
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
     REASONS,
@@ -45,12 +40,9 @@ from marabunta.comms.codec import (
 from marabunta.comms.neighbours import NeighbourTable
 from marabunta.config import RobotConfig
 from marabunta.errors import (
-    BodyError,
-    CommsError,
     ConfigError,
     LogWriteError,
     MarabuntaError,
-    RetryableError,
 )
 from marabunta.geometry import Pose
 from marabunta.logs.jsonl import JsonlWriter, wait_for_compression
@@ -66,11 +58,10 @@ from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.receive import TARGET_FILL, Receiver
 from marabunta.runtime.scheduler import Scheduler, peak_rss_kb
-from marabunta.schema import join
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GOLDEN", "TARGET_FILL", "RobotRuntime", "RunSummary", "open_runtime"]
+__all__ = ["GOLDEN", "TARGET_FILL", "RobotRuntime", "RunSummary", "make_behaviour", "phase_offset"]
 
 LATENESS_WINDOW = 100_000  # ticks kept for the footer's lateness percentiles
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # phase spread of robots sharing a clock origin
@@ -95,10 +86,6 @@ def make_behaviour(cfg: RobotConfig) -> Behaviour:
             cfg.leader.frequency, math.radians(cfg.leader.initial_heading), cfg.control.cruise_speed
         )
     return HeadingConsensus(cfg.neighbours, cfg.control.cruise_speed)
-
-
-def default_run_id(clock: Clock) -> str:
-    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.wall()))
 
 
 @dataclass
@@ -437,129 +424,13 @@ class RobotRuntime:
             self.bus.close()
 
 
-def _startup_error(cfg: RobotConfig, section: str, err: MarabuntaError) -> MarabuntaError:
-    """A bus or body that failed to open, as the error the CLI reports: the file and key
-    named, exit 75 if a restart may fix it (:class:`RetryableError`), else exit 2."""
-    key = join(f"{section}.settings", getattr(err, "key", ""))
-    if isinstance(err, RetryableError):
-        return type(err)(f"{cfg.source}: {key}: {err}", key=key)
-    return ConfigError(cfg.source, key, str(err))
+_MOVED = ("check_startup", "open_parts", "open_runtime", "preload_parts", "probe_log_dir")
 
 
-def preload_parts(cfg: RobotConfig) -> None:
-    """Import now every module opening ``cfg``'s bus and body will import.
+def __getattr__(name: str) -> Any:
+    """The start-up functions' former home: they live in :mod:`marabunta.runtime.startup`."""
+    if name in _MOVED:
+        from marabunta.runtime import startup
 
-    A robot started by the mock swarm calls this before it prints ``ready``: the
-    launcher then sets the clock origin a short, fixed lead ahead, which only covers
-    opening the parts, not importing a library as big as filterpy's scipy.  The errors
-    are those :func:`open_parts` gives.
-    """
-    try:
-        registry.get_backend(cfg.comms.backend).preload(cfg.comms_options)
-    except (CommsError, RetryableError) as err:
-        raise _startup_error(cfg, "comms", err) from err
-    try:
-        get_body(cfg.body.backend).preload(cfg.body_options)
-    except (BodyError, RetryableError) as err:
-        raise _startup_error(cfg, "body", err) from err
-
-
-def open_parts(cfg: RobotConfig, clock: Clock) -> tuple[bytes, Bus, Body]:
-    """Open what a robot needs at start-up, in the order ``run`` does: key, bus, body.
-
-    ``run`` and ``check`` share this, so whatever ``run`` refuses here ``check`` refuses
-    with the same message and exit status.
-    """
-    key = cfg.load_key()
-    try:
-        bus = registry.open_bus(cfg.comms.backend, cfg.robot.id, cfg.comms_options)
-    except (CommsError, RetryableError) as err:
-        raise _startup_error(cfg, "comms", err) from err
-    try:
-        body = open_body(cfg.body.backend, cfg.robot.id, cfg.body_options, clock=clock.monotonic)
-    except (BodyError, RetryableError) as err:
-        bus.close()
-        raise _startup_error(cfg, "body", err) from err
-    except BaseException:
-        bus.close()
-        raise
-    return key, bus, body
-
-
-def probe_log_dir(cfg: RobotConfig) -> None:
-    """Check a run could write its log under ``log.dir``, then leave no trace.
-
-    Creates the missing folders of ``log.dir``, a run folder in it and a file in that
-    (what ``run`` creates), writes and syncs the file, then removes all it created.
-    """
-    target = cfg.log_dir
-    created: list[Path] = []
-    try:
-        missing = [target, *target.parents]
-        for folder in reversed(missing[: next(i for i, p in enumerate(missing) if p.exists())]):
-            folder.mkdir()
-            created.append(folder)
-        run_dir = Path(tempfile.mkdtemp(prefix=".marabunta-check-", dir=target))
-        created.append(run_dir)
-        probe = run_dir / f"robot-{cfg.robot.id}.jsonl"
-        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | os.O_CLOEXEC)
-        try:
-            os.write(fd, b"{}\n")
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-            probe.unlink()
-    except OSError as err:
-        raise ConfigError(
-            cfg.source, "log.dir", f"cannot write logs in {target}: {err.strerror or err}"
-        ) from err
-    finally:
-        for folder in reversed(created):
-            with contextlib.suppress(OSError):
-                folder.rmdir()
-
-
-def check_startup(cfg: RobotConfig) -> None:
-    """Everything ``run`` checks before its first tick, without running: open the key,
-    the bus and the body (then release them) and probe the log folder."""
-    clock = Clock()
-    _key, bus, body = open_parts(cfg, clock)
-    try:
-        probe_log_dir(cfg)
-    finally:
-        body.close()
-        bus.close()
-
-
-def open_runtime(
-    cfg: RobotConfig,
-    *,
-    clock: Clock,
-    run_id: str | None = None,
-    log_path: Path | None = None,
-    notifier: Notifier | None = None,
-) -> RobotRuntime:
-    """Open the key, the bus and the body a config names, and build the runtime.
-
-    With a ``run_id`` given (every robot of a mock swarm shares it), the frames are tagged
-    with that run's key (:func:`~marabunta.comms.keys.run_key`), as a service's runs are:
-    robots of another run are not neighbours.  Without, each robot names its run by its
-    own start time, so the swarm key itself tags the frames."""
-    key, bus, body = open_parts(cfg, clock)
-    frame_key = "swarm" if run_id is None else "run"
-    try:
-        return RobotRuntime(
-            cfg,
-            clock=clock,
-            bus=bus,
-            body=body,
-            key=key if run_id is None else keys.run_key(key, run_id),
-            run_id=run_id or default_run_id(clock),
-            log_path=log_path,
-            notifier=notifier,
-            header_extra={"frame_key": frame_key},
-        )
-    except BaseException:
-        body.close()
-        bus.close()
-        raise
+        return getattr(startup, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

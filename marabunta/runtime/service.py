@@ -57,7 +57,6 @@ from marabunta.comms.codec import (
     Decoder,
     is_command_frame,
 )
-from marabunta.comms.keys import run_key
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, MarabuntaError
 from marabunta.logs.manifest import log_files
@@ -67,8 +66,9 @@ from marabunta.runtime.ledger import STATE_FILE as LEDGER_FILE
 from marabunta.runtime.ledger import CommandLedger
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.rejoin import Rejoin, find_rejoin
-from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
+from marabunta.runtime.robot import RobotRuntime
 from marabunta.runtime.scheduler import settle_garbage
+from marabunta.runtime.startup import build_runtime, open_parts, probe_log_dir
 from marabunta.runtime.timesync import ClockState, ClockWatch, clock_state
 
 log = logging.getLogger(__name__)
@@ -299,13 +299,11 @@ class RobotService:
         t_at = cmd.t_at_ns * 1e-9
         start = self.clock.monotonic() + (t_at - self.clock.wall())
         try:
-            rt = RobotRuntime(
+            rt = build_runtime(
                 cfg,
+                (self.key, self.bus, self.body),
                 clock=self.clock,
-                bus=self.bus,
-                body=self.body,
-                key=run_key(self.key, cmd.run_id),  # this run's frames only (module docstring)
-                run_id=cmd.run_id,
+                run_id=cmd.run_id,  # this run's key: its frames only (module docstring)
                 notifier=self.notifier,
                 owns_devices=False,
                 header_extra=run_header(self, cmd, prepared_at, rejoin),
@@ -419,7 +417,6 @@ def run_header(
         "scheduled_at": svc._scheduled_at,
         "prepared_at": prepared_at,
         "t_at_ns": cmd.t_at_ns,
-        "frame_key": "run",
         "clock": svc.clock_watch.status(),
         **({} if rejoin is None else {"rejoin": rejoin.header()}),
     }

@@ -1,9 +1,10 @@
 """A mock-swarm worker: many robots in one OS process, on the robot runtime's own code.
 
 Each robot is exactly what ``marabunta run`` builds from its config
-(:func:`~marabunta.runtime.robot.open_runtime`: bus, body, codec, neighbour table,
-behaviour, log writer); one :class:`~marabunta.runtime.scheduler.Scheduler`, the
-loop ``marabunta run`` uses for its one robot, drives them all.  Only the number
+(:func:`~marabunta.runtime.startup.open_runtime`, the composition root: bus, body,
+codec, neighbour table, behaviour, log writer); one
+:class:`~marabunta.runtime.scheduler.Scheduler`, the loop ``marabunta run`` uses for
+its one robot, drives them all.  Only the number
 of robots per process differs, which is what removes the per-process wake-up
 cost that capped the mock swarm at about 100 robots.
 
@@ -32,8 +33,9 @@ from marabunta import config
 from marabunta.errors import MarabuntaError, UsageError, UserError
 from marabunta.logs.jsonl import wait_for_compression
 from marabunta.runtime.clock import Clock
-from marabunta.runtime.robot import RobotRuntime, open_runtime, preload_parts
+from marabunta.runtime.robot import RobotRuntime
 from marabunta.runtime.scheduler import Scheduler
+from marabunta.runtime.startup import open_runtime, preload_parts
 
 log = logging.getLogger(__name__)
 
