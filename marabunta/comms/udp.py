@@ -58,14 +58,17 @@ import ipaddress
 import logging
 import selectors
 import socket
-import struct
-import sys
 import threading
 import time
 from collections.abc import Collection
 from typing import Literal
 
+from marabunta.comms import udp_sockets
 from marabunta.comms.base import Bus, RxQueue, is_transient
+from marabunta.comms.udp_sockets import MEMINFO as _MEMINFO
+from marabunta.comms.udp_sockets import SIOCGSTAMPNS as _SIOCGSTAMPNS
+from marabunta.comms.udp_sockets import SO_MEMINFO as _SO_MEMINFO
+from marabunta.comms.udp_sockets import TIMESPEC as _TIMESPEC
 from marabunta.errors import CommsError, DeviceUnavailable
 from marabunta.schema import Invalid
 
@@ -77,10 +80,6 @@ DEFAULT_PORT = 47800
 MAX_DATAGRAM = 65535
 DEFAULT_RCVBUF = 4 << 20
 """Receive buffer asked for by default (bytes); Linux doubles it, capped by rmem_max."""
-_SIOCGSTAMPNS = 0x8907  # Linux SIOCGSTAMPNS_OLD: arrival time of the last datagram read
-_TIMESPEC = struct.Struct("@ll")  # the ioctl's struct timespec (time_t and long are native)
-_SO_MEMINFO = 55  # Linux <asm-generic/socket.h>; not exported by Python's socket module
-_MEMINFO = struct.Struct("9I")  # SK_MEMINFO_*: rmem_alloc, rcvbuf, ..., drops (index 8)
 
 Mode = Literal["multicast", "broadcast", "unicast"]
 _LAST_MULTICAST = int(ipaddress.IPv4Address("239.255.255.255"))
@@ -243,46 +242,16 @@ class UdpBus(Bus):
 
     def _setup(self, opts: UdpOptions) -> None:
         sock = self._sock
-        sock.setblocking(False)
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
-        if opts.rcvbuf:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, opts.rcvbuf)
-        if opts.mode == "unicast":
-            sock.bind((opts.interface, opts.port))
-        else:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if hasattr(socket, "SO_REUSEPORT"):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-        if opts.mode == "multicast":
-            iface = socket.inet_aton(opts.interface)
-            if opts.groups == "shared":
-                sock.bind((opts.group, opts.port))
-                mreq = struct.pack("4s4s", socket.inet_aton(opts.group), iface)
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
-            else:  # a send-only socket; receiving sockets come with subscribe()
-                sock.bind((opts.interface, 0))
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, opts.effective_ttl)
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-        elif opts.mode == "broadcast":
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-            sock.bind((opts.broadcast_address, opts.port))
+        udp_sockets.configure(sock, opts)
         self.rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self._fd = sock.fileno()  # the socket of the frame read last (for its stamp)
         self._timespec = bytearray(_TIMESPEC.size)
-        if sys.platform.startswith("linux"):
-            # kernel receive timestamps: exact arrival times even when the robot loop
-            # drains its socket only once per tick.  The first SIOCGSTAMPNS turns them
-            # on (and fails with ENOENT: nothing was received yet).
-            try:
-                fcntl.ioctl(sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
-            except OSError as err:
-                self._timestamps = err.errno == errno.ENOENT
-            with contextlib.suppress(OSError, struct.error):
-                _MEMINFO.unpack(sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size))
-                self._meminfo = True
-                self.stats["kernel_drops"] = 0
+        self._timestamps = udp_sockets.enable_timestamps(sock)
+        self._meminfo = udp_sockets.has_meminfo(sock)
+        if self._meminfo:
+            self.stats["kernel_drops"] = 0
         if opts.groups == "shared":
             self._rx.append(sock)
             self._selector.register(sock, selectors.EVENT_READ)
@@ -297,26 +266,7 @@ class UdpBus(Bus):
         return self._open_group_socket(self.options.sender_group(sender))
 
     def _open_group_socket(self, group: str) -> socket.socket:
-        """A socket bound to multicast ``group`` that receives only that group."""
-        opts = self.options
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-        try:
-            sock.setblocking(False)
-            if opts.rcvbuf:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, opts.rcvbuf)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if hasattr(socket, "SO_REUSEPORT"):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-            sock.bind((group, opts.port))
-            mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(opts.interface))
-            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
-            if self._timestamps:  # (the first SIOCGSTAMPNS turns them on)
-                with contextlib.suppress(OSError):
-                    fcntl.ioctl(sock.fileno(), _SIOCGSTAMPNS, bytes(_TIMESPEC.size))
-        except OSError:
-            sock.close()
-            raise
-        return sock
+        return udp_sockets.open_group_socket(self.options, group, timestamps=self._timestamps)
 
     def subscribe(self, senders: Collection[int]) -> bool:
         """Per-sender groups: receive exactly ``senders``' frames (True); shared: no-op (False)."""

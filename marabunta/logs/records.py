@@ -27,10 +27,12 @@ import platform
 import resource
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 from marabunta import __version__
-from marabunta.logs.jsonl import LOG_FORMAT
+from marabunta.logs.jsonl import LOG_FORMAT, JsonlWriter, wait_for_compression
+from marabunta.logs.manifest import write_manifest
 
 
 class LineSink(Protocol):
@@ -119,6 +121,19 @@ def footer_record(
         "stop_reason": counts["stop_reason"],
         **{name: dict(values) for name, values in stats.items()},
     }
+
+
+def close_log(
+    writer: JsonlWriter, footer: dict[str, Any], path: Path | None, *, run_id: str, robot_id: int
+) -> None:
+    """End a robot log: its ``footer`` written, the writer closed and, for a log file at
+    ``path``, its manifest (once compressed: it lists the segments as they will stay)."""
+    writer.write(footer)
+    writer.close()
+    if path is not None:
+        wait_for_compression()
+        extra = {"ticks": footer["ticks"], "stop_reason": footer["stop_reason"]}
+        write_manifest(path, run_id=run_id, robot_id=robot_id, extra=extra)
 
 
 def tick_line(
@@ -231,6 +246,7 @@ class RxLog:
 __all__ = [
     "RunClock",
     "RxLog",
+    "close_log",
     "event_record",
     "footer_record",
     "header_record",

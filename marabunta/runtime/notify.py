@@ -130,6 +130,15 @@ class Notifier:
         self._last_ping = now
         return self.send(WATCHDOG=1)
 
+    def loop_alive(self, ticks: int, describe: Callable[[float], str]) -> None:
+        """From a control loop itself (a hung loop stops both): the watchdog ping and, when
+        due, the status line ``describe(ticks per second)``."""
+        if not self.enabled:
+            return
+        self.watchdog()
+        if self.status_due():
+            self.status(describe(self.rate(ticks)))
+
     def rate(self, count: int) -> float:
         """Events per second (on :attr:`clock`) since the previous call, ``count`` cumulative."""
         now = self.clock()

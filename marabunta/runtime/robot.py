@@ -46,9 +46,9 @@ from marabunta.errors import (
 )
 from marabunta.geometry import Pose
 from marabunta.logs.jsonl import JsonlWriter, wait_for_compression
-from marabunta.logs.manifest import write_manifest
 from marabunta.logs.records import (
     RxLog,
+    close_log,
     event_record,
     footer_record,
     header_record,
@@ -102,6 +102,16 @@ class RunSummary:
     #: frames the decoder rejected, and the receive queue's drops (None: not known)
     rejected: int = 0
     kernel_drops: int | None = None
+
+    def counts(self, speedup: float) -> dict[str, Any]:
+        """What the footer reports of the run (:func:`~marabunta.logs.records.footer_record`)."""
+        return {
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "cpu_s": self.cpu_s,
+            "lateness_real_s": self.lateness_stats(speedup),
+            "stop_reason": self.stop_reason,
+        }
 
     def lateness_stats(self, speedup: float) -> dict[str, float]:
         """Tick lateness in *real* seconds over the last ticks kept: p50, p99, max."""
@@ -290,15 +300,14 @@ class RobotRuntime:
 
     def _heartbeat(self, fresh: int) -> None:
         """Watchdog ping and status line, from the loop itself (a hung loop stops both)."""
-        n = self.notifier
-        if n is None or not n.enabled:
-            return
-        n.watchdog()
-        if n.status_due():
-            rate = n.rate(self.summary.ticks)
-            n.status(
-                f"run {self.run_id}: {rate:.1f} ticks/s, {fresh}/{len(self.behaviour.neighbours)} "
-                f"neighbours fresh, tick {self.summary.ticks}"
+        if self.notifier is not None:
+            ticks, nbrs = self.summary.ticks, len(self.behaviour.neighbours)
+            self.notifier.loop_alive(
+                ticks,
+                lambda rate: (
+                    f"run {self.run_id}: {rate:.1f} ticks/s, {fresh}/{nbrs} "
+                    f"neighbours fresh, tick {ticks}"
+                ),
             )
 
     def run(
@@ -393,13 +402,6 @@ class RobotRuntime:
         s.kernel_drops = None if queue is None else queue.drops
         s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
         self.rxlog.flush()
-        counts = {
-            "ticks": s.ticks,
-            "overruns": s.overruns,
-            "cpu_s": s.cpu_s,
-            "lateness_real_s": s.lateness_stats(self.clock.speedup),
-            "stop_reason": s.stop_reason,
-        }
         stats = {
             "decoder": self.decoder.stats,
             "rx": self.rx_stats,
@@ -407,18 +409,10 @@ class RobotRuntime:
             "body": self.body.stats,
         }
         hwm = self._process.get("vm_hwm_kb") or peak_rss_kb()
-        self.writer.write(
-            footer_record(self.clock, counts, self._process, vm_hwm_kb=hwm, stats=stats)
+        footer = footer_record(
+            self.clock, s.counts(self.clock.speedup), self._process, vm_hwm_kb=hwm, stats=stats
         )
-        self.writer.close()
-        if s.log_path is not None:
-            wait_for_compression()  # the manifest lists the segments as they will stay
-            write_manifest(
-                s.log_path,
-                run_id=self.run_id,
-                robot_id=self.cfg.robot.id,
-                extra={"ticks": s.ticks, "stop_reason": s.stop_reason},
-            )
+        close_log(self.writer, footer, s.log_path, run_id=self.run_id, robot_id=self.cfg.robot.id)
         if self.owns_devices:
             self.body.close()
             self.bus.close()
