@@ -358,12 +358,12 @@ class UdpBus(Bus):
         ready = self._ready
         if not ready:
             for key, _events in self._selector.select(0):
-                sock = key.fileobj
-                if sock is self._wake_r:
+                one: socket.socket = key.fileobj  # type: ignore[assignment]  # sockets only
+                if one is self._wake_r:
                     continue
                 with contextlib.suppress(BlockingIOError, InterruptedError):
-                    n = sock.recv_into(self._buf)  # type: ignore[union-attr]
-                    ready.append((bytes(self._buf[:n]), sock.fileno()))  # type: ignore[union-attr]
+                    n = one.recv_into(self._buf)
+                    ready.append((bytes(self._buf[:n]), one.fileno()))
             if not ready:
                 raise BlockingIOError
         data, self._fd = ready.popleft()

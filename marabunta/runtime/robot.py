@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -185,8 +185,8 @@ class RobotRuntime:
                 path, fsync_interval=cfg.log.fsync_interval, segments=cfg.log.segment_policy(root)
             )
         except LogWriteError as err:
-            key = "log.dir" if log_path is None else ""
-            raise ConfigError(cfg.source, key, str(err)) from err
+            where = "log.dir" if log_path is None else ""
+            raise ConfigError(cfg.source, where, str(err)) from err
         self.summary = RunSummary(log_path=path)
         self._stop = False
         self._stop_reason = ""
@@ -402,7 +402,7 @@ class RobotRuntime:
         s.kernel_drops = None if queue is None else queue.drops
         s.rejected = sum(v for k, v in self.decoder.stats.items() if k in REASONS and k != "own")
         self.rxlog.flush()
-        stats = {
+        stats: dict[str, Mapping[str, Any]] = {
             "decoder": self.decoder.stats,
             "rx": self.rx_stats,
             "bus": self.bus.stats,

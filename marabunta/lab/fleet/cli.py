@@ -71,7 +71,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.set_defaults(handler=cmd_collect)
 
 
-def _load(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _load(args: argparse.Namespace):
     from marabunta.lab.fleet import inventory
     from marabunta.lab.fleet.runner import Progress
 
@@ -79,7 +79,7 @@ def _load(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return inv, inv.select(args.robots), Progress(quiet=args.quiet)
 
 
-def _finish(outcomes, extra=()) -> int:  # type: ignore[no-untyped-def]
+def _finish(outcomes, extra=()) -> int:
     from marabunta.lab.fleet.runner import table
 
     print(table(outcomes, extra))
@@ -115,7 +115,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     return _finish(outcomes)
 
 
-def _broadcast(inv, commands) -> None:  # type: ignore[no-untyped-def]
+def _broadcast(inv, commands) -> None:
     from marabunta.comms import keys, labkey
     from marabunta.errors import ConfigError, UserError
     from marabunta.lab.fleet.command import broadcast
@@ -164,7 +164,7 @@ def cmd_start(args: argparse.Namespace) -> int:
     targets = [r.id for r in robots]
     t_at = math.nan
 
-    def commands() -> list:  # type: ignore[type-arg]
+    def commands() -> list:
         # made once the bus is open: --in counts from when the frames go out
         nonlocal t_at
         t_at = args.at if args.at is not None else time.time() + args.lead
@@ -184,7 +184,7 @@ def cmd_start(args: argparse.Namespace) -> int:
     return code
 
 
-def _fields(cmd) -> dict:  # type: ignore[no-untyped-def]
+def _fields(cmd) -> dict:
     import dataclasses
 
     return {f.name: getattr(cmd, f.name) for f in dataclasses.fields(cmd)}

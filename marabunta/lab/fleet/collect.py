@@ -259,10 +259,10 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
         )
     lines.append("")
     if an.offsets is not None:
-        o = an.offsets
+        off = an.offsets
         lines += [
-            f"Clocks: reference robot {o.reference}; {o.pairs} robot pairs heard each other, "
-            f"{o.windows} pair-windows, rms residual {o.rms_residual * 1e3:.3f} ms.",
+            f"Clocks: reference robot {off.reference}; {off.pairs} robot pairs heard each other, "
+            f"{off.windows} pair-windows, rms residual {off.rms_residual * 1e3:.3f} ms.",
             "",
         ]
     if an.gaps:

@@ -222,10 +222,10 @@ def load(path: str | Path) -> Inventory:
             robots[raw_id] = Robot(raw_id, robot_entry, cfg_path)
         seen: dict[tuple[str, int, str | None], int] = {}
         for rid, r in robots.items():
-            where = (r.host, r.entry.port, r.entry.root)
-            if where in seen:
-                raise Invalid(f"robots.{rid}.host", f"is the same machine as robot {seen[where]}")
-            seen[where] = rid
+            machine = (r.host, r.entry.port, r.entry.root)
+            if machine in seen:
+                raise Invalid(f"robots.{rid}.host", f"is the same machine as robot {seen[machine]}")
+            seen[machine] = rid
     except Invalid as err:
         raise ConfigError(name, err.key, err.message) from None
     return Inventory(p, robots, swarm, lab)

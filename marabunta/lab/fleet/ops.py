@@ -70,7 +70,7 @@ def status_one(robot: Robot, say: Callable[[str], None]) -> Outcome:
 
 
 def confirm_run(
-    robot: Robot, say: Callable[[str], None], *, run_id: str, want: str, wait: float = 10.0
+    robot: Robot, say: Callable[[str], None], *, run_id: str | None, want: str, wait: float = 10.0
 ) -> Outcome:
     """Poll the robot's status until it shows ``want`` for ``run_id``: "started" (scheduled,
     running, or already done) or "stopped" (not running it)."""

@@ -118,8 +118,8 @@ def run(
             stdin=subprocess.DEVNULL,
             start_new_session=True,
         )
-    except OSError as err:
-        return Result(127, "", f"{argv[0]}: {err.strerror or err}", 0.0)
+    except OSError as exc:
+        return Result(127, "", f"{argv[0]}: {exc.strerror or exc}", 0.0)
     assert proc.stdout is not None and proc.stderr is not None
     out, err = bytearray(), bytearray()
     pending = b""
