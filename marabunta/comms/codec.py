@@ -186,25 +186,46 @@ def encode(msg: StateMessage, key: bytes) -> bytes:
     return body + mac.digest()
 
 
-def _parse(data: bytes, mac: Any) -> StateMessage:
-    """Checks shared by :func:`parse` and :class:`Decoder`; ``mac`` is a fresh keyed hash."""
+def _envelope(data: Any, size: int, mtype: MsgType) -> str | None:
+    """Why ``data`` is not a frame of ``size`` bytes and type ``mtype``, or None.
+
+    The first checks of every frame, STATE or COMMAND, in the documented order:
+    ``truncated``/``oversized``, ``version``, ``type``."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise TypeError(f"frame must be bytes, got {type(data).__name__}")
-    size = len(data)
-    if size < FRAME_SIZE:
-        raise DecodeError("truncated", f"frame of {size} bytes, need {FRAME_SIZE}")
-    if size > FRAME_SIZE:
-        raise DecodeError("oversized", f"frame of {size} bytes, expected {FRAME_SIZE}")
+    if len(data) != size:
+        return "truncated" if len(data) < size else "oversized"
     if data[0] != VERSION:
-        raise DecodeError("version", f"version {data[0]}, expected {VERSION}")
-    if data[1] != MsgType.STATE:
-        raise DecodeError("type", f"message type {data[1]} is unknown")
-    body = bytes(data[:BODY_SIZE])
-    mac.update(body)
-    if not hmac.compare_digest(mac.digest(), bytes(data[BODY_SIZE:])):
-        raise DecodeError("tag", "authentication tag mismatch")
-    _v, _t, sender, epoch, seq, t_wall_ns, heading, x, y = _BODY.unpack(body)
-    if not (
+        return "version"
+    if data[1] != mtype:
+        return "type"
+    return None
+
+
+def _open(data: Any, size: int, mtype: MsgType, tagged: int, mac: Any) -> bytes:
+    """Check the envelope and the swarm tag over ``data[:tagged]``; return those bytes.
+
+    Raises :class:`DecodeError` with the reason of :func:`_envelope` or ``tag``."""
+    reason = _envelope(data, size, mtype)
+    if reason is not None:
+        if reason == "version":
+            detail = f"version {data[0]}, expected {VERSION}"
+        elif reason == "type":
+            detail = f"message type {data[1]} is not {mtype.name}"
+        else:
+            need = "need" if reason == "truncated" else "expected"
+            detail = f"{mtype.name.lower()} of {len(data)} bytes, {need} {size}"
+        raise DecodeError(reason, detail)
+    signed = bytes(data[:tagged])
+    mac.update(signed)
+    if not hmac.compare_digest(mac.digest(), bytes(data[tagged:])):
+        raise DecodeError("tag", "authentication tag mismatch (not from this swarm)")
+    return signed
+
+
+def _state_values_ok(heading: float, x: float, y: float, t_wall_ns: int) -> bool:
+    """A STATE frame's values within what the wire format carries (finite, in range)."""
+    return (
         math.isfinite(heading)
         and abs(heading) <= HEADING_LIMIT
         and math.isfinite(x)
@@ -212,7 +233,14 @@ def _parse(data: bytes, mac: Any) -> StateMessage:
         and math.isfinite(y)
         and abs(y) <= POSITION_LIMIT
         and t_wall_ns >= 0
-    ):
+    )
+
+
+def _parse(data: bytes, mac: Any) -> StateMessage:
+    """Checks shared by :func:`parse` and :class:`Decoder`; ``mac`` is a fresh keyed hash."""
+    body = _open(data, FRAME_SIZE, MsgType.STATE, BODY_SIZE, mac)
+    _v, _t, sender, epoch, seq, t_wall_ns, heading, x, y = _BODY.unpack(body)
+    if not _state_values_ok(heading, x, y, t_wall_ns):
         raise DecodeError(
             "value", f"field out of range: heading={heading} x={x} y={y} t_wall_ns={t_wall_ns}"
         )
@@ -233,7 +261,6 @@ def parse(data: bytes, key: bytes) -> StateMessage:
 
 _HEAD = struct.Struct("<HIIq")  # sender, epoch, seq, t_wall_ns at offset 2
 _VALUES = struct.Struct("<fff")  # heading, x, y at offset 20
-_STATE = int(MsgType.STATE)
 
 PROBE_INTERVAL = 1.0
 """Seconds between tag checks of one sender's skewed frames (to report a wrong clock)."""
@@ -322,16 +349,11 @@ class Decoder:
 
     def _decode(self, data: bytes, now_ns: int | None) -> StateMessage | str:
         """The message, or the reason to reject it; the cheapest checks first."""
+        reason = _envelope(data, FRAME_SIZE, MsgType.STATE)
+        if reason is not None:
+            return reason
         if type(data) is not bytes:
-            if not isinstance(data, (bytearray, memoryview)):
-                raise TypeError(f"frame must be bytes, got {type(data).__name__}")
             data = bytes(data)
-        if len(data) != FRAME_SIZE:
-            return "truncated" if len(data) < FRAME_SIZE else "oversized"
-        if data[0] != VERSION:
-            return "version"
-        if data[1] != _STATE:
-            return "type"
         sender, epoch, seq, t_ns = _HEAD.unpack_from(data, 2)
         if sender not in self.known_ids:
             return "unknown_sender"
@@ -347,15 +369,7 @@ class Decoder:
         if not self._tag_ok(data):
             return "tag"
         heading, x, y = _VALUES.unpack_from(data, 20)
-        if not (
-            math.isfinite(heading)
-            and abs(heading) <= HEADING_LIMIT
-            and math.isfinite(x)
-            and abs(x) <= POSITION_LIMIT
-            and math.isfinite(y)
-            and abs(y) <= POSITION_LIMIT
-            and t_ns >= 0
-        ):
+        if not _state_values_ok(heading, x, y, t_ns):
             return "value"
         if own:  # a key holder sends with our id, and it is not us
             self._clash(sender, f"another robot is sending frames with our id {sender}")
@@ -780,21 +794,8 @@ def _signed(data: bytes, verifier: Verifier) -> bool:
 
 def _check_command(data: bytes, mac: Any) -> Command:
     """Everything but freshness and the signature (cheap checks; a bad frame costs a MAC)."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise TypeError(f"frame must be bytes, got {type(data).__name__}")
-    size = len(data)
-    if size < CMD_FRAME_SIZE:
-        raise DecodeError("truncated", f"command of {size} bytes, need {CMD_FRAME_SIZE}")
-    if size > CMD_FRAME_SIZE:
-        raise DecodeError("oversized", f"command of {size} bytes, expected {CMD_FRAME_SIZE}")
-    if data[0] != VERSION:
-        raise DecodeError("version", f"version {data[0]}, expected {VERSION}")
-    if data[1] != MsgType.COMMAND:
-        raise DecodeError("type", f"message type {data[1]} is not COMMAND")
-    mac.update(bytes(data[:CMD_SIGNED_SIZE]))
-    if not hmac.compare_digest(mac.digest(), bytes(data[CMD_SIGNED_SIZE:])):
-        raise DecodeError("tag", "authentication tag mismatch (not from this swarm)")
-    fields = _CMD.unpack(bytes(data[:CMD_BODY_SIZE]))
+    signed = _open(data, CMD_FRAME_SIZE, MsgType.COMMAND, CMD_SIGNED_SIZE, mac)
+    fields = _CMD.unpack(signed[:CMD_BODY_SIZE])
     sender, seq, t_wall_ns, op, k, target, t_at_ns, duration, freq, raw_id = fields[2:]
     run_id_bytes = raw_id.rstrip(b"\0")
     try:
