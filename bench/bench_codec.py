@@ -22,17 +22,20 @@ def main() -> None:
     parser.add_argument("-n", type=int, default=20000, help="frames per timed run")
     n = parser.parse_args().n
 
-    msg = StateMessage(3, 1_700_000_000, 1, 1_700_000_000_000_000_000, 1.0, 2.5, -4.0)
+    # frames stamped 1 µs apart from one instant, and every decoder's wall clock held
+    # there, so the freshness checks pass them and each case times the path it names
+    now = 1_700_000_000_000_000_000
+    msg = StateMessage(3, 1_700_000_000, 1, now, 1.0, 2.5, -4.0)
     sender = StateSender(KEY, 3, epoch=1_700_000_000)
     frame = encode(msg, KEY)
     seq_sender = StateSender(KEY, 3, epoch=1)
-    fresh = [seq_sender.next(0.1, 1.0, 2.0, 5) for _ in range(n)]
+    fresh = [seq_sender.next(0.1, 1.0, 2.0, now + i * 1000) for i in range(n)]
 
     def timed_decode() -> float:
         """Accepted path: each run gets a new decoder and frames with rising seq."""
         best = float("inf")
         for _ in range(5):
-            decoder = Decoder(KEY, known_ids=range(11), own_id=0)
+            decoder = Decoder(KEY, known_ids=range(11), own_id=0, wall_ns=lambda: now)
             start = time.perf_counter_ns()
             for data in fresh:
                 decoder.decode(data)
@@ -40,7 +43,7 @@ def main() -> None:
             assert decoder.stats["accepted"] == n
         return best
 
-    replay = Decoder(KEY, known_ids=range(11), own_id=0)
+    replay = Decoder(KEY, known_ids=range(11), own_id=0, wall_ns=lambda: now)
     replay.decode(frame)
     forged = frame[:-1] + bytes([frame[-1] ^ 1])
     rows = [

@@ -261,6 +261,7 @@ def parse(data: bytes, key: bytes) -> StateMessage:
 
 _HEAD = struct.Struct("<HIIq")  # sender, epoch, seq, t_wall_ns at offset 2
 _VALUES = struct.Struct("<fff")  # heading, x, y at offset 20
+_STATE = int(MsgType.STATE)
 
 PROBE_INTERVAL = 1.0
 """Seconds between tag checks of one sender's skewed frames (to report a wrong clock)."""
@@ -349,10 +350,16 @@ class Decoder:
 
     def _decode(self, data: bytes, now_ns: int | None) -> StateMessage | str:
         """The message, or the reason to reject it; the cheapest checks first."""
-        reason = _envelope(data, FRAME_SIZE, MsgType.STATE)
-        if reason is not None:
-            return reason
-        if type(data) is not bytes:
+        # the common case in one line; anything else gets its reason from _envelope
+        if (
+            type(data) is not bytes
+            or len(data) != FRAME_SIZE
+            or data[1] != _STATE
+            or data[0] != VERSION
+        ):
+            reason = _envelope(data, FRAME_SIZE, MsgType.STATE)
+            if reason is not None:
+                return reason
             data = bytes(data)
         sender, epoch, seq, t_ns = _HEAD.unpack_from(data, 2)
         if sender not in self.known_ids:
