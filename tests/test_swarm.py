@@ -30,14 +30,15 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def slow_all_to_all(tmp_path_factory):
     out = tmp_path_factory.mktemp("slow")
-    # x10, as the main job: at x20 a worker starved for 75 ms (two CPU hogs on a slow
-    # host) outlived the TTL in robot time, and its five robots lost their neighbours.
+    # x5, as the main job: at x10 beside two CPU hogs and a busy second worker one robot
+    # skipped 3 % of its deadlines (a run that is not valid), and at x20 a worker starved
+    # for 75 ms outlived the TTL in robot time, and its five robots lost their neighbours.
     # settle 30 s: the followers agree within 2 s on the circular mean of the random start
     # headings, which can lie almost opposite the leader; escaping that antipodal state
     # took 18 s in one run on a busy machine (lag 174° at 2 s, 15° at 16 s, the steady
     # 9° from 24 s on), and a 10 s settle measured that transient as H²/N 0.89.
     spec = SwarmSpec(
-        out=out, robots=11, k=10, frequency=0.01, periods=1, settle=30, speedup=10, workers=2
+        out=out, robots=11, k=10, frequency=0.01, periods=1, settle=30, speedup=5, workers=2
     )
     return run_swarm(spec)
 

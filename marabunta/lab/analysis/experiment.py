@@ -165,17 +165,21 @@ def load_track(path: str | Path) -> RobotTrack:
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
             rx_n.setdefault(int(rec["from"]), []).append(1)
-            seq = int(rec.get("seq", 0))
-            rx_seq.setdefault(int(rec["from"]), []).append((int(rec.get("epoch", 0)), seq, seq, 1))
+            if "seq" in rec:  # loss is counted only over frames that say their number
+                seq = int(rec["seq"])
+                rx_seq.setdefault(int(rec["from"]), []).append(
+                    (int(rec.get("epoch", 0)), seq, seq, 1)
+                )
         elif kind == "rxs":  # a summary: its frame of least delay is all the clocks need
             rx += int(rec["n"])
             sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
             sent.append(rec["t_sent"])
             arrived.append(rec["t_wall"])
             rx_n.setdefault(int(rec["from"]), []).append(int(rec["n"]))
-            rx_seq.setdefault(int(rec["from"]), []).append(
-                (int(rec.get("epoch", 0)), int(rec["seq0"]), int(rec["seq1"]), int(rec["n"]))
-            )
+            if "seq0" in rec and "seq1" in rec:
+                rx_seq.setdefault(int(rec["from"]), []).append(
+                    (int(rec.get("epoch", 0)), int(rec["seq0"]), int(rec["seq1"]), int(rec["n"]))
+                )
         elif kind == "event":
             who = rec.get("robot")
             who = who if isinstance(who, int) else None
