@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import shutil
 import subprocess
 import sys
@@ -51,3 +52,44 @@ def test_mypy() -> None:
     assert proc.returncode in (0, 1) and (errors or proc.returncode == 0), (
         proc.stdout[-2000:] + proc.stderr[-2000:]
     )
+
+
+# No robot-side class over MAX_CLASS_LINES lines (docs: the robot side is kept in rooms of
+# its own size).  The robot side is every package under marabunta/ but the lab and the
+# emulators, and the top-level modules.  The classes below are over the limit in files
+# other branches are rewriting; empty this tuple once they are split.
+MAX_CLASS_LINES = 300
+NOT_ROBOT_SIDE = ("lab", "emulators")
+CLASS_LINES_PENDING = (
+    ("marabunta/runtime/robot.py", "RobotRuntime"),
+    ("marabunta/runtime/service.py", "RobotService"),
+    ("marabunta/comms/udp.py", "UdpBus"),
+)
+
+
+def class_lines(root: Path) -> list[tuple[str, str, int]]:
+    """(file, class, lines from ``class`` to its last line) of every robot-side class."""
+    found = []
+    for path in sorted((root / "marabunta").rglob("*.py")):
+        rel = path.relative_to(root)
+        if rel.parts[1] in NOT_ROBOT_SIDE:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(rel))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                assert node.end_lineno is not None
+                found.append((rel.as_posix(), node.name, node.end_lineno - node.lineno + 1))
+    return found
+
+
+def test_no_robot_side_class_is_over_300_lines() -> None:
+    found = class_lines(REPO)
+    assert len(found) > 50  # the walk saw the robot side
+    over = [
+        f"{file}: class {name} is {n} lines (at most {MAX_CLASS_LINES})"
+        for file, name, n in found
+        if n > MAX_CLASS_LINES and (file, name) not in CLASS_LINES_PENDING
+    ]
+    assert not over, "\n".join(over)
+    names = {(file, name) for file, name, _ in found}
+    assert set(CLASS_LINES_PENDING) <= names, "a pending class was renamed or moved"

@@ -12,7 +12,8 @@ Start-up opens the module (``DigiMeshDevice`` or ``Raw802Device``), reads its
 64-bit address, node id (``NI``), maximum payload (``NP``) and, on DigiMesh,
 broadcast repeats (``MT``).  It refuses a module whose payload cannot hold a
 state frame, or whose API mode differs from ``api_mode``.  A failed start-up
-closes the device, so the port is never left locked.
+closes the device, so the port is never left locked.  (``xbee_device``: the same
+opening runs again each time a lost port is reopened.)
 
 Threads, so that a slow radio never stalls the control loop:
 
@@ -62,10 +63,10 @@ import time
 from collections.abc import Callable
 from typing import Any, Literal
 
-from marabunta import files
 from marabunta.comms import fragment
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import FRAME_SIZE
+from marabunta.comms.xbee_device import DeviceOpener, RadioInfo, close_quietly
 from marabunta.comms.xbee_rx import ReceiveQueue
 from marabunta.errors import (
     CommsError,
@@ -270,20 +271,6 @@ class XBeeOptions:
             raise Invalid("send_rate", f"must be a positive rate in Hz, got {self.send_rate!r}")
         check_seconds("timeout", self.timeout, 60.0)
         check_seconds("reopen_interval", self.reopen_interval, 600.0)
-
-
-@dataclasses.dataclass(frozen=True)
-class RadioInfo:
-    """What the module said about itself at start-up."""
-
-    address: str
-    """64-bit address, 16 hex digits."""
-    node_id: str
-    max_payload: int
-    """NP, bytes."""
-    multi_transmit: int
-    """MT: extra transmissions of each broadcast (0 on 802.15.4)."""
-    api_mode: int
 
 
 # -- serial framing ---------------------------------------------------------------------------
@@ -531,7 +518,16 @@ class XBeeBus(Bus):
         self._lost: BaseException | None = None
         self._device: Any = None
         self._port: Any = None
-        self._device, self._port, self.info = self._open_device()
+        self._opener = DeviceOpener(
+            self._lib,
+            self.options,
+            robot_id,
+            self.stats,
+            on_lost=self._mark_lost,
+            on_serial_data=self._on_serial_data,
+            on_data=self._on_data,
+        )
+        self._device, self._port, self.info = self._opener.open()
         self.load = self._check_load()
         self._sender = threading.Thread(
             target=self._run_sender, name=f"xbee-tx-{robot_id}", daemon=True
@@ -539,113 +535,6 @@ class XBeeBus(Bus):
         self._sender.start()
 
     # -- start-up -------------------------------------------------------------------------
-
-    def _open_device(self) -> tuple[Any, Any, RadioInfo]:
-        """Open the module and read what it is; close it again on any failure.
-
-        A port path that names no serial device (a directory, a regular file, /dev/null)
-        is CommsError (exit 2: no restart fixes it); a missing or busy one is
-        DeviceUnavailable (exit 75: the radio may be plugged in later)."""
-        lib, opts = self._lib, self.options
-        if "://" not in opts.port:  # a device path, not a pyserial URL
-            try:
-                files.check_serial_device(opts.port)
-            except files.FileProblem as err:
-                raise CommsError(f"radio port {opts.port} {err}", key="port") from None
-        flow = {
-            "none": lib.FlowControl.NONE,
-            "hardware": lib.FlowControl.HARDWARE_RTS_CTS,
-            "software": lib.FlowControl.SOFTWARE,
-        }[opts.flow_control]
-        port = lib.RadioPort(
-            opts.baud,
-            opts.port,
-            flow_control=flow,
-            timeout=0.2,
-            stats=self.stats,
-            on_lost=self._mark_lost,
-            on_data=self._on_serial_data,
-        )
-        devices = lib.devices
-        kind = devices.DigiMeshDevice if opts.protocol == "digimesh" else devices.Raw802Device
-        device = kind(comm_iface=port, _sync_ops_timeout=opts.timeout)
-        where = f"radio on {opts.port}"
-        exc = lib.exception
-        try:
-            try:
-                device.open()
-            except exc.InvalidOperatingModeException as err:
-                if device.operating_mode == lib.OperatingMode.UNKNOWN:  # silent in every mode
-                    raise DeviceUnavailable(
-                        f"{where}: no answer at {opts.baud} baud; check power, BD and AP ({err})"
-                    ) from err
-                raise DeviceMismatch(
-                    f"{where} is not in API mode ({err}); set AP={opts.api_mode}"
-                ) from err
-            except exc.TimeoutException as err:
-                raise DeviceUnavailable(
-                    f"{where}: no answer at {opts.baud} baud; check power, BD and AP ({err})"
-                ) from err
-            except exc.XBeeException as err:
-                if "protocol" in str(err).lower():
-                    raise DeviceMismatch(
-                        f"{where} does not run {opts.protocol} firmware ({err})"
-                    ) from err
-                raise DeviceUnavailable(f"{where}: {err}") from err
-            except OSError as err:  # serial.SerialException: no such port, or locked
-                if files.not_a_terminal(err):
-                    raise CommsError(
-                        f"radio port {opts.port} is not a serial device (not a terminal)",
-                        key="port",
-                    ) from err
-                raise DeviceUnavailable(f"cannot open {where}: {err}", key="port") from err
-            info = self._read_info(device, where)
-        except BaseException:
-            _close_quietly(device)
-            raise
-        device.add_data_received_callback(self._on_data)
-        log.info(
-            "robot %d: %s: %s NI %r, NP %d, API mode %d",
-            self.robot_id,
-            where,
-            info.address,
-            info.node_id,
-            info.max_payload,
-            info.api_mode,
-        )
-        return device, port, info
-
-    def _read_info(self, device: Any, where: str) -> RadioInfo:
-        lib, opts = self._lib, self.options
-        exc = lib.exception
-        mode = device.operating_mode
-        api = {lib.OperatingMode.API_MODE: 1, lib.OperatingMode.ESCAPED_API_MODE: 2}.get(mode)
-        if api != opts.api_mode:
-            raise DeviceMismatch(
-                f"{where} is in API mode {api if api else mode}, comms.settings.api_mode is "
-                f"{opts.api_mode}; set AP={opts.api_mode} on the module or change api_mode"
-            )
-        address = str(device.get_64bit_addr())
-        node_id = device.get_node_id() or ""
-        try:
-            np_ = int.from_bytes(device.get_parameter("NP", apply=False), "big")
-            mt = 0
-            if opts.protocol == "digimesh":
-                try:
-                    mt = int.from_bytes(device.get_parameter("MT", apply=False), "big")
-                except exc.ATCommandException:
-                    mt = 0
-        except exc.TimeoutException as err:
-            raise DeviceUnavailable(f"{where}: no answer to NP/MT ({err})") from err
-        except exc.XBeeException as err:
-            raise DeviceMismatch(f"{where}: cannot read its maximum payload NP ({err})") from err
-        if np_ < FRAME_SIZE:
-            raise DeviceMismatch(
-                f"{where} ({address}, NI {node_id!r}) carries at most {np_} bytes per frame "
-                f"(NP), a state frame needs {FRAME_SIZE}; turn encryption off (EE=0) or use "
-                f"another firmware"
-            )
-        return RadioInfo(address, node_id, np_, mt, api)
 
     def _check_load(self) -> LinkLoad | None:
         opts, info = self.options, self.info
@@ -780,16 +669,16 @@ class XBeeBus(Bus):
             err,
             opts.reopen_interval,
         )
-        _close_quietly(self._device)
+        close_quietly(self._device)
         while not self._stop.wait(opts.reopen_interval):
             try:
-                device, port, info = self._open_device()
+                device, port, info = self._opener.open()
             except (DeviceUnavailable, DeviceMismatch, CommsError) as retry:
                 log.debug("robot %d: radio still away: %s", self.robot_id, retry)
                 continue
             with self._tx_cond:
                 if self._stop.is_set():
-                    _close_quietly(device)
+                    close_quietly(device)
                     return
                 self._device, self._port, self.info = device, port, info
                 self._lost = None
@@ -841,7 +730,7 @@ class XBeeBus(Bus):
         self._sender.join(timeout=self.options.timeout + 5.0)
         with self._tx_cond:
             device = self._device
-        _close_quietly(device)
+        close_quietly(device)
         self._rx.clear()
 
 
@@ -851,16 +740,6 @@ def _message_source(message: Any) -> bytes:
         return bytes(message.remote_device.get_64bit_addr().address)
     except Exception:  # no remote device, or an address the library could not make
         return b""
-
-
-def _close_quietly(device: Any) -> None:
-    """Close a digi-xbee device (stops its reader thread, releases the port), whatever state."""
-    if device is None:
-        return
-    try:
-        device.close()
-    except Exception as err:  # the library raises anything from a half-dead port
-        log.debug("closing the radio: %s", err)
 
 
 __all__ = [

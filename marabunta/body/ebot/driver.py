@@ -9,6 +9,8 @@ the stream goes silent for ``stale_timeout``) it commands the motors to stop, cl
 port and reconnects with exponential backoff, re-sending the last wheel command and LED
 state once the handshake is done again.  Everything else (samples, stats, the caller's
 state) survives a drop.
+Opening the port and the handshake (both at :meth:`EbotDriver.connect` and on every
+reconnection) are in ``link``.
 
 Timing is on the injected clock (the mock swarm's accelerated one), with real-time
 waits of at most ``poll`` seconds, so the driver keeps step with an accelerated firmware.
@@ -24,10 +26,7 @@ pyserial's read and write.
 from __future__ import annotations
 
 import contextlib
-import errno
 import logging
-import os
-import select
 import threading
 import time
 from collections import deque
@@ -36,8 +35,8 @@ from dataclasses import dataclass
 
 import serial
 
-from marabunta import files
 from marabunta.body.ebot import protocol
+from marabunta.body.ebot.link import HandshakeError, Link, LinkOpener
 from marabunta.body.ebot.protocol import LineSplitter, Rejected, Sample, StreamFormat
 from marabunta.errors import BodyError, DeviceUnavailable
 
@@ -72,51 +71,6 @@ class DriverConfig:
         return self.handshake_interval * self.handshake_attempts
 
 
-class HandshakeError(DeviceUnavailable):
-    """The device did not answer the eBot handshake."""
-
-
-class _Link:
-    """An open port's bytes: its file descriptor if it has one, else pyserial's calls."""
-
-    def __init__(self, ser: serial.Serial) -> None:
-        self.ser = ser
-        try:
-            self.fd: int | None = ser.fileno()
-        except (AttributeError, NotImplementedError, serial.SerialException, OSError):
-            self.fd = None
-        if self.fd is not None:
-            self._poll = select.poll()  # registered once: cheaper per read than select()
-            self._poll.register(self.fd, select.POLLIN)
-
-    def read(self, timeout: float) -> bytes:
-        """What arrives within ``timeout`` real seconds (b"" if nothing); OSError when the
-        device is gone."""
-        fd = self.fd
-        if fd is None:
-            data = self.ser.read(1)
-            waiting = self.ser.in_waiting if data else 0
-            return data + self.ser.read(waiting) if waiting else data
-        if not self._poll.poll(timeout * 1e3):  # ms; POLLHUP/POLLERR wake it too
-            return b""
-        try:
-            data = os.read(fd, 4096)
-        except BlockingIOError:
-            return b""
-        if not data:  # readable but empty: the other end is gone
-            raise OSError(errno.EIO, "device disconnected")
-        return data
-
-    def write(self, data: bytes) -> None:
-        if self.fd is None:
-            self.ser.write(data)
-        elif os.write(self.fd, data) != len(data):
-            raise OSError(errno.EAGAIN, "short write: the device is not reading")
-
-    def close(self) -> None:
-        self.ser.close()
-
-
 class EbotDriver:
     """An eBot over a serial link.  :meth:`connect` first, then :meth:`start` the reader."""
 
@@ -145,7 +99,7 @@ class EbotDriver:
             "reconnects": 0,
             "handshakes": 0,
         }
-        self._link: _Link | None = None
+        self._link: Link | None = None
         self._write_lock = threading.Lock()
         self._splitter = LineSplitter(config.max_line)
         self._wheels = protocol.STOP
@@ -154,6 +108,7 @@ class EbotDriver:
         self._last_valid = -float("inf")
         self._broken = ""
         self._closing = threading.Event()
+        self._opener = LinkOpener(config, clock, self._closing)
         self._thread: threading.Thread | None = None
         self.connected = threading.Event()
         #: called in the reader thread with every valid sample, its clock time and whether
@@ -163,85 +118,15 @@ class EbotDriver:
         self.on_sample: Callable[[Sample, float, bool], None] | None = None
 
     # -- link --------------------------------------------------------------------
-    def _sleep(self, seconds: float) -> None:
-        """Wait ``seconds`` of clock time (in real slices of at most 5 ms: the clock may be
-        accelerated)."""
-        end = self.clock() + seconds
-        while not self._closing.is_set() and (left := end - self.clock()) > 0:
-            time.sleep(min(0.005, left))
-
     def _open(self) -> serial.Serial:
-        """Open the port: DeviceUnavailable (exit 75) if it is missing or busy, BodyError
-        (exit 2) if what the path names is no serial device, which no retry can fix."""
-        c = self.config
-        if "://" not in c.port:  # a device path, not a pyserial URL
-            try:
-                files.check_serial_device(c.port)
-            except files.FileProblem as err:
-                raise BodyError(f"eBot port {c.port} {err}", key="port") from None
-        try:
-            ser = serial.serial_for_url(
-                c.port, baudrate=c.baudrate, timeout=c.poll, write_timeout=c.write_timeout
-            )
-        except (serial.SerialException, OSError, ValueError) as err:
-            if files.not_a_terminal(err):
-                raise BodyError(
-                    f"eBot port {c.port} is not a serial device (not a terminal)", key="port"
-                ) from err
-            inner = err.__context__ if isinstance(err.__context__, OSError) else err
-            why = getattr(inner, "strerror", None) or (str(inner).splitlines() or ["?"])[0]
-            raise DeviceUnavailable(
-                f"eBot port {c.port} cannot be opened: {why}", key="port"
-            ) from err
-        return ser
-
-    def _read_until(
-        self, link: _Link, deadline: float, want: Callable[[bytes], bool]
-    ) -> bytes | None:
-        """Read lines until one satisfies ``want`` or the clock passes ``deadline``."""
-        splitter = LineSplitter(self.config.max_line)
-        while self.clock() < deadline and not self._closing.is_set():
-            data = link.read(self.config.poll)
-            for line in splitter.feed(data):
-                if isinstance(line, bytes) and want(line):
-                    return line
-        return None
-
-    def _handshake(self, link: _Link) -> str:
-        """The eBot API's handshake; returns the robot's identity line."""
-        c = self.config
-        ident = None
-        for _ in range(c.handshake_attempts):
-            link.write(protocol.QUERY)
-            deadline = self.clock() + c.handshake_interval
-            ident = self._read_until(link, deadline, protocol.is_identity)
-            if ident is not None or self._closing.is_set():
-                break
-        if ident is None:
-            raise HandshakeError(
-                f"eBot on {c.port} did not answer the handshake within "
-                f"{c.handshake_limit:g} s ({c.handshake_attempts} queries)",
-                key="port",
-            )
-        link.write(protocol.ENABLE)
-        if self._read_until(link, self.clock() + c.enable_wait, protocol.is_enable_reply) is None:
-            raise HandshakeError(
-                f"eBot on {c.port} did not confirm <<1E within {c.enable_wait} s", key="port"
-            )
-        link.write(protocol.OPEN)
-        self._sleep(c.open_wait)
-        link.write(protocol.FLUSH)
-        self._sleep(c.flush_wait)
-        link.ser.reset_input_buffer()
-        link.ser.reset_output_buffer()
-        self.stats["handshakes"] += 1
-        return ident.decode("ascii", "replace").strip()
+        """Open the port (see :meth:`LinkOpener.open`)."""
+        return self._opener.open()
 
     def connect(self) -> str:
         """Open the port and do the handshake; raise DeviceUnavailable (one line) if not."""
-        link = _Link(self._open())
+        link = Link(self._open())
         try:
-            ident = self._handshake(link)
+            ident = self._opener.handshake(link)
         except DeviceUnavailable:
             link.close()
             raise
@@ -254,7 +139,9 @@ class EbotDriver:
         log.info("eBot on %s: %s", self.config.port, ident)
         return ident
 
-    def _attach(self, link: _Link) -> None:
+    def _attach(self, link: Link) -> None:
+        """Take over a link whose handshake just succeeded."""
+        self.stats["handshakes"] += 1
         self._splitter.reset()
         self._broken = ""
         self._last_valid = self.clock()
@@ -285,12 +172,12 @@ class EbotDriver:
         delay = self.config.reconnect_min
         while not self._closing.is_set():
             try:
-                link = _Link(self._open())
+                link = Link(self._open())
             except (DeviceUnavailable, BodyError) as err:  # mid-run: keep trying, motors stopped
                 log.debug("%s", err)
             else:
                 try:
-                    self._handshake(link)
+                    self._opener.handshake(link)
                 except (DeviceUnavailable, serial.SerialException, OSError) as err:
                     log.debug("eBot on %s: %s", self.config.port, err)
                     link.close()
@@ -299,7 +186,7 @@ class EbotDriver:
                     self.stats["reconnects"] += 1
                     log.warning("eBot on %s: reconnected", self.config.port)
                     return
-            self._sleep(delay)
+            self._opener.sleep(delay)
             delay = min(self.config.reconnect_max, 2.0 * delay)
 
     # -- reader ------------------------------------------------------------------
@@ -437,3 +324,6 @@ class EbotDriver:
                 link.ser.flush()
                 link.close()
         self.connected.clear()
+
+
+__all__ = ["DriverConfig", "EbotDriver", "HandshakeError"]
