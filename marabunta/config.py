@@ -32,18 +32,21 @@ groups of every robot id) are checked here, so ``check`` refuses what ``run`` wo
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import errno
+import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import yaml
 
 from marabunta import defaults, files, schema, yamlsafe
 from marabunta.comms.freshness import DEFAULT_WINDOW
 from marabunta.errors import ConfigError, UserError
+from marabunta.plugins import BackendOptions
 from marabunta.schema import Invalid
 
 if TYPE_CHECKING:
@@ -227,8 +230,12 @@ class LogSection:
 
 
 @dataclass(frozen=True)
-class RobotConfig:
-    """A robot's whole configuration, validated; derived fields are filled by :func:`load`."""
+class ConfigFile:
+    """The sections of a robot's YAML file, validated, as written.
+
+    What follows from them (the neighbour set, the ring's k when it is ``auto``) is
+    computed from these sections where it is asked for, by the properties below.
+    """
 
     robot: RobotSection
     swarm: SwarmSection = field(default_factory=SwarmSection)
@@ -238,14 +245,6 @@ class RobotConfig:
     comms: BackendSection = field(default_factory=_comms_default)
     body: BackendSection = field(default_factory=_body_default)
     log: LogSection = field(default_factory=LogSection)
-    # derived by load(), not read from the file
-    source: str = field(default="<memory>", init=False, compare=False)
-    base_dir: Path = field(default=Path("."), init=False, compare=False)
-    comms_options: Any = field(default=None, init=False, compare=False)
-    body_options: Any = field(default=None, init=False, compare=False)
-    neighbours: frozenset[int] = field(default=frozenset(), init=False, compare=False)
-    k_resolved: int | None = field(default=None, init=False, compare=False)
-    k_auto: dict[str, Any] | None = field(default=None, init=False, compare=False)
 
     @property
     def ids(self) -> list[int]:
@@ -254,6 +253,64 @@ class RobotConfig:
     @property
     def is_leader(self) -> bool:
         return self.robot.role == "leader"
+
+    @property
+    def k_auto(self) -> dict[str, Any] | None:
+        """What ``network.k: auto`` chose and why (:func:`auto_k_choice`); None otherwise."""
+        if self.network.kind != "ring" or self.network.k != "auto":
+            return None
+        return auto_k_choice(self)
+
+    @property
+    def k_resolved(self) -> int | None:
+        """The ring's k (``network.k``, or what ``auto`` chose); None off a ring."""
+        net = self.network
+        if net.kind != "ring":
+            return None
+        if net.k == "auto":
+            return int(auto_k_choice(self)["k"])
+        return net.k
+
+    @property
+    def neighbours(self) -> frozenset[int]:
+        """The robots whose headings this robot follows (``network``)."""
+        return network_neighbours(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The file-level config as plain data (what the log header records)."""
+        names = [f.name for f in dataclasses.fields(ConfigFile)]
+        return {n: schema.to_plain(getattr(self, n)) for n in names}
+
+
+OptionsT = TypeVar("OptionsT", bound=BackendOptions)
+
+
+@dataclass(frozen=True)
+class RobotConfig(ConfigFile):
+    """A robot's whole configuration: its file's sections, where the file is, and each
+    backend's settings as that backend's own options class (built by :func:`from_mapping`)."""
+
+    source: str = field(default="<memory>", compare=False, kw_only=True)
+    """The config file's name, for messages."""
+    base_dir: Path = field(default=Path("."), compare=False, kw_only=True)
+    """The config file's folder: relative paths in it are relative to this."""
+    comms_options: BackendOptions = field(compare=False, kw_only=True)
+    """``comms.settings`` as the comms backend's Options (its registry's class)."""
+    body_options: BackendOptions = field(compare=False, kw_only=True)
+    """``body.settings`` as the body backend's Options (its registry's class)."""
+
+    def options_of(self, section: Literal["comms", "body"], cls: type[OptionsT]) -> OptionsT:
+        """``<section>.settings`` as ``cls``; ConfigError naming ``<section>.backend`` if the
+        backend configured there has another options class (a plugin in its place)."""
+        opts = self.comms_options if section == "comms" else self.body_options
+        if not isinstance(opts, cls):
+            backend = getattr(self, section).backend
+            raise ConfigError(
+                self.source,
+                f"{section}.backend",
+                f"{backend!r} has {type(opts).__name__} settings, not {cls.__name__}",
+            )
+        return opts
 
     def path(self, value: str) -> Path:
         """Resolve a path from the file relative to the config file's folder."""
@@ -281,17 +338,10 @@ class RobotConfig:
         except UserError as err:
             raise ConfigError(self.source, "swarm.key_file", str(err)) from err
 
-    def to_dict(self) -> dict[str, Any]:
-        """The file-level config as plain data (what the log header records)."""
-        names = [f.name for f in dataclasses.fields(self) if f.init]
-        return {n: schema.to_plain(getattr(self, n)) for n in names}
 
-
-def _set(cfg: RobotConfig, name: str, value: Any) -> None:
-    object.__setattr__(cfg, name, value)
-
-
-def _check_network(cfg: RobotConfig) -> frozenset[int]:
+def network_neighbours(cfg: ConfigFile) -> frozenset[int]:
+    """The neighbour set ``cfg.network`` gives ``cfg.robot.id``; :class:`Invalid` naming the
+    key if the network section does not fit the swarm (checked by :func:`from_mapping`)."""
     from marabunta.behaviour.network import neighbour_set
 
     net, ids = cfg.network, cfg.ids
@@ -300,11 +350,10 @@ def _check_network(cfg: RobotConfig) -> frozenset[int]:
     if net.kind == "ring":
         k = net.k
         if k == "auto":
-            k = _auto_k(cfg)
+            k = int(auto_k_choice(cfg)["k"])
         n = len(ids)
         if not (isinstance(k, int) and k % 2 == 0 and 2 <= k <= n - 1):
             raise Invalid("network.k", f"must be an even integer from 2 to {n - 1}, got {k}")
-        _set(cfg, "k_resolved", k)
         return neighbour_set("ring", ids, cfg.robot.id, k)
     if net.kind == "explicit":
         if not net.neighbours:
@@ -331,8 +380,9 @@ these sizes a robot would hang before its first tick, so the config is refused a
 must be given (``marabunta theory optimal-k``)."""
 
 
-def _auto_k(cfg: RobotConfig) -> int:
-    """k*(ω) for the configured leader frequency, swarm size, ω0 and ΔT (paper's conclusion).
+def auto_k_choice(cfg: ConfigFile) -> dict[str, Any]:
+    """k*(ω) for the configured leader frequency, swarm size, ω0 and ΔT (paper's conclusion),
+    with what it was chosen from; :class:`Invalid` if ``k: auto`` cannot be computed here.
 
     Robot side and numpy only (:mod:`marabunta.behaviour.autok`): no scipy at start-up.
     """
@@ -346,28 +396,42 @@ def _auto_k(cfg: RobotConfig) -> int:
             f"swarms of at most {limit} robots; set k to an even integer, got {len(cfg.ids)} "
             "robots",
         )
+    choice = _ring_k_choice(
+        len(cfg.ids) - 1,
+        cfg.leader.frequency,
+        cfg.network.omega0,
+        cfg.network.auto_metric,
+        cfg.control.period,
+    )
+    return copy.deepcopy(choice)  # the caller's own: the cached one stays as computed
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_k_choice(
+    n_followers: int, frequency: float, omega0: float | None, metric: str, period: float
+) -> dict[str, Any]:
+    """:func:`~marabunta.behaviour.autok.choose_ring_k`, computed once per set of inputs (the
+    "phase" metric takes seconds for a few dozen robots; the config and the log header ask)."""
     from marabunta.behaviour.autok import choose_ring_k
     from marabunta.model.phase_lock import information_age
 
-    choice = choose_ring_k(
-        n_followers=len(cfg.ids) - 1,
-        frequency_hz=cfg.leader.frequency,
-        omega0=cfg.network.omega0,
-        metric=cfg.network.auto_metric,
-        latency=information_age(cfg.control.period),
+    return choose_ring_k(
+        n_followers=n_followers,
+        frequency_hz=frequency,
+        omega0=omega0,
+        metric=metric,
+        latency=information_age(period),  # τ: the age of a neighbour's state, from ΔT
     )
-    _set(cfg, "k_auto", choice)
-    return int(choice["k"])
 
 
-def _resolve_backends(cfg: RobotConfig) -> None:
+def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, BackendOptions]:
+    """``comms.settings`` and ``body.settings`` as each backend's options class (its
+    registry's), with paths resolved against ``base_dir`` and swarm-wide rules checked."""
     from marabunta.body import registry as body_registry
     from marabunta.comms import registry as comms_registry
 
-    for section, reg, attr in (
-        ("comms", comms_registry, "comms_options"),
-        ("body", body_registry, "body_options"),
-    ):
+    built = []
+    for section, reg in (("comms", comms_registry), ("body", body_registry)):
         sec: BackendSection = getattr(cfg, section)
         if sec.backend not in reg.names():
             known = ", ".join(reg.names())
@@ -381,7 +445,7 @@ def _resolve_backends(cfg: RobotConfig) -> None:
         resolve = getattr(opts, "resolve", None)  # backend paths relative to the config file
         if resolve is not None:
             try:
-                opts = resolve(cfg.base_dir)
+                opts = resolve(base_dir)
             except Invalid as err:
                 raise Invalid(schema.join(path, err.key), err.message) from None
         check_swarm = getattr(opts, "check_swarm", None)  # rules over the swarm's robot ids
@@ -390,7 +454,8 @@ def _resolve_backends(cfg: RobotConfig) -> None:
                 check_swarm(cfg.ids)
             except Invalid as err:
                 raise Invalid(schema.join(path, err.key), err.message) from None
-        _set(cfg, attr, opts)
+        built.append(opts)
+    return built[0], built[1]
 
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -424,19 +489,25 @@ def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = No
     try:
         if not isinstance(data, dict):
             raise Invalid("", f"must be a mapping of sections, got {schema.describe(data)}")
-        cfg = schema.build(RobotConfig, data)
-        _set(cfg, "source", source)
-        _set(cfg, "base_dir", base_dir or Path("."))
-        if cfg.is_leader and cfg.leader is None:
+        sections = schema.build(ConfigFile, data)
+        if sections.is_leader and sections.leader is None:
             raise Invalid("leader", "is required for robot.role: leader (frequency in Hz)")
-        if cfg.control.period >= cfg.network.ttl:
+        if sections.control.period >= sections.network.ttl:
             raise Invalid(
                 "network.ttl",
-                f"must be longer than control.period ({cfg.control.period} s), "
-                f"got {cfg.network.ttl}",
+                f"must be longer than control.period ({sections.control.period} s), "
+                f"got {sections.network.ttl}",
             )
-        _set(cfg, "neighbours", _check_network(cfg))
-        _resolve_backends(cfg)
+        network_neighbours(sections)  # the network fits the swarm (k: auto is computed here)
+        base = base_dir or Path(".")
+        comms_options, body_options = _backend_options(sections, base)
+        cfg = RobotConfig(
+            **{f.name: getattr(sections, f.name) for f in dataclasses.fields(ConfigFile)},
+            source=source,
+            base_dir=base,
+            comms_options=comms_options,
+            body_options=body_options,
+        )
         _check_outside_package(cfg, source)
     except Invalid as err:
         raise ConfigError(source, err.key, err.message) from None

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 import logging
 from collections.abc import Mapping
-from typing import Any, Generic, TypeVar
+from typing import Any, ClassVar, Generic, Protocol, TypeVar
 
 from marabunta import schema
 from marabunta.errors import ConfigError, DependencyError, UsageError
@@ -35,6 +35,13 @@ def _pip_hint(missing: str | None) -> str:
     if top in ("", "marabunta"):  # a broken registration, not something pip can fix
         return ""
     return PIP_NAMES.get(top, top.replace("_", "-"))
+
+
+class BackendOptions(Protocol):
+    """A backend's settings (``comms.settings``, ``body.settings``): a frozen dataclass
+    that :func:`marabunta.schema.build` fills from the config, one class per backend."""
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
 
 
 class Registry(Generic[T]):
@@ -111,9 +118,10 @@ class Registry(Generic[T]):
         self._loaded[name] = obj
         return obj
 
-    def options_class(self, name: str) -> type[Any]:
+    def options_class(self, name: str) -> type[BackendOptions]:
         """The frozen dataclass of ``name``'s settings."""
-        return self.get(name).Options  # type: ignore[attr-defined]
+        options: type[BackendOptions] = self.get(name).Options  # type: ignore[attr-defined]
+        return options
 
     def build_options(self, name: str, options: Any, file: str) -> Any:
         """``options`` as ``name``'s Options: a mapping (parsed YAML) is validated, and a
@@ -132,4 +140,4 @@ class Registry(Generic[T]):
         return options
 
 
-__all__ = ["PIP_NAMES", "Registry"]
+__all__ = ["PIP_NAMES", "BackendOptions", "Registry"]

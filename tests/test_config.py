@@ -165,7 +165,7 @@ def test_k_auto_picks_k_star_from_the_theory(write_config) -> None:
 
 
 def test_k_auto_needs_omega0_and_a_leader_frequency(write_config) -> None:
-    data = base_config(3, network={"kind": "ring", "k": "auto"})
+    data = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 1.0})
     with pytest.raises(ConfigError) as info:
         config.load(write_config(data))
     assert info.value.key == "network.omega0"
@@ -198,3 +198,50 @@ def test_unwritable_log_dir_names_the_key(write_config, tmp_path: Path) -> None:
     proc = run_cli("run", "--config", str(path), "--duration", "1")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert f"{path}: log.dir: cannot open log file" in proc.stderr
+
+
+def test_derived_values_follow_the_sections_they_come_from(write_config) -> None:
+    """Neighbours and k are computed from ``network`` and ``swarm`` where they are asked for,
+    not stored beside them: the same config with another ring k has that k's neighbours
+    (a ring of k links each robot to the k/2 nearest ids on each side, modulo 11)."""
+    import dataclasses
+
+    cfg = config.load(write_config(base_config(3, network={"kind": "ring", "k": 4})))
+    other = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, k=6))
+    assert other.k_resolved == 6
+    assert other.neighbours == frozenset({0, 1, 2, 4, 5, 6})
+    assert cfg.k_resolved == 4 and cfg.neighbours == frozenset({1, 2, 4, 5})
+    wide = dataclasses.replace(other, robot=dataclasses.replace(cfg.robot, id=0))
+    assert wide.neighbours == frozenset({8, 9, 10, 1, 2, 3})  # the ring wraps round
+    assert other.source == cfg.source and other.body_options == cfg.body_options
+
+
+def test_k_auto_gives_each_caller_its_own_copy(write_config) -> None:
+    """The choice behind ``k: auto`` is computed once per set of inputs, but a caller that
+    edits what it got (a log header being built) does not change what the next one reads."""
+    cfg = config.load(
+        write_config(base_config(3, network={"kind": "ring", "k": "auto", "omega0": 1.0}))
+    )
+    first = cfg.k_auto
+    assert first is not None and first["k"] == cfg.k_resolved
+    first["k"] = -1
+    first.clear()
+    again = config.load(
+        write_config(base_config(3, network={"kind": "ring", "k": "auto", "omega0": 1.0}))
+    )
+    assert cfg.k_auto is not None and cfg.k_auto["k"] == cfg.k_resolved == again.k_resolved
+
+
+def test_backend_options_are_each_backends_own_class(write_config) -> None:
+    """``options_of`` hands a backend's settings over as its registry's Options class, and
+    a backend with another class is a one-line ConfigError naming the file and the key."""
+    from marabunta.body.ebot.body import EbotOptions
+    from marabunta.body.sim import SimOptions
+    from marabunta.comms.virtual import VirtualOptions
+
+    path = write_config(base_config(3))
+    cfg = config.load(path)
+    assert cfg.options_of("comms", VirtualOptions) == VirtualOptions(channel="test")
+    assert cfg.options_of("body", SimOptions).seed == 3
+    with pytest.raises(ConfigError, match=r"robot3\.yaml: body\.backend: 'sim' has SimOptions"):
+        cfg.options_of("body", EbotOptions)

@@ -14,9 +14,12 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from marabunta.errors import ConfigError, UsageError
+
+if TYPE_CHECKING:
+    from marabunta.config import RobotConfig
 
 GAINS_KEY = "body.settings.gains_file"
 
@@ -57,7 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=cmd_tune)
 
 
-def load_for_tuning(path: str) -> tuple[Any, Path]:
+def load_for_tuning(path: str) -> tuple[RobotConfig, Path]:
     """The robot config and the gains file it names (resolved; it need not exist yet)."""
     from marabunta import config
 
@@ -65,7 +68,9 @@ def load_for_tuning(path: str) -> tuple[Any, Path]:
     if cfg.body.backend != "ebot":
         got = cfg.body.backend
         raise ConfigError(path, "body.backend", f"tune drives an ebot body, got {got!r}")
-    gains = cfg.body_options.gains_file
+    from marabunta.body.ebot.body import EbotOptions
+
+    gains = cfg.options_of("body", EbotOptions).gains_file
     if not gains:
         raise ConfigError(
             path, GAINS_KEY, "must name the file tune writes the gains to (e.g. gains.yaml)"
