@@ -26,7 +26,7 @@ import math
 import re
 import types
 from collections.abc import Callable, Mapping
-from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+from typing import Any, Literal, TypeVar, Union, cast, get_args, get_origin, get_type_hints
 
 T = TypeVar("T")
 
@@ -238,7 +238,7 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
         raise Invalid(path, "must be a mapping, got null (leave the key out for its defaults)")
     if not isinstance(data, Mapping):
         raise Invalid(path, f"must be a mapping, got {describe(data)}")
-    hints, fields = _fields(cls)
+    hints, fields = _fields(cast(type, cls))  # type[T] is hashable; mypy cannot tell
     unknown = [k for k in data if k not in fields]
     if unknown:
         known = ", ".join(sorted(fields))

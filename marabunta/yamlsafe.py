@@ -151,7 +151,8 @@ class LimitedLoader(*_BASES):  # type: ignore[misc]
             raise _Limited(
                 self._key(), f"alias *{anchor} is inside the node it names", event.start_mark
             )
-        size, height = self._measured.get(anchor, (0, 0))  # an undefined one: the composer says so
+        # an undefined one: the composer says so
+        size, height = self._measured.get(anchor, (0, 0)) if anchor is not None else (0, 0)
         reach = len(self._path) - 1 + height
         if reach > MAX_DEPTH:
             raise _Limited(
@@ -178,7 +179,7 @@ class LimitedLoader(*_BASES):  # type: ignore[misc]
         event = self.peek_event()
         if isinstance(event, AliasEvent):
             self._alias(event)
-            return super().compose_node(parent, index)  # type: ignore[no-any-return]
+            return super().compose_node(parent, index)
         depth = len(self._path)
         if depth > MAX_DEPTH:
             raise _Limited(self._key(), f"nests deeper than {MAX_DEPTH} levels", event.start_mark)
@@ -230,7 +231,7 @@ class LimitedLoader(*_BASES):  # type: ignore[misc]
                 f"is an integer written with {len(node.value)} characters; no option takes "
                 "more than 64 bits"
             )
-        return super().construct_yaml_int(node)  # type: ignore[no-any-return]
+        return super().construct_yaml_int(node)
 
 
 LimitedLoader.add_constructor("tag:yaml.org,2002:int", LimitedLoader.construct_bounded_int)

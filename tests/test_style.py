@@ -29,16 +29,12 @@ def test_ruff(args: tuple[str, ...]) -> None:
 # was added, in modules other branches were rewriting at the time; empty this tuple once
 # they are fixed, and every file is then held to a clean run.
 MYPY_PENDING = (
-    "marabunta/comms/codec.py",
     "marabunta/comms/udp.py",
-    "marabunta/lab/analysis/clocks.py",
     "marabunta/lab/fleet/cli.py",
     "marabunta/lab/fleet/collect.py",
     "marabunta/lab/fleet/inventory.py",
     "marabunta/lab/fleet/ssh.py",
     "marabunta/runtime/robot.py",
-    "marabunta/schema.py",
-    "marabunta/yamlsafe.py",
 )
 
 

@@ -314,7 +314,7 @@ class Decoder:
             self.stats["internal"] += 1
             log.debug("frame dropped (internal error)", exc_info=True)
             return None
-        if type(out) is str:
+        if isinstance(out, str):
             self.stats[out] += 1
             return None
         self.stats["accepted"] += 1
@@ -756,11 +756,12 @@ def is_command_frame(data: bytes) -> bool:
 
 
 def _verifier(lab_key: bytes | Verifier) -> Verifier:
-    if hasattr(lab_key, "verify"):
-        return lab_key  # type: ignore[return-value]
+    key: Any = lab_key  # anything with a verify method is taken as the verifier
+    if hasattr(key, "verify"):
+        return key
     from marabunta.comms.labkey import LabVerifier
 
-    return LabVerifier(bytes(lab_key))  # type: ignore[arg-type]
+    return LabVerifier(bytes(key))
 
 
 def parse_command(data: bytes, key: bytes, lab_key: bytes | Verifier) -> Command:

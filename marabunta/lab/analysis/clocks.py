@@ -210,9 +210,9 @@ def estimate_clock_models(
     anchor_a[index[reference]] = 1.0
     anchor_b[n + index[reference]] = 1.0
     a = np.array([*rows, anchor_a, anchor_b])
-    b = np.array([*rhs, 0.0, 0.0])
-    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-    resid = a[:-2] @ sol - b[:-2] if rows else np.zeros(0)
+    y = np.array([*rhs, 0.0, 0.0])
+    sol, *_ = np.linalg.lstsq(a, y, rcond=None)
+    resid = a[:-2] @ sol - y[:-2] if rows else np.zeros(0)
     offsets = {r: (0.0 if r in unresolved else float(sol[index[r]])) for r in robots}
     drift = {r: (0.0 if r in unresolved else float(sol[n + index[r]])) for r in robots}
     if unresolved:
