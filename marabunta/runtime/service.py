@@ -21,7 +21,17 @@ parameters the config rejects (``invalid``).
 
 The idle loop pings systemd's watchdog, and so does the control loop during a
 run.  ``<log dir>/status.json`` says what the service is doing, for
-``marabunta status`` and ``marabunta fleet status``.
+``marabunta status`` and ``marabunta fleet status`` (and, when ``fleet start``
+cannot start a robot, why: the last refusal and its reason, the commands dropped,
+the clock).
+
+Each run's state frames are tagged with the run's own key, derived from the swarm
+key and the run id (:func:`~marabunta.comms.keys.run_key`): robots still in another
+run fail the tag check, counted and dropped, never neighbours.  A service restarted
+mid-run (kill -9, the watchdog) rejoins its run if it has not ended
+(:mod:`marabunta.runtime.rejoin`).  The journal gets, at the default level, a line
+when the robot is ready, when a run starts (run id, origin) and ends (ticks, reason),
+and about the clock (:mod:`marabunta.runtime.timesync`).
 """
 
 from __future__ import annotations
@@ -47,15 +57,19 @@ from marabunta.comms.codec import (
     Decoder,
     is_command_frame,
 )
+from marabunta.comms.keys import run_key
 from marabunta.config import RobotConfig
 from marabunta.errors import ConfigError, MarabuntaError
 from marabunta.logs.manifest import log_files
+from marabunta.runtime import journal
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.ledger import STATE_FILE as LEDGER_FILE
 from marabunta.runtime.ledger import CommandLedger
 from marabunta.runtime.notify import Notifier
+from marabunta.runtime.rejoin import Rejoin, find_rejoin
 from marabunta.runtime.robot import RobotRuntime, open_parts, probe_log_dir
 from marabunta.runtime.scheduler import settle_garbage
+from marabunta.runtime.timesync import ClockState, ClockWatch, clock_state
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +101,7 @@ class RobotService:
         key: bytes,
         notifier: Notifier | None = None,
         max_age: float = COMMAND_MAX_AGE,
+        clock_probe: Callable[[], ClockState] = clock_state,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -119,6 +134,11 @@ class RobotService:
         self.since = clock.wall()
         self._stop = False
         self._stop_reason = ""
+        self.clock_watch = ClockWatch(cfg.robot.id, clock_probe)
+        #: the last START refused: run id, reason (late, exists, invalid, busy) and why
+        self.refusal: dict[str, Any] | None = None
+        self.last_command: dict[str, Any] | None = None  # the last authentic one heard
+        self.rejoin: Rejoin | None = None
 
     # -- control -----------------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -134,9 +154,13 @@ class RobotService:
 
     def serve(self) -> None:
         """Idle, run when commanded, until :meth:`request_stop`; then stop the motors."""
+        self.clock_watch.check("at start-up:")
         self._set_state("idle")
+        self._find_rejoin()
         self.notifier.ready(self._idle_status())
-        log.info("robot %d: ready, waiting for a start command", self.cfg.robot.id)
+        journal.ready(
+            self.cfg.robot.id, f"{self.cfg.comms.backend} bus, {self.cfg.body.backend} body"
+        )
         try:
             while not self._stop:
                 cmd = self.pending
@@ -166,11 +190,15 @@ class RobotService:
     def on_command(self, data: bytes, stamp: float | None = None) -> None:
         """Handle one COMMAND frame (idle, scheduled or during a run)."""
         now = self.clock.wall() if stamp is None else stamp
+        stale = self.commands.stats.get("stale", 0)
         cmd = self.commands.decode(data, now=now)
         if cmd is None:
+            if self.commands.stats.get("stale", 0) > stale:
+                self.clock_watch.stale_frame(data, now)
             if not 0 <= self.clock.wall() - self._status_at < STATUS_DROP_INTERVAL:
                 self._write_status()
             return
+        self.last_command = {"op": cmd.op.name.lower(), "run_id": cmd.run_id, "t": now}
         if not cmd.for_robot(self.cfg.robot.id):
             self.stats["other_robot"] += 1
             return
@@ -186,6 +214,7 @@ class RobotService:
             reason = "duplicate" if current.identity == cmd.identity else "busy"
             self.stats[reason] += 1
             if reason == "busy":
+                self._note_refusal("busy", cmd, f"run {current.run_id} is {self.state}")
                 log.warning(
                     "robot %d: start of run %s ignored: run %s is %s",
                     rid,
@@ -209,7 +238,7 @@ class RobotService:
             self._refuse("exists", cmd, "this robot already has a log for it")
             return
         try:
-            run_cfg = self._run_config(cmd)
+            run_cfg = run_config(self.cfg, cmd)
         except MarabuntaError as err:
             self._refuse("invalid", cmd, str(err))
             return
@@ -217,6 +246,7 @@ class RobotService:
         self._scheduled_at = now
         self.stats["scheduled"] += 1
         self._set_state("scheduled")
+        self.clock_watch.check(f"run {cmd.run_id}:")
         # the run's loop collects and freezes the heap before its first deadline (15 ms
         # idle here, many times that on a starved machine): done now, that is nearly free
         settle_garbage()
@@ -228,8 +258,21 @@ class RobotService:
         if self._refused == cmd.identity:  # a repeat of the command just refused
             return
         self._refused = cmd.identity
+        self._note_refusal(reason, cmd, why)
         rid = self.cfg.robot.id
         log.warning("robot %d: start of run %s refused (%s): %s", rid, cmd.run_id, reason, why)
+
+    def _note_refusal(self, reason: str, cmd: Command, why: str) -> None:
+        self.refusal = {"run_id": cmd.run_id, "reason": reason, "why": why, "t": self.clock.wall()}
+        self._write_status()
+
+    def _find_rejoin(self) -> None:
+        """At start-up: a run this robot was in when it died, still going, is rejoined."""
+        found = find_rejoin(self.cfg, self.clock.wall(), run_config, self.ledger.ended)
+        if found is not None:
+            self.rejoin, (self.pending, self.pending_cfg) = found, (found.command, found.cfg)
+            self._scheduled_at = self.clock.wall()
+            self._set_state("scheduled")
 
     def _on_stop(self, cmd: Command) -> None:
         self.ledger.end_run(cmd.run_id, "stopped")  # for good, even a run never heard to start
@@ -247,22 +290,12 @@ class RobotService:
         else:
             self.stats["no_run"] += 1
 
-    def _run_config(self, cmd: Command) -> RobotConfig:
-        """The robot's config with the command's parameters, validated like the file."""
-        data = self.cfg.to_dict()
-        if not math.isnan(cmd.frequency):
-            data["leader"] = {**(data.get("leader") or {}), "frequency": cmd.frequency}
-        if cmd.k:
-            data["network"] = {**data["network"], "k": cmd.k}
-        return config.from_mapping(
-            data, source=f"{self.cfg.source} (run {cmd.run_id})", base_dir=self.cfg.base_dir
-        )
-
     # -- a run -----------------------------------------------------------------------------
     def _run(self, cmd: Command) -> None:
         prepared_at = self.clock.wall()
         cfg = self.pending_cfg or self.cfg
         self.pending = self.pending_cfg = None
+        rejoin, self.rejoin = self.rejoin, None
         t_at = cmd.t_at_ns * 1e-9
         start = self.clock.monotonic() + (t_at - self.clock.wall())
         try:
@@ -271,18 +304,11 @@ class RobotService:
                 clock=self.clock,
                 bus=self.bus,
                 body=self.body,
-                key=self.key,
+                key=run_key(self.key, cmd.run_id),  # this run's frames only (module docstring)
                 run_id=cmd.run_id,
                 notifier=self.notifier,
                 owns_devices=False,
-                header_extra={
-                    "command": cmd.to_json(),
-                    "service": True,
-                    # wall clock (s) when the START was accepted and when the run's set-up
-                    # began: a late first tick can be traced to one or the other
-                    "scheduled_at": self._scheduled_at,
-                    "prepared_at": prepared_at,
-                },
+                header_extra=run_header(self, cmd, prepared_at, rejoin),
                 on_command=self.on_command,
             )
         except MarabuntaError as err:
@@ -293,7 +319,10 @@ class RobotService:
             return
         self.runtime, self.active = rt, cmd
         self._set_state("running")
-        log.info("robot %d: run %s starting", self.cfg.robot.id, cmd.run_id)
+        if rejoin is None:
+            journal.run_started(self.cfg.robot.id, cmd)
+        else:
+            journal.run_rejoined(self.cfg.robot.id, cmd, rejoin.last_tick, self.clock.wall())
         summary = None
         try:
             summary = rt.run(cmd.duration or None, start=start)
@@ -313,13 +342,7 @@ class RobotService:
             }
             self._set_state("idle")
             self.notifier.status(self._idle_status())
-        log.info(
-            "robot %d: run %s ended: %d ticks, %s",
-            self.cfg.robot.id,
-            cmd.run_id,
-            summary.ticks,
-            summary.stop_reason,
-        )
+        journal.run_ended(self.cfg.robot.id, cmd.run_id, summary.ticks, summary.stop_reason)
 
     # -- status ------------------------------------------------------------------------------
     def _idle_status(self) -> str:
@@ -335,22 +358,7 @@ class RobotService:
         self._write_status()
 
     def status(self) -> dict[str, Any]:
-        cmd = self.pending or self.active
-        return {
-            "robot_id": self.cfg.robot.id,
-            "role": self.cfg.robot.role,
-            "state": self.state,
-            "since": self.since,
-            "run_id": cmd.run_id if cmd else None,
-            "command": cmd.to_json() if cmd else None,
-            "last_run": self.last_run,
-            "pid": os.getpid(),
-            "version": __version__,
-            "stats": dict(self.stats),
-            "commands": dict(self.commands.stats),
-            "ledger": dict(self.ledger.stats),
-            "t_wall": time.time(),
-        }
+        return service_status(self)
 
     def _write_status(self) -> None:
         """``status.json`` in the log folder, replaced atomically."""
@@ -373,6 +381,60 @@ class RobotService:
         self._set_state("stopped")
         self.body.close()
         self.bus.close()
+
+
+def service_status(svc: RobotService) -> dict[str, Any]:
+    """What ``status.json`` holds: the state, the run, the counters, the last command heard,
+    the last START refused and why, the clock."""
+    cmd = svc.pending or svc.active
+    return {
+        "robot_id": svc.cfg.robot.id,
+        "role": svc.cfg.robot.role,
+        "state": svc.state,
+        "since": svc.since,
+        "run_id": cmd.run_id if cmd else None,
+        "command": cmd.to_json() if cmd else None,
+        "last_run": svc.last_run,
+        "pid": os.getpid(),
+        "version": __version__,
+        "stats": dict(svc.stats),
+        "commands": dict(svc.commands.stats),
+        "refusal": svc.refusal,
+        "last_command": svc.last_command,
+        "clock": svc.clock_watch.status(),
+        "ledger": dict(svc.ledger.stats),
+        "t_wall": time.time(),
+    }
+
+
+def run_header(
+    svc: RobotService, cmd: Command, prepared_at: float, rejoin: Rejoin | None
+) -> dict[str, Any]:
+    """The header fields a service's run adds to its log (docs/log-format.md)."""
+    return {
+        "command": cmd.to_json(),
+        "service": True,
+        # wall clock (s) when the START was accepted and when the run's set-up
+        # began: a late first tick can be traced to one or the other
+        "scheduled_at": svc._scheduled_at,
+        "prepared_at": prepared_at,
+        "t_at_ns": cmd.t_at_ns,
+        "frame_key": "run",
+        "clock": svc.clock_watch.status(),
+        **({} if rejoin is None else {"rejoin": rejoin.header()}),
+    }
+
+
+def run_config(cfg: RobotConfig, cmd: Command) -> RobotConfig:
+    """The robot's config with a START command's parameters, validated like the file."""
+    data = cfg.to_dict()
+    if not math.isnan(cmd.frequency):
+        data["leader"] = {**(data.get("leader") or {}), "frequency": cmd.frequency}
+    if cmd.k:
+        data["network"] = {**data["network"], "k": cmd.k}
+    return config.from_mapping(
+        data, source=f"{cfg.source} (run {cmd.run_id})", base_dir=cfg.base_dir
+    )
 
 
 def lab_public_key(cfg: RobotConfig) -> bytes:
@@ -418,4 +480,12 @@ def open_service(
         raise
 
 
-__all__ = ["IDLE_POLL", "MAX_LEAD", "PREPARE", "STATUS_FILE", "RobotService", "open_service"]
+__all__ = [
+    "IDLE_POLL",
+    "MAX_LEAD",
+    "PREPARE",
+    "STATUS_FILE",
+    "RobotService",
+    "open_service",
+    "run_config",
+]
