@@ -165,7 +165,7 @@ def test_k_auto_picks_k_star_from_the_theory(write_config) -> None:
 
 
 def test_k_auto_needs_omega0_and_a_leader_frequency(write_config) -> None:
-    data = base_config(3, network={"kind": "ring", "k": "auto", "omega0": 1.0})
+    data = base_config(3, network={"kind": "ring", "k": "auto"})
     with pytest.raises(ConfigError) as info:
         config.load(write_config(data))
     assert info.value.key == "network.omega0"
