@@ -69,37 +69,49 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
         raise UserError(f"{path}: key is not hexadecimal text") from None
 
 
-def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> bytes:
-    """Write a fresh random key to ``path`` with mode 0600 and return it.
+def write_file(
+    path: str | os.PathLike[str], data: bytes, *, overwrite: bool, mode: int, what: str = "file"
+) -> None:
+    """Write ``data`` to ``path`` with ``mode``, durably (fsync), never leaking an old mode.
 
-    Refuses to replace an existing file unless ``overwrite`` is true.  A new
-    file is created exclusively (``O_EXCL``); a replacement is written to a
-    temporary name and renamed, so the old mode never leaks onto the new key.
-    """
+    A new file is created exclusively (``O_EXCL``) unless ``overwrite`` is true; a
+    replacement is written to a temporary name and renamed.  ``what`` names the file in
+    the one-line errors (:class:`UserError`)."""
     target = Path(path)
-    key = secrets.token_bytes(KEY_SIZE)
-    text = (key.hex() + "\n").encode("ascii")
     tmp: str | None = None
     try:
         if overwrite:
             fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
         else:
-            fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
         with os.fdopen(fd, "wb") as handle:
-            os.fchmod(handle.fileno(), 0o600)
-            handle.write(text)
+            os.fchmod(handle.fileno(), mode)
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
         if tmp is not None:
             os.replace(tmp, target)
             tmp = None
     except FileExistsError:
-        raise UserError(f"{path}: key file exists; refusing to overwrite it") from None
+        raise UserError(f"{path}: {what} exists; refusing to overwrite it") from None
     except FileNotFoundError:
         raise UserError(f"{path}: directory {target.parent} does not exist") from None
     except OSError as err:
-        raise UserError(f"{path}: cannot write key file: {err.strerror or err}") from None
+        raise UserError(f"{path}: cannot write {what}: {err.strerror or err}") from None
     finally:
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> bytes:
+    """Write a fresh random key to ``path`` with mode 0600 and return it.
+
+    Refuses to replace an existing file unless ``overwrite`` is true (:func:`write_file`).
+    """
+    key = secrets.token_bytes(KEY_SIZE)
+    write_file(
+        path, (key.hex() + "\n").encode("ascii"), overwrite=overwrite, mode=0o600, what="key file"
+    )
     log.info("wrote a new key to %s", path)
     return key
 

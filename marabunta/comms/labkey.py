@@ -21,12 +21,11 @@ import base64
 import binascii
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from marabunta import files
-from marabunta.comms.keys import _check_private
+from marabunta.comms.keys import _check_private, write_file
 from marabunta.errors import DependencyError, UserError
 
 log = logging.getLogger(__name__)
@@ -132,32 +131,6 @@ def public_path(path: str | os.PathLike[str]) -> Path:
     return p.with_suffix(".pub") if p.suffix == ".key" else p.with_name(p.name + ".pub")
 
 
-def _write_private(path: Path, data: bytes, overwrite: bool, mode: int) -> None:
-    tmp: str | None = None
-    try:
-        if overwrite:
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        else:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-        with os.fdopen(fd, "wb") as handle:
-            os.fchmod(handle.fileno(), mode)
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        if tmp is not None:
-            os.replace(tmp, path)
-            tmp = None
-    except FileExistsError:
-        raise UserError(f"{path}: file exists; refusing to overwrite it") from None
-    except FileNotFoundError:
-        raise UserError(f"{path}: directory {path.parent} does not exist") from None
-    except OSError as err:
-        raise UserError(f"{path}: cannot write: {err.strerror or err}") from None
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def generate_lab_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> LabSigner:
     """Write a new lab key pair: ``path`` (private, 0600) and :func:`public_path` (0644)."""
     target, pub = Path(path), public_path(path)
@@ -166,8 +139,8 @@ def generate_lab_key(path: str | os.PathLike[str], *, overwrite: bool = False) -
             if os.path.lexists(p):
                 raise UserError(f"{p}: file exists; refusing to overwrite it")
     signer = LabSigner.generate()
-    _write_private(target, signer.pem(), overwrite, 0o600)
-    _write_private(pub, (signer.public_text + "\n").encode("ascii"), True, 0o644)
+    write_file(target, signer.pem(), overwrite=overwrite, mode=0o600)
+    write_file(pub, (signer.public_text + "\n").encode("ascii"), overwrite=True, mode=0o644)
     log.info("wrote a new lab key to %s (public half %s)", target, pub)
     return signer
 
