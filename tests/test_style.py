@@ -25,15 +25,9 @@ def test_ruff(args: tuple[str, ...]) -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-# mypy (configured in pyproject.toml).  The files below still had errors when the check
-# was added, in modules other branches were rewriting at the time; empty this tuple once
-# they are fixed, and every file is then held to a clean run.
-MYPY_PENDING = (
-    "marabunta/comms/codec.py",
-    "marabunta/lab/analysis/clocks.py",
-    "marabunta/schema.py",
-    "marabunta/yamlsafe.py",
-)
+# mypy (configured in pyproject.toml), every file held to a clean run.  A file whose errors
+# are being fixed on another branch may wait here (by path prefix) until that branch lands.
+MYPY_PENDING: tuple[str, ...] = ()
 
 
 def test_mypy() -> None:
@@ -50,14 +44,11 @@ def test_mypy() -> None:
 
 # No robot-side class over MAX_CLASS_LINES lines (docs: the robot side is kept in rooms of
 # its own size).  The robot side is every package under marabunta/ but the lab and the
-# emulators, and the top-level modules.  The classes below are over the limit in files
-# other branches are rewriting; empty this tuple once they are split.
+# emulators, and the top-level modules.  A class being split on another branch may wait
+# here as (file, class) until that branch lands.
 MAX_CLASS_LINES = 300
 NOT_ROBOT_SIDE = ("lab", "emulators")
-CLASS_LINES_PENDING = (
-    ("marabunta/body/ebot/driver.py", "EbotDriver"),
-    ("marabunta/comms/xbee.py", "XBeeBus"),
-)
+CLASS_LINES_PENDING: tuple[tuple[str, str], ...] = ()
 
 
 def class_lines(root: Path) -> list[tuple[str, str, int]]:
