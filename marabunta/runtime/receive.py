@@ -46,7 +46,7 @@ CommandHandler = Callable[[bytes, "float | None"], None]
 
 
 class Receiver:
-    """One robot's frames from its bus: :meth:`dispatch` handles one, the reads drain the queue.
+    """One robot's frames from its bus: :meth:`dispatch` handles them, the reads drain the queue.
 
     ``accept`` gets every frame the decoder accepted (:meth:`frame_times` says when it
     arrived); ``accept_ids``: the senders listened to (None: all, dropped by id before
@@ -84,21 +84,32 @@ class Receiver:
         self._times: tuple[float, float] | None = None  # the frame being handled: (mono, wall)
         self._cpu_left = 0.0  # this period's read budget (thread CPU seconds)
 
-    # -- one frame ------------------------------------------------------------------------
-    def dispatch(self, data: bytes, stamp: float | None = None) -> None:
-        """Handle one frame; ``stamp`` is its kernel arrival time (real wall clock) if known."""
-        on_command = self.on_command
-        if on_command is not None and is_command_frame(data):
-            on_command(data, stamp)  # a STOP from the lab during the run
-            return
-        ids = self.accept_ids
-        if ids is not None and sender_of(data) not in ids:
-            self.stats["not_a_neighbour"] += 1  # before any MAC: not our network
-            return
-        self._times = None if stamp is None else self.clock.at_real_wall(stamp)
-        msg = self.decode(data)
-        if msg is not None:
-            self.accept(msg)
+    # -- the frames ---------------------------------------------------------------------
+    def dispatch(self, recv: Callable[[], bytes | None], limit: int) -> int:
+        """Handle up to ``limit`` frames from ``recv`` (None: the queue is empty); return how
+        many were read.
+
+        The per-frame path, the one place it is written: a COMMAND frame to
+        ``on_command``; a frame of a robot not listened to counted and dropped by its
+        sender id, before any MAC; the rest decoded and, if accepted, to ``accept``.  It
+        takes a batch (the drain's :data:`CHECK_EVERY` frames between two looks at the
+        clock) rather than one frame so that a flood's junk costs no call per frame.
+        """
+        on_command, ids, stats = self.on_command, self.accept_ids, self.stats
+        decode, accept = self.decode, self.accept
+        n = 0
+        while n < limit and (data := recv()) is not None:
+            n += 1
+            if on_command is not None and is_command_frame(data):
+                on_command(data, None)  # a STOP from the lab during the run
+            elif ids is not None and sender_of(data) not in ids:
+                stats["not_a_neighbour"] += 1  # before any MAC: not our network
+            else:
+                self._times = None  # its arrival is asked for only if needed
+                msg = decode(data)
+                if msg is not None:
+                    accept(msg)
+        return n
 
     def frame_times(self) -> tuple[float, float]:
         """(monotonic, wall) clock times of the frame being handled: its arrival if known.
@@ -172,16 +183,16 @@ class Receiver:
         # after a read cut short, the queue holds leftovers: its fill says nothing of the rate
         measured = not self._backlog
         self._backlog = False
-        while (data := recv()) is not None:
-            dispatch(data)
-            n += 1
-            if n % CHECK_EVERY == 0:
-                if queue is None:
-                    queue = self.bus.rx_queue()
-                if mono() >= until or cpu_time() >= cpu_end:
-                    self.stats["cut_short"] += 1
-                    self._backlog = True
-                    break
+        while (got := dispatch(recv, CHECK_EVERY)) == CHECK_EVERY:
+            n += got
+            if queue is None:
+                queue = self.bus.rx_queue()
+            if mono() >= until or cpu_time() >= cpu_end:
+                self.stats["cut_short"] += 1
+                self._backlog = True
+                break
+        else:
+            n += got  # the queue is empty
         self.stats["reads"] += 1
         end = mono()
         if self._drained_at is not None:
