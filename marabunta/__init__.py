@@ -11,8 +11,12 @@ actuators and logs); it never imports the lab side:
 - ``control``       the heading PID and its relay (Ziegler–Nichols) tuning
 - ``behaviour``     heading consensus, the rotating leader, interaction networks, ``k: auto``
 - ``model``         the theory's numpy core that ``k: auto`` needs (ring response, phase locking)
-- ``runtime``       clocks, the scheduler, the robot loop, the service, the CLI commands
-- ``logs``          the JSON-Lines log format, written here and read by the lab
+- ``runtime``       clocks, the scheduler, the robot loop (``robot``) with its receive
+                    path (``receive``), start-up (``startup``: the one place a robot is
+                    built, for ``run``, ``serve``, ``check`` and the mock swarm), the
+                    service, the CLI commands
+- ``logs``          the JSON-Lines log format and its records, written here and read by
+                    the lab
 - ``config``        a robot's config (with ``schema``, ``yamlsafe``, ``defaults``)
 
 The hardware doubles, ``emulators``: the eBot firmware and XBee modules on
