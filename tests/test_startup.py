@@ -315,7 +315,7 @@ def test_preload_imports_what_opening_the_parts_will(write_config, case: str) ->
     code = (
         "import sys\n"
         "from marabunta import config\n"
-        "from marabunta.runtime.robot import preload_parts\n"
+        "from marabunta.runtime.startup import preload_parts\n"
         f"cfg = config.load({str(path)!r})\n"
         "before = set(sys.modules)\n"
         "preload_parts(cfg)\n"

@@ -417,14 +417,3 @@ class RobotRuntime:
             self.body.close()
             self.bus.close()
 
-
-_MOVED = ("check_startup", "open_parts", "open_runtime", "preload_parts", "probe_log_dir")
-
-
-def __getattr__(name: str) -> Any:
-    """The start-up functions' former home: they live in :mod:`marabunta.runtime.startup`."""
-    if name in _MOVED:
-        from marabunta.runtime import startup
-
-        return getattr(startup, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
