@@ -416,4 +416,3 @@ class RobotRuntime:
         if self.owns_devices:
             self.body.close()
             self.bus.close()
-
