@@ -401,8 +401,11 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         assert "refused (ended): it was stopped here" in row(proc.stdout, 1), proc.stdout
 
         # -- kill -9 mid-run: the robot comes back, rejoins, collect reports its gap ----------
+        # 30 s: `fleet start` returns once ssh confirms every robot, which beside two CPU
+        # hogs took 12 s of the run; the kill must leave the rejoined robot time to tick
+        duration = 30.0
         proc = fleet("start", "--inventory", str(inv), "--run", "rec2", "--in", "2",
-                     "--duration", "16")  # fmt: skip
+                     "--duration", f"{duration:g}")  # fmt: skip
         assert proc.returncode == 0 and "3/3 robots ok" in proc.stdout, proc.stdout + proc.stderr
         victim = logs[2] / "rec2" / "robot-2.jsonl"
         wait(lambda: len(ticks(victim)) >= 30, what="robot 2 ticking")
@@ -410,6 +413,7 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         procs[2].send_signal(signal.SIGKILL)
         procs[2].wait(10)
         t_kill = time.time()
+        assert t_kill < t_at + duration - 10, "the kill came too late in rec2 to see a rejoin"
         procs[2] = serve(exe[2], conf[2], logs[2], errs[2])  # as Restart=on-failure would
         for rid in ids:
             wait(lambda r=rid: (logs[r] / "rec2" / f"robot-{r}.manifest.json").exists(),
@@ -439,7 +443,7 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         assert "## Gaps" in report and re.search(r"\| 2 \| [\d.]+ \| [\d.]+ \| [\d.]+ \|", report)
         got = json.loads((out / "rec2" / "response.json").read_text())["H_i"]["2"]
         ref = _reference_H(out / "rec2" / "robot-2", 2, out / "rec2" / "robot-0" / "robot-0.jsonl",
-                           t_at, t_at + 16)  # fmt: skip
+                           t_at, t_at + duration)  # fmt: skip
         assert got == pytest.approx(ref, abs=0.01)
     except AssertionError as err:  # what the robots said, for the one reading the failure
         tails = "".join(f"\n--- robot {r}:\n" + errs[r].read_text()[-3000:] for r in ids)

@@ -43,9 +43,11 @@ def test_tune_the_example_twice_json_gains_file_backup(tmp_path: Path) -> None:
     lag = written["command_lag_ms"]  # the loop's delay beyond the firmware's, as measured
     assert 0 <= lag < 25, lag  # a busy machine answers late, but within half a sample
     ku, tu = _crossover_at(lag)
-    # the bracketed estimate (docs/control.md: within 0.8 % of this model on the emulator;
-    # the relay's own cycle is about 4 % low in Ku)
-    assert first["Ku"] == pytest.approx(ku, rel=0.025)
+    # the bracketed estimate, in real time (docs/control.md): 0.6 % off this model idle,
+    # 3.1 % beside two CPU hogs, whose scheduling jitter the sampled-loop model leaves out.
+    # The 1 % bound and the check that the interpolation (not the relay's own cycle) gave
+    # Ku are in test_tune_emulator, on a virtual clock, where no jitter enters
+    assert first["Ku"] == pytest.approx(ku, rel=0.05)
     assert first["Tu"] == pytest.approx(tu, rel=0.02)
     assert written["bracketed_by"][0] == pytest.approx(written["relay_cycle"]["Tu"])
     assert written["Ku"] != written["relay_cycle"]["Ku"]  # the bracketed one was written
