@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -133,3 +134,21 @@ def run_python(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=timeout
     )
+
+
+def wait_for(pred, timeout: float = 60.0, what: str = "condition") -> None:  # type: ignore[no-untyped-def]
+    """Poll ``pred`` every 50 ms until it is true; fail naming ``what`` after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def table_row(table: str, rid: int) -> str:
+    """The row of robot ``rid`` in a ``marabunta fleet`` table."""
+    for line in table.splitlines():
+        if line.split()[:1] == [str(rid)]:
+            return line
+    raise AssertionError(f"no row for robot {rid} in:\n{table}")

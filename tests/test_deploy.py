@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import wait_for as _wait
 from robot_install import (
     REPO,
     install,
@@ -116,15 +117,6 @@ def wheel_requirements(wheel: Path) -> tuple[set[str], set[str]]:
             name = re.match(r"[A-Za-z0-9._-]+", req).group(0).lower().replace("_", "-")
             (extra if "extra ==" in req else base).add(name)
     return base, extra - base
-
-
-def _wait(pred, timeout: float = 60.0, what: str = "condition") -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _ticks(path: Path) -> list[dict]:

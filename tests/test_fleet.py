@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import table_row as row
+from conftest import wait_for as _wait
 from robot_install import REPO, kill_sandboxed, sandboxed_pid, unit_sandbox
 from sshd_robots import SilentHost, free_port
 
@@ -122,22 +124,6 @@ def fleet(*args: str, timeout: float = 1200) -> subprocess.CompletedProcess:
         env=env,
         stdin=subprocess.DEVNULL,
     )
-
-
-def row(table: str, rid: int) -> str:
-    for line in table.splitlines():
-        if line.split()[:1] == [str(rid)]:
-            return line
-    raise AssertionError(f"no row for robot {rid} in:\n{table}")
-
-
-def _wait(pred, timeout: float = 60.0, what: str = "condition") -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _ticks(path: Path) -> list[dict]:

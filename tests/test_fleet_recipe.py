@@ -27,6 +27,8 @@ import numpy as np
 import pytest
 import yaml
 from conftest import base_config
+from conftest import table_row as row
+from conftest import wait_for as wait
 from robot_install import REPO
 
 from marabunta import config
@@ -75,22 +77,6 @@ def fleet(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
         capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
         env={**os.environ, "PYTHONPATH": str(REPO)},
     )  # fmt: skip
-
-
-def row(table: str, rid: int) -> str:
-    for line in table.splitlines():
-        if line.split()[:1] == [str(rid)]:
-            return line
-    raise AssertionError(f"no row for robot {rid} in:\n{table}")
-
-
-def wait(pred, timeout: float = 60.0, what: str = "condition") -> None:  # type: ignore[no-untyped-def]
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def ticks(path: Path) -> list[dict]:
@@ -147,14 +133,20 @@ def test_the_lab_reaches_an_idle_per_sender_robot_as_issuer_0xFFFE(tmp_path: Pat
         robot.close()
 
 
-def test_a_robot_that_heard_nothing_says_so(write_config, tmp_path: Path) -> None:
-    cfg = config.load(write_config(lab_config(base_config(3))))
+def _idle_service(cfg, clock_state):  # type: ignore[no-untyped-def]
+    """Robot 3's service on a virtual bus and a manual clock, its clock probe fixed."""
     clock = ManualClock(0.0, wall_start=WALL0)
     bus = registry.open_bus("virtual", 3, {"channel": uuid.uuid4().hex})
     body = open_body("sim", 3, cfg.body_options, clock=clock.monotonic)
     key = keys.load_key(cfg.key_path)
     svc = RobotService(cfg, clock=clock, bus=bus, body=body, key=key,
-                       clock_probe=lambda: ClockState(True, "test"))  # fmt: skip
+                       clock_probe=lambda: clock_state)  # fmt: skip
+    return svc, clock, bus, key
+
+
+def test_a_robot_that_heard_nothing_says_so(write_config, tmp_path: Path) -> None:
+    cfg = config.load(write_config(lab_config(base_config(3))))
+    svc, clock, bus, _key = _idle_service(cfg, ClockState(True, "test"))
     why = why_not({"service": svc.status()}, "r1", "started")
     assert "no command for run r1 heard" in why
     forger = CommandSender(bytes(32), 65534, LAB, wall_ns=lambda: int(clock.wall() * 1e9))
@@ -171,12 +163,7 @@ def test_an_unsynchronised_clock_and_stale_commands_are_said_once(
     write_config, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     cfg = config.load(write_config(lab_config(base_config(3))))
-    clock = ManualClock(0.0, wall_start=WALL0)
-    bus = registry.open_bus("virtual", 3, {"channel": uuid.uuid4().hex})
-    body = open_body("sim", 3, cfg.body_options, clock=clock.monotonic)
-    key = keys.load_key(cfg.key_path)
-    svc = RobotService(cfg, clock=clock, bus=bus, body=body, key=key,
-                       clock_probe=lambda: ClockState(False, "test probe"))  # fmt: skip
+    svc, clock, bus, key = _idle_service(cfg, ClockState(False, "test probe"))
     caplog.set_level(logging.WARNING)
     good = CommandSender(key, 65534, LAB, wall_ns=lambda: int(clock.wall() * 1e9))
     svc.on_command(good.frame(Command(CommandOp.START, "r1", int((WALL0 + 5) * 1e9), 10.0)))
