@@ -27,6 +27,16 @@ class Pose:
     heading: float
 
 
+@dataclass(frozen=True, slots=True)
+class RangeReading:
+    """One range sensor's echo: an obstacle ``distance`` m away along ``bearing`` (rad,
+    in the robot's frame: 0 straight ahead, counter-clockwise positive).  A body reports
+    only the readings inside its sensors' kept range; nothing in range, no reading."""
+
+    bearing: float
+    distance: float
+
+
 def wrap(angle: float) -> float:
     """Wrap an angle to [-π, π)."""
     return (angle + math.pi) % TAU - math.pi

@@ -144,7 +144,7 @@ def test_light_ranges_led_and_buzzer(body) -> None:
     b, bot = body(fw={"arena_width": 6.0, "arena_height": 6.0})
     top, front = b.light()
     assert 0 <= top <= 1 and 0 <= front <= 1
-    ranges = b.ranges()
+    ranges = b.sonar_mm()
     assert ranges is not None and len(ranges) == 6
     # at (5, 5) heading 30° in a 6 m arena: the front wall x = 6 is 1/cos 30° m away
     assert ranges[2] == pytest.approx((1 / math.cos(math.radians(30)) - 0.05) * 1000, abs=30)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from marabunta.geometry import Pose
+from marabunta.geometry import Pose, RangeReading
 
 
 @dataclass(frozen=True, slots=True)
@@ -21,9 +21,10 @@ class Behaviour(ABC):
     """A cooperative control rule.
 
     ``step`` gets the time since the run started (s, monotonic), the robot's own
-    pose estimate and the *fresh* states of its configured neighbours, keyed by
-    robot id.  It must be cheap and side-effect free apart from its own state,
-    so it can be tested with explicit times.
+    pose estimate, the *fresh* states of its configured neighbours, keyed by
+    robot id, and the obstacles its body senses (range readings in its own frame).
+    It must be cheap and side-effect free apart from its own state, so it can be
+    tested with explicit times.
     """
 
     #: Robot ids this behaviour listens to (empty = nobody, e.g. the leader).
@@ -34,5 +35,17 @@ class Behaviour(ABC):
         return sorted(i for i in fresh if i in self.neighbours)
 
     @abstractmethod
-    def step(self, t: float, own: Pose, neighbours: Mapping[int, Pose]) -> Command:
+    def step(
+        self,
+        t: float,
+        own: Pose,
+        neighbours: Mapping[int, Pose],
+        obstacles: Sequence[RangeReading] = (),
+    ) -> Command:
         """Return the command for this tick."""
+
+    def on_command(self, name: str, args: Mapping[str, float]) -> bool:
+        """An operator's command from the lab (``goto``, ``light``, ``stop``, ``rendezvous``
+        with their arguments, e.g. ``{"x": 1.0, "y": 2.0}``); True if this behaviour took
+        it.  A behaviour that takes no commands ignores them."""
+        return False

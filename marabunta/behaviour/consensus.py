@@ -8,10 +8,10 @@ heading.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 
 from marabunta.behaviour.base import Behaviour, Command
-from marabunta.geometry import Pose, angular_mean
+from marabunta.geometry import Pose, RangeReading, angular_mean
 
 
 class HeadingConsensus(Behaviour):
@@ -21,6 +21,12 @@ class HeadingConsensus(Behaviour):
         self.neighbours = frozenset(neighbours)
         self.cruise_speed = cruise_speed
 
-    def step(self, t: float, own: Pose, neighbours: Mapping[int, Pose]) -> Command:
+    def step(
+        self,
+        t: float,
+        own: Pose,
+        neighbours: Mapping[int, Pose],
+        obstacles: Sequence[RangeReading] = (),
+    ) -> Command:
         mean = angular_mean(neighbours[i].heading for i in self.used(neighbours))
         return Command(own.heading if mean is None else mean, self.cruise_speed)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 from marabunta.behaviour.base import Behaviour, Command
-from marabunta.geometry import Pose, wrap
+from marabunta.geometry import Pose, RangeReading, wrap
 
 
 class LeaderRotation(Behaviour):
@@ -20,5 +20,11 @@ class LeaderRotation(Behaviour):
     def heading_at(self, t: float) -> float:
         return wrap(self.initial_heading + 2.0 * math.pi * self.frequency * t)
 
-    def step(self, t: float, own: Pose, neighbours: Mapping[int, Pose]) -> Command:
+    def step(
+        self,
+        t: float,
+        own: Pose,
+        neighbours: Mapping[int, Pose],
+        obstacles: Sequence[RangeReading] = (),
+    ) -> Command:
         return Command(self.heading_at(t), self.cruise_speed)

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 from marabunta.closeable import Closeable
 from marabunta.errors import BodyError
-from marabunta.geometry import Pose
+from marabunta.geometry import Pose, RangeReading
 
 
 class Body(Closeable, ABC):
@@ -53,6 +53,11 @@ class Body(Closeable, ABC):
     @abstractmethod
     def command(self, heading: float, speed: float) -> None:
         """Steer towards world-frame ``heading`` (rad) at forward ``speed`` (m/s)."""
+
+    def ranges(self) -> tuple[RangeReading, ...]:
+        """The range sensors' readings now (the obstacles the body senses), inside
+        their kept range; a body without range sensors senses nothing."""
+        return ()
 
     @abstractmethod
     def stop(self) -> None:

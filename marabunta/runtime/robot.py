@@ -284,7 +284,7 @@ class RobotRuntime:
             for rid, e in self.table.fresh(now).items()
         }
         used = self.behaviour.used(fresh)
-        cmd = self.behaviour.step(t, pose, fresh)
+        cmd = self.behaviour.step(t, pose, fresh, self.body.ranges())
         self.body.command(cmd.heading, cmd.speed)
         self.rxlog.tick(now)
         self.writer.write_line(

@@ -540,8 +540,8 @@ class EbotBody(Body):
         """(top, front) light sensor readings 0..1, None before the first sample."""
         return self.driver.light()
 
-    def ranges(self) -> tuple[float | None, ...] | None:
-        """The six rangefinders (mm; None = no echo), rear right ... back."""
+    def sonar_mm(self) -> tuple[float | None, ...] | None:
+        """The six rangefinders' raw readings (mm; None = no echo), rear right ... back."""
         s = self.driver.latest
         return None if s is None else s.ranges
 
