@@ -127,9 +127,34 @@ class ControlSection:
 
 
 @dataclass(frozen=True)
+class AdaptiveSection:
+    """``network.adaptive``: how a ``k: adaptive`` follower estimates and switches
+    (:mod:`marabunta.behaviour.adaptive`, docs/adaptive.md)."""
+
+    window: float = 8.0  # s of observed headings the frequency is fitted over
+    margin: float = 0.1  # relative widening of the current degree's band (hysteresis)
+    hold: float = 2.0  # s the estimate must stay outside the widened band before a switch
+    dwell: float = 20.0  # s after a switch before the next one (the rewired ring settles)
+    k0: int | None = None  # the degree before the first estimate (default: the densest)
+    metric: Literal["lti", "phase"] = "phase"  # what k* maximises (as network.auto_metric)
+
+    def check(self) -> None:
+        if not 0.5 <= self.window <= 3600:
+            raise Invalid(
+                "window", f"must be a number of seconds from 0.5 to 3600, got {self.window}"
+            )
+        if not 0 <= self.margin <= 1:
+            raise Invalid("margin", f"must be a number from 0 to 1, got {self.margin}")
+        if not 0 <= self.hold <= 3600:
+            raise Invalid("hold", f"must be a number of seconds from 0 to 3600, got {self.hold}")
+        if not 0 <= self.dwell <= 3600:
+            raise Invalid("dwell", f"must be a number of seconds from 0 to 3600, got {self.dwell}")
+
+
+@dataclass(frozen=True)
 class NetworkSection:
     kind: Literal["ring", "all", "explicit"] = "ring"
-    k: int | Literal["auto"] = defaults.RING_K
+    k: int | Literal["auto", "adaptive"] = defaults.RING_K
     neighbours: list[int] | None = None
     ttl: float = defaults.TTL  # s without news before a neighbour leaves the consensus
     omega0: float | None = None  # the agents' response rate (rad/s), for k: auto
@@ -139,6 +164,8 @@ class NetworkSection:
     # s a frame's timestamp may differ from our clock (robots synced by NTP/chrony;
     # docs/wire-format.md, "Freshness")
     clock_window: float = DEFAULT_WINDOW
+    # k: adaptive: the online estimator and its hysteresis
+    adaptive: AdaptiveSection = field(default_factory=AdaptiveSection)
 
     def check(self) -> None:
         if not 0 < self.ttl <= 3600:
@@ -269,7 +296,17 @@ class ConfigFile:
             return None
         if net.k == "auto":
             return int(auto_k_choice(self)["k"])
+        if net.k == "adaptive":
+            return None  # it changes during the run: k_adaptive and the switch events say
         return net.k
+
+    @property
+    def k_adaptive(self) -> dict[str, Any] | None:
+        """What ``network.k: adaptive`` starts from and switches by (:func:`adaptive_plan`);
+        None otherwise."""
+        if self.network.kind != "ring" or self.network.k != "adaptive":
+            return None
+        return adaptive_plan(self)
 
     @property
     def neighbours(self) -> frozenset[int]:
@@ -351,6 +388,8 @@ def network_neighbours(cfg: ConfigFile) -> frozenset[int]:
         k = net.k
         if k == "auto":
             k = int(auto_k_choice(cfg)["k"])
+        elif k == "adaptive":
+            k = int(adaptive_plan(cfg)["k0"])
         n = len(ids)
         if not (isinstance(k, int) and k % 2 == 0 and 2 <= k <= n - 1):
             raise Invalid("network.k", f"must be an even integer from 2 to {n - 1}, got {k}")
@@ -422,6 +461,57 @@ def _ring_k_choice(
         metric=metric,
         latency=information_age(period),  # τ: the age of a neighbour's state, from ΔT
     )
+
+
+def adaptive_plan(cfg: ConfigFile) -> dict[str, Any]:
+    """``k: adaptive``: the first degree k0 and, for a follower, the theory's band table
+    k*(f) it switches by (computed here, at start-up, with numpy only), with the
+    estimator's settings; :class:`Invalid` naming the key if it cannot be computed.
+
+    Followers are told nothing of the leader's frequency: ``leader.frequency`` is not
+    read.  The leader does not rewire (it listens to nobody): its plan has no bands.
+    """
+    net, ad = cfg.network, cfg.network.adaptive
+    n = len(cfg.ids)
+    if net.omega0 is None:
+        raise Invalid(
+            "network.omega0",
+            "is required when network.k is adaptive (the agents' response rate in rad/s; "
+            "marabunta analyse fits it from runs)",
+        )
+    if ad.window < 3 * cfg.control.period:
+        raise Invalid(
+            "network.adaptive.window",
+            f"must be at least 3 control periods ({3 * cfg.control.period:g} s), got {ad.window}",
+        )
+    k0 = ad.k0 if ad.k0 is not None else (n - 1) // 2 * 2
+    if not (k0 % 2 == 0 and 2 <= k0 <= n - 1):
+        raise Invalid("network.adaptive.k0", f"must be an even integer from 2 to {n - 1}, got {k0}")
+    limit = AUTO_K_MAX_ROBOTS[ad.metric]
+    if n > limit:
+        raise Invalid(
+            "network.k",
+            f"adaptive (adaptive.metric {ad.metric}) computes its band table at start-up only "
+            f"for swarms of at most {limit} robots; set k to an even integer, got {n} robots",
+        )
+    plan: dict[str, Any] = {
+        "k0": k0,
+        "window": ad.window,
+        "margin": ad.margin,
+        "hold": ad.hold,
+        "dwell": ad.dwell,
+        "metric": ad.metric,
+        "omega0": net.omega0,
+        "bands": None,
+    }
+    if not cfg.is_leader:
+        from marabunta.behaviour.adaptive import ring_k_bands
+        from marabunta.model.phase_lock import information_age
+
+        plan["latency"] = tau = information_age(cfg.control.period)
+        bands = ring_k_bands(n - 1, net.omega0, tau, ad.metric)
+        plan["bands"] = [b.to_json() for b in bands]
+    return plan
 
 
 def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, BackendOptions]:

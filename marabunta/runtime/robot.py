@@ -57,6 +57,7 @@ from marabunta.logs.records import (
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.notify import Notifier
 from marabunta.runtime.receive import TARGET_FILL, Receiver
+from marabunta.runtime.rewire import Rewiring
 from marabunta.runtime.scheduler import Scheduler, peak_rss_kb
 
 log = logging.getLogger(__name__)
@@ -156,6 +157,7 @@ class RobotRuntime:
         # the configured network: heard and logged (the leader uses none of it, but its
         # rx records give the clock-offset estimate its two-way pairs)
         self.graph = cfg.neighbours
+        self.rewiring = Rewiring.for_config(cfg)  # k: adaptive (runtime/rewire.py)
         self.log_all_rx = cfg.log.rx == "all"
         self.receiver = Receiver(
             bus,
@@ -229,6 +231,7 @@ class RobotRuntime:
             "rx_filter": "bus" if self.bus_filters else ("sender" if accepting else "none"),
             "k": cfg.k_resolved,
             "k_auto": cfg.k_auto,
+            "k_adaptive": cfg.k_adaptive,
             "period": self.period,
         }
         return header_record(run, self.clock, self.header_extra)
@@ -286,6 +289,8 @@ class RobotRuntime:
         used = self.behaviour.used(fresh)
         cmd = self.behaviour.step(t, pose, fresh, self.body.ranges())
         self.body.command(cmd.heading, cmd.speed)
+        if self.rewiring is not None:  # rewires the ring from the next tick
+            self.rewiring.step(self, now, fresh)
         self.rxlog.tick(now)
         self.writer.write_line(
             tick_line(

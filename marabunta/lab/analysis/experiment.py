@@ -60,6 +60,8 @@ class RobotTrack:
     rx_seq: dict[int, list[tuple[int, int, int, int]]] = field(default_factory=dict)
     #: every ``event`` record: (t_wall, event, robot it concerns or None)
     events: list[tuple[float, str, int | None]] = field(default_factory=list)
+    #: every ``ring_switched`` event (``k: adaptive``): (t_wall, f_hat Hz, old k, new k)
+    switches: list[tuple[float, float, int, int]] = field(default_factory=list)
 
     @property
     def span(self) -> tuple[float, float]:
@@ -154,6 +156,7 @@ def load_track(path: str | Path) -> RobotTrack:
     restarts: list[int] = []  # tick indices that follow a later header (a rejoin)
     rx_seq: dict[int, list[tuple[int, int, int, int]]] = {}
     events: list[tuple[float, str, int | None]] = []
+    switches: list[tuple[float, float, int, int]] = []
     for rec in read_records(p):
         kind = rec["type"]
         if kind == "tick":
@@ -184,6 +187,14 @@ def load_track(path: str | Path) -> RobotTrack:
             who = rec.get("robot")
             who = who if isinstance(who, int) else None
             events.append((float(rec.get("t_wall", math.nan)), str(rec.get("event")), who))
+            if rec.get("event") == "ring_switched":
+                f_hat = rec.get("f_hat")
+                switches.append((
+                    float(rec.get("t_wall", math.nan)),
+                    math.nan if f_hat is None else float(f_hat),
+                    int(rec.get("k_old", 0)),
+                    int(rec.get("k_new", 0)),
+                ))  # fmt: skip
         elif kind == "header":
             if header is not None and t:
                 restarts.append(len(t))
@@ -212,6 +223,7 @@ def load_track(path: str | Path) -> RobotTrack:
         restarted=restarted[order],
         rx_seq=rx_seq,
         events=events,
+        switches=switches,
     )
 
 

@@ -62,6 +62,18 @@ def plot_headings(run: RunData, resp: Response, path: str | Path, title: str = "
     return out
 
 
+def ring_switches(run: RunData) -> dict[int, list[float]]:
+    """Per follower, the times (the tracks' clock) its ``k: adaptive`` ring was rewired:
+    the ``ring_switched`` events' wall times less the clock offset removed from its ticks."""
+    out: dict[int, list[float]] = {}
+    for rid, tr in run.tracks.items():
+        if not tr.switches:
+            continue
+        offset = 0.0 if run.offsets is None else float(run.offsets.offsets.get(rid, 0.0))
+        out[rid] = [t - offset for t, *_ in tr.switches]
+    return out
+
+
 def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplotlib Figure
     """Every robot's heading against time, the leader in black (like the paper's Figure 3),
     each follower's H_i beside it, and one small panel per follower of its lag behind the
@@ -102,7 +114,13 @@ def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplo
     ax.set_ylabel("heading (degrees)")
     ax.set_ylim(-180, 180)
     ax.set_yticks([-180, -90, 0, 90, 180])
-    k = f", k = {run.k}" if run.k is not None else ""
+    switches = ring_switches(run)
+    for rid, colour in zip(followers, colours, strict=True):
+        for t in switches.get(rid, []):
+            ax.axvline(t - t_ref, color=colour, lw=0.7, ls="--", alpha=0.8, zorder=2)
+    if switches:  # one legend entry for every robot's markers
+        ax.plot([], [], color="0.4", lw=0.7, ls="--", label="ring switch (k: adaptive)")
+    k = f", k = {run.k}" if run.k is not None else (", k adaptive" if switches else "")
     some = (
         f" ({len(followers)} of {len(everyone)} followers shown)" if followers != everyone else ""
     )
@@ -133,6 +151,8 @@ def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplo
         sub.axvspan(0, resp.t_end - t_ref, color="0.93", zorder=-1)
         sub.axhline(0, color="black", lw=0.6)
         sub.plot(*_wrapped(tr.t - t_ref, lag), lw=0.9, color=colour)
+        for t in switches.get(rid, []):
+            sub.axvline(t - t_ref, color="0.3", lw=0.7, ls="--")
         sub.set_title(f"robot {rid}: H_i = {resp.H_i.get(rid, math.nan):+.2f}", fontsize=8)
         sub.set_ylim(-180, 180)
         sub.set_yticks([-180, -90, 0, 90, 180])

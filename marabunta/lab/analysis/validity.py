@@ -12,6 +12,7 @@ docs/experiment-vs-theory.md, section "Valid runs".
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -132,7 +133,11 @@ def lost_frames(tr: RobotTrack) -> tuple[int, int]:
 
     Per sender and epoch, the frames numbered are ``last seq − first seq + 1`` over the
     records, those that arrived the sum of their ``n``; a rejected frame is lost too.
+    A robot that rewired its ring (``k: adaptive``: ``ring_switched`` events) stopped
+    hearing some senders for a while: per sender, as many of the longest gaps between
+    its records as the robot made switches are time it did not listen, not frames lost.
     """
+    switches = sum(1 for _, name, _ in tr.events if name == "ring_switched")
     lost = numbered = 0
     for entries in tr.rx_seq.values():
         by_epoch: dict[int, list[tuple[int, int, int]]] = {}
@@ -140,6 +145,10 @@ def lost_frames(tr: RobotTrack) -> tuple[int, int]:
             by_epoch.setdefault(epoch, []).append((s0, s1, n))
         for items in by_epoch.values():
             span = max(s1 for _, s1, _ in items) - min(s0 for s0, _, _ in items) + 1
+            if switches:
+                items.sort()
+                gaps = [b[0] - a[1] - 1 for a, b in itertools.pairwise(items)]
+                span -= sum(sorted((g for g in gaps if g > 0), reverse=True)[:switches])
             got = sum(n for _, _, n in items)
             numbered += span
             lost += max(0, span - got)

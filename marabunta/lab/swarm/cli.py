@@ -43,11 +43,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument(
         "--k",
-        type=int,
+        type=_k_arg,
         nargs="+",
         default=None,
         help="ring neighbours (default: the largest even k up to 10: all-to-all for the "
-        "paper's 11 robots; k = N-1 is all)",
+        "paper's 11 robots; k = N-1 is all); adaptive: every follower rewires its ring to "
+        "the leader's time-scale it estimates (docs/adaptive.md)",
     )
     s.add_argument(
         "--frequency",
@@ -139,6 +140,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(handler=cmd_swarm)
 
 
+def _k_arg(text: str) -> int | str:
+    """``--k``: an integer, or ``adaptive``."""
+    if text == "adaptive":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or adaptive, got {text!r}") from None
+
+
 def _speedup_arg(text: str) -> float | str:
     """``--speedup``: a number, or ``auto``."""
     if text == "auto":
@@ -169,14 +180,14 @@ def _progress_printer() -> object:
     return show
 
 
-def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -> SwarmSpec:
+def _swarm_spec(args: argparse.Namespace, out: Path, k: int | str, frequency: float) -> SwarmSpec:
     """The validated spec of one swarm run of the command line's grid."""
     from marabunta.lab.swarm.launcher import SwarmSpec
 
     spec = SwarmSpec(
         out=out,
         robots=args.robots,
-        k=k,
+        k=k,  # type: ignore[arg-type]  # an int or "adaptive" (_k_arg)
         frequency=frequency,
         periods=args.periods,
         settle=args.settle,
@@ -243,7 +254,11 @@ def _radio_settings(args: argparse.Namespace) -> dict[str, float]:
 
 
 def _swarm_once(
-    args: argparse.Namespace, out: Path, k: int, frequency: float, held: dict[int, float]
+    args: argparse.Namespace,
+    out: Path,
+    k: int | str,
+    frequency: float,
+    held: dict[int | str, float],
 ) -> dict:
     """One run of the grid; ``held``: the speed-up ``auto`` settled on for each k so far."""
     from marabunta.lab.analysis.plots import plot_headings
@@ -318,7 +333,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     grid = [(k, f) for f in args.frequency for k in ks]
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
-    held: dict[int, float] = {}
+    held: dict[int | str, float] = {}
     if len(grid) == 1:
         result = _swarm_once(args, out, *grid[0], held)
         code = 0 if result["valid"] else EXIT_INVALID
@@ -355,7 +370,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
         return code
-    ks = sorted(set(ks))
+    ks = sorted(set(ks), key=lambda k: (isinstance(k, str), k if isinstance(k, int) else 0))
     print("H^2/N      " + "".join(f"  k={k:<14}" for k in ks))
     for f in args.frequency:
         row = {r["k"]: r for r in results if r["frequency_hz"] == f}

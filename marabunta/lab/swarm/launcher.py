@@ -89,6 +89,12 @@ LATE_REAL = LIMITS.late_real
 periods or LATE_REAL s of real time, whichever is longer (a busy machine's hiccup)."""
 
 PER_SENDER_MAX_K = 64
+
+ADAPTIVE = "adaptive"
+"""``--k adaptive``: every follower rewires its ring online (``network.k: adaptive``)."""
+OMEGA0 = {"sim": 6.49, "ebot": 22.4}
+"""rad/s: each body's response rate as ``marabunta analyse`` fitted it on the 11-robot
+grid (docs/benchmarks.md); the ``k: adaptive`` band table is computed from it."""
 """Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
 
@@ -108,7 +114,7 @@ class SwarmSpec:
 
     out: Path
     robots: int = defaults.SWARM_SIZE
-    k: int = defaults.SWARM_SIZE - 1
+    k: int | Literal["adaptive"] = defaults.SWARM_SIZE - 1
     frequency: float = defaults.FREQUENCY  # Hz
     periods: float = defaults.PERIODS  # measured leader periods
     settle: float = defaults.SETTLE  # s (clock time) run before the measured window
@@ -141,7 +147,11 @@ class SwarmSpec:
         n = self.robots
         if not 2 <= n <= 1000:
             raise UsageError(f"--robots must be from 2 to 1000, got {n}")
-        if self.k % 2 or not 2 <= self.k <= n - 1:
+        if self.k == ADAPTIVE:
+            if n > config_mod.AUTO_K_MAX_ROBOTS["phase"]:
+                limit = config_mod.AUTO_K_MAX_ROBOTS["phase"]
+                raise UsageError(f"--k adaptive needs at most {limit} robots, got {n}")
+        elif not isinstance(self.k, int) or self.k % 2 or not 2 <= self.k <= n - 1:
             raise UsageError(f"--k must be an even integer from 2 to {n - 1}, got {self.k}")
         if not 0 < self.frequency <= 10:
             raise UsageError(f"--frequency must be in (0, 10] Hz, got {self.frequency}")
@@ -179,7 +189,8 @@ class SwarmSpec:
         """The multicast groups the robots use (``auto`` resolved)."""
         if self.groups != "auto":
             return self.groups
-        return "per_sender" if self.k <= PER_SENDER_MAX_K else "shared"
+        k = self.robots - 1 if isinstance(self.k, str) else self.k  # adaptive: at most N-1
+        return "per_sender" if k <= PER_SENDER_MAX_K else "shared"
 
     def workers_on(self, host: Host) -> int:
         """Worker processes on ``host`` (0: one process per robot)."""
@@ -281,7 +292,7 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
         "leader": {"frequency": spec.frequency, "initial_heading": ALIGNED_HEADING},
         "control": {"period": spec.period, "cruise_speed": spec.cruise_speed},
-        "network": {"kind": "ring", "k": spec.k, "ttl": spec.ttl},
+        "network": _network(spec),
         "comms": comms,
         "body": body,
         # the robots' own network only: what the consensus and the clock offsets use.
@@ -292,6 +303,14 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         # robot's service keeps them.
         "log": {"dir": "../logs", "rx": "neighbours", "fsync_interval": 0, **spec.log_settings},
     }
+
+
+def _network(spec: SwarmSpec) -> dict[str, Any]:
+    """The ``network`` section of every robot (``k: adaptive`` with the body's ω0)."""
+    net: dict[str, Any] = {"kind": "ring", "k": spec.k, "ttl": spec.ttl}
+    if spec.k == ADAPTIVE:
+        net["omega0"] = OMEGA0[spec.body]
+    return net
 
 
 class Swarm:
