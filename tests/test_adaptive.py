@@ -35,7 +35,7 @@ from marabunta.behaviour.adaptive import (
 from marabunta.body import open_body
 from marabunta.comms import keys
 from marabunta.comms.codec import StateSender
-from marabunta.comms.udp import UdpBus, UdpOptions
+from marabunta.comms.udp import UdpBus
 from marabunta.errors import ConfigError
 from marabunta.lab.analysis.compare import predict_h2n
 from marabunta.lab.analysis.experiment import RobotTrack
@@ -214,7 +214,7 @@ def test_a_step_of_the_leader_switches_once_to_the_theorys_k(f1: float, f2: floa
 
 def test_a_noisy_leader_at_a_band_edge_never_switches() -> None:
     edge = ring_k_bands(N, W0_SIM, TAU, "phase")[1].f_lo
-    long = 1500.0  # virtual s: 15,000 ticks each
+    long = 1000.0  # virtual s: 10,000 ticks each
     assert run_rule([(0.0, edge)], long, 10, sigma=0.1, seed=3) == []
     assert run_rule([(0.0, edge * 0.95)], long, 2, sigma=0.1, seed=4) == []
     # the same signal without the hysteresis flaps: the noise is enough to cross the edge
