@@ -146,6 +146,14 @@ def test_log_records_carry_both_clocks(tmp_path: Path, rx_records: str) -> None:
         "omega0": None,
         "auto_metric": "lti",
         "clock_window": 1.0,
+        "adaptive": {
+            "window": 8.0,
+            "margin": 0.1,
+            "hold": 2.0,
+            "dwell": 20.0,
+            "k0": None,
+            "metric": "phase",
+        },
     }
     assert head["version"] and "t_mono" in head and "t_wall" in head
     ticks = [r for r in recs if r["type"] == "tick"]

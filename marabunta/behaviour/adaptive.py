@@ -85,10 +85,11 @@ class RateEstimator:
         self._i = 0
         self._last: dict[int, float] = {}  # heading at the last tick, per fresh neighbour
         self._phase: dict[int, float] = {}  # unwrapped phase, per fresh neighbour
+        self._start: dict[int, float] = {}  # when each fresh neighbour's track began
 
     def observe(self, t: float, headings: Mapping[int, float]) -> None:
         """The headings (rad) of the fresh neighbours at time ``t`` (s)."""
-        last, phase, col = self._last, self._phase, self._col
+        last, phase, col, start = self._last, self._phase, self._col, self._start
         i = self._i
         row = self._phi[i]
         row[:] = math.nan
@@ -100,35 +101,39 @@ class RateEstimator:
                 phase[j] += _wrap(theta - last[j])
             else:  # a new track: its earlier samples belong to another one
                 phase[j] = theta
+                start[j] = t
                 self._phi[:, c] = math.nan
             row[c] = phase[j]
         self._last = {j: headings[j] for j in headings if j in col}
         for j in [j for j in phase if j not in self._last]:
-            del phase[j]
+            del phase[j], start[j]
         self._t[i] = t
         self._i = (i + 1) % len(self._t)
 
     def rates(self, t: float) -> dict[int, float]:
-        """|ω̂_j|/2π (Hz) of every neighbour whose track spans the window ending at ``t``."""
-        keep = self._t >= t - self.window
-        if int(np.count_nonzero(keep)) < MIN_SAMPLES:
+        """|ω̂_j|/2π (Hz) of every neighbour whose track spans the window ending at ``t``.
+
+        A track is unbroken from its start (a neighbour missing one tick starts a new
+        one), so the tracks that started at least :data:`FULL` of a window ago all have
+        a sample in every row since the latest of their starts: one plain least-squares
+        fit over those rows, no masks.
+        """
+        full = t - FULL * self.window
+        ids = [j for j, t0 in self._start.items() if t0 <= full]
+        if not ids:
             return {}
-        tw = self._t[keep][:, None]
-        phi = self._phi[keep]
-        ok = ~np.isnan(phi)
-        n = ok.sum(axis=0)
-        span = np.where(ok, tw, -math.inf).max(axis=0) - np.where(ok, tw, math.inf).min(axis=0)
-        full = (n >= MIN_SAMPLES) & (span >= FULL * self.window)
-        if not full.any():
+        since = max(t - self.window, max(self._start[j] for j in ids))
+        keep = self._t >= since
+        tw = self._t[keep]
+        n = len(tw)
+        if n < MIN_SAMPLES:
             return {}
-        cols = np.flatnonzero(full)
-        ok, phi, m = ok[:, cols], phi[:, cols], n[cols]
-        t_mean = np.where(ok, tw, 0.0).sum(axis=0) / m
-        dt = np.where(ok, tw - t_mean, 0.0)
-        dphi = np.where(ok, phi - np.where(ok, phi, 0.0).sum(axis=0) / m, 0.0)
-        omega = (dt * dphi).sum(axis=0) / (dt * dt).sum(axis=0)
-        ids = list(self._col)
-        return {ids[c]: abs(float(w)) / TWO_PI for c, w in zip(cols, omega, strict=True)}
+        dt = tw - tw.sum() / n
+        # Σ dt = 0, so Σ dt (φ − φ̄) = Σ dt φ: one product for every column (NaN where a
+        # column has no track over these rows; only the full tracks are read)
+        slopes = (dt @ self._phi[keep]) / (dt @ dt)
+        omega = [slopes[self._col[j]] for j in ids]
+        return {j: abs(float(w)) / TWO_PI for j, w in zip(ids, omega, strict=True)}
 
     def rate(self, t: float) -> float | None:
         """f̂ (Hz) over the window ending at ``t``, or None while no track spans it."""
