@@ -123,7 +123,8 @@ def analyse_runs(
     for d in find_run_dirs(paths):
         run = load_run(d, align=align)
         if run.network not in ("ring", "all") or run.k is None:
-            log.warning("%s: not a ring run (network %r); skipped", d, run.network)
+            why = "its ring rewired itself (k: adaptive)" if run.network == "ring" else ""
+            log.warning("%s: not a fixed ring (%s); skipped", d, why or f"network {run.network!r}")
             continue
         if not run.frequency > 0:
             log.warning("%s: leader frequency is %r; skipped", d, run.frequency)
