@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "analyse": ("marabunta.lab.analysis.cli", "measured H²/N of runs beside the theory"),
     "theory": ("marabunta.lab.theory.cli", "the linear-theory design tool"),
     "fleet": ("marabunta.lab.fleet.cli", "deploy, start, stop and collect a real swarm over ssh"),
+    "watch": ("marabunta.lab.watch.cli", "watch a swarm live in a browser (lab side)"),
 }
 
 

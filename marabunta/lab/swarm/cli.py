@@ -136,6 +136,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    s.add_argument(
+        "--watch",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the live page (marabunta watch) on 127.0.0.1:PORT while the swarm runs",
+    )
+    s.add_argument(
+        "--watch-linger",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="keep the page up S s after the result is printed (default 0)",
+    )
     s.set_defaults(handler=cmd_swarm)
 
 
@@ -278,7 +292,11 @@ def _swarm_once(
         spec = swarm.spec
         held[k] = spec.speedup
     else:
-        swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+        swarm, run, resp = run_swarm(
+            spec,
+            progress=_progress_printer(),  # type: ignore[arg-type]
+            on_start=_watcher(args),
+        )
     png = plot_headings(run, resp, out / "headings.png")
     verdict = swarm.verdict
     result = {
@@ -312,7 +330,48 @@ def _swarm_once(
     return result
 
 
+_WATCHES: list = []  # the pages --watch opened (closed when the command returns)
+
+
+def _watcher(args: argparse.Namespace):  # -> Callable[[Swarm], None] | None
+    """``--watch PORT``: open the page once the swarm has its origin (marabunta watch)."""
+    if args.watch is None:
+        return None
+
+    def start(swarm: object) -> None:
+        from marabunta.lab.watch.cli import start_for_swarm
+
+        for old in _WATCHES:  # a grid: one page at a time, on the same port
+            old.stop()
+        _WATCHES.clear()
+        watch = start_for_swarm(swarm, args.watch)
+        _WATCHES.append(watch)
+        print(f"watch: {watch.url}", file=sys.stderr, flush=True)
+
+    return start
+
+
 def cmd_swarm(args: argparse.Namespace) -> int:
+    if args.watch is not None:
+        if args.speedup == "auto":
+            from marabunta.errors import UsageError
+
+            raise UsageError("--watch needs a fixed --speedup (auto reruns the swarm)")
+        from marabunta.lab.watch.cli import check_port
+
+        check_port(args.watch)
+    try:
+        return _cmd_swarm(args)
+    finally:
+        if _WATCHES:
+            sys.stdout.flush()
+            time.sleep(max(0.0, args.watch_linger))
+        for watch in _WATCHES:
+            watch.stop()
+        _WATCHES.clear()
+
+
+def _cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
     ks = args.k or [max(2, min(DEFAULT_MAX_K, (args.robots - 1) // 2 * 2))]
     grid = [(k, f) for f in args.frequency for k in ks]

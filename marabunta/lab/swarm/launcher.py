@@ -641,9 +641,14 @@ class Swarm:
 
 
 def run_swarm(
-    spec: SwarmSpec, progress: Callable[[float, int], None] | None = None
+    spec: SwarmSpec,
+    progress: Callable[[float, int], None] | None = None,
+    on_start: Callable[[Swarm], None] | None = None,
 ) -> tuple[Swarm, Any, Any]:
     """Run a whole mock swarm and return (swarm, run data, response).
+
+    ``on_start(swarm)`` is called once the robots have their clock origin (``marabunta
+    swarm --watch`` opens the page there: it needs the origin, the run id and the key).
 
     ``swarm.verdict`` is the run's :func:`~marabunta.lab.analysis.validity.judge`: a run
     that did not hold its clock (or began inside its window) is measured anyway, and
@@ -657,6 +662,8 @@ def run_swarm(
         swarm.prepare()
         swarm.start()
         try:
+            if on_start is not None:
+                on_start(swarm)
             swarm.wait(progress)
         except BaseException:
             swarm.terminate()
