@@ -34,7 +34,7 @@ pytestmark = [
     ),
 ]
 
-FREQUENCY = 0.1  # Hz: a leader period of 10 s of clock time
+FREQUENCY = defaults.FREQUENCY  # Hz: the default, where the followers lock (H²/N near 1)
 SPEEDUP = 5.0  # holds on a busy 2-core machine (x10 did not, beside two CPU hogs)
 
 
@@ -108,10 +108,10 @@ def _seen(browser: Browser) -> int:
 
 def test_page_of_the_main_job(chrome: Browser, tmp_path: Path) -> None:
     """The paper's 11 robots: all heard, headings moving, H²/N as printed at the end."""
-    periods = 3
+    periods = 2
     swarm = SwarmWithPage(
         tmp_path,
-        "--robots", "11", "--frequency", str(FREQUENCY), "--settle", "10",
+        "--robots", "11", "--frequency", str(FREQUENCY), "--settle", "15",
         "--periods", str(periods), "--speedup", str(SPEEDUP),
         linger=15.0,
     )  # fmt: skip
@@ -119,7 +119,7 @@ def test_page_of_the_main_job(chrome: Browser, tmp_path: Path) -> None:
         swarm.wait_page()
         chrome.goto(swarm.url)
         chrome.wait_for("document.getElementById('robots-seen').textContent === '11'", 20)
-        # the headings drawn move: the leader turns 2π·f·0.5 s·S = 1.6 rad in half a second
+        # the headings drawn move: the leader turns 2π·f·0.5 s·S = 0.63 rad in half a second
         first = chrome.wait_for("Object.keys(window.watch.drawn).length === 11 && "
                                 "JSON.stringify(window.watch.drawn)", 5)  # fmt: skip
         time.sleep(0.5)

@@ -12,7 +12,6 @@ batch; nothing the page does ever waits on this thread.
 
 from __future__ import annotations
 
-import itertools
 import logging
 import threading
 from collections.abc import Iterable, Mapping
@@ -20,7 +19,7 @@ from typing import Any
 
 from marabunta.comms import open_bus
 from marabunta.comms.base import MAX_ROBOT_ID, Bus
-from marabunta.comms.codec import Decoder, StateMessage
+from marabunta.comms.codec import Decoder
 from marabunta.errors import CommsError
 from marabunta.lab.watch.state import SwarmState
 from marabunta.runtime.clock import Clock
@@ -67,51 +66,43 @@ class Listener:
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
 
-    def process(
-        self, frames: Iterable[bytes], stamps: Iterable[float | None] | None = None
-    ) -> int:
-        """Decode ``frames`` and store the good ones; ``stamps``: each one's arrival on the
-        real wall clock (the kernel's), judged by the decoder's freshness window on the
-        swarm's clock, so a batch read late is not taken for clock skew (default: now)."""
-        decode = self.decoder.decode
+    def process(self, frames: Iterable[bytes], stamp: float | None = None) -> int:
+        """Decode ``frames`` and store the good ones.  ``stamp``: the kernel's arrival time
+        (real wall clock) of the batch's first frame, the oldest: the decoder's freshness
+        window is judged there on the swarm's clock, so a batch read late is not taken
+        for clock skew (default: now).  One stamp a batch: one ioctl, not one per frame."""
         clock = self.clock
-        good: list[StateMessage] = []
-        rx: list[float] = []
-        now_mono, now_wall = clock.monotonic(), clock.wall()
-        for data, stamp in zip(frames, stamps or itertools.repeat(None), strict=False):
-            if stamp is None:
-                mono, wall = now_mono, now_wall
-            else:
-                mono, wall = clock.at_real_wall(stamp)
-            msg = decode(data, int(wall * 1e9))
-            if msg is not None:
-                good.append(msg)
-                rx.append(mono)
-        self.state.ingest(good, rx)
+        if stamp is None:
+            mono, wall = clock.monotonic(), clock.wall()
+        else:
+            mono, wall = clock.at_real_wall(stamp)
+        now_ns = int(wall * 1e9)
+        decode = self.decoder.decode
+        good = [msg for msg in (decode(data, now_ns) for data in frames) if msg is not None]
+        self.state.ingest(good, mono)
         return len(good)
 
-    def _read_batch(self, wait: float) -> tuple[list[bytes], list[float | None]]:
+    def _read_batch(self, wait: float) -> tuple[list[bytes], float | None]:
         bus = self.bus
         first = bus.recv_timed(wait)
         if first is None:
-            return [], []
-        batch, stamps = [first[0]], [first[1]]
-        nowait, arrival = bus.recv_nowait, bus.arrival
+            return [], None
+        batch = [first[0]]
+        nowait = bus.recv_nowait
         while len(batch) < BATCH:
             data = nowait()
             if data is None:
                 break
             batch.append(data)
-            stamps.append(arrival())
-        return batch, stamps
+        return batch, first[1]
 
     def run(self) -> None:
         """Listen until :meth:`stop`."""
         try:
             while not self._stop.is_set():
-                batch, stamps = self._read_batch(0.2)
+                batch, stamp = self._read_batch(0.2)
                 if batch:
-                    self.process(batch, stamps)
+                    self.process(batch, stamp)
         except CommsError as err:
             if not self._stop.is_set():
                 self.error = err
@@ -133,7 +124,9 @@ class Listener:
 
     def stats(self) -> dict[str, Any]:
         """The decoder's counters and the bus's (what was heard and what was dropped)."""
+        queue = self.bus.rx_queue()  # (refreshes the kernel's drop counter in bus.stats)
         out: dict[str, Any] = {"decoder": dict(self.decoder.stats), "bus": dict(self.bus.stats)}
+        out["bus"]["queue_fill"] = None if queue is None else queue.fill
         return out
 
 

@@ -188,6 +188,8 @@ class Served:
             self._loop.run_until_complete(site.start())
         except BaseException as err:
             self._error = err
+            self._loop.run_until_complete(self._runner.cleanup())
+            self._loop.close()
             self._ready.set()
             return
         self._ready.set()

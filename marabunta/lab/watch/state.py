@@ -64,7 +64,10 @@ class SwarmState:
     """Newest state per robot and a ring of recent samples; thread-safe.
 
     ``ingest`` is the listener's (called with a batch of decoded frames);
-    ``snapshot`` is the page's (called at its own rate from another thread).
+    ``snapshot`` is the page's (called at its own rate from another thread).  Each
+    follower sample's cos(θ_i − θ_L) and its trapezoid segment (from the robot's
+    previous sample) are computed once, at the first snapshot after the leader has been
+    heard past it; a snapshot then sums the segments inside the window.
     """
 
     def __init__(
@@ -82,58 +85,72 @@ class SwarmState:
         self._row_of = np.full(MAX_ID, -1, dtype=np.int64)
         self.ids: list[int] = []
         self._m = int(samples)
+        self._cap = 0
         self._alloc(16)
         self.frames = 0
+        self._counts: list[tuple[float, np.ndarray]] = []  # (now, count) of recent snapshots
 
     # -- storage -------------------------------------------------------------------
 
-    def _alloc(self, rows: int) -> None:
-        self._cap = rows
-        self.t_sent = np.full(rows, np.nan)  # newest frame's sender time (clock s)
-        self.t_rx = np.full(rows, np.nan)  # its arrival (the watcher's clock, s)
-        self.heading = np.zeros(rows)
-        self.x = np.zeros(rows)
-        self.y = np.zeros(rows)
-        self.count = np.zeros(rows, dtype=np.int64)
-        self.ring_t = np.full((rows, self._m), np.nan)
-        self.ring_h = np.zeros((rows, self._m))
-        self.ring_rx = np.full((rows, self._m), np.nan)
-        self.pos = np.zeros(rows, dtype=np.int64)  # next slot of each ring
+    _RING = ("ring_t", "ring_h", "ring_tprev", "ring_int0", "ring_int1", "ring_span0",
+             "ring_span1")  # fmt: skip
 
-    def _grow_rows(self, rows: int) -> None:
-        old = (self.t_sent, self.t_rx, self.heading, self.x, self.y, self.count)
-        rings = (self.ring_t, self.ring_h, self.ring_rx, self.pos)
-        n = self._cap
-        self._alloc(rows)
-        for new, prev in zip(
-            (self.t_sent, self.t_rx, self.heading, self.x, self.y, self.count), old, strict=True
-        ):
-            new[:n] = prev
-        self.ring_t[:n], self.ring_h[:n], self.ring_rx[:n], self.pos[:n] = rings
+    def _alloc(self, rows: int) -> None:
+        """Room for ``rows`` robots (what is stored is kept)."""
+        old = self._cap
+        fresh: dict[str, np.ndarray] = {
+            "t_rx": np.full(rows, np.nan),  # newest frame's arrival (the watcher's clock, s)
+            "heading": np.zeros(rows),
+            "x": np.zeros(rows),
+            "y": np.zeros(rows),
+            "last_c": np.full(rows, np.nan),  # cos(θ_i − θ_L) of the last sample computed
+            "last_t": np.full(rows, np.nan),  # and its time
+            "tot_int": np.zeros(rows),  # sum of every segment computed (the integral)
+            "tot_span": np.zeros(rows),  # and of their lengths
+            "count": np.zeros(rows, dtype=np.int64),  # samples ever stored (slot = i % m)
+            "done": np.zeros(rows, dtype=np.int64),  # samples whose segment is computed
+            "ring_t": np.full((rows, self._m), np.nan),  # sender time (clock s)
+            "ring_h": np.zeros((rows, self._m)),
+            # the trapezoid segment ending at each sample: where it begins, and the running
+            # sums of the integral and the span before and after it (a window's sum is then
+            # the difference of two of them, found by bisection: no pass over the rings)
+            "ring_tprev": np.full((rows, self._m), np.nan),
+            "ring_int0": np.zeros((rows, self._m)),
+            "ring_int1": np.zeros((rows, self._m)),
+            "ring_span0": np.zeros((rows, self._m)),
+            "ring_span1": np.zeros((rows, self._m)),
+        }
+        for name, array in fresh.items():
+            if old:
+                array[:old] = getattr(self, name)
+            setattr(self, name, array)
+        self._cap = rows
 
     def _grow_samples(self, m: int) -> None:
-        """Re-lay every ring chronologically in ``m`` slots (the newest ``m`` kept)."""
-        order = self._chronological()
-        keep = min(m, self._m)
-        t, h, rx = (np.take_along_axis(a, order, axis=1)[:, -keep:] for a in
-                    (self.ring_t, self.ring_h, self.ring_rx))  # fmt: skip
+        """Re-lay every ring in ``m`` slots: sample i stays at slot i % m (newest kept)."""
+        old_m, rows = self._m, self._cap
+        idx = self.count[:, None] - min(old_m, m) + np.arange(min(old_m, m))[None, :]
+        ok = idx >= 0
+        r = np.broadcast_to(np.arange(rows)[:, None], idx.shape)[ok]
+        src, dst = idx[ok] % old_m, idx[ok] % m
+        for name in self._RING:
+            old = getattr(self, name)
+            new = (
+                np.full((rows, m), np.nan)
+                if name in ("ring_t", "ring_tprev")
+                else np.zeros((rows, m))
+            )
+            new[r, dst] = old[r, src]
+            setattr(self, name, new)
         self._m = m
-        self.ring_t = np.full((self._cap, m), np.nan)
-        self.ring_h = np.zeros((self._cap, m))
-        self.ring_rx = np.full((self._cap, m), np.nan)
-        self.ring_t[:, :keep], self.ring_h[:, :keep], self.ring_rx[:, :keep] = t, h, rx
-        self.pos[:] = keep % m
-
-    def _chronological(self) -> np.ndarray:
-        """Per row, the ring's slot indices oldest first."""
-        return (self.pos[:, None] + np.arange(self._m)[None, :]) % self._m
+        self.done = np.maximum(self.done, self.count - m)
 
     def _rows(self, senders: np.ndarray) -> np.ndarray:
         rows = self._row_of[senders]
         if (rows < 0).any():
             for sender in np.unique(senders[rows < 0]).tolist():
                 if len(self.ids) == self._cap:
-                    self._grow_rows(2 * self._cap)
+                    self._alloc(2 * self._cap)
                 self._row_of[sender] = len(self.ids)
                 self.ids.append(int(sender))
             rows = self._row_of[senders]
@@ -157,18 +174,14 @@ class SwarmState:
             srows = rows[order]
             first = np.r_[True, srows[1:] != srows[:-1]]
             starts = np.flatnonzero(first)
-            group = np.cumsum(first) - 1
-            rank = np.arange(n) - starts[group]
-            slot = (self.pos[srows] + rank) % self._m
+            rank = np.arange(n) - starts[np.cumsum(first) - 1]
+            slot = (self.count[srows] + rank) % self._m
             self.ring_t[srows, slot] = t[order]
             self.ring_h[srows, slot] = h[order]
-            self.ring_rx[srows, slot] = rx[order]
             ends = np.r_[starts[1:], n] - 1
-            urows, counts = srows[starts], ends - starts + 1
-            self.pos[urows] = (self.pos[urows] + counts) % self._m
-            self.count[urows] += counts
+            urows = srows[starts]
+            self.count[urows] += ends - starts + 1
             last = order[ends]
-            self.t_sent[urows] = t[last]
             self.t_rx[urows] = rx[last]
             self.heading[urows] = h[last]
             self.x[urows] = x[last]
@@ -177,30 +190,71 @@ class SwarmState:
 
     # -- what the page shows ---------------------------------------------------------
 
+    def _leader_samples(self, lead: int) -> tuple[np.ndarray, np.ndarray]:
+        """The leader's samples held, oldest first, heading unwrapped."""
+        k = min(int(self.count[lead]), self._m)
+        idx = (self.count[lead] - k + np.arange(k)) % self._m
+        return self.ring_t[lead, idx], np.unwrap(self.ring_h[lead, idx])
+
+    def _advance(self, lead: int, lt: np.ndarray, lh: np.ndarray) -> None:
+        """cos(θ_i − θ_L) and the trapezoid segment of every follower sample not yet done
+        that the leader's samples reach (interpolated, never extrapolated)."""
+        rows = np.flatnonzero(self.count[: len(self.ids)] > self.done[: len(self.ids)])
+        rows = rows[rows != lead]
+        if not len(rows):
+            return
+        self.done[rows] = np.maximum(self.done[rows], self.count[rows] - self._m)
+        pend = self.count[rows] - self.done[rows]
+        r = np.repeat(rows, pend)
+        starts = np.r_[0, np.cumsum(pend)[:-1]]
+        i = self.done[r] + np.arange(len(r)) - np.repeat(starts, pend)
+        slot = i % self._m
+        t = self.ring_t[r, slot]
+        ready = t <= lt[-1]  # a prefix of each robot's pending samples (times rise)
+        r, slot, t, i = r[ready], slot[ready], t[ready], i[ready]
+        if not len(r):
+            return
+        c = np.where(t >= lt[0], np.cos(self.ring_h[r, slot] - np.interp(t, lt, lh)), np.nan)
+        same = np.r_[False, r[1:] == r[:-1]]  # the previous sample is in this batch
+        prev_c = np.where(same, np.r_[np.nan, c[:-1]], self.last_c[r])
+        prev_t = np.where(same, np.r_[np.nan, t[:-1]], self.last_t[r])
+        seg = 0.5 * (c + prev_c) * (t - prev_t)  # NaN if either end is unknown
+        good = ~np.isnan(seg)
+        seg = np.where(good, seg, 0.0)
+        length = np.where(good, t - prev_t, 0.0)
+        first = ~same
+        base_int = np.repeat(self.tot_int[r[first]], np.diff(np.r_[np.flatnonzero(first), len(r)]))
+        base_span = np.repeat(
+            self.tot_span[r[first]], np.diff(np.r_[np.flatnonzero(first), len(r)])
+        )
+        cum_int, cum_span = _group_cumsum(seg, first), _group_cumsum(length, first)
+        self.ring_tprev[r, slot] = prev_t
+        self.ring_int1[r, slot] = base_int + cum_int
+        self.ring_int0[r, slot] = base_int + cum_int - seg
+        self.ring_span1[r, slot] = base_span + cum_span
+        self.ring_span0[r, slot] = base_span + cum_span - length
+        end = np.r_[r[1:] != r[:-1], True]
+        self.last_c[r[end]], self.last_t[r[end]] = c[end], t[end]
+        self.tot_int[r[end]] = base_int[end] + cum_int[end]
+        self.tot_span[r[end]] = base_span[end] + cum_span[end]
+        self.done[r[end]] = i[end] + 1
+
     def snapshot(self, now: float) -> dict[str, Any]:
         """Everything the page and ``/api/state`` show, at the watcher's clock ``now``."""
         with self._lock:
             k = len(self.ids)
             ids = np.array(self.ids, dtype=np.int64)
+            lead = int(self._row_of[self.leader]) if 0 <= self.leader < MAX_ID else -1
+            h_i, window, needed = self._response(ids, lead)
+            if needed > self._m and self._m < MAX_SAMPLES:
+                self._grow_samples(min(MAX_SAMPLES, 1 << (needed - 1).bit_length()))
             t_rx, heading = self.t_rx[:k].copy(), self.heading[:k].copy()
-            x, y, count = self.x[:k].copy(), self.y[:k].copy(), self.count[:k].copy()
-            order = self._chronological()[:k]
-            ring_t = np.take_along_axis(self.ring_t[:k], order, axis=1)
-            ring_h = np.take_along_axis(self.ring_h[:k], order, axis=1)
-            ring_rx = np.take_along_axis(self.ring_rx[:k], order, axis=1)
+            x, y = self.x[:k].copy(), self.y[:k].copy()
+            count = self.count[:k].copy()
             frames = self.frames
         age = now - t_rx
         seen = age <= self.ttl
-        with np.errstate(invalid="ignore"):
-            recent = np.sum(ring_rx > now - RATE_SPAN, axis=1)
-        span = np.minimum(RATE_SPAN, np.maximum(now - np.nanmin(ring_rx, axis=1), 1e-9))
-        rate = np.where(count > 0, recent / span, 0.0)
-        lead = self._row_of[self.leader] if 0 <= self.leader < MAX_ID else -1
-        lead = int(lead) if 0 <= lead < k else -1
-        h_i, window, needed = self._response(ids, ring_t, ring_h, lead)
-        if needed > self._m and self._m < MAX_SAMPLES:
-            with self._lock:
-                self._grow_samples(min(MAX_SAMPLES, 1 << (needed - 1).bit_length()))
+        rate = self._rates(now, count)
         rel = None if lead < 0 else _wrap(heading - heading[lead])
         robots = []
         for j in np.argsort(ids).tolist():
@@ -236,28 +290,33 @@ class SwarmState:
             "robots": robots,
         }
 
+    def _rates(self, now: float, count: np.ndarray) -> np.ndarray:
+        """Frames a second of each robot over the last :data:`RATE_SPAN` s (from the counts
+        of earlier snapshots; 0 until there is one)."""
+        hist = self._counts
+        hist.append((now, count))
+        while len(hist) > 2 and hist[1][0] <= now - RATE_SPAN:
+            hist.pop(0)
+        then, old = hist[0]
+        if now <= then:
+            return np.zeros(len(count))
+        before = np.zeros(len(count), dtype=np.int64)
+        before[: len(old)] = old[: len(count)]
+        return (count - before) / (now - then)
+
     def period(self, t: np.ndarray, h: np.ndarray) -> float | None:
-        """The leader's period from its samples (clock s), or None if not known yet."""
-        ok = ~np.isnan(t)
-        if ok.sum() < 3:
+        """The leader's period (clock s) from its samples (heading unwrapped), if known."""
+        if len(t) < 3 or t[-1] - t[0] <= 0:
             return None
-        tt, hh = t[ok], np.unwrap(h[ok])
-        if tt[-1] - tt[0] <= 0:
-            return None
-        omega = float(np.polyfit(tt - tt[-1], hh, 1)[0])
+        omega = float(np.polyfit(t - t[-1], h, 1)[0])
         return 2 * math.pi / abs(omega) if abs(omega) > 1e-6 else None
 
-    def _response(
-        self, ids: np.ndarray, ring_t: np.ndarray, ring_h: np.ndarray, lead: int
-    ) -> tuple[dict[int, float], Window | None, int]:
+    def _response(self, ids: np.ndarray, lead: int) -> tuple[dict[int, float], Window | None, int]:
         """H_i of every follower over the window, the window, and the samples it needs."""
-        if lead < 0:
+        if lead < 0 or self.count[lead] < 2:
             return {}, None, 0
-        lt, lh = ring_t[lead], ring_h[lead]
-        ok = ~np.isnan(lt)
-        if ok.sum() < 2:
-            return {}, None, 0
-        lt, lh = lt[ok], np.unwrap(lh[ok])
+        lt, lh = self._leader_samples(lead)
+        self._advance(lead, lt, lh)
         if self.fixed_window is not None:
             seconds, source = float(self.fixed_window), "option"
         else:
@@ -266,27 +325,40 @@ class SwarmState:
         t1 = float(lt[-1])
         t0 = t1 - seconds
         # samples a window holds at the leader's rate (plus a margin), for the ring's size
-        rate = (len(lt) - 1) / max(lt[-1] - lt[0], 1e-9)
+        rate = (len(lt) - 1) / max(float(lt[-1] - lt[0]), 1e-9)
         needed = math.ceil(1.25 * seconds * rate) + 2
-        rows = np.array([j for j in range(len(ids)) if j != lead], dtype=np.int64)
-        if not len(rows):
-            return {}, Window(seconds, source, t0, t1), needed
-        ft, fh = ring_t[rows], ring_h[rows]
-        # inside the window, and where the leader's heading is known (no extrapolation)
-        with np.errstate(invalid="ignore"):
-            inside = (ft >= max(t0, float(lt[0]))) & (ft <= t1)
-        lead_at = np.interp(np.where(inside, ft, t1), lt, lh)
-        c = np.cos(fh - lead_at)
-        pair = inside[:, 1:] & inside[:, :-1]
-        dt = np.where(pair, np.diff(np.where(inside, ft, 0.0), axis=1), 0.0)
-        integral = np.sum(0.5 * (c[:, 1:] + c[:, :-1]) * dt, axis=1)
-        span = np.sum(dt, axis=1)
+        k = len(ids)
+        lo = np.maximum(self.count[:k] - self._m, 0)
+        done = np.maximum(self.done[:k], lo)
+        m = self._m
+        rows = np.arange(k)
+        # the first computed segment of each robot that begins inside the window
+        a, b = lo.copy(), done.copy()
+        while (open_ := a < b).any():
+            mid = (a + b) // 2
+            tp = self.ring_tprev[rows, mid % m]
+            inside = open_ & (tp >= t0)  # a NaN (a robot's first sample) is outside
+            b = np.where(inside, mid, b)
+            a = np.where(open_ & ~inside, mid + 1, a)
+        has = a < done
+        j, last = a[has] % m, (done[has] - 1) % m
+        r = rows[has]
+        integral = self.ring_int1[r, last] - self.ring_int0[r, j]
+        span = self.ring_span1[r, last] - self.ring_span0[r, j]
         h_i = {
-            int(ids[r]): float(integral[j] / span[j])
-            for j, r in enumerate(rows.tolist())
-            if span[j] > 0
+            int(ids[q]): float(integral[n] / span[n])
+            for n, q in enumerate(r.tolist())
+            if span[n] > 0 and q != lead
         }
         return h_i, Window(seconds, source, t0, t1), needed
+
+
+def _group_cumsum(values: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """Running sums of ``values`` that restart wherever ``first`` is True."""
+    total = np.cumsum(values)
+    starts = np.flatnonzero(first)
+    offset = np.r_[0.0, total[starts[1:] - 1]] if len(starts) else np.zeros(0)
+    return total - np.repeat(offset, np.diff(np.r_[starts, len(values)]))
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
