@@ -353,10 +353,12 @@ def _watcher(args: argparse.Namespace):  # -> Callable[[Swarm], None] | None
 
 def cmd_swarm(args: argparse.Namespace) -> int:
     if args.watch is not None:
-        if args.speedup == "auto":
-            from marabunta.errors import UsageError
+        from marabunta.errors import UsageError
 
+        if args.speedup == "auto":
             raise UsageError("--watch needs a fixed --speedup (auto reruns the swarm)")
+        if args.comms != "udp":
+            raise UsageError("--watch needs --comms udp (the emulated radios have no spare module)")
         from marabunta.lab.watch.cli import check_port
 
         check_port(args.watch)

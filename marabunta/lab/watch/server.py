@@ -125,7 +125,9 @@ class WatchServer:
         return web.Response(text=self._latest_text, content_type="application/json")
 
     async def _ws(self, request: web.Request) -> web.WebSocketResponse:
-        ws = web.WebSocketResponse(heartbeat=10.0)
+        # no per-message deflate: a lab network has the bandwidth, and compressing a large
+        # snapshot for every client would cost the CPU the listener needs
+        ws = web.WebSocketResponse(heartbeat=10.0, compress=False)
         await ws.prepare(request)
         client = _Client(ws)
         client.offer(self._latest_text)
@@ -164,7 +166,7 @@ def _plain(value: Any) -> Any:
 
 
 def _file(name: str) -> web.Response:
-    data = resources.files("marabunta.lab.watch").joinpath("static", name).read_bytes()
+    data = resources.files("marabunta.lab.watch").joinpath("static").joinpath(name).read_bytes()
     suffix = name[name.rfind(".") :]
     return web.Response(body=data, content_type=_TYPES[suffix], charset="utf-8")
 

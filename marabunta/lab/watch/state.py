@@ -70,6 +70,26 @@ class SwarmState:
     heard past it; a snapshot then sums the segments inside the window.
     """
 
+    # per robot (one row each), allocated by _alloc
+    t_rx: np.ndarray
+    heading: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    last_c: np.ndarray
+    last_t: np.ndarray
+    tot_int: np.ndarray
+    tot_span: np.ndarray
+    count: np.ndarray
+    done: np.ndarray
+    # per robot and sample slot
+    ring_t: np.ndarray
+    ring_h: np.ndarray
+    ring_tprev: np.ndarray
+    ring_int0: np.ndarray
+    ring_int1: np.ndarray
+    ring_span0: np.ndarray
+    ring_span1: np.ndarray
+
     def __init__(
         self,
         *,
