@@ -167,7 +167,10 @@ def test_the_listener_shows_only_frames_of_the_key_and_never_sends(groups: str) 
 async def _stuck_and_live(url: str, seconds: float) -> tuple[int, dict]:
     """A browser that opens the WebSocket and never reads, beside one that reads."""
     host, port = url.split("//")[1].strip("/").split(":")
-    reader, writer = await asyncio.open_connection(host, int(port))
+    raw = socket.socket()
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a small window: stuck sooner
+    raw.connect((host, int(port)))
+    reader, writer = await asyncio.open_connection(sock=raw)
     writer.write(
         b"GET /ws HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
         b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"

@@ -107,12 +107,15 @@ def _seen(browser: Browser) -> int:
 
 
 def test_page_of_the_main_job(chrome: Browser, tmp_path: Path) -> None:
-    """The paper's 11 robots: all heard, headings moving, H²/N as printed at the end."""
+    """The paper's 11 robots: all heard, headings moving, H²/N as printed at the end.
+
+    The robots start aligned (``--start aligned``): the followers are locked from the
+    start, so H²/N is far from 0 and a figure off by a factor (N + 1 for N, say) shows."""
     periods = 2
     swarm = SwarmWithPage(
         tmp_path,
         "--robots", "11", "--frequency", str(FREQUENCY), "--settle", "15",
-        "--periods", str(periods), "--speedup", str(SPEEDUP),
+        "--periods", str(periods), "--speedup", str(SPEEDUP), "--start", "aligned",
         linger=15.0,
     )  # fmt: skip
     try:
@@ -143,10 +146,15 @@ def test_page_of_the_main_job(chrome: Browser, tmp_path: Path) -> None:
     assert window["seconds"] == pytest.approx(1 / FREQUENCY, rel=0.01)
     assert state["N"] == 10
     assert page_h2n == pytest.approx(state["h2n"], abs=5e-4)  # the page shows the JSON's
+    # H²/N as the paper defines it, from the page's own H_i: N followers, H² = Σ H_i²
+    assert state["h2n"] == pytest.approx(sum(h * h for h in state["H_i"].values()) / 10)
+    print(f"page H²/N {page_h2n}, printed {printed}, H_i {state['H_i']}")
     # reference 1: the paper's H_i (lab.analysis, from the logs) over the page's window
     run_dir = next((tmp_path / "run" / "logs").iterdir())
     run = load_run(run_dir)
     last = response(run, window["t_start"], window["t_end"])
+    # premise: far enough from 0 that a figure off by a factor 10/11 is off by over 0.01
+    assert last.H2_over_N > 0.2, f"premise: the followers locked (H²/N {last.H2_over_N:.3f})"
     assert page_h2n == pytest.approx(last.H2_over_N, abs=0.01)
     for rid, h in last.H_i.items():
         assert state["H_i"][str(rid)] == pytest.approx(h, abs=0.02)
