@@ -9,6 +9,7 @@ import asyncio
 import json
 import math
 import random
+import signal
 import socket
 import subprocess
 import sys
@@ -280,3 +281,47 @@ def test_service_states_come_from_fleet_status_in_the_background(tmp_path: Path)
     finally:
         watch.stop()
     assert state["services"]["0"]["status"] == "unreachable"
+
+
+def test_watch_a_robots_config_as_a_user_does(tmp_path: Path) -> None:
+    """``marabunta watch --config robot-1.yaml --run-id RUN``, the command as a user types
+    it, against a swarm in real time whose configs the launcher wrote (unmodified)."""
+    out = tmp_path / "run"
+    swarm = subprocess.Popen(
+        [sys.executable, "-m", "marabunta", "swarm", "--robots", "3", "--speedup", "1",
+         "--settle", "8", "--periods", "0.05", "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    port = _free_port()
+    watch = None
+    try:
+        end = time.monotonic() + 60
+        while not (out / "logs").is_dir() or not any((out / "logs").iterdir()):
+            assert time.monotonic() < end and swarm.poll() is None, "the swarm did not start"
+            time.sleep(0.05)
+        run_id = next((out / "logs").iterdir()).name
+        watch = subprocess.Popen(
+            [sys.executable, "-m", "marabunta", "watch", "--config",
+             str(out / "configs" / "robot-1.yaml"), "--run-id", run_id, "--port", str(port)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        seen = 0
+        while seen < 3:
+            assert time.monotonic() < end and watch.poll() is None, watch.stderr
+            time.sleep(0.1)
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=2) as r:
+                    state = json.load(r)
+            except OSError:
+                continue
+            seen = state["robots_seen"]
+        assert state["decoder"]["tag"] == 0 and state["bus"]["sent"] == 0
+        watch.terminate()  # SIGTERM: a clean stop
+        assert watch.wait(10) == 0
+    finally:
+        if watch is not None and watch.poll() is None:
+            watch.kill()
+            watch.wait()
+        if swarm.poll() is None:
+            swarm.send_signal(signal.SIGINT)  # the launcher stops its robots
+            swarm.wait(30)
