@@ -307,7 +307,7 @@ def test_watch_a_robots_config_as_a_user_does(tmp_path: Path) -> None:
         )  # fmt: skip
         seen = 0
         while seen < 3:
-            assert time.monotonic() < end and watch.poll() is None, watch.stderr
+            assert time.monotonic() < end and watch.poll() is None, f"robots seen: {seen}"
             time.sleep(0.1)
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=2) as r:
