@@ -607,7 +607,7 @@ __all__ = [
 #     2      2    u16   sender     issuer id (the lab laptop; not a robot id)
 #     4      4    u32   seq        issuer's counter (for logs)
 #     8      8    i64   t_wall_ns  issuer wall clock at send, ns; distinct per issuer
-#     16     1    u8    op         1 = START, 2 = STOP
+#     16     1    u8    op         1 = START, 2 = STOP, 3 = OPERATOR (layout below)
 #     17     1    u8    k          START: ring degree for this run, 0 = as configured
 #     18     2    u16   target     robot id, 0xFFFF = every robot
 #     20     8    i64   t_at_ns    START: wall time of the run's origin T (ns); STOP: 0
@@ -625,6 +625,16 @@ __all__ = [
 # lab's) or is a *replay* (see :class:`CommandReplay`).  The issuer repeats a command a few
 # times (radio loss); each repeat is a new frame and the robot treats an identical
 # (op, run_id, t_at_ns) as one command.
+#
+# An OPERATOR command (op 3: an order for the behaviour of the run in progress, such as
+# ``goto x y``) has the same header, signature, tag and checks; bytes 17..55 say::
+#
+#     17     1    u8    nargs      number of arguments, 0..4
+#     18     2    u16   target     robot id, 0xFFFF = every robot
+#     20     4    u32   cmd_id     the lab's id of this command: its repeats share it
+#     24     12   bytes name       ASCII [a-z][a-z0-9_]*, NUL-padded
+#     36     20   4 ×   (u8 key, f32 value)  argument i: one letter a-z and a finite value,
+#                                  |value| <= 1e5 (read back to 7 digits); unused: zeros
 
 _CMD = struct.Struct("<BBHIqBBHqff20s")
 CMD_BODY_SIZE = _CMD.size  # 56
@@ -671,6 +681,42 @@ class Verifier(Protocol):
 class CommandOp(enum.IntEnum):
     START = 1
     STOP = 2
+    OPERATOR = 3
+
+
+_OPCMD = struct.Struct("<BBHIqBBHI12s" + "Bf" * 4)
+assert _OPCMD.size == CMD_BODY_SIZE
+OPERATOR_NAME_MAX = 12
+OPERATOR_ARGS_MAX = 4
+_OP_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyz0123456789_")
+_OP_KEY_CHARS = "abcdefghijklmnopqrstuvwxyz"
+
+
+def check_operator(name: str, args: Any) -> tuple[str, tuple[tuple[str, float], ...]]:
+    """``(name, args)`` of an OPERATOR command if the wire can carry them: a name of 1..12 of
+    ``[a-z0-9_]`` starting with a letter, and at most 4 arguments, each a one-letter key
+    ``a-z`` and a finite value within ±1e5; else :class:`CodecError`."""
+    if not (
+        isinstance(name, str)
+        and 1 <= len(name) <= OPERATOR_NAME_MAX
+        and set(name) <= _OP_NAME_CHARS
+        and name[0] in _OP_KEY_CHARS
+    ):
+        raise CodecError(
+            f"operator command name must be 1..{OPERATOR_NAME_MAX} of a-z 0-9 _ starting with a "
+            f"letter, got {name!r}"
+        )
+    items = tuple(dict(args).items()) if not isinstance(args, tuple) else args
+    if len(items) > OPERATOR_ARGS_MAX:
+        raise CodecError(f"an operator command has at most {OPERATOR_ARGS_MAX} arguments")
+    out: list[tuple[str, float]] = []
+    for key, value in items:
+        if not (isinstance(key, str) and len(key) == 1 and key in _OP_KEY_CHARS):
+            raise CodecError(f"argument name must be one letter a-z, got {key!r}")
+        if key in (k for k, _ in out):
+            raise CodecError(f"argument {key!r} given twice")
+        out.append((key, _check_float(key, value, POSITION_LIMIT)))
+    return name, tuple(out)
 
 
 def check_run_id(run_id: str, *, allow_empty: bool = False) -> str:
@@ -701,6 +747,10 @@ class Command:
     sender: int = 0
     seq: int = 0
     t_wall_ns: int = 0
+    #: OPERATOR only: the order's name, its arguments and the lab's id of it
+    name: str = ""
+    args: tuple[tuple[str, float], ...] = ()
+    cmd_id: int = 0
 
     @property
     def identity(self) -> tuple[int, str, int]:
@@ -712,6 +762,17 @@ class Command:
 
     def to_json(self) -> dict[str, Any]:
         """Plain data for logs (NaN frequency becomes ``None``)."""
+        if self.op == CommandOp.OPERATOR:
+            return {
+                "op": "operator",
+                "name": self.name,
+                "args": dict(self.args),
+                "cmd_id": self.cmd_id,
+                "target": self.target,
+                "sender": self.sender,
+                "seq": self.seq,
+                "t_issued": self.t_wall_ns * 1e-9,
+            }
         return {
             "op": self.op.name.lower(),
             "run_id": self.run_id,
@@ -726,11 +787,54 @@ class Command:
         }
 
 
+def _operator_body(cmd: Command) -> bytes:
+    name, args = check_operator(cmd.name, cmd.args)
+    packed: list[Any] = []
+    for key, value in (*args, *[("", 0.0)] * (OPERATOR_ARGS_MAX - len(args))):
+        packed += [ord(key) if key else 0, value]
+    return _OPCMD.pack(
+        VERSION,
+        int(MsgType.COMMAND),
+        _check_int("sender", cmd.sender, 0, U16_MAX),
+        _check_int("seq", cmd.seq, 0, U32_MAX),
+        _check_int("t_wall_ns", cmd.t_wall_ns, 0, I64_MAX),
+        int(CommandOp.OPERATOR),
+        len(args),
+        _check_int("target", cmd.target, 0, U16_MAX),
+        _check_int("cmd_id", cmd.cmd_id, 1, U32_MAX),
+        name.encode("ascii"),
+        *packed,
+    )
+
+
+def _check_operator(body: bytes) -> Command:
+    """The OPERATOR command of an authenticated ``body``; ``value`` if a field is wrong."""
+    fields = _OPCMD.unpack(body)
+    sender, seq, t_wall_ns, _op, nargs, target, cmd_id, raw_name = fields[2:10]
+    pairs = fields[10:]
+    try:
+        if not (t_wall_ns >= 0 and cmd_id > 0 and nargs <= OPERATOR_ARGS_MAX):
+            raise CodecError("field out of range")
+        name = raw_name.rstrip(b"\0").decode("ascii")
+        used = [(chr(pairs[2 * i]), pairs[2 * i + 1]) for i in range(nargs)]
+        if any(pairs[2 * i] or pairs[2 * i + 1] for i in range(nargs, OPERATOR_ARGS_MAX)):
+            raise CodecError("unused argument slots are not zero")
+        name, args = check_operator(name, tuple(used))
+    except (CodecError, UnicodeDecodeError, ValueError) as err:
+        raise DecodeError("value", f"bad operator command: {err}") from None
+    # f32 on the wire: back to the 7 significant digits float32 holds, so 1.3 stays 1.3
+    args = tuple((k, float(f"{v:.7g}")) for k, v in args)
+    return Command(CommandOp.OPERATOR, target=target, sender=sender, seq=seq,
+                   t_wall_ns=t_wall_ns, name=name, args=args, cmd_id=cmd_id)  # fmt: skip
+
+
 def _command_body(cmd: Command) -> bytes:
     try:
         op = CommandOp(cmd.op)
     except ValueError:
         raise CodecError(f"unknown command op {cmd.op!r}") from None
+    if op == CommandOp.OPERATOR:
+        return _operator_body(cmd)
     run_id = check_run_id(cmd.run_id, allow_empty=op == CommandOp.STOP)
     duration = _check_float("duration", cmd.duration, DURATION_LIMIT)
     if duration < 0:
@@ -803,6 +907,8 @@ def _signed(data: bytes, verifier: Verifier) -> bool:
 def _check_command(data: bytes, mac: Any) -> Command:
     """Everything but freshness and the signature (cheap checks; a bad frame costs a MAC)."""
     signed = _open(data, CMD_FRAME_SIZE, MsgType.COMMAND, CMD_SIGNED_SIZE, mac)
+    if signed[16] == CommandOp.OPERATOR:
+        return _check_operator(signed[:CMD_BODY_SIZE])
     fields = _CMD.unpack(signed[:CMD_BODY_SIZE])
     sender, seq, t_wall_ns, op, k, target, t_at_ns, duration, freq, raw_id = fields[2:]
     run_id_bytes = raw_id.rstrip(b"\0")
@@ -1028,6 +1134,7 @@ __all__ += [
     "CommandOp",
     "CommandReplay",
     "CommandSender",
+    "check_operator",
     "check_run_id",
     "encode_command",
     "is_command_frame",

@@ -1,10 +1,12 @@
-"""The service's journal lines at the default log level: ready, run started, run ended.
+"""The service's journal lines at the default log level: ready, run started, run ended,
+operator commands.
 
 ``marabunta serve`` logs warnings only by default (``marabunta -v`` for more), but
 these few lines say what a robot did and when, so :data:`JOURNAL_LOGGER` is set to
 INFO by ``serve`` (:func:`enable`): one line each when the robot is ready, when a run
 starts (run id, origin T, length; a rejoin after a restart says so) and when it ends
-(ticks, stop reason).
+(ticks, stop reason), and for each operator command (taken or ignored, and by which
+behaviour).
 """
 
 from __future__ import annotations
@@ -46,8 +48,26 @@ def run_rejoined(robot_id: int, cmd: Command, last_tick: float | None, now: floa
                 robot_id, cmd.run_id, t_at, now - t_at, gap)  # fmt: skip
 
 
+def operator_command(robot_id: int, what: str, outcome: str, behaviour: str) -> None:
+    """An operator command from the lab: taken or ignored by the behaviour, or no run."""
+    if outcome == "no_run":
+        log.info("robot %d: operator command %s ignored: no run in progress", robot_id, what)
+    elif outcome == "failed":
+        log.info("robot %d: operator command %s failed in %s", robot_id, what, behaviour)
+    else:
+        log.info("robot %d: operator command %s %s by %s", robot_id, what, outcome, behaviour)
+
+
 def run_ended(robot_id: int, run_id: str, ticks: int | None, reason: str) -> None:
     log.info("robot %d: run %s ended: %s ticks, %s", robot_id, run_id, ticks, reason)
 
 
-__all__ = ["JOURNAL_LOGGER", "enable", "ready", "run_ended", "run_rejoined", "run_started"]
+__all__ = [
+    "JOURNAL_LOGGER",
+    "enable",
+    "operator_command",
+    "ready",
+    "run_ended",
+    "run_rejoined",
+    "run_started",
+]

@@ -28,12 +28,16 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from marabunta import files
 from marabunta.comms.codec import CommandReplay
 from marabunta.comms.ratelimit import WarnLimiter
+
+if TYPE_CHECKING:
+    from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
 
@@ -153,4 +157,16 @@ class CommandLedger:
         self.stats["writes"] += 1
 
 
-__all__ = ["ENDED_MAX", "STATE_FILE", "CommandLedger"]
+def started_floor(clock: Clock) -> Callable[[], int]:
+    """Now, as a wall-clock stamp (ns) that follows later steps of the wall clock: a
+    command issued before it was issued before this service started."""
+    mono0 = clock.monotonic()
+
+    def floor_ns() -> int:
+        # the monotonic clock is never stepped: now minus the time since the start
+        return int((clock.wall() - (clock.monotonic() - mono0)) * 1e9)
+
+    return floor_ns
+
+
+__all__ = ["ENDED_MAX", "STATE_FILE", "CommandLedger", "started_floor"]

@@ -195,6 +195,7 @@ class RobotRuntime:
         self.owns_devices = owns_devices
         self.header_extra = dict(header_extra or {})
         self.on_command = on_command
+        self.extra_stats: dict[str, Mapping[str, Any]] = {}  # more footer stats (commands)
         self.rxlog = RxLog(self.writer, cfg.log.rx_records, cfg.log.rx_interval)
         accept_ids = self.receiver.accept_ids
         heard = self.graph if accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
@@ -407,6 +408,7 @@ class RobotRuntime:
             "rx": self.rx_stats,
             "bus": self.bus.stats,
             "body": self.body.stats,
+            **self.extra_stats,
         }
         hwm = self._process.get("vm_hwm_kb") or peak_rss_kb()
         footer = footer_record(

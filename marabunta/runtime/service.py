@@ -17,7 +17,9 @@ that ended here (``ended``: cancelled, stopped or finished); a START while
 another run is scheduled or running (``busy``); a repeat of the command already
 accepted (``duplicate``); a run whose log already exists here (``exists``: a
 replay after a restart cannot overwrite a run); a run already over (``late``);
-parameters the config rejects (``invalid``).
+parameters the config rejects (``invalid``).  OPERATOR commands (``goto``, ``light``, ...)
+pass the same checks and go to the behaviour of the run in progress
+(:mod:`marabunta.runtime.operator`).
 
 The idle loop pings systemd's watchdog, and so does the control loop during a
 run.  ``<log dir>/status.json`` says what the service is doing, for
@@ -63,8 +65,9 @@ from marabunta.logs.manifest import log_files
 from marabunta.runtime import journal
 from marabunta.runtime.clock import Clock
 from marabunta.runtime.ledger import STATE_FILE as LEDGER_FILE
-from marabunta.runtime.ledger import CommandLedger
+from marabunta.runtime.ledger import CommandLedger, started_floor
 from marabunta.runtime.notify import Notifier
+from marabunta.runtime.operator import OperatorDesk
 from marabunta.runtime.rejoin import Rejoin, find_rejoin
 from marabunta.runtime.robot import RobotRuntime
 from marabunta.runtime.scheduler import settle_garbage
@@ -139,6 +142,7 @@ class RobotService:
         self.refusal: dict[str, Any] | None = None
         self.last_command: dict[str, Any] | None = None  # the last authentic one heard
         self.rejoin: Rejoin | None = None
+        self.operator = OperatorDesk(cfg.robot.id, clock)  # orders for the run's behaviour
 
     # -- control -----------------------------------------------------------------------
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -199,6 +203,10 @@ class RobotService:
                 self._write_status()
             return
         self.last_command = {"op": cmd.op.name.lower(), "run_id": cmd.run_id, "t": now}
+        if cmd.op == CommandOp.OPERATOR:  # on the run's loop, between ticks (operator.py)
+            if self.operator.deliver(cmd, self.runtime) != "repeats":
+                self._write_status()
+            return
         if not cmd.for_robot(self.cfg.robot.id):
             self.stats["other_robot"] += 1
             return
@@ -401,6 +409,7 @@ def service_status(svc: RobotService) -> dict[str, Any]:
         "last_command": svc.last_command,
         "clock": svc.clock_watch.status(),
         "ledger": dict(svc.ledger.stats),
+        "operator": svc.operator.status(),
         "t_wall": time.time(),
     }
 
@@ -447,18 +456,6 @@ def lab_public_key(cfg: RobotConfig) -> bytes:
             "here (docs/fleet.md)",
         )
     return parse_public_key(cfg.swarm.lab_public_key)
-
-
-def started_floor(clock: Clock) -> Callable[[], int]:
-    """Now, as a wall-clock stamp (ns) that follows later steps of the wall clock: a
-    command issued before it was issued before this service started."""
-    mono0 = clock.monotonic()
-
-    def floor_ns() -> int:
-        # the monotonic clock is never stepped: now minus the time since the start
-        return int((clock.wall() - (clock.monotonic() - mono0)) * 1e9)
-
-    return floor_ns
 
 
 def open_service(

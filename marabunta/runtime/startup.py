@@ -176,12 +176,19 @@ def open_runtime(
     notifier: Notifier | None = None,
 ) -> RobotRuntime:
     """Open the parts a config names and build the runtime on them (``marabunta run``, the
-    mock swarm's workers); the parts are closed again if the runtime cannot be built."""
+    mock swarm's workers); the parts are closed again if the runtime cannot be built.  A
+    config naming ``swarm.lab_public_key`` hears the lab's operator commands
+    (:class:`~marabunta.runtime.operator.RunListener`)."""
+    from marabunta.runtime.operator import run_listener
+
     key, bus, body = open_parts(cfg, clock)
     try:
-        return build_runtime(
-            cfg, (key, bus, body), clock=clock, run_id=run_id, log_path=log_path, notifier=notifier
-        )
+        on_command, listener = run_listener(cfg, key, clock)  # the lab's operator commands
+        rt = build_runtime(cfg, (key, bus, body), clock=clock, run_id=run_id, log_path=log_path,
+                           notifier=notifier, on_command=on_command)  # fmt: skip
+        if listener is not None:
+            listener.attach(rt)
+        return rt
     except BaseException:
         body.close()
         bus.close()

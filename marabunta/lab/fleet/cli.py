@@ -1,4 +1,5 @@
-"""``marabunta fleet deploy|start|stop|status|collect --inventory fleet.yaml``.
+"""``marabunta fleet deploy|start|stop|status|collect --inventory fleet.yaml``, and the
+operator commands ``fleet goto|light|rendezvous|halt|order`` (:mod:`.orders`).
 
 Every sub-command works on all robots of the inventory (or ``--robots 1 3``) in
 parallel, prints progress lines on stderr and one result table on stdout, and
@@ -56,6 +57,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     common(t)
     t.add_argument("--run", default="", help="only this run (default: whatever runs)")
     t.set_defaults(handler=cmd_stop)
+
+    from marabunta.lab.fleet.orders import VERBS
+
+    for verb, (name, params, text) in VERBS.items():
+        o = fsub.add_parser(verb, help=text + " (an operator command)")
+        common(o)
+        for param in params:
+            o.add_argument(param, type=float, metavar=param.upper())
+        o.set_defaults(handler=cmd_order, order=name, params=params)
+    o = fsub.add_parser("order", help="any operator command: NAME [KEY=NUMBER ...]")
+    common(o)
+    o.add_argument("order", metavar="NAME", help="the order (a-z 0-9 _, up to 12)")
+    o.add_argument("pairs", nargs="*", metavar="KEY=NUMBER", help="arguments, one letter each")
+    o.set_defaults(handler=cmd_order, params=None)
 
     st = fsub.add_parser("status", help="each robot's service, run and clock")
     common(st)
@@ -202,6 +217,25 @@ def cmd_stop(args: argparse.Namespace) -> int:
     step = functools.partial(confirm_run, run_id=args.run or None, want="stopped", wait=10.0)
     outcomes = for_each(robots, step, progress, inv.lab.jobs)
     return _finish(outcomes, ("state", "last run"))
+
+
+def cmd_order(args: argparse.Namespace) -> int:
+    """An operator command for the running behaviours; confirmed on each robot over ssh."""
+    import functools
+
+    from marabunta.lab.fleet.orders import confirm_order, make_orders, parse_pairs
+    from marabunta.lab.fleet.runner import for_each
+
+    if args.params is None:
+        values = parse_pairs(args.pairs)
+    else:
+        values = {p: getattr(args, p) for p in args.params}
+    orders = make_orders(args.order, values, args.robots)  # a bad order before the inventory
+    inv, robots, progress = _load(args)
+    _broadcast(inv, orders)
+    step = functools.partial(confirm_order, cmd_id=orders[0].cmd_id)
+    outcomes = for_each(robots, step, progress, inv.lab.jobs)
+    return _finish(outcomes, ("state", "run", "order"))
 
 
 def cmd_status(args: argparse.Namespace) -> int:

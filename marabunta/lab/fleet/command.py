@@ -50,14 +50,16 @@ def broadcast(
     repeat: int = REPEAT,
     interval: float = INTERVAL,
     sleep: Callable[[float], None] = time.sleep,
+    wall_ns: Callable[[], int] = time.time_ns,
 ) -> int:
     """Send each command ``repeat`` times over a fresh bus; return the frames sent.
 
     ``commands`` may be a function that makes them once the bus is open: a start time
     "in 2 s" is then counted from when the frames can go out, not from before the
     imports and the bus's set-up (over a second on a busy machine).  ``signer`` is the lab
-    key (:func:`marabunta.comms.labkey.load_lab_key`), ``key`` the swarm key."""
-    sender = CommandSender(key, issuer, signer)
+    key (:func:`marabunta.comms.labkey.load_lab_key`), ``key`` the swarm key; ``wall_ns``
+    stamps the frames (the mock swarm's accelerated clock)."""
+    sender = CommandSender(key, issuer, signer, wall_ns=wall_ns)
     sent = 0
     with registry.open_bus(backend, issuer, command_settings(backend, settings)) as bus:
         if callable(commands):

@@ -134,6 +134,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="xbee: probability that a receiver misses a frame (seeded; default 0)",
     )
+    s.add_argument(
+        "--command",
+        dest="orders",
+        action="append",
+        default=[],
+        metavar="T:NAME[:ARG...]",
+        help="an operator command the lab sends T clock s after the origin, e.g. 20:light:1:2 "
+        "(repeatable; docs/fleet.md)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -172,6 +181,7 @@ def _progress_printer() -> object:
 def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -> SwarmSpec:
     """The validated spec of one swarm run of the command line's grid."""
     from marabunta.lab.swarm.launcher import SwarmSpec
+    from marabunta.lab.swarm.orders import parse_order
 
     spec = SwarmSpec(
         out=out,
@@ -189,6 +199,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         backend=args.comms,
         radio=_radio_settings(args),
         body_settings=_body_settings(args),
+        orders=tuple(parse_order(text) for text in args.orders),
     )
     spec.check()
     return spec

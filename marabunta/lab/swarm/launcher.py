@@ -136,6 +136,8 @@ class SwarmSpec:
     #: headings at the start: "random" (seeded, uniform on the circle) or "aligned" (every
     #: robot at the leader's initial heading, 0: the phase-locking theory's own start)
     start: Literal["random", "aligned"] = "random"
+    #: the lab's operator commands during the run (:mod:`marabunta.lab.swarm.orders`)
+    orders: tuple[Any, ...] = ()
 
     def check(self) -> None:
         n = self.robots
@@ -173,6 +175,9 @@ class SwarmSpec:
             raise UsageError(
                 f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
             )
+        from marabunta.lab.swarm.orders import check_orders
+
+        check_orders(self)
 
     @property
     def group_mode(self) -> str:
@@ -312,6 +317,7 @@ class Swarm:
         self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
         self.radios: Any = None  # the XBee emulator of an xbee run
         self.verdict: Any = None  # the run's validity.Verdict, once run_swarm has judged it
+        self.orders_sent: list[dict[str, Any]] = []  # the lab's operator commands, as sent
 
     @property
     def log_dir(self) -> Path:
@@ -601,6 +607,7 @@ class Swarm:
             "comms": spec.backend,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
+            **({"orders": self.orders_sent} if spec.orders else {}),
         }
         path = self.log_dir / "run.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
@@ -651,16 +658,30 @@ def run_swarm(
     """
     from marabunta.lab.analysis.experiment import load_run, response
     from marabunta.lab.analysis.validity import judge_run_dir
+    from marabunta.lab.swarm.orders import OrderSender
 
     swarm = Swarm(spec)
     try:
         swarm.prepare()
         swarm.start()
+        orders = OrderSender(swarm, spec.orders)
+        if spec.orders:
+            orders.start()
         try:
             swarm.wait(progress)
         except BaseException:
             swarm.terminate()
             raise
+        finally:
+            orders.stop()
+            if spec.orders:
+                orders.join()
+            swarm.orders_sent = orders.sent
+        if orders.error is not None or len(orders.sent) < len(spec.orders):
+            why = orders.error or "the run ended first"
+            raise SwarmError(
+                f"{len(orders.sent)} of the lab's {len(spec.orders)} operator commands sent: {why}"
+            )
         t0, t1 = swarm.window()
         swarm.write_manifest()
     finally:
