@@ -115,7 +115,9 @@ class OrderSender(threading.Thread):
 
                 first = [math.nan]  # swarm clock s after the origin of the first frame
 
-                def at_due(cmd: Command = cmd, due: float = due) -> list[Command]:
+                def at_due(
+                    cmd: Command = cmd, due: float = due, first: list[float] = first
+                ) -> list[Command]:
                     self._stop_event.wait(max(0.0, due - time.time()))
                     first[0] = clock.wall() - swarm.start_at
                     return [] if self._stop_event.is_set() else [cmd]
