@@ -74,13 +74,14 @@ class OperatorDesk:
         """Hand ``cmd`` to ``runtime``'s behaviour (None: no run in progress); return the
         outcome: ``taken``, ``ignored``, ``failed``, ``no_run``, ``other_robot`` or
         ``repeats`` (a repeat of a command handled before: nothing done)."""
+        if not cmd.for_robot(self.robot_id):  # (one frame per robot shares one cmd_id)
+            self.stats["other_robot"] += 1
+            return "other_robot"
         ident = (cmd.sender, cmd.cmd_id)
         if ident in self._seen:
             self.stats["repeats"] += 1
             return "repeats"
-        if not cmd.for_robot(self.robot_id):
-            outcome, who = "other_robot", ""
-        elif runtime is None:
+        if runtime is None:
             outcome, who = "no_run", ""
         else:
             outcome, who = self._hand_over(cmd, runtime)
@@ -88,8 +89,7 @@ class OperatorDesk:
         while len(self._seen) > REMEMBER:
             self._seen.popitem(last=False)
         self.stats[outcome] += 1
-        if outcome != "other_robot":
-            journal.operator_command(self.robot_id, describe(cmd), outcome, who)
+        journal.operator_command(self.robot_id, describe(cmd), outcome, who)
         self.recent.append({"cmd_id": cmd.cmd_id, "name": cmd.name, "args": dict(cmd.args),
                             "sender": cmd.sender, "outcome": outcome, "behaviour": who or None,
                             "run_id": runtime.run_id if runtime is not None else None,

@@ -204,7 +204,7 @@ class RobotService:
             return
         self.last_command = {"op": cmd.op.name.lower(), "run_id": cmd.run_id, "t": now}
         if cmd.op == CommandOp.OPERATOR:  # on the run's loop, between ticks (operator.py)
-            if self.operator.deliver(cmd, self.runtime) != "repeats":
+            if self.operator.deliver(cmd, self.runtime) not in ("repeats", "other_robot"):
                 self._write_status()
             return
         if not cmd.for_robot(self.cfg.robot.id):
