@@ -121,7 +121,8 @@ class RunListener:
     """``marabunta run``'s ear for the lab: its OPERATOR commands, checked like a service's
     (swarm tag, lab signature, staleness, replay: a record in memory whose floor is this
     process's start), handed to the run's behaviour.  START and STOP are counted
-    (``not_operator``) and left alone: such a run is started and stopped by hand."""
+    (``not_operator`` in the desk's stats, the footer's ``operator``) and left alone: such a
+    run is started and stopped by hand."""
 
     def __init__(self, cfg: RobotConfig, key: bytes, clock: Clock) -> None:
         from marabunta.runtime.ledger import started_floor
@@ -132,7 +133,7 @@ class RunListener:
         )
         self.desk = OperatorDesk(cfg.robot.id, clock)
         self.runtime: RobotRuntime | None = None
-        self.not_operator = 0
+        self.desk.stats["not_operator"] = 0
 
     def attach(self, runtime: RobotRuntime) -> None:
         self.runtime = runtime
@@ -144,7 +145,7 @@ class RunListener:
         if cmd is None:
             return
         if cmd.op != CommandOp.OPERATOR:
-            self.not_operator += 1
+            self.desk.stats["not_operator"] += 1
             return
         self.desk.deliver(cmd, self.runtime)
 
