@@ -160,14 +160,26 @@ class Container:
         )  # fmt: skip
 
         def leader() -> int:
+            # nspawn's first child is for a moment its own outer child, still in this
+            # machine's pid namespace: the leader is the child that is pid 1 of its own
             assert self.proc is not None and self.proc.poll() is None, self.console()
             kids = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
-            found = kids.read_text().split() if kids.exists() else []
-            return int(found[0]) if found else 0
+            for pid in kids.read_text().split() if kids.exists() else []:
+                try:
+                    status = Path(f"/proc/{pid}/status").read_text()
+                except OSError:
+                    continue
+                nspid = next((ln.split()[1:] for ln in status.splitlines()
+                              if ln.startswith("NSpid:")), [])  # fmt: skip
+                if len(nspid) >= 2 and nspid[-1] == "1":
+                    return int(pid)
+            return 0
 
         self.leader = int(wait_for(leader, 60, "the container's init"))
+        finished = ("running", "degraded", "maintenance", "stopping")
         state = wait_for(
-            lambda: self.sh("systemctl is-system-running --wait", check=False).stdout.strip(),
+            lambda: next((s for s in [self.sh("systemctl is-system-running --wait",
+                                              check=False).stdout.strip()] if s in finished), ""),
             120, "systemd in the container",
         )  # fmt: skip
         assert state in ("running", "degraded"), (state, self.sh("systemctl --failed").stdout)
