@@ -134,6 +134,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="xbee: probability that a receiver misses a frame (seeded; default 0)",
     )
+    s.add_argument(
+        "--hosts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="run the robots on the machines of this hosts file, over ssh (docs/hosts.md)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -190,6 +197,10 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         radio=_radio_settings(args),
         body_settings=_body_settings(args),
     )
+    if args.hosts is not None:
+        from marabunta.lab.swarm.hosts import load_hosts
+
+        spec.hosts = load_hosts(args.hosts)
     spec.check()
     return spec
 
@@ -279,6 +290,10 @@ def _swarm_once(
         held[k] = spec.speedup
     else:
         swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+    host_lines = getattr(swarm, "host_lines", None)
+    if host_lines is not None and not args.json:
+        for line in host_lines():
+            print(f"swarm: {line}", file=sys.stderr)
     png = plot_headings(run, resp, out / "headings.png")
     verdict = swarm.verdict
     result = {

@@ -58,7 +58,7 @@ import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from marabunta import config as config_mod
 from marabunta import defaults
@@ -95,11 +95,19 @@ PER_SENDER_MAX_K = 64
 @dataclass(frozen=True)
 class Host:
     """Where a share of the robots runs: the address their buses use and a command prefix
-    that runs a process there (e.g. ``("ip", "netns", "exec", "a")``)."""
+    that runs a process there (e.g. ``("ip", "netns", "exec", "a")``).  A host reached
+    over ssh is a :class:`marabunta.lab.swarm.hosts.RemoteHost`."""
 
     interface: str = "127.0.0.1"
     prefix: tuple[str, ...] = ()
     workers: int | None = None  # worker processes on this host (None: the spec's)
+    robots: int | None = None  # robots on this host (None: an even share of the rest)
+
+    remote: ClassVar[bool] = False
+
+    def command(self, argv: Sequence[str], *, out: Path, run_id: str, name: str) -> list[str]:
+        """The command line that runs ``argv`` (a robot or worker process) on this host."""
+        return [*self.prefix, *argv]
 
 
 @dataclass
@@ -157,6 +165,11 @@ class SwarmSpec:
             raise UsageError(f"groups must be auto, per_sender or shared, got {self.groups!r}")
         if not self.hosts:
             raise UsageError("a swarm needs at least one host")
+        fixed = [h.robots for h in self.hosts if h.robots is not None]
+        if sum(fixed) > n or (len(fixed) == len(self.hosts) and sum(fixed) != n):
+            raise UsageError(f"the hosts take {sum(fixed)} robots; --robots is {n}")
+        if any(h.remote for h in self.hosts) and (self.body, self.backend) != ("sim", "udp"):
+            raise UsageError("--hosts runs --body sim over --comms udp only")
         if self.body not in ("sim", "ebot"):
             raise UsageError(f"--body must be sim or ebot, got {self.body!r}")
         if self.backend not in ("udp", "xbee"):
@@ -193,9 +206,7 @@ class SwarmSpec:
     def placement(self) -> list[tuple[Host, list[int]]]:
         """(host, robot ids) of every process: contiguous blocks of ids, hosts first."""
         out: list[tuple[Host, list[int]]] = []
-        ids = list(range(self.robots))
-        per_host = _split(ids, len(self.hosts))
-        for host, share in zip(self.hosts, per_host, strict=True):
+        for host, share in zip(self.hosts, self.shares(), strict=True):
             w = self.workers_on(host)
             if w == 0:
                 out.extend((host, [rid]) for rid in share)
@@ -203,8 +214,24 @@ class SwarmSpec:
                 out.extend((host, part) for part in _split(share, min(w, len(share))) if part)
         return out
 
+    def shares(self) -> list[list[int]]:
+        """The robot ids of each host: contiguous blocks, a host's ``robots`` if it says,
+        the rest split evenly among the others."""
+        fixed = sum(h.robots for h in self.hosts if h.robots is not None)
+        free = [h for h in self.hosts if h.robots is None]
+        even = iter(_split(list(range(self.robots - fixed)), len(free)))
+        out, i = [], 0
+        for h in self.hosts:
+            size = h.robots if h.robots is not None else len(next(even))
+            out.append(list(range(i, i + size)))
+            i += size
+        return out
+
     def host_of(self, rid: int) -> Host:
-        return _split_owner(list(range(self.robots)), self.hosts, rid)
+        for host, share in zip(self.hosts, self.shares(), strict=True):
+            if rid in share:
+                return host
+        raise ValueError(f"robot {rid} is not in the swarm")
 
     @property
     def duration(self) -> float:
@@ -222,13 +249,6 @@ def _split(items: list[int], parts: int) -> list[list[int]]:
         out.append(items[i : i + size])
         i += size
     return out
-
-
-def _split_owner(items: list[int], owners: tuple[Host, ...], rid: int) -> Host:
-    for owner, block in zip(owners, _split(items, len(owners)), strict=True):
-        if rid in block:
-            return owner
-    raise ValueError(f"robot {rid} is not in the swarm")
 
 
 def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
@@ -297,6 +317,9 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
 class Swarm:
     """Start, watch and stop the robot processes of one mock-swarm run."""
 
+    #: stop every process as soon as one fails (a swarm across hosts: a lost host ends it)
+    fail_fast: ClassVar[bool] = False
+
     def __init__(self, spec: SwarmSpec) -> None:
         spec.check()
         self.spec = spec
@@ -306,6 +329,7 @@ class Swarm:
         self.procs: dict[int, subprocess.Popen[bytes]] = {}
         #: robot ids each process hosts, and its stderr file
         self.members: dict[int, list[int]] = {}
+        self.proc_hosts: dict[int, Host] = {}  # the host each process runs on
         self.stderr_paths: dict[int, Path] = {}
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
@@ -420,10 +444,12 @@ class Swarm:
                 for rid in rids:
                     cmd += ["--config", str(self.config_paths[rid])]
             self.members[key] = rids
+            self.proc_hosts[key] = host
             self.stderr_paths[key] = self.log_dir / f"{name}.stderr"
+            argv = host.command([*cmd, *common], out=self.out, run_id=self.run_id, name=name)
             with open(self.stderr_paths[key], "wb") as err:
                 self.procs[key] = subprocess.Popen(
-                    [*host.prefix, *cmd, *common],
+                    argv,
                     stdout=subprocess.PIPE,
                     stderr=err,
                     stdin=subprocess.PIPE,
@@ -523,11 +549,21 @@ class Swarm:
             + 0.05 * self.spec.robots  # closing: every robot's last segment is compressed
         )
         ended: dict[int, float] = {}  # clock s from the origin at which each was seen done
+
+        def expected(key: int) -> bool:
+            return set(self.members.get(key, [key])) <= set(expect_dead)
+
         while True:
             now = self.elapsed()
             for key, p in self.procs.items():
                 if key not in ended and p.poll() is not None:
                     ended[key] = now
+                    if self.fail_fast and p.returncode != 0 and not expected(key):
+                        self.terminate()
+                        raise SwarmError(
+                            f"{self._name(key)} failed (exit {p.returncode}); stopped the "
+                            f"others: {self._stderr_tail(key)}"
+                        )
             if len(ended) == len(self.procs):
                 break
             if progress is not None:
@@ -539,10 +575,6 @@ class Swarm:
         self._stop_firmware()
         if progress is not None:
             progress(1.0, 0)
-
-        def expected(key: int) -> bool:
-            return set(self.members.get(key, [key])) <= set(expect_dead)
-
         failed = {
             key: p.returncode
             for key, p in self.procs.items()
@@ -579,6 +611,9 @@ class Swarm:
                 p.kill()
                 p.wait()
         self._stop_firmware()
+
+    def collect(self) -> None:
+        """Bring every robot's log into :attr:`log_dir` (here they are written there)."""
 
     def write_manifest(self) -> Path:
         """``run.json`` beside the logs: the run's parameters and its measured window."""
@@ -640,6 +675,16 @@ class Swarm:
         return t0, t0 + self.spec.periods / self.spec.frequency
 
 
+def make_swarm(spec: SwarmSpec) -> Swarm:
+    """The launcher for ``spec``: a :class:`~marabunta.lab.swarm.hosts.HostsSwarm` when a
+    host is reached over ssh."""
+    if any(h.remote for h in spec.hosts):
+        from marabunta.lab.swarm.hosts import HostsSwarm
+
+        return HostsSwarm(spec)
+    return Swarm(spec)
+
+
 def run_swarm(
     spec: SwarmSpec, progress: Callable[[float, int], None] | None = None
 ) -> tuple[Swarm, Any, Any]:
@@ -652,7 +697,7 @@ def run_swarm(
     from marabunta.lab.analysis.experiment import load_run, response
     from marabunta.lab.analysis.validity import judge_run_dir
 
-    swarm = Swarm(spec)
+    swarm = make_swarm(spec)
     try:
         swarm.prepare()
         swarm.start()
@@ -661,6 +706,7 @@ def run_swarm(
         except BaseException:
             swarm.terminate()
             raise
+        swarm.collect()
         t0, t1 = swarm.window()
         swarm.write_manifest()
     finally:
