@@ -25,6 +25,14 @@ overruns ignored, the largest passing size even after a failure) is printed besi
 every frame) — the named alternative for the CPU-per-robot-tick ratio.
 
     python3 bench/bench_capacity.py [--sizes 100 250 500 1000] [--seconds 20] [--baseline 100]
+
+``--lan`` (root) measures across hosts instead: frames sent from one network namespace to
+another over a veth pair, at rising rates, delivered to 1 and to 10 sockets (robots of
+one shared group, each hearing every frame) that read and authenticate every frame as a
+robot does; then, from the loss-free rates and ``--per-host`` (the robots one machine
+ticks), the hosts a 2,000- and a 10,000-robot swarm need on a ring and all-to-all.
+
+    sudo python3 bench/bench_capacity.py --lan [--per-host 500]
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ from pathlib import Path
 import machine
 import numpy as np
 
+from marabunta import defaults
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
 from marabunta.logs.jsonl import read_records
 from marabunta.logs.segments import find_logs
@@ -175,6 +184,213 @@ def sustained(r: dict[str, float]) -> bool:
     return r["p99_ms"] < P99_LIMIT_MS and r["overrun_frac"] < OVERRUN_LIMIT
 
 
+# --- across hosts (--lan): the frame rate a LAN carries, and the hosts a swarm needs ---
+
+#: a receiving host: ``sockets`` sockets joined to one group (robots of a shared group, each
+#: hearing every frame), every datagram read and authenticated as a robot does (codec.parse)
+LAN_RECEIVER = """
+import json, socket, sys, time
+from marabunta.comms import codec
+group, port, iface = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+n, seconds = int(sys.argv[4]), float(sys.argv[5])
+key = bytes(range(32))
+socks = []
+for _ in range(n):
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    s.bind((group, port))
+    mreq = socket.inet_aton(group) + socket.inet_aton(iface)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+    s.setblocking(False)
+    socks.append(s)
+import selectors
+sel = selectors.DefaultSelector()
+for s in socks:
+    sel.register(s, selectors.EVENT_READ)
+print("ready", flush=True)
+got = bad = 0
+c0 = time.process_time()
+end = time.monotonic() + seconds
+while time.monotonic() < end:
+    for k, _ in sel.select(0.05):
+        while True:
+            try:
+                data = k.fileobj.recv(64)
+            except BlockingIOError:
+                break
+            try:
+                codec.parse(data, key)
+                got += 1
+            except Exception:
+                bad += 1
+print(json.dumps({"received": got, "bad": bad, "cpu_s": time.process_time() - c0}), flush=True)
+"""
+
+#: a sending host: ``rate`` frames/s for ``seconds``, paced every millisecond
+LAN_SENDER = """
+import json, socket, sys, time
+from marabunta.comms import codec
+group, port, iface = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+rate, seconds = float(sys.argv[4]), float(sys.argv[5])
+key = bytes(range(32))
+frame = codec.encode(codec.StateMessage(1, 1, 1, time.time_ns(), 1.0, 1.0, 2.0), key)
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(iface))
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+sent = 0
+t0 = time.monotonic()
+while True:
+    now = time.monotonic() - t0
+    if now >= seconds:
+        break
+    due = int(min(now + 0.001, seconds) * rate)
+    while sent < due:
+        try:
+            s.sendto(frame, (group, port))
+            sent += 1
+        except BlockingIOError:
+            break
+    time.sleep(max(0.0, (sent / rate) - (time.monotonic() - t0)))
+print(json.dumps({"sent": sent, "seconds": time.monotonic() - t0}), flush=True)
+"""
+
+
+def _sh(*cmd: str) -> None:
+    import subprocess
+
+    subprocess.run(cmd, check=True, capture_output=True, timeout=30)
+
+
+def lan_link(tag: str) -> tuple[str, str, str, str]:
+    """Two namespace hosts on a veth pair: (sender ns, its address, receiver ns, its address)."""
+    a, b = f"mbench-a{tag}", f"mbench-b{tag}"
+    _sh("ip", "netns", "add", a)
+    _sh("ip", "netns", "add", b)
+    _sh("ip", "link", "add", f"mba{tag}", "type", "veth", "peer", "name", f"mbb{tag}")
+    for ns, dev, addr in ((a, f"mba{tag}", "192.0.2.1"), (b, f"mbb{tag}", "192.0.2.2")):
+        _sh("ip", "link", "set", dev, "netns", ns)
+        _sh("ip", "-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
+        _sh("ip", "-n", ns, "link", "set", dev, "up", "multicast", "on")
+        _sh("ip", "-n", ns, "link", "set", "lo", "up")
+    return a, "192.0.2.1", b, "192.0.2.2"
+
+
+def lan_rate(link: tuple[str, str, str, str], rate: float, sockets: int, seconds: float) -> dict:
+    """Frames sent from one namespace at ``rate``, delivered to ``sockets`` sockets of the other."""
+    import json
+    import subprocess
+
+    a, addr_a, b, addr_b = link
+    group, port = "239.255.77.1", 47999
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    recv = subprocess.Popen(
+        ["ip", "netns", "exec", b, sys.executable, "-c", LAN_RECEIVER, group, str(port), addr_b,
+         str(sockets), str(seconds + 1.0)],
+        stdout=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    assert recv.stdout is not None
+    assert recv.stdout.readline().strip() == "ready"
+    send = subprocess.run(
+        ["ip", "netns", "exec", a, sys.executable, "-c", LAN_SENDER, group, str(port), addr_a,
+         repr(rate), repr(seconds)],
+        capture_output=True, text=True, env=env, timeout=seconds + 60, check=True,
+    )  # fmt: skip
+    sent = json.loads(send.stdout)
+    got = json.loads(recv.stdout.readline())
+    recv.wait(30)
+    per_socket = got["received"] / sockets
+    return {
+        "asked": rate,
+        "sockets": sockets,
+        "sent_per_s": sent["sent"] / sent["seconds"],
+        "delivered_per_s": got["received"] / sent["seconds"],
+        "delivered_share": per_socket / max(1, sent["sent"]),
+        "cpu_us_per_frame": got["cpu_s"] / max(1, got["received"]) * 1e6,
+        "bad": got["bad"],
+    }
+
+
+def hosts_needed(robots: int, heard_per_robot_s: float, per_host: int, deliveries: float) -> int:
+    """Hosts a swarm needs: each holds at most ``per_host`` robots (their ticks) and at most
+    ``deliveries`` frames/s delivered to its robots (each robot hears ``heard_per_robot_s``)."""
+    import math
+
+    fit = min(per_host, int(deliveries // max(heard_per_robot_s, 1e-9)))
+    return math.ceil(robots / fit) if fit >= 1 else 0
+
+
+def lan_main(args: argparse.Namespace) -> None:
+    """--lan: the frame rate a veth LAN between two namespace hosts carries, and from it and the
+    robots per host the hosts a 2,000- and a 10,000-robot swarm need."""
+    import math
+
+    print(f"{machine.describe()}; LAN: two network namespaces on a veth pair, 40-byte frames")
+    link = None
+    tag = str(os.getpid() % 10000)
+    rows = []
+    try:
+        link = lan_link(tag)
+        print("sockets  asked/s   sent/s  delivered/s (all sockets)  per socket  CPU µs/frame")
+        for sockets in args.lan_sockets:
+            for rate in args.lan_rates:
+                r = lan_rate(link, rate, sockets, args.lan_seconds)
+                rows.append(r)
+                print(
+                    f"{sockets:>7} {rate:>8.0f} {r['sent_per_s']:>8.0f} "
+                    f"{r['delivered_per_s']:>12.0f}  {r['delivered_share']:>21.2%}  "
+                    f"{r['cpu_us_per_frame']:>10.1f}",
+                    flush=True,
+                )
+    finally:
+        if link is not None:
+            for ns in (link[0], link[2]):
+                os.system(f"ip netns del {ns} 2>/dev/null")
+    # carried: the highest rate that reached every socket (>= 99.9 %); a host's robots are
+    # many sockets, so its delivery rate is the one measured with the most sockets
+    full = [r for r in rows if r["delivered_share"] >= 0.999]
+    wire = max((r["sent_per_s"] for r in full if r["sockets"] == 1), default=0.0)
+    most = max(args.lan_sockets)
+    deliveries = max((r["delivered_per_s"] for r in full if r["sockets"] == most), default=0.0)
+    cpu_us = min((r["cpu_us_per_frame"] for r in full), default=math.nan)
+    cores = os.cpu_count() or 1
+    host_deliveries = deliveries * cores  # one receiving process per core, as the workers
+    print(
+        f"\nthe link carried at least {wire:.0f} frames/s to one socket without loss (the "
+        f"highest loss-free rate tried); one receiving process with {most} sockets took "
+        f"{deliveries:.0f} deliveries/s without loss ({cpu_us:.1f} µs of CPU per frame read "
+        f"and authenticated), so about {host_deliveries:.0f}/s for a {cores}-core host "
+        "(one receiving process per core, as the workers)"
+    )
+    per_host = args.per_host
+    f = 1.0 / defaults.PERIOD
+    print(
+        f"robots per host (ticks): {per_host} (bench_capacity's real-time capacity of one "
+        f"machine; --per-host)\n"
+    )
+    print("swarm   network                   robots/host  frames into a host/s  hosts  limit")
+    for n in (2000, 10000):
+        for name, k in (("ring k = 10 (per-sender)", 10), ("all-to-all", n - 1)):
+            heard = k * f  # frames each robot hears per second
+            hosts = hosts_needed(n, heard, per_host, host_deliveries)
+            if not hosts:
+                print(f"{n:>6}  {name:<25} none: one robot hears more than a host takes")
+                continue
+            fit = math.ceil(n / hosts)
+            # a switch with IGMP snooping forwards a host only the groups its robots joined:
+            # on a ring its own robots' and k/2 either side; all-to-all, every frame
+            into = (fit + k) * f if k < n - 1 else n * f
+            limit = "ticks (CPU)" if fit >= per_host else "frames received (CPU per frame)"
+            if into > wire:
+                limit += f"; over the {wire:.0f}/s the link carried"
+            print(f"{n:>6}  {name:<25} {fit:>11}  {into:>20.0f}  {hosts:>5}  {limit}")
+    print(
+        "(without IGMP snooping, or on Wi-Fi, every host receives every frame: "
+        f"{2000 * f:.0f}/s and {10000 * f:.0f}/s; the link's limit above is then the swarm's)"
+    )
+
+
 def main() -> None:
     # a SIGTERM unwinds like ^C, so the robots' processes are stopped too
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
@@ -190,7 +406,20 @@ def main() -> None:
         metavar="N",
         help="also run N robots one process per robot on a shared group (today's design)",
     )
+    ap.add_argument(
+        "--lan",
+        action="store_true",
+        help="instead: the frame rate a veth LAN between namespaces carries, and the hosts "
+        "a 2,000- and a 10,000-robot swarm need (root)",
+    )
+    ap.add_argument("--lan-rates", type=float, nargs="+", default=[5e3, 2e4, 5e4, 1e5, 2e5])
+    ap.add_argument("--lan-sockets", type=int, nargs="+", default=[1, 10])
+    ap.add_argument("--lan-seconds", type=float, default=3.0)
+    ap.add_argument("--per-host", type=int, default=500, help="--lan: robots one host ticks")
     args = ap.parse_args()
+    if args.lan:
+        lan_main(args)
+        return
     print(f"{machine.describe()}; ring k = 2, 10 Hz, real time, {args.seconds:g} s per run")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)

@@ -82,7 +82,7 @@ T = TypeVar("T")
 class HostSettings:
     """A host's part of the swarm (the keys beside its ssh settings)."""
 
-    workers: int | None = None  # worker processes (None: one per core of that host)
+    workers: int | None = None  # worker processes (None: --workers, else that host's cores)
     robots: int | None = None  # robots it takes (None: an even share of the rest)
     interface: str | None = None  # the robots' bus address (default: the host's address)
     python: str | None = None  # the interpreter with marabunta there (default: this one's path)
@@ -422,7 +422,8 @@ class HostsSwarm(Swarm):
                     f"at x{spec.speedup:g}): sync the hosts with chrony (docs/hosts.md)"
                 )
             log.info("%s: %s", host.label(), res.describe())
-            hosts.append(host if host.workers is not None else replace(host, workers=res.cpus))
+            own = host.workers is not None or spec.workers is not None  # else: its cores
+            hosts.append(host if own else replace(host, workers=res.cpus))
         spec.hosts = tuple(hosts)
         shares = dict(zip((h.name for h in self.remote_hosts), spec.shares(), strict=True))
         _first_error(_each(self.remote_hosts, lambda h: self._push(h, shares[h.name])))
