@@ -278,6 +278,32 @@ def test_a_host_failing_mid_run_ends_the_run_and_nothing_is_left_running(
     assert not workers_left(*(h.dir for h in lan.hosts))
 
 
+@needs_root
+def test_a_host_whose_clock_is_off_is_refused_naming_it(lan_here: Lan, tmp_path: Path) -> None:
+    """h2's interpreter sees a wall clock 250 ms ahead (sitecustomize shifts time.time):
+    the probe measures it and refuses the host, far beyond the 10 ms that half a period
+    (0.1 s at x5) allows, before anything starts."""
+    lan = lan_here
+    shim = tmp_path / "shim"
+    shim.mkdir()
+    (shim / "sitecustomize.py").write_text(
+        "import time\n_wall = time.time\ntime.time = lambda: _wall() + 0.25\n"
+    )
+    late = tmp_path / "python-late"
+    late.write_text(f'#!/bin/sh\nPYTHONPATH={shim} exec {sys.executable} "$@"\n')
+    late.chmod(0o755)
+    hosts = lan.hosts_file(tmp_path / "hosts.yaml", h2={"python": str(late)})
+    res = lan.swarm(*SWARM, "--hosts", str(hosts), "--out", str(tmp_path / "run"))
+    assert res.returncode == 1, res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("marabunta: SwarmError: host h2 (root@192.0.2.2): its clock is +2"), last
+    offset_ms = float(last.split("its clock is ")[1].split()[0])
+    assert 240 < offset_ms < 260 and "chrony" in last
+    for h in lan.hosts:
+        assert not list(h.dir.glob("*/pids/*")), h.name
+    assert not workers_left(*(h.dir for h in lan.hosts))
+
+
 @pytest.mark.parametrize(
     ("entry", "key", "message"),
     [
