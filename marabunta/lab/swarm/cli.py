@@ -143,6 +143,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="an operator command the lab sends T clock s after the origin, e.g. 20:light:1:2 "
         "(repeatable; docs/fleet.md)",
     )
+    s.add_argument(
+        "--hosts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="run the robots on the machines of this hosts file, over ssh (docs/hosts.md)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -201,6 +208,10 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         body_settings=_body_settings(args),
         orders=tuple(parse_order(text) for text in args.orders),
     )
+    if args.hosts is not None:
+        from marabunta.lab.swarm.hosts import load_hosts
+
+        spec.hosts = load_hosts(args.hosts)
     spec.check()
     return spec
 
@@ -290,6 +301,10 @@ def _swarm_once(
         held[k] = spec.speedup
     else:
         swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+    host_lines = getattr(swarm, "host_lines", None)
+    if host_lines is not None and not args.json:
+        for line in host_lines():
+            print(f"swarm: {line}", file=sys.stderr)
     png = plot_headings(run, resp, out / "headings.png")
     verdict = swarm.verdict
     result = {

@@ -18,15 +18,17 @@ other network namespaces do not hear the launcher's loopback.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 from marabunta.comms.codec import Command, CommandOp, check_operator
-from marabunta.errors import CodecError, UsageError
+from marabunta.errors import CodecError, SwarmError, UsageError
 
 log = logging.getLogger(__name__)
 
@@ -138,13 +140,35 @@ class OrderSender(threading.Thread):
         self._stop_event.set()
 
 
+@contextlib.contextmanager
+def send_orders(swarm: Any) -> Iterator[OrderSender]:
+    """Send ``swarm.spec.orders`` at their times while the body runs (the swarm started);
+    then ``swarm.orders_sent`` says what went out, and a :class:`SwarmError` if some did not
+    (the run ended first, or a send failed)."""
+    orders = OrderSender(swarm, swarm.spec.orders)
+    if orders.orders:
+        orders.start()
+    try:
+        yield orders
+    finally:
+        orders.stop()
+        if orders.orders:
+            orders.join()
+        swarm.orders_sent = orders.sent
+    if orders.error is not None or len(orders.sent) < len(orders.orders):
+        why = orders.error or "the run ended first"
+        raise SwarmError(
+            f"{len(orders.sent)} of the lab's {len(orders.orders)} operator commands sent: {why}"
+        )
+
+
 def check_orders(spec: Any) -> None:
     """:class:`UsageError` if ``spec``'s orders cannot be sent (module docstring)."""
     if not spec.orders:
         return
     if spec.backend != "udp":
         raise UsageError("--command: the mock swarm sends operator commands over --comms udp only")
-    if len(spec.hosts) != 1 or spec.hosts[0].prefix:
+    if len(spec.hosts) != 1 or spec.hosts[0].prefix or getattr(spec.hosts[0], "remote", False):
         raise UsageError("--command: the mock swarm sends operator commands to one host only")
     late = [o for o in spec.orders if o.t >= spec.duration]
     if late:
@@ -153,4 +177,4 @@ def check_orders(spec: Any) -> None:
         )
 
 
-__all__ = ["POSITIONAL", "Order", "OrderSender", "check_orders", "parse_order"]
+__all__ = ["POSITIONAL", "Order", "OrderSender", "check_orders", "parse_order", "send_orders"]
