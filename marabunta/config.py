@@ -10,6 +10,8 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
                                                      # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
+    behaviour: {name: marching, settings: {}}  # default: heading_consensus, or
+                                               # leader_rotation for the leader
     log:     {dir: logs}                      # default: $LOGS_DIRECTORY (systemd), else logs
 
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
@@ -158,6 +160,15 @@ class BackendSection:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class BehaviourSection:
+    """``behaviour``: which behaviour runs (docs/behaviours.md) and its settings; no name:
+    ``heading_consensus`` for a follower, ``leader_rotation`` for the leader."""
+
+    name: str | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
 def _comms_default() -> BackendSection:
     return BackendSection("udp")
 
@@ -245,6 +256,14 @@ class ConfigFile:
     comms: BackendSection = field(default_factory=_comms_default)
     body: BackendSection = field(default_factory=_body_default)
     log: LogSection = field(default_factory=LogSection)
+    behaviour: BehaviourSection = field(default_factory=BehaviourSection)
+
+    @property
+    def behaviour_name(self) -> str:
+        """The behaviour this robot runs (``behaviour.name``, or its role's default)."""
+        from marabunta.behaviour.registry import default_name
+
+        return self.behaviour.name or default_name(self.robot.role)
 
     @property
     def ids(self) -> list[int]:
@@ -298,6 +317,8 @@ class RobotConfig(ConfigFile):
     """``comms.settings`` as the comms backend's Options (its registry's class)."""
     body_options: BackendOptions = field(compare=False, kw_only=True)
     """``body.settings`` as the body backend's Options (its registry's class)."""
+    behaviour_options: Any = field(default=None, compare=False, kw_only=True)
+    """``behaviour.settings`` as the behaviour's Options (its registry's class)."""
 
     def options_of(self, section: Literal["comms", "body"], cls: type[OptionsT]) -> OptionsT:
         """``<section>.settings`` as ``cls``; ConfigError naming ``<section>.backend`` if the
@@ -433,7 +454,7 @@ def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, B
     built = []
     for section, reg in (("comms", comms_registry), ("body", body_registry)):
         sec: BackendSection = getattr(cfg, section)
-        if sec.backend not in reg.names():
+        if not reg.has(sec.backend):
             known = ", ".join(reg.names())
             raise Invalid(f"{section}.backend", f"must be one of {known}, got {sec.backend!r}")
         try:
@@ -456,6 +477,26 @@ def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, B
                 raise Invalid(schema.join(path, err.key), err.message) from None
         built.append(opts)
     return built[0], built[1]
+
+
+def _behaviour_options(cfg: ConfigFile) -> Any:
+    """``behaviour.settings`` as the named behaviour's Options, and the config checked
+    against what the behaviour needs (:meth:`Behaviour.check_context`)."""
+    from marabunta.behaviour.context import BehaviourContext
+    from marabunta.behaviour.registry import BEHAVIOURS
+
+    name = cfg.behaviour_name
+    if not BEHAVIOURS.has(name):
+        known = ", ".join(BEHAVIOURS.names())
+        raise Invalid("behaviour.name", f"must be one of {known}, got {name!r}")
+    try:
+        cls = BEHAVIOURS.get(name)
+        opts_cls = BEHAVIOURS.options_class(name)
+    except (UserError, AttributeError) as err:
+        raise Invalid("behaviour.name", str(err)) from err
+    opts = schema.build(opts_cls, cfg.behaviour.settings, "behaviour.settings")
+    cls.check_context(BehaviourContext.from_config(cfg))
+    return opts
 
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -501,12 +542,14 @@ def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = No
         network_neighbours(sections)  # the network fits the swarm (k: auto is computed here)
         base = base_dir or Path(".")
         comms_options, body_options = _backend_options(sections, base)
+        behaviour_options = _behaviour_options(sections)
         cfg = RobotConfig(
             **{f.name: getattr(sections, f.name) for f in dataclasses.fields(ConfigFile)},
             source=source,
             base_dir=base,
             comms_options=comms_options,
             body_options=body_options,
+            behaviour_options=behaviour_options,
         )
         _check_outside_package(cfg, source)
     except Invalid as err:

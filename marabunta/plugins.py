@@ -1,10 +1,17 @@
-"""One lazy plug-in registry, shared by the comms buses and the bodies.
+"""One lazy plug-in registry, shared by the comms buses, the bodies and the behaviours.
 
-A :class:`Registry` maps a backend name (as written in a config) to
-``"module:Class"`` and imports the module only when the name is first asked
-for, so a robot on ``udp`` never imports a radio library, and a robot with the
-``sim`` body never imports filterpy.  A missing optional library becomes a
+A :class:`Registry` maps a name (as written in a config) to ``"module:Class"``
+and imports the module only when the name is first asked for, so a robot on
+``udp`` never imports a radio library, and a robot with the ``sim`` body never
+imports filterpy.  A missing optional library becomes a
 :class:`~marabunta.errors.DependencyError` with the pip command to fix it.
+
+Other packages add entries through an entry-point group (:data:`GROUPS`:
+``marabunta.comms``, ``marabunta.bodies``, ``marabunta.behaviours``), read once,
+when a name that is not built in is first asked for (or the names are listed):
+a robot whose config names only built-ins never scans the installed packages.
+A built-in name cannot be taken over by a plug-in (the plug-in is ignored, with
+a warning).
 """
 
 from __future__ import annotations
@@ -53,16 +60,53 @@ class Registry(Generic[T]):
     """
 
     def __init__(
-        self, kind: str, base: type[Any], entries: Mapping[str, str], options_path: str
+        self,
+        kind: str,
+        base: type[Any],
+        entries: Mapping[str, str],
+        options_path: str,
+        group: str | None = None,
     ) -> None:
         self.kind = kind
         self.base: type[Any] = base  # T, usually abstract (mypy: only a concrete type[T])
         self.entries: dict[str, str] = dict(entries)
         self.options_path = options_path
+        self.group = group
         self._loaded: dict[str, type[T]] = {}
+        self._discovered = group is None
+
+    def discover(self) -> None:
+        """Add the entry points of :attr:`group` (once): ``name = "module:Class"``."""
+        if self._discovered:
+            return
+        self._discovered = True
+        from importlib.metadata import entry_points
+
+        for ep in entry_points(group=self.group):
+            if ep.name in self.entries:
+                if self.entries[ep.name] != ep.value:
+                    log.warning(
+                        "%s %r from entry point %s ignored: the name is taken by %s",
+                        self.kind,
+                        ep.name,
+                        ep.value,
+                        self.entries[ep.name],
+                    )
+                continue
+            try:
+                self.register(ep.name, ep.value)
+            except (TypeError, ValueError) as err:
+                log.warning("%s entry point %r ignored: %s", self.kind, ep.name, err)
+
+    def has(self, name: str) -> bool:
+        """Whether ``name`` is registered (the entry points are read only if it is not built in)."""
+        if name not in self.entries:
+            self.discover()
+        return name in self.entries
 
     def names(self) -> list[str]:
-        """Registered names, sorted."""
+        """Registered names, entry points included, sorted."""
+        self.discover()
         return sorted(self.entries)
 
     def register(self, name: str, target: str | type[T]) -> None:
@@ -97,7 +141,7 @@ class Registry(Generic[T]):
         cls = self._loaded.get(name)
         if cls is not None:
             return cls
-        target = self.entries.get(name)
+        target = self.entries.get(name) if self.has(name) else None
         if target is None:
             raise UsageError(f"unknown {self.kind} {name!r} (known: {', '.join(self.names())})")
         module_name, _, attr = target.partition(":")
@@ -140,4 +184,13 @@ class Registry(Generic[T]):
         return options
 
 
-__all__ = ["PIP_NAMES", "BackendOptions", "Registry"]
+GROUPS = {
+    "comms": "marabunta.comms",
+    "body": "marabunta.bodies",
+    "behaviour": "marabunta.behaviours",
+}
+"""The entry-point group through which another package adds a comms bus, a body or a
+behaviour (``[project.entry-points."marabunta.behaviours"]`` in its pyproject.toml)."""
+
+
+__all__ = ["GROUPS", "PIP_NAMES", "BackendOptions", "Registry"]

@@ -46,7 +46,7 @@ def _modules_after(code: str) -> set[str]:
 def test_importing_comms_imports_no_backend_or_optional_library() -> None:
     # Compare with a bare interpreter: .pth files may preload namespace stubs (``digi``).
     baseline = _modules_after("")
-    loaded = _modules_after("import marabunta.comms\nmarabunta.comms.names()")
+    loaded = _modules_after("import marabunta.comms\nassert marabunta.comms.has('udp')")
     new = loaded - baseline
     assert "marabunta.comms.registry" in new  # the probe did run
     forbidden = {
@@ -54,6 +54,10 @@ def test_importing_comms_imports_no_backend_or_optional_library() -> None:
         "yaml", "socket", "selectors",
     }  # fmt: skip
     assert new.isdisjoint(forbidden), new & forbidden
+    # listing every name reads the installed packages' entry points (importlib.metadata,
+    # which imports socket through email), still without importing any backend
+    listed = _modules_after("import marabunta.comms\nmarabunta.comms.names()") - baseline
+    assert listed.isdisjoint(forbidden - {"socket", "selectors"}), listed & forbidden
 
 
 def test_builtin_backends() -> None:

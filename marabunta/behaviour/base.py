@@ -5,8 +5,17 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from marabunta.geometry import Pose, RangeReading
+
+if TYPE_CHECKING:
+    from marabunta.behaviour.context import BehaviourContext
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    """A behaviour without settings (``behaviour.settings`` must be empty)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,6 +38,21 @@ class Behaviour(ABC):
 
     #: Robot ids this behaviour listens to (empty = nobody, e.g. the leader).
     neighbours: frozenset[int] = frozenset()
+
+    #: The frozen dataclass of ``behaviour.settings`` (checked like comms and body settings).
+    Options: ClassVar[type[Any]] = NoOptions
+
+    @classmethod
+    def check_context(cls, ctx: BehaviourContext) -> None:
+        """Refuse a config this behaviour cannot run with (raise
+        :class:`~marabunta.schema.Invalid` naming the key); called at config validation."""
+        return None  # a hook: most behaviours run with any config
+
+    @classmethod
+    def build(cls, ctx: BehaviourContext, options: Any) -> Behaviour:
+        """The behaviour for the robot ``ctx`` describes, with its ``options``
+        (an instance of :attr:`Options`).  The default calls ``cls(ctx, options)``."""
+        return cls(ctx, options)  # type: ignore[call-arg]
 
     def used(self, fresh: Mapping[int, Pose]) -> list[int]:
         """The neighbour ids that count this tick: configured and fresh, sorted."""

@@ -9,8 +9,10 @@ heading.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 from marabunta.behaviour.base import Behaviour, Command
+from marabunta.behaviour.context import BehaviourContext
 from marabunta.geometry import Pose, RangeReading, angular_mean
 
 
@@ -20,6 +22,11 @@ class HeadingConsensus(Behaviour):
     def __init__(self, neighbours: Iterable[int], cruise_speed: float) -> None:
         self.neighbours = frozenset(neighbours)
         self.cruise_speed = cruise_speed
+
+    @classmethod
+    def build(cls, ctx: BehaviourContext, options: Any) -> HeadingConsensus:
+        """No settings: the neighbours are ``network``'s, the speed ``control.cruise_speed``."""
+        return cls(ctx.neighbours, ctx.cruise_speed)
 
     def step(
         self,

@@ -7,7 +7,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from marabunta.body.base import Body
-from marabunta.plugins import Registry
+from marabunta.plugins import GROUPS, Registry
 
 OPTIONS_PATH = "body.settings"
 
@@ -19,9 +19,11 @@ BODIES: Registry[Body] = Registry(
         "ebot": "marabunta.body.ebot:EbotBody",
     },
     OPTIONS_PATH,
+    GROUPS["body"],
 )
 
 names = BODIES.names
+has = BODIES.has
 register = BODIES.register
 get_body = BODIES.get
 options_class = BODIES.options_class
@@ -40,4 +42,4 @@ def open_body(
     return cls(robot_id, BODIES.build_options(name, options, file), clock)
 
 
-__all__ = ["BODIES", "get_body", "names", "open_body", "options_class", "register"]
+__all__ = ["BODIES", "get_body", "has", "names", "open_body", "options_class", "register"]

@@ -31,6 +31,7 @@ from marabunta.comms.neighbours import Entry, NeighbourTable
 from marabunta.comms.registry import (
     BACKENDS,
     get_backend,
+    has,
     names,
     open_bus,
     options_class,
@@ -51,6 +52,7 @@ __all__ = [
     "encode",
     "generate_key",
     "get_backend",
+    "has",
     "load_key",
     "names",
     "open_bus",

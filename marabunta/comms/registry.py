@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from marabunta.comms.base import OPTIONS_FILE, OPTIONS_PATH, Bus
-from marabunta.plugins import PIP_NAMES, Registry
+from marabunta.plugins import GROUPS, PIP_NAMES, Registry
 
 log = logging.getLogger(__name__)
 
@@ -25,11 +25,13 @@ COMMS: Registry[Bus] = Registry(
         "xbee": "marabunta.comms.xbee:XBeeBus",
     },
     OPTIONS_PATH,
+    GROUPS["comms"],
 )
 BACKENDS = COMMS.entries
 """Backend name -> ``"module:Class"`` of its :class:`Bus` subclass."""
 
 names = COMMS.names
+has = COMMS.has
 register = COMMS.register
 get_backend = COMMS.get
 options_class = COMMS.options_class
@@ -54,6 +56,7 @@ __all__ = [
     "COMMS",
     "PIP_NAMES",
     "get_backend",
+    "has",
     "names",
     "open_bus",
     "options_class",

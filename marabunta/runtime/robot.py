@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
+from marabunta.behaviour import Behaviour
 from marabunta.body import Body
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
@@ -79,13 +79,21 @@ def phase_offset(robot_id: int, period: float) -> float:
 
 
 def make_behaviour(cfg: RobotConfig) -> Behaviour:
-    """The behaviour a config asks for: leader rotation or heading consensus."""
-    if cfg.is_leader:
-        assert cfg.leader is not None  # guaranteed by config validation
-        return LeaderRotation(
-            cfg.leader.frequency, math.radians(cfg.leader.initial_heading), cfg.control.cruise_speed
-        )
-    return HeadingConsensus(cfg.neighbours, cfg.control.cruise_speed)
+    """The behaviour a config asks for (``behaviour.name``, by default leader rotation for
+    the leader and heading consensus for a follower), from the behaviour registry."""
+    from marabunta.behaviour.context import BehaviourContext
+    from marabunta.behaviour.registry import build_behaviour
+
+    return build_behaviour(
+        cfg.behaviour_name, BehaviourContext.from_config(cfg), cfg.behaviour_options
+    )
+
+
+def behaviour_record(cfg: RobotConfig) -> dict[str, Any]:
+    """What the log header records of the behaviour: its name and every setting it ran with."""
+    from marabunta.schema import to_plain
+
+    return {"name": cfg.behaviour_name, "settings": to_plain(cfg.behaviour_options)}
 
 
 @dataclass
@@ -230,6 +238,7 @@ class RobotRuntime:
             "k": cfg.k_resolved,
             "k_auto": cfg.k_auto,
             "period": self.period,
+            "behaviour": behaviour_record(cfg),
         }
         return header_record(run, self.clock, self.header_extra)
 

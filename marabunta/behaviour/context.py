@@ -1,0 +1,55 @@
+"""What a behaviour may know of its robot's config: one small typed context.
+
+A behaviour is built from its own settings (its ``Options``) and this context, never
+from the whole config, so a plug-in depends on these few fields only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    from marabunta.config import ConfigFile
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderSettings:
+    """The ``leader`` section: rotation ``frequency`` (Hz) from ``initial_heading`` (rad)."""
+
+    frequency: float
+    initial_heading: float
+
+
+@dataclass(frozen=True, slots=True)
+class BehaviourContext:
+    """The robot's id and role, the swarm's robot ids, the ids it listens to (``network``),
+    its cruise speed (m/s), control period ΔT (s) and the leader settings (None without a
+    ``leader`` section)."""
+
+    robot_id: int
+    role: Literal["follower", "leader"]
+    swarm_ids: tuple[int, ...]
+    neighbours: frozenset[int]
+    cruise_speed: float
+    period: float
+    leader: LeaderSettings | None = None
+
+    @classmethod
+    def from_config(cls, cfg: ConfigFile) -> BehaviourContext:
+        lead = cfg.leader
+        return cls(
+            robot_id=cfg.robot.id,
+            role=cfg.robot.role,
+            swarm_ids=tuple(cfg.ids),
+            neighbours=cfg.neighbours,
+            cruise_speed=cfg.control.cruise_speed,
+            period=cfg.control.period,
+            leader=None
+            if lead is None
+            else LeaderSettings(lead.frequency, math.radians(lead.initial_heading)),
+        )
+
+
+__all__ = ["BehaviourContext", "LeaderSettings"]
