@@ -250,6 +250,8 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
             raise LogFormatError(f"{f}: robot {tr.robot_id} appears twice in this run")
         tracks[tr.robot_id] = tr
     leaders = [i for i, tr in tracks.items() if tr.role == "leader"]
+    if not leaders and tracks and all(_leaderless(tr.header) for tr in tracks.values()):
+        leaders = [min(tracks)]  # a behaviour run: the lowest id is only the clock reference
     if len(leaders) != 1:
         raise LogFormatError(f"a run needs exactly one leader log, found {len(leaders)}")
     lead = tracks[leaders[0]]
@@ -288,6 +290,13 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
         k=follower_hdr.get("k"),
         network=str(net.get("kind", "")),
     )
+
+
+def _leaderless(header: dict[str, Any]) -> bool:
+    """Whether a log's robot ran a behaviour other than the consensus pair (which every
+    robot of a ``swarm --behaviour`` run does, with no leader)."""
+    name = (header.get("behaviour") or {}).get("name")
+    return name not in (None, "heading_consensus", "leader_rotation")
 
 
 def _header_period(header: dict[str, Any]) -> float | None:

@@ -8,7 +8,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from marabunta import defaults
 from marabunta.errors import EXIT_INVALID
@@ -134,6 +134,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="xbee: probability that a receiver misses a frame (seeded; default 0)",
     )
+    s.add_argument(
+        "--behaviour",
+        default=None,
+        metavar="NAME",
+        help="run this behaviour on every robot, with no leader (built in: marching, "
+        "area_coverage, perimeter_defence, go_to, or a plug-in's name; docs/behaviours.md); "
+        "default: robot 0 leads the rest in heading consensus",
+    )
+    s.add_argument(
+        "--behaviour-setting",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="one of the behaviour's settings (VALUE in YAML: 0.5, [1, 2]; KEY may be "
+        "dotted: avoidance.near=0.4); repeatable",
+    )
+    s.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="clock seconds a --behaviour run lasts (default 120)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -189,9 +212,45 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         backend=args.comms,
         radio=_radio_settings(args),
         body_settings=_body_settings(args),
+        behaviour=args.behaviour,
+        behaviour_settings=_behaviour_settings(args),
+        run_duration=args.duration,
     )
     spec.check()
+    if not spec.consensus:
+        from marabunta.behaviour.registry import BEHAVIOURS
+
+        assert spec.behaviour is not None
+        BEHAVIOURS.build_options(spec.behaviour, spec.behaviour_settings, "--behaviour-setting")
     return spec
+
+
+def _behaviour_settings(args: argparse.Namespace) -> dict[str, object]:
+    """``--behaviour-setting KEY=VALUE`` as a mapping (dotted keys nest)."""
+    import yaml
+
+    from marabunta.errors import UsageError
+
+    if args.behaviour_setting and args.behaviour is None:
+        raise UsageError("--behaviour-setting needs --behaviour")
+    out: dict[str, object] = {}
+    for item in args.behaviour_setting:
+        key, sep, text = item.partition("=")
+        if not (sep and key and all(key.split("."))):
+            raise UsageError(f"--behaviour-setting must look like KEY=VALUE, got {item!r}")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise UsageError(f"--behaviour-setting {key}: {text!r} is not a YAML value") from None
+        *parents, last = key.split(".")
+        node = out
+        for part in parents:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise UsageError(f"--behaviour-setting {key}: {part} is already a value")
+            node = child
+        node[last] = value
+    return out
 
 
 def _fixed_speedup(args: argparse.Namespace) -> float:
@@ -252,7 +311,14 @@ def _swarm_once(
 
     spec = _swarm_spec(args, out, k, frequency)
     auto = args.speedup == "auto"
-    if not args.json:
+    if not args.json and not spec.consensus:
+        print(
+            f"mock swarm: {spec.robots} robots running {spec.behaviour} (no leader, body "
+            f"{spec.body}) over {spec.backend}, ring k = {spec.k}, {spec.duration:g} s at "
+            f"x{spec.speedup:g}",
+            file=sys.stderr,
+        )
+    elif not args.json:
         pace = (
             "speed-up auto"
             if auto
@@ -279,8 +345,14 @@ def _swarm_once(
         held[k] = spec.speedup
     else:
         swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
-    png = plot_headings(run, resp, out / "headings.png")
     verdict = swarm.verdict
+    if resp is None:  # a behaviour with no leader: no collective response to report
+        result = _behaviour_result(spec, swarm, run)
+        if not verdict.valid:
+            result["fix"] = swarm_fix(verdict.kinds, spec.speedup, spec.backend)
+        (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
+        return result
+    png = plot_headings(run, resp, out / "headings.png")
     result = {
         "run_id": swarm.run_id,
         "robots": spec.robots,
@@ -312,10 +384,51 @@ def _swarm_once(
     return result
 
 
+def _behaviour_result(spec: SwarmSpec, swarm: Any, run: object) -> dict:
+    """The result of a ``--behaviour`` run: what ran, the receive counters and validity."""
+    verdict = swarm.verdict
+    return {
+        "run_id": swarm.run_id,
+        "robots": spec.robots,
+        "behaviour": spec.behaviour,
+        "behaviour_settings": spec.behaviour_settings,
+        "duration": spec.duration,
+        "k": spec.k,
+        "speedup": spec.speedup,
+        "period": spec.period,
+        "receive": _receive_summary(run),
+        **verdict.to_json(),
+        "logs": str(swarm.log_dir),
+    }
+
+
+def _print_behaviour(result: dict) -> None:
+    print(f"run {result['run_id']}: logs in {result['logs']}")
+    print(
+        f"behaviour {result['behaviour']} on {result['robots']} robots for "
+        f"{result['duration']:g} s: no H_i or H^2 (they measure heading consensus's response "
+        "to a leader, and this run has none)"
+    )
+    rx = result["receive"]
+    print(
+        f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
+        f"{rx['overruns']} overruns over {result['robots']} robots"
+    )
+    if result["valid"]:
+        print("valid: the robots held their clock")
+    else:
+        print(f"NOT VALID: {'; '.join(result['problems'])}")
+        print(f"fix: {result['fix']}")
+
+
 def cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
     ks = args.k or [max(2, min(DEFAULT_MAX_K, (args.robots - 1) // 2 * 2))]
     grid = [(k, f) for f in args.frequency for k in ks]
+    if args.behaviour is not None and len(grid) > 1:
+        from marabunta.errors import UsageError
+
+        raise UsageError("a --behaviour run takes one --k and one --frequency (no grid)")
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
     held: dict[int, float] = {}
@@ -324,6 +437,9 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         code = 0 if result["valid"] else EXIT_INVALID
         if args.json:
             print(json.dumps(result))
+            return code
+        if "H_i" not in result:
+            _print_behaviour(result)
             return code
         print(f"run {result['run_id']}: logs in {result['logs']}")
         print("follower   H_i")

@@ -88,6 +88,13 @@ LATE_REAL = LIMITS.late_real
 """Every robot must have ticked by the measured window's start plus LATE_TICKS control
 periods or LATE_REAL s of real time, whichever is longer (a busy machine's hiccup)."""
 
+BEHAVIOUR_DURATION = 120.0
+"""Clock seconds a ``--behaviour`` run lasts unless ``--duration`` says otherwise."""
+
+START_SPACING = 0.4
+"""A behaviour run on the unbounded ground (sim body): the robots start seeded uniform in
+a square centred on the origin with this many metres of side per √robot (1.3 m for 11)."""
+
 PER_SENDER_MAX_K = 64
 """Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
@@ -136,6 +143,19 @@ class SwarmSpec:
     #: headings at the start: "random" (seeded, uniform on the circle) or "aligned" (every
     #: robot at the leader's initial heading, 0: the phase-locking theory's own start)
     start: Literal["random", "aligned"] = "random"
+    #: the behaviour every robot runs (None: the paper's run, robot 0 leading the rest in
+    #: heading consensus; see :attr:`consensus`) and its ``behaviour.settings``
+    behaviour: str | None = None
+    behaviour_settings: dict[str, Any] = field(default_factory=dict)
+    #: clock seconds a behaviour run lasts (None: the consensus run's settle + periods)
+    run_duration: float | None = None
+
+    @property
+    def consensus(self) -> bool:
+        """The paper's run: robot 0 rotates as the leader, the others follow by heading
+        consensus, measured as H_i and H².  Any other behaviour runs on every robot,
+        with no leader (and no collective response to measure)."""
+        return self.behaviour in (None, "heading_consensus", "leader_rotation")
 
     def check(self) -> None:
         n = self.robots
@@ -169,6 +189,21 @@ class SwarmSpec:
         baud = self.radio.get("baud", XBEE_BAUD)
         if not 1200 <= baud <= 1_000_000:
             raise UsageError(f"--xbee-baud must be from 1200 to 1000000, got {baud}")
+        if self.run_duration is not None and not 0 < self.run_duration <= 1e6:
+            raise UsageError(f"--duration must be in (0, 1e6] s, got {self.run_duration}")
+        if self.run_duration is not None and self.consensus:
+            raise UsageError(
+                "--duration is for a --behaviour run; a consensus run lasts "
+                "--settle plus --periods leader periods"
+            )
+        if self.behaviour is not None:
+            from marabunta.behaviour.registry import BEHAVIOURS
+
+            if not BEHAVIOURS.has(self.behaviour):
+                raise UsageError(
+                    f"--behaviour must be one of {', '.join(BEHAVIOURS.names())}, "
+                    f"got {self.behaviour!r}"
+                )
         if not 0.001 <= self.period < self.ttl:
             raise UsageError(
                 f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
@@ -208,7 +243,10 @@ class SwarmSpec:
 
     @property
     def duration(self) -> float:
-        """Clock seconds each robot runs: settle plus the measured periods."""
+        """Clock seconds each robot runs: settle plus the measured periods (a behaviour
+        run: ``run_duration``, 120 s by default)."""
+        if not self.consensus:
+            return BEHAVIOUR_DURATION if self.run_duration is None else self.run_duration
         return self.settle + self.periods / self.frequency
 
 
@@ -245,6 +283,14 @@ def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
     return x, y, ALIGNED_HEADING if spec.start == "aligned" else heading
 
 
+def start_near_origin(spec: SwarmSpec, rid: int) -> tuple[float, float]:
+    """Robot ``rid``'s seeded start (x, y in m) of a behaviour run on the sim body: close
+    together around the origin (:data:`START_SPACING`)."""
+    rng = random.Random(spec.seed * 1000 + rid + 7_000_000)
+    half = 0.5 * START_SPACING * math.sqrt(spec.robots)
+    return rng.uniform(-half, half), rng.uniform(-half, half)
+
+
 def pty_link(out: Path, rid: int) -> Path:
     """Where the launcher links robot ``rid``'s emulated eBot."""
     return Path(out).resolve() / "ptys" / f"ebot-{rid}"
@@ -275,9 +321,14 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         sim: dict[str, Any] = {"seed": seed}
         if spec.start == "aligned":
             sim["heading"] = ALIGNED_HEADING
+        if not spec.consensus:
+            sim["x"], sim["y"] = start_near_origin(spec, rid)
         body = {"backend": "sim", "settings": {**sim, **spec.body_settings}}
+    extra: dict[str, Any] = {}
+    if not spec.consensus:
+        extra["behaviour"] = {"name": spec.behaviour, "settings": spec.behaviour_settings}
     return {
-        "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
+        "robot": {"id": rid, "role": "leader" if rid == 0 and spec.consensus else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
         "leader": {"frequency": spec.frequency, "initial_heading": ALIGNED_HEADING},
         "control": {"period": spec.period, "cruise_speed": spec.cruise_speed},
@@ -291,6 +342,7 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         # workers' writes (bench/bench_capacity.py shows the lateness it costs).  A
         # robot's service keeps them.
         "log": {"dir": "../logs", "rx": "neighbours", "fsync_interval": 0, **spec.log_settings},
+        **extra,
     }
 
 
@@ -597,6 +649,9 @@ class Swarm:
             "seed": spec.seed,
             "body": spec.body,
             "start": spec.start,
+            "behaviour": spec.behaviour,
+            "behaviour_settings": spec.behaviour_settings,
+            "duration": spec.duration,
             "processes": {str(k): v for k, v in self.members.items()},
             "comms": spec.backend,
             "clock_origin_wall": self.start_at,
@@ -635,7 +690,10 @@ class Swarm:
             )
 
     def window(self) -> tuple[float, float]:
-        """The measured window on the logs' (accelerated) wall clock."""
+        """The measured window on the logs' (accelerated) wall clock (a behaviour run: all
+        of it)."""
+        if not self.spec.consensus:
+            return self.start_at, self.start_at + self.spec.duration
         t0 = self.start_at + self.spec.settle
         return t0, t0 + self.spec.periods / self.spec.frequency
 
@@ -667,7 +725,8 @@ def run_swarm(
         swarm.close()
     run = load_run(swarm.log_dir)
     swarm.verdict = judge_run_dir(run, t0, t1, swarm.log_dir)
-    return swarm, run, response(run, t0, t1)
+    # H_i and H² are the consensus run's response to its leader; other behaviours have none
+    return swarm, run, response(run, t0, t1) if spec.consensus else None
 
 
 AUTO_LADDER = (100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0)
