@@ -38,6 +38,7 @@ import copy
 import dataclasses
 import errno
 import functools
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,7 @@ from marabunta.plugins import BackendOptions
 from marabunta.schema import Invalid
 
 if TYPE_CHECKING:
+    from marabunta.behaviour.context import BehaviourContext
     from marabunta.logs.segments import SegmentPolicy
 
 
@@ -479,10 +481,27 @@ def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, B
     return built[0], built[1]
 
 
+def behaviour_context(cfg: ConfigFile) -> BehaviourContext:
+    """What the behaviour of ``cfg``'s robot may know of its config."""
+    from marabunta.behaviour.context import BehaviourContext, LeaderSettings
+
+    lead = cfg.leader
+    return BehaviourContext(
+        robot_id=cfg.robot.id,
+        role=cfg.robot.role,
+        swarm_ids=tuple(cfg.ids),
+        neighbours=cfg.neighbours,
+        cruise_speed=cfg.control.cruise_speed,
+        period=cfg.control.period,
+        leader=None
+        if lead is None
+        else LeaderSettings(lead.frequency, math.radians(lead.initial_heading)),
+    )
+
+
 def _behaviour_options(cfg: ConfigFile) -> Any:
     """``behaviour.settings`` as the named behaviour's Options, and the config checked
     against what the behaviour needs (:meth:`Behaviour.check_context`)."""
-    from marabunta.behaviour.context import BehaviourContext
     from marabunta.behaviour.registry import BEHAVIOURS
 
     name = cfg.behaviour_name
@@ -495,7 +514,7 @@ def _behaviour_options(cfg: ConfigFile) -> Any:
     except (UserError, AttributeError) as err:
         raise Invalid("behaviour.name", str(err)) from err
     opts = schema.build(opts_cls, cfg.behaviour.settings, "behaviour.settings")
-    cls.check_context(BehaviourContext.from_config(cfg))
+    cls.check_context(behaviour_context(cfg))
     return opts
 
 

@@ -6,12 +6,8 @@ from the whole config, so a plug-in depends on these few fields only.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
-
-if TYPE_CHECKING:
-    from marabunta.config import ConfigFile
+from typing import Literal
 
 
 @dataclass(frozen=True, slots=True)
@@ -26,7 +22,7 @@ class LeaderSettings:
 class BehaviourContext:
     """The robot's id and role, the swarm's robot ids, the ids it listens to (``network``),
     its cruise speed (m/s), control period ΔT (s) and the leader settings (None without a
-    ``leader`` section)."""
+    ``leader`` section); :func:`marabunta.config.behaviour_context` makes it from a config."""
 
     robot_id: int
     role: Literal["follower", "leader"]
@@ -35,21 +31,6 @@ class BehaviourContext:
     cruise_speed: float
     period: float
     leader: LeaderSettings | None = None
-
-    @classmethod
-    def from_config(cls, cfg: ConfigFile) -> BehaviourContext:
-        lead = cfg.leader
-        return cls(
-            robot_id=cfg.robot.id,
-            role=cfg.robot.role,
-            swarm_ids=tuple(cfg.ids),
-            neighbours=cfg.neighbours,
-            cruise_speed=cfg.control.cruise_speed,
-            period=cfg.control.period,
-            leader=None
-            if lead is None
-            else LeaderSettings(lead.frequency, math.radians(lead.initial_heading)),
-        )
 
 
 __all__ = ["BehaviourContext", "LeaderSettings"]

@@ -81,12 +81,10 @@ def phase_offset(robot_id: int, period: float) -> float:
 def make_behaviour(cfg: RobotConfig) -> Behaviour:
     """The behaviour a config asks for (``behaviour.name``, by default leader rotation for
     the leader and heading consensus for a follower), from the behaviour registry."""
-    from marabunta.behaviour.context import BehaviourContext
     from marabunta.behaviour.registry import build_behaviour
+    from marabunta.config import behaviour_context
 
-    return build_behaviour(
-        cfg.behaviour_name, BehaviourContext.from_config(cfg), cfg.behaviour_options
-    )
+    return build_behaviour(cfg.behaviour_name, behaviour_context(cfg), cfg.behaviour_options)
 
 
 def behaviour_record(cfg: RobotConfig) -> dict[str, Any]:
