@@ -77,7 +77,7 @@ class Registry(Generic[T]):
 
     def discover(self) -> None:
         """Add the entry points of :attr:`group` (once): ``name = "module:Class"``."""
-        if self._discovered:
+        if self._discovered or self.group is None:
             return
         self._discovered = True
         from importlib.metadata import entry_points
