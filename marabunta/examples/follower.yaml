@@ -29,6 +29,9 @@ body:
   backend: sim           # the simulated differential drive
   settings:
     time_constant: 0.15  # s, heading response; agent frequency ω0 = 1/τ
+# behaviour:             # what the robot does (docs/behaviours.md); left out: heading
+#   name: marching       # consensus (leader_rotation for the leader); built in besides:
+#   settings: {}         # marching, area_coverage, perimeter_defence, go_to, or a plug-in
 log:                     # JSON Lines, one file per robot and run, in log.dir:
   fsync_interval: 1.0    # s between fsyncs (a kill -9 loses nothing written; power loss < 1 s)
   # dir: logs            # default: $LOGS_DIRECTORY (the service's /var/log/marabunta/<id>),
