@@ -197,3 +197,33 @@ def test_entry_points_add_behaviours_and_bodies(tmp_path: Path) -> None:
     assert "'spin'" in out and "'broken'" in out
     assert "bodies ['ebot', 'sim', 'spinbody']" in out
     assert "broken UsageError behaviour 'broken': spinplug:NotABehaviour is not a Behaviour" in out
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--behaviour", "nope"], "--behaviour must be one of area_coverage, go_to, "),
+        (
+            ["--behaviour", "marching", "--behaviour-setting", "radius=-1"],
+            "--behaviour-setting: behaviour.settings.radius: must be from 0 to 100 m, got -1.0",
+        ),
+        (
+            ["--behaviour", "go_to", "--behaviour-setting", "x=1", "--behaviour-setting", "y=1",
+             "--behaviour-setting", "avoidance.near=3"],
+            "--behaviour-setting: behaviour.settings.avoidance.near: must be from 0 to max_range",
+        ),
+        (["--behaviour", "marching", "--behaviour-setting", "radius"], "must look like KEY=VALUE"),
+        (["--behaviour-setting", "radius=1"], "--behaviour-setting needs --behaviour"),
+        (["--duration", "10"], "--duration is for a --behaviour run"),
+        (["--behaviour", "marching", "--k", "2", "4"], "takes one --k and one --frequency"),
+    ],
+)  # fmt: skip
+def test_swarm_behaviour_arguments_are_checked_before_running(
+    args: list[str], expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from marabunta.cli import main
+
+    assert main(["swarm", "--out", str(tmp_path / "out"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expected in err[0], err
+    assert not (tmp_path / "out").exists()  # refused before anything was started
