@@ -770,6 +770,7 @@ def probe_spec(spec: SwarmSpec, speedup: float, out: Path) -> SwarmSpec:
         speedup=speedup,
         settle=settle,
         periods=(duration - settle) * spec.frequency,
+        run_duration=None if spec.consensus else duration,
         run_id="",
         comms_settings=dict(spec.comms_settings),
     )
