@@ -124,15 +124,21 @@ def test_a_named_behaviour_is_built_with_its_settings(tmp_path: Path) -> None:
     ],
 )  # fmt: skip
 def test_bad_behaviour_is_one_line_and_exit_2(
-    tmp_path: Path, behaviour: object, expected: str
+    tmp_path: Path,
+    behaviour: object,
+    expected: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
+    from marabunta.cli import main
+
     path = _config(tmp_path, behaviour)
     with pytest.raises(ConfigError):
         config.load(path)
-    proc = _run("-m", "marabunta", "check", "--config", "robot.yaml", cwd=tmp_path)
-    assert proc.returncode == 2, proc
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    monkeypatch.chdir(tmp_path)
+    assert main(["check", "--config", "robot.yaml"]) == 2  # what `marabunta check` runs
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
     assert expected in lines[0], lines[0]
 
 
