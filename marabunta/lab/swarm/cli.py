@@ -157,6 +157,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="clock seconds a --behaviour run lasts (default 120)",
     )
+    s.add_argument(
+        "--hosts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="run the robots on the machines of this hosts file, over ssh (docs/hosts.md)",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -216,6 +223,10 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         behaviour_settings=_behaviour_settings(args),
         run_duration=args.duration,
     )
+    if args.hosts is not None:
+        from marabunta.lab.swarm.hosts import load_hosts
+
+        spec.hosts = load_hosts(args.hosts)
     spec.check()
     if not spec.consensus:
         from marabunta.behaviour.registry import BEHAVIOURS
@@ -345,6 +356,10 @@ def _swarm_once(
         held[k] = spec.speedup
     else:
         swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
+    host_lines = getattr(swarm, "host_lines", None)
+    if host_lines is not None and not args.json:
+        for line in host_lines():
+            print(f"swarm: {line}", file=sys.stderr)
     verdict = swarm.verdict
     if resp is None:  # a behaviour with no leader: no collective response to report
         result = _behaviour_result(spec, swarm, run)
