@@ -8,7 +8,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from marabunta import defaults
 from marabunta.errors import EXIT_INVALID
@@ -144,6 +144,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(repeatable; docs/fleet.md)",
     )
     s.add_argument(
+        "--behaviour",
+        default=None,
+        metavar="NAME",
+        help="run this behaviour on every robot, with no leader (built in: marching, "
+        "area_coverage, perimeter_defence, go_to, or a plug-in's name; docs/behaviours.md); "
+        "default: robot 0 leads the rest in heading consensus",
+    )
+    s.add_argument(
+        "--behaviour-setting",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="one of the behaviour's settings (VALUE in YAML: 0.5, [1, 2]; KEY may be "
+        "dotted: avoidance.near=0.4); repeatable",
+    )
+    s.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="clock seconds a --behaviour run lasts (default 120)",
+    )
+    s.add_argument(
         "--hosts",
         type=Path,
         default=None,
@@ -207,13 +230,49 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         radio=_radio_settings(args),
         body_settings=_body_settings(args),
         orders=tuple(parse_order(text) for text in args.orders),
+        behaviour=args.behaviour,
+        behaviour_settings=_behaviour_settings(args),
+        run_duration=args.duration,
     )
     if args.hosts is not None:
         from marabunta.lab.swarm.hosts import load_hosts
 
         spec.hosts = load_hosts(args.hosts)
     spec.check()
+    if not spec.consensus:
+        from marabunta.behaviour.registry import BEHAVIOURS
+
+        assert spec.behaviour is not None
+        BEHAVIOURS.build_options(spec.behaviour, spec.behaviour_settings, "--behaviour-setting")
     return spec
+
+
+def _behaviour_settings(args: argparse.Namespace) -> dict[str, object]:
+    """``--behaviour-setting KEY=VALUE`` as a mapping (dotted keys nest)."""
+    import yaml
+
+    from marabunta.errors import UsageError
+
+    if args.behaviour_setting and args.behaviour is None:
+        raise UsageError("--behaviour-setting needs --behaviour")
+    out: dict[str, object] = {}
+    for item in args.behaviour_setting:
+        key, sep, text = item.partition("=")
+        if not (sep and key and all(key.split("."))):
+            raise UsageError(f"--behaviour-setting must look like KEY=VALUE, got {item!r}")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise UsageError(f"--behaviour-setting {key}: {text!r} is not a YAML value") from None
+        *parents, last = key.split(".")
+        node = out
+        for part in parents:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise UsageError(f"--behaviour-setting {key}: {part} is already a value")
+            node = child
+        node[last] = value
+    return out
 
 
 def _fixed_speedup(args: argparse.Namespace) -> float:
@@ -274,7 +333,14 @@ def _swarm_once(
 
     spec = _swarm_spec(args, out, k, frequency)
     auto = args.speedup == "auto"
-    if not args.json:
+    if not args.json and not spec.consensus:
+        print(
+            f"mock swarm: {spec.robots} robots running {spec.behaviour} (no leader, body "
+            f"{spec.body}) over {spec.backend}, ring k = {spec.k}, {spec.duration:g} s at "
+            f"x{spec.speedup:g}",
+            file=sys.stderr,
+        )
+    elif not args.json:
         pace = (
             "speed-up auto"
             if auto
@@ -305,8 +371,14 @@ def _swarm_once(
     if host_lines is not None and not args.json:
         for line in host_lines():
             print(f"swarm: {line}", file=sys.stderr)
-    png = plot_headings(run, resp, out / "headings.png")
     verdict = swarm.verdict
+    if resp is None:  # a behaviour with no leader: no collective response to report
+        result = _behaviour_result(spec, swarm, run)
+        if not verdict.valid:
+            result["fix"] = swarm_fix(verdict.kinds, spec.speedup, spec.backend)
+        (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
+        return result
+    png = plot_headings(run, resp, out / "headings.png")
     result = {
         "run_id": swarm.run_id,
         "robots": spec.robots,
@@ -338,10 +410,51 @@ def _swarm_once(
     return result
 
 
+def _behaviour_result(spec: SwarmSpec, swarm: Any, run: object) -> dict:
+    """The result of a ``--behaviour`` run: what ran, the receive counters and validity."""
+    verdict = swarm.verdict
+    return {
+        "run_id": swarm.run_id,
+        "robots": spec.robots,
+        "behaviour": spec.behaviour,
+        "behaviour_settings": spec.behaviour_settings,
+        "duration": spec.duration,
+        "k": spec.k,
+        "speedup": spec.speedup,
+        "period": spec.period,
+        "receive": _receive_summary(run),
+        **verdict.to_json(),
+        "logs": str(swarm.log_dir),
+    }
+
+
+def _print_behaviour(result: dict) -> None:
+    print(f"run {result['run_id']}: logs in {result['logs']}")
+    print(
+        f"behaviour {result['behaviour']} on {result['robots']} robots for "
+        f"{result['duration']:g} s: no H_i or H^2 (they measure heading consensus's response "
+        "to a leader, and this run has none)"
+    )
+    rx = result["receive"]
+    print(
+        f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
+        f"{rx['overruns']} overruns over {result['robots']} robots"
+    )
+    if result["valid"]:
+        print("valid: the robots held their clock")
+    else:
+        print(f"NOT VALID: {'; '.join(result['problems'])}")
+        print(f"fix: {result['fix']}")
+
+
 def cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
     ks = args.k or [max(2, min(DEFAULT_MAX_K, (args.robots - 1) // 2 * 2))]
     grid = [(k, f) for f in args.frequency for k in ks]
+    if args.behaviour is not None and len(grid) > 1:
+        from marabunta.errors import UsageError
+
+        raise UsageError("a --behaviour run takes one --k and one --frequency (no grid)")
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
     held: dict[int, float] = {}
@@ -350,6 +463,9 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         code = 0 if result["valid"] else EXIT_INVALID
         if args.json:
             print(json.dumps(result))
+            return code
+        if "H_i" not in result:
+            _print_behaviour(result)
             return code
         print(f"run {result['run_id']}: logs in {result['logs']}")
         print("follower   H_i")
