@@ -1,10 +1,13 @@
-"""Operator commands on the user's paths, in real time: ``marabunta fleet goto|halt|light``
+"""Operator commands on the user's paths, in real time: ``marabunta fleet goto|halt``
 against ``marabunta serve`` robots reached over real sshd (configs from
-``tools/make_configs.py``: per-sender groups), and ``marabunta swarm --command``."""
+``tools/make_configs.py``: per-sender groups; two run perimeter defence, one heading
+consensus), and ``marabunta swarm --command``: its orders at their time, and perimeter
+defence gathering at a light sent by the lab."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -47,6 +50,8 @@ def test_fleet_orders_reach_the_running_behaviours_and_the_table_says_what_came_
         roots[rid] = r.root
         data = yaml.safe_load(paths[rid].read_text())
         data["log"].pop("dir")  # as make_configs wrote it: the unit's $LOGS_DIRECTORY
+        if rid in (0, 1):  # robot 2 keeps heading consensus, which takes no orders
+            data["behaviour"] = {"name": "perimeter_defence"}
         paths[rid].write_text(yaml.safe_dump(data))
         stage(r.root, rid, paths[rid], key)
         robots[rid] = {"host": "127.0.0.1", "port": r.port, "root": str(r.root)}
@@ -73,12 +78,15 @@ def test_fleet_orders_reach_the_running_behaviours_and_the_table_says_what_came_
         for rid in ids:
             wait(lambda r=rid: len(ticks(run_logs[r])) >= 5, what=f"robot {rid} ticking")
         proc = fleet("goto", "1.5", "-2", "--inventory", str(inv))
-        assert proc.returncode == 1, proc.stdout + proc.stderr  # taken by none
-        assert "ignored by LeaderRotation" in row(proc.stdout, 0), proc.stdout
-        for rid in (1, 2):
-            assert "ignored by HeadingConsensus" in row(proc.stdout, rid), proc.stdout
+        assert proc.returncode == 1, proc.stdout + proc.stderr  # robot 2 did not take it
+        for rid in (0, 1):
+            assert "taken by PerimeterDefence" in row(proc.stdout, rid), proc.stdout
+            assert row(proc.stdout, rid).split()[2] == "ok", proc.stdout
+        assert "ignored by HeadingConsensus" in row(proc.stdout, 2), proc.stdout
+        assert "FAILED" in row(proc.stdout, 2), proc.stdout
         proc = fleet("halt", "--inventory", str(inv), "--robots", "1")
-        assert proc.returncode == 1 and "ignored by HeadingConsensus" in row(proc.stdout, 1)
+        assert proc.returncode == 0, proc.stdout + proc.stderr  # robot 1 took it: all did
+        assert "taken by PerimeterDefence" in row(proc.stdout, 1) and "1/1 robots ok" in proc.stdout
         with pytest.raises(AssertionError, match="no row for robot 2"):
             row(proc.stdout, 2)
         for rid in ids:
@@ -91,8 +99,8 @@ def test_fleet_orders_reach_the_running_behaviours_and_the_table_says_what_came_
                  what=f"robot {rid} ending op1")  # fmt: skip
         for rid in ids:
             got = [(e["name"], e["args"], e["taken"]) for e in _orders(run_logs[rid])]
-            want = [("goto", {"x": 1.5, "y": -2.0}, False)]
-            assert got == ([*want, ("stop", {}, False)] if rid == 1 else want), got
+            want = [("goto", {"x": 1.5, "y": -2.0}, rid != 2)]
+            assert got == ([*want, ("stop", {}, True)] if rid == 1 else want), got
             # the run went on after the orders, to the STOP
             recs = list(read_records(run_logs[rid]))
             last_order = _orders(run_logs[rid])[-1]["t_wall"]
@@ -100,9 +108,16 @@ def test_fleet_orders_reach_the_running_behaviours_and_the_table_says_what_came_
             assert recs[-1]["type"] == "footer" and recs[-1]["stop_reason"] == "stop command"
             status = json.loads((logs[rid] / "status.json").read_text())
             outcomes = [e["outcome"] for e in status["operator"]["recent"]]
-            assert outcomes == (["ignored", "ignored"] if rid == 1 else ["ignored"]), outcomes
-        journal = errs[1].read_text()
-        assert "robot 1: operator command goto x=1.5 y=-2 ignored by HeadingConsensus" in journal
+            taken = "ignored" if rid == 2 else "taken"
+            assert outcomes == ([taken, taken] if rid == 1 else [taken]), outcomes
+        assert (
+            "robot 1: operator command goto x=1.5 y=-2 taken by PerimeterDefence"
+            in errs[1].read_text()
+        )
+        assert (
+            "robot 2: operator command goto x=1.5 y=-2 ignored by HeadingConsensus"
+            in errs[2].read_text()
+        )
     except AssertionError as err:
         tails = "".join(f"\n--- robot {r}:\n" + errs[r].read_text()[-3000:] for r in ids)
         raise AssertionError(f"{err}{tails}") from err
@@ -153,3 +168,39 @@ def test_the_mock_swarm_sends_its_orders_at_their_time_on_the_swarms_clock(tmp_p
             # sent at T on the swarm's clock (every process shares it) and heard at the
             # robot's next read: within 1 s of swarm time (10 ticks, 0.1 s real at x10)
             assert 0 <= e["t_issued"] - (origin + t) <= e["t_wall"] - (origin + t) < 1.0, e
+
+
+def _track_ends(log: Path) -> tuple[dict, dict]:
+    ticks = [r for r in read_records(log) if r["type"] == "tick"]
+    return ticks[0], ticks[-1]
+
+
+@pytest.mark.slow
+def test_perimeter_defence_gathers_at_a_light_sent_by_the_lab(tmp_path: Path) -> None:
+    """The issue's "perimeter defence gathers at a light sent by the lab": five robots,
+    started close together around the origin, are shown a light at (1.5, 1) 2 s into the
+    run; by the end of 60 s (enough at 0.05 m/s for the ~1.8 m) every one stands within
+    0.9 m of it: the behaviour's default gather_radius (0.6 m, where it stops driving to
+    the point) plus one spacing (0.3 m, the push that keeps gathered robots apart)."""
+    light = (1.5, 1.0)
+    proc = subprocess.run(
+        [sys.executable, "-m", "marabunta", "swarm", "--behaviour", "perimeter_defence",
+         "--robots", "5", "--duration", "60", "--speedup", "10",
+         "--command", f"2:light:{light[0]:g}:{light[1]:g}", "--out", str(tmp_path / "pd"),
+         "--json"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)},
+    )  # fmt: skip
+    # 3: the run's timing is not valid (overruns on a busy machine); the sim body moves on
+    # the clock whatever the ticks, so where the robots end is still what is tested
+    assert proc.returncode in (0, 3), proc.stderr
+    logs = Path(json.loads(proc.stdout)["logs"])
+    for rid in range(5):
+        log = logs / f"robot-{rid}.jsonl"
+        assert [(e["name"], e["args"], e["outcome"]) for e in _orders(log)] == [
+            ("light", {"x": light[0], "y": light[1]}, "taken")
+        ]
+        first, last = _track_ends(log)
+        start = math.hypot(first["x"] - light[0], first["y"] - light[1])
+        end = math.hypot(last["x"] - light[0], last["y"] - light[1])
+        assert start > 1.2, (rid, start)  # it had to travel to get there
+        assert end <= 0.9, (rid, end, last)
