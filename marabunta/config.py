@@ -5,6 +5,7 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     robot:   {id: 3, role: follower}          # role: follower | leader
     swarm:   {size: 11, key_file: swarm.key}  # robot ids 0..size-1 (or swarm.ids)
     leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
+             # or {schedule: [{frequency: 0.02, duration: 50}, ...], schedule_end: repeat}
     control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
                                                      # clock_window: 1.0 (s, frame timestamps)
@@ -50,6 +51,7 @@ from marabunta.plugins import BackendOptions
 from marabunta.schema import Invalid
 
 if TYPE_CHECKING:
+    from marabunta.behaviour.leader import LeaderSchedule
     from marabunta.logs.segments import SegmentPolicy
 
 
@@ -97,17 +99,79 @@ class SwarmSection:
 
 
 @dataclass(frozen=True)
-class LeaderSection:
+class ScheduleStep:
     frequency: float  # Hz
-    initial_heading: float = 0.0  # degrees
+    duration: float  # s
 
     def check(self) -> None:
-        if not 0 <= self.frequency <= 10:
+        if not 0 < self.frequency <= 10:
+            raise Invalid("frequency", f"must be a number of Hz in (0, 10], got {self.frequency}")
+        if not 0 < self.duration <= MAX_STEP_SECONDS:
+            raise Invalid(
+                "duration",
+                f"must be a number of seconds in (0, {MAX_STEP_SECONDS:g}], got {self.duration}",
+            )
+
+
+MAX_STEP_SECONDS = 1e7
+"""Longest step of a leader schedule (s): about four months."""
+MAX_SCHEDULE_STEPS = 10_000
+
+
+@dataclass(frozen=True)
+class LeaderSection:
+    """``frequency`` (one pace for ever) or ``schedule`` (steps of a piecewise-constant
+    pace, docs/schedule.md), never both; ``schedule_end`` only with a schedule."""
+
+    frequency: float | None = None  # Hz
+    initial_heading: float = 0.0  # degrees
+    schedule: list[ScheduleStep] | None = None
+    # after the last step: start again from the first ("repeat", the default) or stay
+    # at the last step's frequency ("hold")
+    schedule_end: Literal["repeat", "hold"] | None = None
+
+    def check(self) -> None:
+        if self.schedule is None:
+            if self.frequency is None:
+                raise Invalid("frequency", "is required (Hz), or give leader.schedule")
+            if self.schedule_end is not None:
+                raise Invalid("schedule_end", "is only allowed with leader.schedule")
+        else:
+            if self.frequency is not None:
+                raise Invalid(
+                    "frequency",
+                    "must be left out when leader.schedule is given (the schedule's first "
+                    "step sets the starting pace)",
+                )
+            if not 1 <= len(self.schedule) <= MAX_SCHEDULE_STEPS:
+                raise Invalid(
+                    "schedule",
+                    f"must list 1 to {MAX_SCHEDULE_STEPS} steps "
+                    f"({{frequency: HZ, duration: S}}), got {len(self.schedule)}",
+                )
+        if self.frequency is not None and not 0 <= self.frequency <= 10:
             raise Invalid("frequency", f"must be a number of Hz from 0 to 10, got {self.frequency}")
         if not -360 <= self.initial_heading <= 360:
             raise Invalid(
                 "initial_heading", f"must be degrees from -360 to 360, got {self.initial_heading}"
             )
+
+    @property
+    def start_frequency(self) -> float:
+        """The pace at t = 0: ``frequency``, or the schedule's first step's."""
+        if self.schedule is not None:
+            return self.schedule[0].frequency
+        assert self.frequency is not None  # check() requires one of the two
+        return self.frequency
+
+    def leader_schedule(self) -> LeaderSchedule | None:
+        """The schedule as the leader behaviour runs it; None for a constant ``frequency``."""
+        if self.schedule is None:
+            return None
+        from marabunta.behaviour.leader import LeaderSchedule
+
+        steps = tuple((s.frequency, s.duration) for s in self.schedule)
+        return LeaderSchedule(steps, self.schedule_end or "repeat")
 
 
 @dataclass(frozen=True)
@@ -398,7 +462,7 @@ def auto_k_choice(cfg: ConfigFile) -> dict[str, Any]:
         )
     choice = _ring_k_choice(
         len(cfg.ids) - 1,
-        cfg.leader.frequency,
+        cfg.leader.start_frequency,
         cfg.network.omega0,
         cfg.network.auto_metric,
         cfg.control.period,

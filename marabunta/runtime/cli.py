@@ -276,7 +276,14 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(json.dumps(summary, sort_keys=True))
         return 0
     role = cfg.robot.role
-    extra = f", leader at {cfg.leader.frequency:g} Hz" if cfg.is_leader and cfg.leader else ""
+    extra = ""
+    if cfg.is_leader and cfg.leader:
+        sched = cfg.leader.schedule
+        extra = (
+            f", leader at {cfg.leader.start_frequency:g} Hz"
+            if sched is None
+            else f", leader on a {len(sched)}-step schedule ({cfg.leader.schedule_end or 'repeat'})"
+        )
     k = f" k={cfg.k_resolved}" if cfg.k_resolved is not None else ""
     print(
         f"{args.config}: ok: robot {cfg.robot.id} ({role}{extra}), {cfg.network.kind}{k}, "

@@ -83,7 +83,10 @@ def make_behaviour(cfg: RobotConfig) -> Behaviour:
     if cfg.is_leader:
         assert cfg.leader is not None  # guaranteed by config validation
         return LeaderRotation(
-            cfg.leader.frequency, math.radians(cfg.leader.initial_heading), cfg.control.cruise_speed
+            cfg.leader.start_frequency,
+            math.radians(cfg.leader.initial_heading),
+            cfg.control.cruise_speed,
+            cfg.leader.leader_schedule(),
         )
     return HeadingConsensus(cfg.neighbours, cfg.control.cruise_speed)
 

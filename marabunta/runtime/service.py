@@ -426,7 +426,9 @@ def run_config(cfg: RobotConfig, cmd: Command) -> RobotConfig:
     """The robot's config with a START command's parameters, validated like the file."""
     data = cfg.to_dict()
     if not math.isnan(cmd.frequency):
-        data["leader"] = {**(data.get("leader") or {}), "frequency": cmd.frequency}
+        # a START's frequency replaces the file's pace, schedule included
+        leader = {**(data.get("leader") or {}), "frequency": cmd.frequency}
+        data["leader"] = leader | {"schedule": None, "schedule_end": None}
     if cmd.k:
         data["network"] = {**data["network"], "k": cmd.k}
     return config.from_mapping(

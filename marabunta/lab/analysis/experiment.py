@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from marabunta.behaviour.leader import LeaderSchedule, leader_schedule
 from marabunta.errors import LogFormatError
 from marabunta.lab.analysis.clocks import Offsets, estimate_offsets
 from marabunta.logs.jsonl import read_records
@@ -82,6 +83,17 @@ class RunData:
     #: the followers' control period ΔT (s) and the clock's speed-up, from their headers
     period: float | None = None
     speedup: float | None = None
+    #: the leader's schedule (its header's leader.schedule), None at one frequency
+    schedule: LeaderSchedule | None = None
+    #: the wall time of the leader's t = 0 (its header's clock_origin_wall)
+    leader_origin: float | None = None
+
+    def leader_turns(self, t_start: float, t_end: float) -> float:
+        """Leader turns between two wall times: f·Δt, or the schedule's integral."""
+        if self.schedule is None or self.leader_origin is None:
+            return (t_end - t_start) * self.frequency if self.frequency > 0 else math.nan
+        o = self.leader_origin
+        return self.schedule.turns_at(t_end - o) - self.schedule.turns_at(t_start - o)
 
     @property
     def window(self) -> tuple[float, float] | None:
@@ -253,8 +265,7 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
     if len(leaders) != 1:
         raise LogFormatError(f"a run needs exactly one leader log, found {len(leaders)}")
     lead = tracks[leaders[0]]
-    cfg = lead.header.get("config", {})
-    freq = float((cfg.get("leader") or {}).get("frequency", math.nan))
+    freq, schedule = leader_pace(lead.header)
     follower_hdr = next((tr.header for i, tr in tracks.items() if i != leaders[0]), lead.header)
     net = (follower_hdr.get("config") or {}).get("network", {})
     manifest: dict[str, Any] = {}
@@ -287,7 +298,30 @@ def load_run(paths: Sequence[str | Path] | str | Path, align: str = "auto") -> R
         run_id=str(lead.header.get("run_id", "")),
         k=follower_hdr.get("k"),
         network=str(net.get("kind", "")),
+        schedule=schedule,
+        leader_origin=header_origin(lead.header),
     )
+
+
+def leader_pace(header: dict[str, Any]) -> tuple[float, LeaderSchedule | None]:
+    """The leader's frequency (Hz) and schedule from its log header's config.
+
+    A scheduled leader's frequency is its schedule's mean (turns per second over one
+    pass), which only counts the window's turns; the schedule itself is what the
+    heading followed (docs/schedule.md).  No leader section: NaN and None.
+    """
+    leader = (header.get("config") or {}).get("leader") or {}
+    schedule = leader_schedule(leader)
+    if schedule is not None:
+        return schedule.mean_frequency, schedule
+    f = leader.get("frequency")
+    return (math.nan if f is None else float(f)), None
+
+
+def header_origin(header: dict[str, Any]) -> float | None:
+    """The wall time of a log's t = 0 (its header's ``clock_origin_wall``), if recorded."""
+    value = header.get("clock_origin_wall")
+    return None if value is None else float(value)
 
 
 def _header_period(header: dict[str, Any]) -> float | None:
@@ -330,7 +364,7 @@ def run_start(run: RunData) -> tuple[float, dict[int, float]]:
     origin = run.manifest.get("clock_origin_wall")
     first = min(float(tr.t[0]) for tr in run.tracks.values() if len(tr.t))
     t0 = first if origin is None else float(origin)
-    theta_l = float(lead.heading[0]) - 2.0 * math.pi * run.frequency * (float(lead.t[0]) - t0)
+    theta_l = float(lead.heading[0]) - 2.0 * math.pi * run.leader_turns(t0, float(lead.t[0]))
     lags = {}
     for rid in run.followers:
         tr = run.tracks[rid]
@@ -345,7 +379,7 @@ def default_window(run: RunData, transient: float = 0.0) -> tuple[float, float]:
     t0, t1 = max(starts) + transient, min(ends)
     if not t1 > t0:
         raise LogFormatError("the robots' logs share no common time span to analyse")
-    if run.frequency > 0:
+    if run.frequency > 0 and run.schedule is None:  # a schedule: the common span as is
         period = 1.0 / run.frequency
         whole = math.floor((t1 - t0) / period + 1e-9)
         if whole >= 1:
@@ -393,5 +427,5 @@ def response(
         coverage[rid] = span / (t_end - t_start)
     h2 = float(sum(v * v for v in H_i.values()))
     n = len(H_i)
-    periods = (t_end - t_start) * run.frequency if run.frequency > 0 else math.nan
+    periods = run.leader_turns(t_start, t_end)
     return Response(H_i, h2, h2 / n if n else math.nan, t_start, t_end, periods, coverage)

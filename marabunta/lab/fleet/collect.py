@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import re
 import time
 from collections.abc import Callable, Iterable
@@ -37,6 +36,8 @@ from marabunta.lab.analysis.experiment import (
     RobotTrack,
     RunData,
     gaps,
+    header_origin,
+    leader_pace,
     load_track,
     response,
 )
@@ -184,8 +185,7 @@ def analyse(
         an.problems.append("no leader log: H_i cannot be computed")
         return an
     lead = tracks[reference]
-    cfg = lead.header.get("config", {})
-    freq = float((cfg.get("leader") or {}).get("frequency", math.nan))
+    freq, schedule = leader_pace(lead.header)
     follower_hdr = next((tr.header for i, tr in tracks.items() if i != reference), lead.header)
     an.run = RunData(
         tracks=tracks,
@@ -195,6 +195,8 @@ def analyse(
         k=follower_hdr.get("k"),
         network=str((follower_hdr.get("config") or {}).get("network", {}).get("kind", "")),
         offsets=an.offsets,
+        schedule=schedule,
+        leader_origin=header_origin(lead.header),
     )
     t0, t1 = float(lead.t[0]), float(lead.t[-1])
     if an.command and an.command.get("t_at"):

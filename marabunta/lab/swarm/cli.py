@@ -49,20 +49,40 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="ring neighbours (default: the largest even k up to 10: all-to-all for the "
         "paper's 11 robots; k = N-1 is all)",
     )
-    s.add_argument(
+    pace = s.add_mutually_exclusive_group()
+    pace.add_argument(
         "--frequency",
         type=float,
         nargs="+",
-        default=[defaults.FREQUENCY],
+        default=None,
         metavar="HZ",
-        help="leader frequency; several k and frequencies run the whole grid",
+        help=f"leader frequency (default {defaults.FREQUENCY}); several k and frequencies run "
+        "the whole grid",
+    )
+    pace.add_argument(
+        "--schedule",
+        type=schedule_arg,
+        default=None,
+        metavar="HZ:S,...",
+        help="a leader that changes pace: HZ for S seconds, step after step (e.g. "
+        "0.02:100,0.08:50); the settle runs at the first step, the window is --periods "
+        "passes of the schedule (docs/schedule.md)",
     )
     s.add_argument(
         "--periods",
         type=float,
-        default=defaults.PERIODS,
+        default=None,
         metavar="P",
-        help="leader periods measured",
+        help=f"leader periods measured (default {defaults.PERIODS:g}); with --schedule, "
+        "whole passes of the schedule (default 1)",
+    )
+    s.add_argument(
+        "--omega0",
+        type=float,
+        default=None,
+        metavar="W",
+        help="with --schedule: the agents' response rate (rad/s) of the printed prediction "
+        "(default: the body's, docs/schedule.md)",
     )
     s.add_argument(
         "--settle", type=float, default=defaults.SETTLE, metavar="S", help="s run before measuring"
@@ -139,6 +159,32 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(handler=cmd_swarm)
 
 
+OMEGA0 = {"sim": 1.0 / 0.15, "ebot": 22.4}
+"""The ω0 (rad/s) a scheduled run's prediction uses unless ``--omega0`` says: the sim body's
+1/time_constant, and the eBot's as ``marabunta analyse`` fitted it (docs/benchmarks.md)."""
+
+
+def schedule_arg(text: str) -> tuple[tuple[float, float], ...]:
+    """``--schedule HZ:S,HZ:S,...``: (frequency, duration) steps, each positive."""
+    steps = []
+    for i, item in enumerate(text.split(","), start=1):
+        parts = item.strip().split(":")
+        if len(parts) != 2:
+            raise argparse.ArgumentTypeError(f"step {i}: expected HZ:S, got {item.strip()!r}")
+        try:
+            f, d = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"step {i}: expected two numbers HZ:S, got {item.strip()!r}"
+            ) from None
+        if not (math.isfinite(f) and 0 < f <= 10):
+            raise argparse.ArgumentTypeError(f"step {i}: frequency must be in (0, 10] Hz, got {f}")
+        if not (math.isfinite(d) and 0 < d <= 1e7):
+            raise argparse.ArgumentTypeError(f"step {i}: duration must be in (0, 1e7] s, got {d}")
+        steps.append((f, d))
+    return tuple(steps)
+
+
 def _speedup_arg(text: str) -> float | str:
     """``--speedup``: a number, or ``auto``."""
     if text == "auto":
@@ -173,12 +219,16 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
     """The validated spec of one swarm run of the command line's grid."""
     from marabunta.lab.swarm.launcher import SwarmSpec
 
+    periods = args.periods
+    if periods is None:
+        periods = 1.0 if args.schedule is not None else defaults.PERIODS
     spec = SwarmSpec(
         out=out,
         robots=args.robots,
         k=k,
         frequency=frequency,
-        periods=args.periods,
+        schedule=args.schedule,
+        periods=periods,
         settle=args.settle,
         speedup=_fixed_speedup(args),
         period=args.period,
@@ -258,10 +308,14 @@ def _swarm_once(
             if auto
             else (f"x{spec.speedup:g} -> about {spec.duration / spec.speedup:.0f} s")
         )
+        lead = (
+            f"{spec.frequency:g} Hz, {spec.periods:g} periods"
+            if spec.schedule is None
+            else f"schedule {_schedule_text(spec.schedule)} x{spec.periods:g}"
+        )
         print(
             f"mock swarm: {spec.robots} robots (leader 0, body {spec.body}) over {spec.backend}, "
-            f"ring k = {spec.k}, leader "
-            f"{spec.frequency:g} Hz, {spec.periods:g} periods + {spec.settle:g} s settle, {pace}",
+            f"ring k = {spec.k}, leader {lead} + {spec.settle:g} s settle, {pace}",
             file=sys.stderr,
         )
     attempts = None
@@ -295,6 +349,8 @@ def _swarm_once(
         "logs": str(swarm.log_dir),
         "plot": str(png),
     }
+    if spec.schedule is not None:
+        result.update(_schedule_result(args, spec, swarm, run))
     if attempts is not None:
         result["speedup_auto"] = {
             "chosen": spec.speedup,
@@ -312,10 +368,67 @@ def _swarm_once(
     return result
 
 
+def _schedule_text(schedule: tuple[tuple[float, float], ...]) -> str:
+    return ",".join(f"{f:g}:{d:g}" for f, d in schedule)
+
+
+def _schedule_result(args: argparse.Namespace, spec: SwarmSpec, swarm: object, run: object) -> dict:
+    """A scheduled run's extra figures: H²/N of each step measured on its own, their
+    duration-weighted mean, and the theory's prediction of both (settled steps)."""
+    from marabunta.lab.analysis.experiment import response
+    from marabunta.model.phase_lock import information_age
+    from marabunta.model.schedule import predict_schedule
+
+    assert spec.schedule is not None
+    origin = swarm.start_at  # type: ignore[attr-defined]
+    steps = []
+    for a, b, f in spec.step_windows():
+        r = response(run, origin + a, origin + b)  # type: ignore[arg-type]
+        steps.append({"frequency_hz": f, "duration": b - a, "H2_over_N": r.H2_over_N})
+    total = sum(s["duration"] for s in steps)
+    measured_steps = sum(s["duration"] / total * s["H2_over_N"] for s in steps)
+    omega0 = args.omega0 if args.omega0 is not None else OMEGA0[spec.body]
+    predicted = {}
+    for name, transient in (("predicted", True), ("predicted_settled", False)):
+        pred = predict_schedule(
+            spec.robots - 1,
+            spec.schedule,
+            spec.k,
+            omega0,
+            information_age(spec.period),
+            cycles=int(spec.periods),
+            transient=transient,
+        )
+        predicted[name] = {
+            "omega0": omega0,
+            "H2_over_N": pred.h2n,
+            "H2_over_N_steps": pred.h2n_steps,
+            "mapping": "phase, " + ("transients integrated" if transient else "settled steps"),
+        }
+    return {
+        "schedule": [list(s) for s in spec.schedule],
+        "steps": steps,
+        "H2_over_N_steps": measured_steps,
+        **predicted,
+    }
+
+
 def cmd_swarm(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%dT%H%M%S")
     ks = args.k or [max(2, min(DEFAULT_MAX_K, (args.robots - 1) // 2 * 2))]
-    grid = [(k, f) for f in args.frequency for k in ks]
+    if args.omega0 is not None and args.schedule is None:
+        from marabunta.errors import UsageError
+
+        raise UsageError("--omega0 needs --schedule (it sets the schedule's prediction)")
+    if args.omega0 is not None and not 0 < args.omega0 <= 1000:
+        from marabunta.errors import UsageError
+
+        raise UsageError(f"--omega0 must be in (0, 1000] rad/s, got {args.omega0}")
+    if args.schedule is not None:
+        frequencies = [args.schedule[0][0]]
+    else:
+        frequencies = args.frequency or [defaults.FREQUENCY]
+    grid = [(k, f) for f in frequencies for k in ks]
     for k, f in grid:  # validate the whole grid before running any of it
         _swarm_spec(args, out, k, f)
     held: dict[int, float] = {}
@@ -333,6 +446,8 @@ def cmd_swarm(args: argparse.Namespace) -> int:
             f"H^2 = {result['H2']:.3f}   H^2/N = {result['H2_over_N']:.3f}   "
             f"(N = {result['N']} followers)"
         )
+        if "steps" in result:
+            _print_schedule(result)
         rx = result["receive"]
         print(
             f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
@@ -347,7 +462,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
             print(f"fix: {result['fix']}")
         print(f"plot: {result['plot']}")
         return code
-    results = [_swarm_once(args, out / f"k{k}-f{f:g}", k, f, held) for k, f in grid]
+    results = [_swarm_once(args, out / _cell_dir(args, k, f), k, f, held) for k, f in grid]
     bad = [r for r in results if not r["valid"]]
     summary = {"runs": results, "out": str(out), "valid": not bad}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -356,8 +471,17 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return code
     ks = sorted(set(ks))
+    if args.schedule is not None:
+        _print_schedule_grid(results, ks)
+        if bad:
+            print(
+                f"{len(bad)} of {len(results)} runs NOT VALID (their figures are not the "
+                f"swarm's response): {'; '.join(bad[0]['problems'])}. Fix: {bad[0]['fix']}"
+            )
+        print(f"runs in {out}")
+        return code
     print("H^2/N      " + "".join(f"  k={k:<14}" for k in ks))
-    for f in args.frequency:
+    for f in frequencies:
         row = {r["k"]: r for r in results if r["frequency_hz"] == f}
         print(f"{f:>7g} Hz" + "".join(f"  {_cell(row[k]):<16}" for k in ks))
     print(
@@ -371,6 +495,46 @@ def cmd_swarm(args: argparse.Namespace) -> int:
         )
     print(f"runs in {out}; compare with the theory: marabunta analyse {out}")
     return code
+
+
+def _cell_dir(args: argparse.Namespace, k: int, f: float) -> str:
+    return f"k{k}-schedule" if args.schedule is not None else f"k{k}-f{f:g}"
+
+
+def _print_schedule(result: dict) -> None:
+    """A scheduled run's steps and its prediction, beside the measurement."""
+    print("step   Hz        s       H^2/N")
+    for i, st in enumerate(result["steps"], start=1):
+        print(f"{i:>4}   {st['frequency_hz']:<8g}  {st['duration']:<7g} {st['H2_over_N']:.3f}")
+    print(
+        f"measured  H^2/N {result['H2_over_N']:.3f} (whole window), "
+        f"{result['H2_over_N_steps']:.3f} (steps' duration-weighted mean)"
+    )
+    for key in ("predicted", "predicted_settled"):
+        pred = result[key]
+        print(
+            f"predicted H^2/N {pred['H2_over_N']:.3f} (whole window), "
+            f"{pred['H2_over_N_steps']:.3f} (steps) [{pred['mapping']}, "
+            f"omega0 {pred['omega0']:.3g} rad/s]"
+        )
+
+
+def _print_schedule_grid(results: list[dict], ks: list[int]) -> None:
+    """One line per k: measured and predicted H²/N, whole window and per step."""
+    print("k     measured window / steps    predicted window / steps    run")
+    for k in ks:
+        for r in (r for r in results if r["k"] == k):
+            p = r["predicted"]
+            flag = "ok" if r["valid"] else "NOT VALID"
+            print(
+                f"{k:<5} {r['H2_over_N']:.3f} / {r['H2_over_N_steps']:.3f}"
+                f"              {p['H2_over_N']:.3f} / {p['H2_over_N_steps']:.3f}"
+                f"               {flag}"
+            )
+    print(
+        f"prediction: {results[0]['predicted']['mapping']}, omega0 "
+        f"{results[0]['predicted']['omega0']:.3g} rad/s (docs/schedule.md)"
+    )
 
 
 def _cell(r: dict) -> str:

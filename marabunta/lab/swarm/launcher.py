@@ -136,6 +136,10 @@ class SwarmSpec:
     #: headings at the start: "random" (seeded, uniform on the circle) or "aligned" (every
     #: robot at the leader's initial heading, 0: the phase-locking theory's own start)
     start: Literal["random", "aligned"] = "random"
+    #: the leader's schedule, (frequency Hz, duration s) steps; None: ``frequency`` for ever.
+    #: With one, ``periods`` counts whole passes of it and the settle runs at its first
+    #: step's frequency (docs/schedule.md)
+    schedule: tuple[tuple[float, float], ...] | None = None
 
     def check(self) -> None:
         n = self.robots
@@ -143,7 +147,9 @@ class SwarmSpec:
             raise UsageError(f"--robots must be from 2 to 1000, got {n}")
         if self.k % 2 or not 2 <= self.k <= n - 1:
             raise UsageError(f"--k must be an even integer from 2 to {n - 1}, got {self.k}")
-        if not 0 < self.frequency <= 10:
+        if self.schedule is not None:
+            self._check_schedule()
+        elif not 0 < self.frequency <= 10:
             raise UsageError(f"--frequency must be in (0, 10] Hz, got {self.frequency}")
         if not self.periods > 0:
             raise UsageError(f"--periods must be positive, got {self.periods}")
@@ -173,6 +179,54 @@ class SwarmSpec:
             raise UsageError(
                 f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
             )
+
+    def _check_schedule(self) -> None:
+        assert self.schedule is not None
+        if not self.schedule:
+            raise UsageError("--schedule needs at least one HZ:S step")
+        for i, (f, d) in enumerate(self.schedule):
+            if not 0 < f <= 10:
+                raise UsageError(
+                    f"--schedule step {i + 1}: frequency must be in (0, 10] Hz, got {f}"
+                )
+            if not 0 < d <= 1e7:
+                raise UsageError(
+                    f"--schedule step {i + 1}: duration must be in (0, 1e7] s, got {d}"
+                )
+        if self.periods != int(self.periods):
+            raise UsageError(
+                f"--periods counts whole passes of the schedule with --schedule, got {self.periods}"
+            )
+
+    @property
+    def measured(self) -> float:
+        """Clock seconds of the measured window: the periods, or the schedule's passes."""
+        if self.schedule is not None:
+            return self.periods * sum(d for _, d in self.schedule)
+        return self.periods / self.frequency
+
+    def leader_section(self) -> dict[str, Any]:
+        """The leader's config section: its frequency, or the settle at the schedule's first
+        frequency followed by ``periods`` passes of the schedule (held at its end)."""
+        if self.schedule is None:
+            return {"frequency": self.frequency, "initial_heading": ALIGNED_HEADING}
+        steps = [{"frequency": f, "duration": d} for f, d in self.schedule] * int(self.periods)
+        if self.settle > 0:
+            steps.insert(0, {"frequency": self.schedule[0][0], "duration": self.settle})
+        return {"schedule": steps, "schedule_end": "hold", "initial_heading": ALIGNED_HEADING}
+
+    def step_windows(self) -> list[tuple[float, float, float]]:
+        """(clock s from the origin where it starts, where it ends, frequency) of every
+        step of the measured window (one per step and pass; the whole window without a
+        schedule)."""
+        if self.schedule is None:
+            return [(self.settle, self.settle + self.measured, self.frequency)]
+        out, t = [], self.settle
+        for _ in range(int(self.periods)):
+            for f, d in self.schedule:
+                out.append((t, t + d, f))
+                t += d
+        return out
 
     @property
     def group_mode(self) -> str:
@@ -208,8 +262,8 @@ class SwarmSpec:
 
     @property
     def duration(self) -> float:
-        """Clock seconds each robot runs: settle plus the measured periods."""
-        return self.settle + self.periods / self.frequency
+        """Clock seconds each robot runs: settle plus the measured window."""
+        return self.settle + self.measured
 
 
 def _split(items: list[int], parts: int) -> list[list[int]]:
@@ -279,7 +333,7 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
-        "leader": {"frequency": spec.frequency, "initial_heading": ALIGNED_HEADING},
+        "leader": spec.leader_section(),
         "control": {"period": spec.period, "cruise_speed": spec.cruise_speed},
         "network": {"kind": "ring", "k": spec.k, "ttl": spec.ttl},
         "comms": comms,
@@ -591,6 +645,7 @@ class Swarm:
             "k": spec.k,
             "frequency_hz": spec.frequency,
             "periods": spec.periods,
+            **({} if spec.schedule is None else {"schedule": [list(s) for s in spec.schedule]}),
             "settle": spec.settle,
             "speedup": spec.speedup,
             "period": spec.period,
@@ -637,7 +692,7 @@ class Swarm:
     def window(self) -> tuple[float, float]:
         """The measured window on the logs' (accelerated) wall clock."""
         t0 = self.start_at + self.spec.settle
-        return t0, t0 + self.spec.periods / self.spec.frequency
+        return t0, t0 + self.spec.measured
 
 
 def run_swarm(
@@ -705,12 +760,15 @@ def probe_spec(spec: SwarmSpec, speedup: float, out: Path) -> SwarmSpec:
     ``out``: :data:`PROBE_REAL` s of real time, a fifth of it settling."""
     duration = PROBE_REAL * speedup
     settle = min(spec.settle, 0.2 * duration)
+    frequency = spec.frequency if spec.schedule is None else max(f for f, _ in spec.schedule)
     return dataclasses.replace(
         spec,
+        schedule=None,
+        frequency=frequency,
         out=out,
         speedup=speedup,
         settle=settle,
-        periods=(duration - settle) * spec.frequency,
+        periods=(duration - settle) * frequency,
         run_id="",
         comms_settings=dict(spec.comms_settings),
     )

@@ -7,6 +7,7 @@ Sub-commands::
     frequencies  the paper's three frequencies     --n 2048
     fit          k* = K0 ω^−γ fit and the jump     --model ring --n 2048
     figure       CSV + PNG of a paper figure       NAME --out DIR | --list
+    schedule     H²/N under a leader schedule      --schedule 0.02:100,0.08:50 --omega0 6.67
 
 ``--n`` is always N, the number of followers (the network has N + 1 agents).
 Argument mistakes are a one-line error and exit status 2.
@@ -80,6 +81,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("."), help="output directory (default .)")
     p.add_argument("--list", action="store_true", help="list the figures and exit")
     p.set_defaults(handler=cmd_figure)
+
+    from marabunta.lab.theory import schedule_cli
+
+    schedule_cli.add_parser(tsub)
 
 
 # --------------------------------------------------------------------------- validation
