@@ -125,6 +125,13 @@ def analyse_runs(
         if run.network not in ("ring", "all") or run.k is None:
             log.warning("%s: not a ring run (network %r); skipped", d, run.network)
             continue
+        if run.schedule is not None:  # one frequency per run is what the fit predicts
+            log.warning(
+                "%s: the leader followed a schedule; skipped (its prediction: marabunta "
+                "swarm --schedule prints it, marabunta theory schedule computes it)",
+                d,
+            )
+            continue
         if not run.frequency > 0:
             log.warning("%s: leader frequency is %r; skipped", d, run.frequency)
             continue

@@ -106,7 +106,8 @@ def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplo
     some = (
         f" ({len(followers)} of {len(everyone)} followers shown)" if followers != everyone else ""
     )
-    ax.set_title(title or f"run {run.run_id}: leader at {run.frequency:g} Hz{k}{some}")
+    pace = f"at {run.frequency:g} Hz" if run.schedule is None else "on a schedule"
+    ax.set_title(title or f"run {run.run_id}: leader {pace}{k}{some}")
     # outside the axes, so the start-up transient stays visible
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ids = list(resp.H_i)
