@@ -33,7 +33,7 @@ def ring(n_followers: int, k: int) -> np.ndarray:
 def simulate(
     n: int,
     steps: list[tuple[float, float]],
-    k_at,  # noqa: ANN001 - t -> ring degree in force
+    k_at,
     omega_eff: float,
     settle: float,
     nonlinear: bool,
