@@ -56,7 +56,8 @@ REALTIME = {
     "test_clock_drift", "test_comms_xbee", "test_ebot_body", "test_ebot_driver",
     "test_ebot_firmware", "test_fleet_recipe", "test_flood", "test_lan",
     "test_localiser_emulator", "test_main_job", "test_notify", "test_scale", "test_service",
-    "test_swarm", "test_swarm_ebot", "test_swarm_xbee", "test_tune_cli", "test_xbee_emulator",
+    "test_schedule_swarm", "test_swarm", "test_swarm_ebot", "test_swarm_xbee", "test_tune_cli",
+    "test_xbee_emulator",
 }  # fmt: skip
 
 
