@@ -196,3 +196,13 @@ def test_theory_schedule_mistakes_are_one_line_and_status_2(
         assert code == 2, (args, err)
         lines = err.strip().splitlines()
         assert len(lines) == 1 and words in lines[0], err
+
+
+def test_the_changes_of_pace_are_where_the_frequency_changes() -> None:
+    """What the heading plot marks: a step to the same frequency is no change of pace."""
+    from marabunta.behaviour.leader import LeaderSchedule
+
+    repeat = LeaderSchedule(((0.05, 10.0), (0.2, 5.0)), "repeat")
+    assert repeat.switch_times(46.0) == [10.0, 15.0, 25.0, 30.0, 40.0, 45.0]
+    swarm = LeaderSchedule(((0.05, 3.0), (0.05, 10.0), (0.2, 5.0)), "hold")
+    assert swarm.switch_times(100.0) == [13.0]

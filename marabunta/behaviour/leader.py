@@ -107,19 +107,19 @@ class LeaderSchedule:
         return 2.0 * math.pi * math.fmod(frac, 1.0)
 
     def switch_times(self, t_end: float) -> list[float]:
-        """Every time in (0, t_end) at which the frequency changes step (repeats included)."""
+        """Every time in (0, t_end) at which the frequency changes (a step to one of the
+        same frequency is no change; a repeat's return to the first step may be one)."""
         out: list[float] = []
         starts: tuple[float, ...] = self._starts  # type: ignore[attr-defined]
+        n = len(self.steps)
         offset = 0.0
         while offset < t_end:
-            for s in starts[1:]:
-                t = offset + s
-                if t >= t_end:
+            for j in range(1, n + 1):
+                t = offset + starts[j]
+                if t >= t_end or (j == n and self.end == "hold"):
                     return out
-                if s < self.cycle or self.end == "repeat":
+                if self.steps[j % n][0] != self.steps[j - 1][0]:
                     out.append(t)
-            if self.end == "hold":
-                return out
             offset += self.cycle
         return out
 

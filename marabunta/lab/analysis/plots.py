@@ -97,6 +97,11 @@ def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplo
         zorder=3,
     )
     ax.axvspan(0, resp.t_end - t_ref, color="0.93", zorder=-1, label="analysis window")
+    if run.schedule is not None and run.leader_origin is not None:  # the changes of pace
+        o = run.leader_origin
+        for j, ts in enumerate(run.schedule.switch_times(lead.t[-1] - o)):
+            ax.axvline(ts + o - t_ref, color="0.45", lw=0.8, ls="--", zorder=-1,
+                       label="leader changes pace" if j == 0 else None)  # fmt: skip
     xlabel = time_label(run.speedup)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("heading (degrees)")
