@@ -9,6 +9,11 @@ swarm:
 leader:
   frequency: 0.04        # Hz
   initial_heading: 0.0   # degrees
+  # or, instead of frequency, a pace that changes (docs/schedule.md):
+  # schedule:
+  #   - {frequency: 0.02, duration: 100}   # Hz, s
+  #   - {frequency: 0.08, duration: 50}
+  # schedule_end: repeat                  # repeat | hold (the last step's pace for ever)
 control:
   period: 0.1
   cruise_speed: 0.05
