@@ -13,6 +13,8 @@ from conftest import run_cli
 from marabunta.logs.jsonl import read_records
 from marabunta.logs.segments import find_logs
 
+pytestmark = pytest.mark.slow
+
 SETTLE = 3.0
 STEPS = [(0.05, 10.0), (0.2, 5.0)]
 
