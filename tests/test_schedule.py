@@ -206,3 +206,24 @@ def test_the_changes_of_pace_are_where_the_frequency_changes() -> None:
     assert repeat.switch_times(46.0) == [10.0, 15.0, 25.0, 30.0, 40.0, 45.0]
     swarm = LeaderSchedule(((0.05, 3.0), (0.05, 10.0), (0.2, 5.0)), "hold")
     assert swarm.switch_times(100.0) == [13.0]
+
+
+@pytest.mark.parametrize(("end", "window"), [("repeat", (15.0, 45.0)), ("hold", (7.0, 50.0))])
+def test_logs_without_a_manifest_are_measured_over_whole_passes(end, window) -> None:
+    """Real robots' logs (no run.json): the passes of a repeating schedule that the common
+    span holds, counted from the leader's origin; a held schedule: the span as is."""
+    import numpy as np
+
+    from marabunta.behaviour.leader import LeaderSchedule
+    from marabunta.lab.analysis.experiment import RobotTrack, RunData, default_window
+
+    origin = 1000.0
+    t = origin + np.arange(7.0, 50.0001, 0.1)
+    tracks = {
+        i: RobotTrack(i, "leader" if i == 0 else "follower", t, np.zeros(t.size), {})
+        for i in (0, 1)
+    }
+    sched = LeaderSchedule(((0.05, 10.0), (0.2, 5.0)), end)
+    run = RunData(tracks, 0, sched.mean_frequency, "r", schedule=sched, leader_origin=origin)
+    t0, t1 = default_window(run)
+    assert (t0 - origin, t1 - origin) == pytest.approx(window)

@@ -374,12 +374,24 @@ def run_start(run: RunData) -> tuple[float, dict[int, float]]:
 
 
 def default_window(run: RunData, transient: float = 0.0) -> tuple[float, float]:
-    """The common span of all tracks after ``transient`` s, cut to whole leader periods."""
+    """The common span of all tracks after ``transient`` s, cut to whole leader periods.
+
+    A leader on a repeating schedule: cut to the whole passes of its schedule that the
+    span holds, from the leader's origin (docs/schedule.md); one that holds its last
+    step, or a span shorter than a pass: the span as is."""
     starts, ends = zip(*(tr.span for tr in run.tracks.values()), strict=True)
     t0, t1 = max(starts) + transient, min(ends)
     if not t1 > t0:
         raise LogFormatError("the robots' logs share no common time span to analyse")
-    if run.frequency > 0 and run.schedule is None:  # a schedule: the common span as is
+    sched, origin = run.schedule, run.leader_origin
+    if sched is not None:
+        if sched.end == "repeat" and origin is not None:
+            first = math.ceil((t0 - origin) / sched.cycle - 1e-9)
+            last = math.floor((t1 - origin) / sched.cycle + 1e-9)
+            if last > first:
+                return origin + first * sched.cycle, origin + last * sched.cycle
+        return t0, t1
+    if run.frequency > 0:
         period = 1.0 / run.frequency
         whole = math.floor((t1 - t0) / period + 1e-9)
         if whole >= 1:
