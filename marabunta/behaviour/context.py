@@ -7,15 +7,20 @@ from the whole config, so a plug-in depends on these few fields only.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    from marabunta.behaviour.leader import LeaderSchedule
 
 
 @dataclass(frozen=True, slots=True)
 class LeaderSettings:
-    """The ``leader`` section: rotation ``frequency`` (Hz) from ``initial_heading`` (rad)."""
+    """The ``leader`` section: rotation ``frequency`` (Hz; a schedule's first step's) from
+    ``initial_heading`` (rad), and the ``schedule`` when the leader changes pace."""
 
     frequency: float
     initial_heading: float
+    schedule: LeaderSchedule | None = None
 
 
 @dataclass(frozen=True, slots=True)
