@@ -5,11 +5,14 @@ Example (``marabunta/examples/follower.yaml`` ships a commented one)::
     robot:   {id: 3, role: follower}          # role: follower | leader
     swarm:   {size: 11, key_file: swarm.key}  # robot ids 0..size-1 (or swarm.ids)
     leader:  {frequency: 0.04, initial_heading: 0}   # Hz, degrees; required for the leader
+             # or {schedule: [{frequency: 0.02, duration: 50}, ...], schedule_end: repeat}
     control: {period: 0.1, cruise_speed: 0.05}       # ΔT (s), m/s
     network: {kind: ring, k: 2, ttl: 1.5}            # ring | all | explicit (+ neighbours)
                                                      # clock_window: 1.0 (s, frame timestamps)
     comms:   {backend: udp, settings: {}}
     body:    {backend: sim, settings: {}}
+    behaviour: {name: marching, settings: {}}  # default: heading_consensus, or
+                                               # leader_rotation for the leader
     log:     {dir: logs}                      # default: $LOGS_DIRECTORY (systemd), else logs
 
 Every error is a :class:`~marabunta.errors.ConfigError` naming the file, the
@@ -36,6 +39,7 @@ import copy
 import dataclasses
 import errno
 import functools
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +54,8 @@ from marabunta.plugins import BackendOptions
 from marabunta.schema import Invalid
 
 if TYPE_CHECKING:
+    from marabunta.behaviour.context import BehaviourContext
+    from marabunta.behaviour.leader import LeaderSchedule
     from marabunta.logs.segments import SegmentPolicy
 
 
@@ -97,17 +103,79 @@ class SwarmSection:
 
 
 @dataclass(frozen=True)
-class LeaderSection:
+class ScheduleStep:
     frequency: float  # Hz
-    initial_heading: float = 0.0  # degrees
+    duration: float  # s
 
     def check(self) -> None:
-        if not 0 <= self.frequency <= 10:
+        if not 0 < self.frequency <= 10:
+            raise Invalid("frequency", f"must be a number of Hz in (0, 10], got {self.frequency}")
+        if not 0 < self.duration <= MAX_STEP_SECONDS:
+            raise Invalid(
+                "duration",
+                f"must be a number of seconds in (0, {MAX_STEP_SECONDS:g}], got {self.duration}",
+            )
+
+
+MAX_STEP_SECONDS = 1e7
+"""Longest step of a leader schedule (s): about four months."""
+MAX_SCHEDULE_STEPS = 10_000
+
+
+@dataclass(frozen=True)
+class LeaderSection:
+    """``frequency`` (one pace for ever) or ``schedule`` (steps of a piecewise-constant
+    pace, docs/schedule.md), never both; ``schedule_end`` only with a schedule."""
+
+    frequency: float | None = None  # Hz
+    initial_heading: float = 0.0  # degrees
+    schedule: list[ScheduleStep] | None = None
+    # after the last step: start again from the first ("repeat", the default) or stay
+    # at the last step's frequency ("hold")
+    schedule_end: Literal["repeat", "hold"] | None = None
+
+    def check(self) -> None:
+        if self.schedule is None:
+            if self.frequency is None:
+                raise Invalid("frequency", "is required (Hz), or give leader.schedule")
+            if self.schedule_end is not None:
+                raise Invalid("schedule_end", "is only allowed with leader.schedule")
+        else:
+            if self.frequency is not None:
+                raise Invalid(
+                    "frequency",
+                    "must be left out when leader.schedule is given (the schedule's first "
+                    "step sets the starting pace)",
+                )
+            if not 1 <= len(self.schedule) <= MAX_SCHEDULE_STEPS:
+                raise Invalid(
+                    "schedule",
+                    f"must list 1 to {MAX_SCHEDULE_STEPS} steps "
+                    f"({{frequency: HZ, duration: S}}), got {len(self.schedule)}",
+                )
+        if self.frequency is not None and not 0 <= self.frequency <= 10:
             raise Invalid("frequency", f"must be a number of Hz from 0 to 10, got {self.frequency}")
         if not -360 <= self.initial_heading <= 360:
             raise Invalid(
                 "initial_heading", f"must be degrees from -360 to 360, got {self.initial_heading}"
             )
+
+    @property
+    def start_frequency(self) -> float:
+        """The pace at t = 0: ``frequency``, or the schedule's first step's."""
+        if self.schedule is not None:
+            return self.schedule[0].frequency
+        assert self.frequency is not None  # check() requires one of the two
+        return self.frequency
+
+    def leader_schedule(self) -> LeaderSchedule | None:
+        """The schedule as the leader behaviour runs it; None for a constant ``frequency``."""
+        if self.schedule is None:
+            return None
+        from marabunta.behaviour.leader import LeaderSchedule
+
+        steps = tuple((s.frequency, s.duration) for s in self.schedule)
+        return LeaderSchedule(steps, self.schedule_end or "repeat")
 
 
 @dataclass(frozen=True)
@@ -155,6 +223,15 @@ class NetworkSection:
 @dataclass(frozen=True)
 class BackendSection:
     backend: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class BehaviourSection:
+    """``behaviour``: which behaviour runs (docs/behaviours.md) and its settings; no name:
+    ``heading_consensus`` for a follower, ``leader_rotation`` for the leader."""
+
+    name: str | None = None
     settings: dict[str, Any] = field(default_factory=dict)
 
 
@@ -245,6 +322,14 @@ class ConfigFile:
     comms: BackendSection = field(default_factory=_comms_default)
     body: BackendSection = field(default_factory=_body_default)
     log: LogSection = field(default_factory=LogSection)
+    behaviour: BehaviourSection = field(default_factory=BehaviourSection)
+
+    @property
+    def behaviour_name(self) -> str:
+        """The behaviour this robot runs (``behaviour.name``, or its role's default)."""
+        from marabunta.behaviour.registry import default_name
+
+        return self.behaviour.name or default_name(self.robot.role)
 
     @property
     def ids(self) -> list[int]:
@@ -298,6 +383,8 @@ class RobotConfig(ConfigFile):
     """``comms.settings`` as the comms backend's Options (its registry's class)."""
     body_options: BackendOptions = field(compare=False, kw_only=True)
     """``body.settings`` as the body backend's Options (its registry's class)."""
+    behaviour_options: Any = field(default=None, compare=False, kw_only=True)
+    """``behaviour.settings`` as the behaviour's Options (its registry's class)."""
 
     def options_of(self, section: Literal["comms", "body"], cls: type[OptionsT]) -> OptionsT:
         """``<section>.settings`` as ``cls``; ConfigError naming ``<section>.backend`` if the
@@ -398,7 +485,7 @@ def auto_k_choice(cfg: ConfigFile) -> dict[str, Any]:
         )
     choice = _ring_k_choice(
         len(cfg.ids) - 1,
-        cfg.leader.frequency,
+        cfg.leader.start_frequency,
         cfg.network.omega0,
         cfg.network.auto_metric,
         cfg.control.period,
@@ -433,7 +520,7 @@ def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, B
     built = []
     for section, reg in (("comms", comms_registry), ("body", body_registry)):
         sec: BackendSection = getattr(cfg, section)
-        if sec.backend not in reg.names():
+        if not reg.has(sec.backend):
             known = ", ".join(reg.names())
             raise Invalid(f"{section}.backend", f"must be one of {known}, got {sec.backend!r}")
         try:
@@ -456,6 +543,45 @@ def _backend_options(cfg: ConfigFile, base_dir: Path) -> tuple[BackendOptions, B
                 raise Invalid(schema.join(path, err.key), err.message) from None
         built.append(opts)
     return built[0], built[1]
+
+
+def behaviour_context(cfg: ConfigFile) -> BehaviourContext:
+    """What the behaviour of ``cfg``'s robot may know of its config."""
+    from marabunta.behaviour.context import BehaviourContext, LeaderSettings
+
+    lead = cfg.leader
+    return BehaviourContext(
+        robot_id=cfg.robot.id,
+        role=cfg.robot.role,
+        swarm_ids=tuple(cfg.ids),
+        neighbours=cfg.neighbours,
+        cruise_speed=cfg.control.cruise_speed,
+        period=cfg.control.period,
+        leader=None
+        if lead is None
+        else LeaderSettings(
+            lead.start_frequency, math.radians(lead.initial_heading), lead.leader_schedule()
+        ),
+    )
+
+
+def _behaviour_options(cfg: ConfigFile) -> Any:
+    """``behaviour.settings`` as the named behaviour's Options, and the config checked
+    against what the behaviour needs (:meth:`Behaviour.check_context`)."""
+    from marabunta.behaviour.registry import BEHAVIOURS
+
+    name = cfg.behaviour_name
+    if not BEHAVIOURS.has(name):
+        known = ", ".join(BEHAVIOURS.names())
+        raise Invalid("behaviour.name", f"must be one of {known}, got {name!r}")
+    try:
+        cls = BEHAVIOURS.get(name)
+        opts_cls = BEHAVIOURS.options_class(name)
+    except (UserError, AttributeError) as err:
+        raise Invalid("behaviour.name", str(err)) from err
+    opts = schema.build(opts_cls, cfg.behaviour.settings, "behaviour.settings")
+    cls.check_context(behaviour_context(cfg))
+    return opts
 
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -501,12 +627,14 @@ def from_mapping(data: Any, source: str = "<memory>", base_dir: Path | None = No
         network_neighbours(sections)  # the network fits the swarm (k: auto is computed here)
         base = base_dir or Path(".")
         comms_options, body_options = _backend_options(sections, base)
+        behaviour_options = _behaviour_options(sections)
         cfg = RobotConfig(
             **{f.name: getattr(sections, f.name) for f in dataclasses.fields(ConfigFile)},
             source=source,
             base_dir=base,
             comms_options=comms_options,
             body_options=body_options,
+            behaviour_options=behaviour_options,
         )
         _check_outside_package(cfg, source)
     except Invalid as err:
