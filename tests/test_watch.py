@@ -88,6 +88,8 @@ def test_window_h_i_is_the_papers_time_average_of_cos_over_one_leader_period() -
     assert w["source"] == "leader"
     assert w["seconds"] == pytest.approx(1 / f, rel=1e-3)  # from the rotation rate
     ref = _offline(frames, f, w["t_start"], w["t_end"])
+    assert w["coverage"] == pytest.approx(min(ref.coverage.values()))
+    assert w["coverage"] > 0.98  # 80 s heard: the whole window, but for a frame's gap
     assert snap["H_i"].keys() == {str(r) for r in lags}
     for rid, h in ref.H_i.items():
         assert snap["H_i"][str(rid)] == pytest.approx(h, abs=1e-6)
@@ -96,6 +98,19 @@ def test_window_h_i_is_the_papers_time_average_of_cos_over_one_leader_period() -
     j0 = float(np.mean(np.cos(0.3 * np.sin(np.linspace(0, 2 * np.pi, 10001)))))
     for rid, lag in lags.items():
         assert snap["H_i"][str(rid)] == pytest.approx(j0 * math.cos(lag), abs=0.03)
+
+
+def test_a_window_heard_in_part_says_how_much() -> None:
+    """A watcher started 10 s before the leader's newest frame, with a 25 s period: its
+    H_i spans 10 s of the 25, and the window says so (the figure is not yet a period's)."""
+    f = 0.04
+    frames = [s for s in _swarm_samples(f, {1: 0.3}, 60.0, random.Random(5)) if s[0] >= 50.0]
+    state = SwarmState(ttl=1.5, window=1 / f)
+    state.ingest(_msgs(frames), 0.0)
+    w = state.snapshot(0.0)["window"]
+    ref = _offline(frames, f, w["t_start"], w["t_end"])
+    assert w["coverage"] == pytest.approx(ref.coverage[1])
+    assert 0.35 < w["coverage"] < 0.41
 
 
 def test_the_ring_grows_to_hold_a_slow_leaders_whole_period() -> None:

@@ -58,6 +58,9 @@ class Window:
     source: str  # "leader" (one observed period), "option" (--window) or "fallback"
     t_start: float
     t_end: float
+    coverage: float = 0.0
+    """The least share of the window any follower's samples span (below 1 while the
+    watcher has heard less than a window, or a follower was silent in it)."""
 
 
 class SwarmState:
@@ -370,7 +373,9 @@ class SwarmState:
             for n, q in enumerate(r.tolist())
             if span[n] > 0 and q != lead
         }
-        return h_i, Window(seconds, source, t0, t1), needed
+        spans = [float(span[n]) for n, q in enumerate(r.tolist()) if q != lead]
+        coverage = min(spans) / seconds if spans and seconds > 0 else 0.0
+        return h_i, Window(seconds, source, t0, t1, coverage), needed
 
 
 def _group_cumsum(values: np.ndarray, first: np.ndarray) -> np.ndarray:

@@ -36,7 +36,9 @@
     $("h2n").textContent = s.h2n === null ? "–" : s.h2n.toFixed(3);
     $("frames").textContent = s.frames;
     $("window").textContent = s.window
-      ? `${s.window.seconds.toFixed(1)} s (${s.window.source}), N = ${s.N}` : "–";
+      ? `${s.window.seconds.toFixed(1)} s (${s.window.source}), N = ${s.N}` +
+        (s.window.coverage < 0.99 ? `, ${(100 * s.window.coverage).toFixed(0)} % heard` : "")
+      : "–";
     const now = performance.now();
     if (s.robots.length <= TABLE_ROWS || now - lastTable > 500) { table(s); lastTable = now; }
   }
