@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from marabunta.behaviour import Behaviour, HeadingConsensus, LeaderRotation
+from marabunta.behaviour import Behaviour
 from marabunta.body import Body
 from marabunta.comms.base import Bus
 from marabunta.comms.codec import (
@@ -80,13 +80,19 @@ def phase_offset(robot_id: int, period: float) -> float:
 
 
 def make_behaviour(cfg: RobotConfig) -> Behaviour:
-    """The behaviour a config asks for: leader rotation or heading consensus."""
-    if cfg.is_leader:
-        assert cfg.leader is not None  # guaranteed by config validation
-        return LeaderRotation(
-            cfg.leader.frequency, math.radians(cfg.leader.initial_heading), cfg.control.cruise_speed
-        )
-    return HeadingConsensus(cfg.neighbours, cfg.control.cruise_speed)
+    """The behaviour a config asks for (``behaviour.name``, by default leader rotation for
+    the leader and heading consensus for a follower), from the behaviour registry."""
+    from marabunta.behaviour.registry import build_behaviour
+    from marabunta.config import behaviour_context
+
+    return build_behaviour(cfg.behaviour_name, behaviour_context(cfg), cfg.behaviour_options)
+
+
+def behaviour_record(cfg: RobotConfig) -> dict[str, Any]:
+    """What the log header records of the behaviour: its name and every setting it ran with."""
+    from marabunta.schema import to_plain
+
+    return {"name": cfg.behaviour_name, "settings": to_plain(cfg.behaviour_options)}
 
 
 @dataclass
@@ -197,6 +203,7 @@ class RobotRuntime:
         self.owns_devices = owns_devices
         self.header_extra = dict(header_extra or {})
         self.on_command = on_command
+        self.extra_stats: dict[str, Mapping[str, Any]] = {}  # more footer stats (commands)
         self.rxlog = RxLog(self.writer, cfg.log.rx_records, cfg.log.rx_interval)
         accept_ids = self.receiver.accept_ids
         heard = self.graph if accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
@@ -233,6 +240,7 @@ class RobotRuntime:
             "k_auto": cfg.k_auto,
             "k_adaptive": cfg.k_adaptive,
             "period": self.period,
+            "behaviour": behaviour_record(cfg),
         }
         return header_record(run, self.clock, self.header_extra)
 
@@ -412,6 +420,7 @@ class RobotRuntime:
             "rx": self.rx_stats,
             "bus": self.bus.stats,
             "body": self.body.stats,
+            **self.extra_stats,
         }
         hwm = self._process.get("vm_hwm_kb") or peak_rss_kb()
         footer = footer_record(

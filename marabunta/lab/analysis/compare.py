@@ -126,6 +126,13 @@ def analyse_runs(
             why = "its ring rewired itself (k: adaptive)" if run.network == "ring" else ""
             log.warning("%s: not a fixed ring (%s); skipped", d, why or f"network {run.network!r}")
             continue
+        if run.schedule is not None:  # one frequency per run is what the fit predicts
+            log.warning(
+                "%s: the leader followed a schedule; skipped (its prediction: marabunta "
+                "swarm --schedule prints it, marabunta theory schedule computes it)",
+                d,
+            )
+            continue
         if not run.frequency > 0:
             log.warning("%s: leader frequency is %r; skipped", d, run.frequency)
             continue
