@@ -162,14 +162,16 @@ def test_rangefinders_see_the_arena_walls(make_bot) -> None:
     parts = bot.stream_line(0.0).split(b";")
     ranges = [int(p) for p in parts[7:13]]
     r = 0.05
-    # right (-90°): wall y=0 at 0.5 - r; front: x=3 at 2 - r; left: y=2 at 1.5 - r; back: x=0
-    assert ranges[1] == round((0.5 - r) * 1000)
+    # the eBot's sonars: right (-90°), front right (-45°), front, front left, left, back.
+    # right: wall y=0 at 0.5 - r; front: x=3 at 2 - r; left: y=2 at 1.5 - r; back: x=0
+    assert ranges[0] == round((0.5 - r) * 1000)
     assert ranges[2] == round((2.0 - r) * 1000)
-    assert ranges[3] == round((1.5 - r) * 1000)
+    assert ranges[4] == round((1.5 - r) * 1000)
     assert ranges[5] == round((1.0 - r) * 1000)
-    # rear right (-135°) from the sensor at (1 - r/√2, 0.5 - r/√2) hits y = 0 first
-    sy = 0.5 - r / math.sqrt(2)
-    assert ranges[0] == round(sy * math.sqrt(2) * 1000)
+    # front right (-45°) from the sensor at (1 + r/√2, 0.5 - r/√2) hits y = 0 first, front
+    # left (+45°) from (1 + r/√2, 0.5 + r/√2) hits y = 2 first (at x = 2.5)
+    assert ranges[1] == round((0.5 - r / math.sqrt(2)) * math.sqrt(2) * 1000)
+    assert ranges[3] == round((1.5 - r / math.sqrt(2)) * math.sqrt(2) * 1000)
     assert ray_to_walls(5.0, 5.0, 0.0, 3.0, 2.0) == math.inf  # outside, pointing away
     far, _ = make_bot(**QUIET, arena_width=10.0, arena_height=10.0, x=5.0, y=5.0)
     assert far.stream_line(0.0).split(b";")[7:13] == [b"2500"] * 6  # nothing within 2.5 m

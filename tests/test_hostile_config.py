@@ -235,7 +235,7 @@ CASES: dict[str, tuple[Case, str]] = {
     "nan-drop-rate": (_setting("comms", "drop_rate", math.nan), "finite"),
     "overflowing-float": (_setting("control", "cruise_speed", 10**400), "64 bits"),
     "tiny-substep": (_setting("body", "substep", 1e-9, time_constant=0.15), "from 0.001 to 1 s"),
-    "infinite-arena": (_setting("body", "arena", 1e308), "from 0.001 to 10000 m"),
+    "infinite-spread": (_setting("body", "spread", 1e308), "from 0.001 to 10000 m"),
     "far-start": (_setting("body", "y", 1e300), "from -100000 to 100000 m"),
     "microscopic-wheel-base": (_setting("body", "wheel_base", 1e-300), "from 0.001 to 10 m"),
     "negative-seed": (_setting("body", "seed", -1), "from 0 to 9223372036854775807, got -1"),

@@ -11,6 +11,15 @@ Model, integrated lazily in fixed sub-steps up to the injected clock's "now":
 
 The pose estimate is the true pose plus optional seeded heading measurement noise.
 Before the first command and after ``stop()`` the motors are off: the robot stands still.
+
+With ``arena: FILE`` (:mod:`marabunta.arena`) the robot is a disc of ``radius`` m among
+the arena's walls and obstacles: a sub-step that would make it overlap one is refused
+(the robot stops at contact; it still turns in place), and each new contact counts one
+``collisions`` in its stats (the contact ends once it is ``CONTACT_RELEASE`` m clear).
+Its six sonars (:data:`marabunta.arena.SONAR_BEARINGS`) read the arena with seeded
+Gaussian noise (``range_noise``), and :meth:`SimBody.ranges` reports those within the
+eBot's kept range.  Far from everything (further than the sub-steps due can travel at
+``max_wheel_speed``) the sub-steps are integrated without a look at the arena.
 """
 
 from __future__ import annotations
@@ -19,12 +28,15 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
+from marabunta.arena import EBOT_RADIUS, Arena, load_arena, readings
 from marabunta.body.base import Body
-from marabunta.geometry import POSITION_LIMIT, Pose, wrap
+from marabunta.errors import BodyError, ConfigError
+from marabunta.geometry import POSITION_LIMIT, Pose, RangeReading, wrap
 from marabunta.schema import Invalid
 
 log = logging.getLogger(__name__)
@@ -40,7 +52,10 @@ class SimOptions:
     wheel_noise: float = 0.003  # std of each wheel's speed noise per sub-step (m/s)
     heading_measurement_noise: float = 0.0  # std added to the reported heading (rad)
     substep: float = 0.01  # integration step (s)
-    arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
+    spread: float = 4.5  # initial positions uniform in [0, spread]² (m), without an arena
+    arena: str | None = None  # arena file (relative: from the config file's folder)
+    radius: float = EBOT_RADIUS  # the robot as a disc among the arena's obstacles (m)
+    range_noise: float = 0.005  # std of each sonar reading (m)
     x: float | None = None  # initial pose; None = seeded random
     y: float | None = None
     heading: float | None = None  # degrees
@@ -54,9 +69,42 @@ class SimOptions:
                 raise Invalid(name, f"must be from {span}, got {value!r}")
         if self.substep > self.time_constant:
             raise Invalid("substep", f"must not exceed time_constant ({self.time_constant})")
+        if self.arena is not None and Path(self.arena).is_absolute():
+            arena = self.load_arena()
+            assert arena is not None
+            if (
+                self.x is not None
+                and self.y is not None
+                and arena.overlaps(self.x, self.y, self.radius)
+            ):
+                raise Invalid(
+                    "x",
+                    f"puts the robot (radius {self.radius:g} m) inside an "
+                    f"obstacle or a wall of {arena.source}: ({self.x:g}, {self.y:g})",
+                )
+
+    def resolve(self, base_dir: Path) -> SimOptions:
+        """The arena path relative to the config file's folder (config.py calls this)."""
+        if self.arena is None or Path(self.arena).is_absolute():
+            return self
+        resolved = replace(self, arena=str(base_dir / Path(self.arena).expanduser()))
+        resolved.check()
+        return resolved
+
+    def load_arena(self) -> Arena | None:
+        """The arena the settings name (Invalid("arena", ...) if it is unusable)."""
+        if self.arena is None:
+            return None
+        try:
+            return load_arena(self.arena)
+        except ConfigError as err:
+            raise Invalid("arena", str(err)) from None
 
 
 SEED_MAX = 2**63 - 1
+
+CONTACT_RELEASE = 0.01
+"""Clearance (m) beyond contact at which a contact ends: the next touch is a new collision."""
 
 #: sub-steps of wheel noise drawn from the generator at once (5.12 s at the default step)
 NOISE_BLOCK = 512
@@ -72,7 +120,9 @@ _RANGES: dict[str, tuple[float, float, str]] = {
     "wheel_noise": (0.0, 10.0, "m/s"),
     "heading_measurement_noise": (0.0, math.pi, "rad"),
     "substep": (1e-3, 1.0, "s"),
-    "arena": (1e-3, 1e4, "m"),
+    "spread": (1e-3, 1e4, "m"),
+    "radius": (1e-3, 10.0, "m"),
+    "range_noise": (0.0, 10.0, "m"),
     "x": (-POSITION_LIMIT, POSITION_LIMIT, "m"),  # what the wire format carries
     "y": (-POSITION_LIMIT, POSITION_LIMIT, "m"),
     "heading": (-360.0, 360.0, "degrees"),
@@ -91,8 +141,13 @@ class SimBody(Body):
         super().__init__(robot_id, options, clock)
         o = options
         self.rng = np.random.default_rng(robot_id if o.seed is None else o.seed)
-        self.x = float(self.rng.uniform(0, o.arena)) if o.x is None else o.x
-        self.y = float(self.rng.uniform(0, o.arena)) if o.y is None else o.y
+        self.arena = o.load_arena()
+        if self.arena is not None and (o.x is None or o.y is None):
+            spot = self.arena.place(1, robot_id if o.seed is None else o.seed, o.radius)[0]
+            self.x, self.y = (spot[0] if o.x is None else o.x), (spot[1] if o.y is None else o.y)
+        else:
+            self.x = float(self.rng.uniform(0, o.spread)) if o.x is None else o.x
+            self.y = float(self.rng.uniform(0, o.spread)) if o.y is None else o.y
         self.theta = (
             float(self.rng.uniform(-math.pi, math.pi))
             if o.heading is None
@@ -106,6 +161,17 @@ class SimBody(Body):
         # (no wheel noise either), and the time at rest costs no sub-steps
         self.driven = False
         self.stats = {"substeps": 0, "saturated": 0}
+        self.touching = False  # in contact with a wall or obstacle now
+        if self.arena is not None:
+            self.stats.update(collisions=0, refused_substeps=0)
+            if self.arena.overlaps(self.x, self.y, o.radius):
+                raise BodyError(
+                    f"robot {robot_id} would start inside an obstacle or a wall "
+                    f"of {self.arena.source} at ({self.x:g}, {self.y:g})",
+                    key="x",
+                )
+        # the sonars' noise, drawn apart so that the wheels' noise stays as without an arena
+        self._range_rng = np.random.default_rng((robot_id if o.seed is None else o.seed, 1))
         # wheel noise still to use, flat and reversed: pop() gives n_R then n_L.  The
         # first block is drawn now, before any tick, and its length is spread over
         # robot ids, so that robots started together (the hundreds of one mock-swarm
@@ -151,6 +217,10 @@ class SimBody(Body):
         theta, x, y = self.theta, self.x, self.y
         cos, sin, pi, two_pi = math.cos, math.sin, math.pi, 2.0 * math.pi
         saturated = 0
+        arena, radius = self.arena, o.radius
+        guard = arena is not None and (
+            self.touching or arena.clearance(x, y) - radius <= (due - self.steps) * dt * v_max
+        )
         for _ in range(due - self.steps):
             r = ((target - theta + pi) % two_pi - pi) / tau
             if r > r_max or r < -r_max:
@@ -163,12 +233,32 @@ class SimBody(Body):
             v_l = min(max(v - r * half_l + n_l, -v_max), v_max)
             theta = (theta + (v_r - v_l) / base * dt + pi) % two_pi - pi
             v_fwd = 0.5 * (v_r + v_l) * dt
-            x += v_fwd * cos(theta)
-            y += v_fwd * sin(theta)
+            if guard:
+                x, y = self._guarded(x, y, x + v_fwd * cos(theta), y + v_fwd * sin(theta))
+            else:
+                x += v_fwd * cos(theta)
+                y += v_fwd * sin(theta)
         self.stats["substeps"] += due - self.steps
         self.stats["saturated"] += saturated
         self.steps = due
         self.theta, self.x, self.y = theta, x, y
+
+    def _guarded(self, x: float, y: float, nx: float, ny: float) -> tuple[float, float]:
+        """One sub-step's move from (x, y) to (nx, ny) among the arena's obstacles: refused
+        if it would overlap one (a new contact is a collision)."""
+        assert self.arena is not None
+        radius = self.options.radius
+        clear = self.arena.clearance(nx, ny)
+        if clear < radius:
+            self.stats["refused_substeps"] += 1
+            if not self.touching:
+                self.touching = True
+                self.stats["collisions"] += 1
+                log.info("robot %d: collision at (%.3f, %.3f)", self.robot_id, x, y)
+            return x, y
+        if self.touching and clear > radius + CONTACT_RELEASE:
+            self.touching = False
+        return nx, ny
 
     # -- Body interface --------------------------------------------------------
     def pose(self) -> Pose:
@@ -185,6 +275,18 @@ class SimBody(Body):
         self.target_heading = heading
         self.target_speed = speed
         self.driven = True
+
+    def ranges(self) -> tuple[RangeReading, ...]:
+        """The six sonars' readings of the arena now, with noise, inside the kept range
+        (no arena: nothing)."""
+        self._check_open()
+        if self.arena is None:
+            return ()
+        self._advance(self.clock())
+        distances = self.arena.sonar(self.x, self.y, self.theta)
+        noise = self.options.range_noise
+        jitter = self._range_rng.normal(0.0, noise, size=len(distances)) if noise else None
+        return readings(distances, jitter)
 
     def stop(self) -> None:
         if self._closed:

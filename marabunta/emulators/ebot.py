@@ -44,7 +44,11 @@ Dynamics (exact; the heading loop of a tuner can be derived from it analytically
   a sample of the state at the instant the line is sent.
 - Dead-man: if no wheel command (``8w``) arrives for ``deadman`` = 0.5 s, both targets
   drop to 0 at exactly t_last + 0.5 (the wheels then decay with τ_w).
-- There is no collision: the walls of the arena [0, W] x [0, H] are only seen.
+- Without ``arena`` there is no collision: the walls of the arena [0, W] x [0, H] are
+  only seen.  With ``arena: FILE`` (:mod:`marabunta.arena`, the ``sim`` body's physics)
+  the robot is a disc of ``radius`` m: a sub-step that would make it overlap a wall or
+  an obstacle leaves x, y where they are (the treads slip: wheel speeds, encoders and
+  heading go on), and each new contact counts one ``collisions``.
 
 Sensors (seeded Gaussian noise, ``random.Random(seed)``):
 
@@ -54,10 +58,11 @@ Sensors (seeded Gaussian noise, ``random.Random(seed)``):
 - accelerometer (16384 counts per g): Ax = forward acceleration, Ay = centripetal
   v·r, Az = 1 g, each plus noise ``accel_noise`` (g).
 - encoders: v_i in mm/s plus noise ``encoder_noise`` (mm/s), rounded to integers.
-- rangefinders at -135°, -90°, 0°, 90°, 135°, 180° from the heading (rear right,
-  right, front, left, rear left, back), ``sensor_radius`` from the centre: distance
-  to the first wall along the ray in mm plus noise ``range_noise``; ``range_max``
-  (2500 mm) when nothing is within range.
+- rangefinders at -90°, -45°, 0°, 45°, 90°, 180° from the heading (right, front right,
+  front, front left, left, back: :data:`marabunta.arena.SONAR_BEARINGS`),
+  ``sensor_radius`` from the centre: distance to the first wall (or, with an arena, wall
+  or obstacle) along the ray in mm plus noise ``range_noise``; ``range_max`` (2500 mm)
+  when nothing is within range.
 - light: LDR_top = ambient + noise; LDR_front = ambient·(0.5 + 0.5 cos β) + noise with β
   the angle between the heading and the bearing to the lamp at (``lamp_x``, ``lamp_y``).
 - temperature 25 °C, battery 7.4 V sagging 0.2 V at full draw, current 0.12 A plus
@@ -91,6 +96,8 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
+from marabunta.arena import EBOT_RADIUS, SONAR_BEARINGS, Arena, load_arena
+from marabunta.errors import ConfigError
 from marabunta.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
@@ -98,11 +105,12 @@ log = logging.getLogger(__name__)
 G = 9.80665  # m/s² per g
 INT16 = 32767
 #: rangefinder directions relative to the heading, in the stream's order
-RANGE_ANGLES = tuple(math.radians(a) for a in (-135.0, -90.0, 0.0, 90.0, 135.0, 180.0))
+RANGE_ANGLES = SONAR_BEARINGS
 MAX_INPUT = 4096  # bytes of unframed input kept (a flood of garbage cannot grow memory)
 MAX_OUTPUT = 8192  # bytes queued towards the pty before lines are dropped
 MAX_BACKLOG = 20  # stream lines a late host still sends (older ones are skipped)
 WHEEL_RX_KEPT = 4096  # wheel command receipt times kept (at 20 Hz, the last 200 s)
+CONTACT_RELEASE = 0.01  # m clear of contact that ends a contact (as the sim body's)
 LINE_TRUTH_KEPT = 1200  # true states kept at the stream lines' instants (at 20 Hz, 60 s)
 
 Fault = Literal["hangup", "mute", "quiet"]
@@ -130,6 +138,8 @@ class FirmwareOptions:
     sensor_radius: float = 0.05  # m from the centre to a rangefinder
     arena_width: float = 10.0  # W (m)
     arena_height: float = 10.0  # H (m)
+    arena: str = ""  # arena file: walls and obstacles seen and solid ("": the W x H walls)
+    radius: float = EBOT_RADIUS  # the robot as a disc among the arena's obstacles (m)
     lamp_x: float = 5.0
     lamp_y: float = 5.0
     ambient: float = 0.6  # light level 0..1
@@ -149,6 +159,8 @@ class FirmwareOptions:
             raise ValueError(f"latency must be in [0, deadman), got {self.latency}")
         if not 0 < self.substep <= self.stream_period:
             raise ValueError(f"substep must be in (0, stream_period], got {self.substep}")
+        if not self.radius > 0:
+            raise ValueError(f"radius must be positive, got {self.radius}")
 
 
 @dataclass
@@ -173,10 +185,22 @@ class Truth:
 class DiffDrive:
     """Differential-drive physics, exact for piecewise-constant wheel targets."""
 
-    def __init__(self, o: FirmwareOptions) -> None:
+    def __init__(self, o: FirmwareOptions, arena: Arena | None = None) -> None:
         self.o = o
         self.s = Truth(x=o.x, y=o.y, theta=math.radians(o.heading))
         self._a_sub = math.exp(-o.substep / o.wheel_tau)
+        self.arena = arena
+        self.touching = False
+        self.collisions = 0
+        self.min_clearance = math.inf  # true clearance of the robot's edge (m)
+        if arena is not None:
+            clear = arena.clearance(o.x, o.y) - o.radius
+            if clear < 0:
+                raise ValueError(
+                    f"the start ({o.x:g}, {o.y:g}) is inside an obstacle or a "
+                    f"wall of {arena.source}"
+                )
+            self.min_clearance = clear
 
     def integrate(self, t_end: float) -> None:
         """Advance the state to firmware time ``t_end`` with the current targets."""
@@ -185,6 +209,10 @@ class DiffDrive:
         tr, tl = vmax * s.u_r, vmax * s.u_l
         v_r, v_l, theta, x, y, t = s.v_r, s.v_l, s.theta, s.x, s.y, s.t
         cos, sin = math.cos, math.sin
+        arena = self.arena
+        guard = arena is not None and (
+            self.touching or arena.clearance(x, y) - o.radius <= vmax * (t_end - t) + 1e-9
+        )
         while t_end - t > 1e-12:
             h = min(sub, t_end - t)
             a = self._a_sub if h == sub else math.exp(-h / tau)
@@ -196,16 +224,48 @@ class DiffDrive:
             d_theta = (s_r - s_l) / base
             mid = theta + 0.5 * d_theta
             ds = 0.5 * (s_r + s_l)
-            x += ds * cos(mid)
-            y += ds * sin(mid)
+            if guard:
+                x, y = self._guarded(x, y, x + ds * cos(mid), y + ds * sin(mid))
+            else:
+                x += ds * cos(mid)
+                y += ds * sin(mid)
             theta += d_theta
             t += h
         s.v_r, s.v_l, s.theta, s.x, s.y, s.t = v_r, v_l, theta, x, y, max(t, t_end)
+        if arena is not None and not guard:
+            self.min_clearance = min(self.min_clearance, arena.clearance(x, y) - o.radius)
+
+    def _guarded(self, x: float, y: float, nx: float, ny: float) -> tuple[float, float]:
+        """One sub-step's move, refused if the disc would overlap the arena (a new
+        contact is a collision); as the ``sim`` body's."""
+        assert self.arena is not None
+        clear = self.arena.clearance(nx, ny) - self.o.radius
+        if clear < 0:
+            if not self.touching:
+                self.touching = True
+                self.collisions += 1
+                log.info("eBot %d: collision at (%.3f, %.3f)", self.o.robot_id, x, y)
+            self.min_clearance = min(self.min_clearance, 0.0)
+            return x, y
+        self.min_clearance = min(self.min_clearance, clear)
+        if self.touching and clear > CONTACT_RELEASE:
+            self.touching = False
+        return nx, ny
 
     def accel(self) -> float:
         """Forward acceleration now (m/s²)."""
         s, o = self.s, self.o
         return 0.5 * ((o.top_speed * s.u_r - s.v_r) + (o.top_speed * s.u_l - s.v_l)) / o.wheel_tau
+
+
+def _arena(path: str) -> Arena | None:
+    """The arena file ``path`` names ("" for none); ValueError with its one-line problem."""
+    if not path:
+        return None
+    try:
+        return load_arena(path)
+    except ConfigError as err:
+        raise ValueError(str(err)) from None
 
 
 def _i16(value: float) -> int:
@@ -261,7 +321,8 @@ class EmulatedEbot:
         self.boot = clock.monotonic()
         self.link = Path(link) if link is not None else None
         self.rng = random.Random(options.seed)
-        self.drive = DiffDrive(options)
+        self.arena = _arena(options.arena)
+        self.drive = DiffDrive(options, self.arena)
         self.fw = FirmwareState()
         self._wheel_rx: deque[float] = deque(maxlen=WHEEL_RX_KEPT)  # 8w receipt times
         # (t_ms, x, y, θ, v_R, v_L) at each stream line's instant, for truth_at_line
@@ -398,6 +459,15 @@ class EmulatedEbot:
             self._catch_up(t)
             self.advance(t)
             return replace(self.drive.s)
+
+    def arena_stats(self) -> dict[str, float | int]:
+        """Collisions counted and the least true clearance of the robot's edge (m) so far
+        (an empty mapping without an arena)."""
+        with self.lock:
+            if self.arena is None:
+                return {}
+            self.advance(self.now())
+            return {"collisions": self.drive.collisions, "min_clearance": self.drive.min_clearance}
 
     def firmware(self) -> FirmwareState:
         """A copy of the protocol state (from any thread)."""
@@ -553,11 +623,15 @@ class EmulatedEbot:
         gy = i16(g(0.0, o.gyro_noise) * kg)
         gz = i16((math.degrees(r) + o.gyro_bias + g(0.0, o.gyro_noise)) * kg)
         ranges = []
-        for a in RANGE_ANGLES:
-            ang = s.theta + a
-            sx = s.x + o.sensor_radius * math.cos(ang)
-            sy = s.y + o.sensor_radius * math.sin(ang)
-            dist = ray_to_walls(sx, sy, ang, o.arena_width, o.arena_height) * 1000.0
+        seen = None if self.arena is None else self.arena.sonar(s.x, s.y, s.theta, o.sensor_radius)
+        for i, a in enumerate(RANGE_ANGLES):
+            if seen is not None:
+                dist = float(seen[i]) * 1000.0
+            else:
+                ang = s.theta + a
+                sx = s.x + o.sensor_radius * math.cos(ang)
+                sy = s.y + o.sensor_radius * math.sin(ang)
+                dist = ray_to_walls(sx, sy, ang, o.arena_width, o.arena_height) * 1000.0
             mm = dist + g(0.0, o.range_noise)
             ranges.append(round(o.range_max) if not mm < o.range_max else max(0, round(mm)))
         enc_r = round(s.v_r * 1000.0 + g(0.0, o.encoder_noise))
@@ -746,6 +820,8 @@ def _option_args(ap: argparse.ArgumentParser) -> None:
         flag = "--" + f.name.replace("_", "-")
         if f.type in ("bool", bool):
             ap.add_argument(flag, action="store_true", help=f"(default {f.default})")
+        elif f.type in ("str", str):
+            ap.add_argument(flag, default=f.default, help=f"(default {f.default!r})")
         else:
             conv = int if f.type in ("int", int) else float
             ap.add_argument(flag, type=conv, default=f.default, help=f"(default {f.default})")

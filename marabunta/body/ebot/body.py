@@ -40,13 +40,14 @@ from pathlib import Path
 from typing import Literal
 
 from marabunta import files, yamlsafe
+from marabunta.arena import readings
 from marabunta.body.base import Body
 from marabunta.body.ebot import protocol
 from marabunta.body.ebot.driver import DriverConfig, EbotDriver
 from marabunta.body.ebot.protocol import Sample, StreamFormat
 from marabunta.control.pid import Gains, HeadingPID
 from marabunta.errors import BodyError, DeviceUnavailable
-from marabunta.geometry import POSITION_LIMIT, Pose
+from marabunta.geometry import POSITION_LIMIT, Pose, RangeReading
 from marabunta.localisation.localiser import KalmanOptions, Localiser, engine_class
 from marabunta.schema import Invalid, check_seconds
 
@@ -541,9 +542,18 @@ class EbotBody(Body):
         return self.driver.light()
 
     def sonar_mm(self) -> tuple[float | None, ...] | None:
-        """The six rangefinders' raw readings (mm; None = no echo), rear right ... back."""
+        """The six rangefinders' raw readings (mm; None = no echo) in the stream's order:
+        right, front right, front, front left, left, back."""
         s = self.driver.latest
         return None if s is None else s.ranges
+
+    def ranges(self) -> tuple[RangeReading, ...]:
+        """The latest sample's sonar readings in metres at their bearings
+        (:data:`marabunta.arena.SONAR_BEARINGS`), those in the kept range only."""
+        raw = self.sonar_mm()
+        if raw is None:
+            return ()
+        return readings([None if mm is None else mm * 1e-3 for mm in raw])
 
     def led(self, on: bool) -> None:
         self._check_open()

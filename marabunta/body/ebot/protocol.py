@@ -132,7 +132,7 @@ class Sample(NamedTuple):
     t_ms: int  # robot time (ms)
     accel: tuple[float, float, float]  # g
     gyro: tuple[float, float, float]  # °/s; z is the yaw rate, counter-clockwise positive
-    ranges: tuple[float | None, ...]  # mm: rear right, right, front, left, rear left, back
+    ranges: tuple[float | None, ...]  # mm: right, front right, front, front left, left, back
     enc_right: float  # wheel speed (mm/s)
     enc_left: float
     ldr_top: float  # 0..1

@@ -60,6 +60,9 @@ class RobotTrack:
     rx_seq: dict[int, list[tuple[int, int, int, int]]] = field(default_factory=dict)
     #: every ``event`` record: (t_wall, event, robot it concerns or None)
     events: list[tuple[float, str, int | None]] = field(default_factory=list)
+    #: per tick (aligned with ``t``): the logged position estimate (m)
+    x: np.ndarray | None = None
+    y: np.ndarray | None = None
 
     @property
     def span(self) -> tuple[float, float]:
@@ -148,6 +151,8 @@ def load_track(path: str | Path) -> RobotTrack:
     footer = None
     t: list[float] = []
     h: list[float] = []
+    xs: list[float] = []
+    ys: list[float] = []
     rx = 0
     rx_times: dict[int, tuple[list[float], list[float]]] = {}
     rx_n: dict[int, list[int]] = {}
@@ -159,6 +164,8 @@ def load_track(path: str | Path) -> RobotTrack:
         if kind == "tick":
             t.append(rec["t_wall"])
             h.append(rec["heading"])
+            xs.append(rec.get("x", math.nan))
+            ys.append(rec.get("y", math.nan))
         elif kind == "rx":
             rx += 1
             sent, arrived = rx_times.setdefault(int(rec["from"]), ([], []))
@@ -212,6 +219,8 @@ def load_track(path: str | Path) -> RobotTrack:
         restarted=restarted[order],
         rx_seq=rx_seq,
         events=events,
+        x=np.asarray(xs, dtype=float)[order],
+        y=np.asarray(ys, dtype=float)[order],
     )
 
 

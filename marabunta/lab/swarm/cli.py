@@ -134,6 +134,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="P",
         help="xbee: probability that a receiver misses a frame (seeded; default 0)",
     )
+    s.add_argument(
+        "--arena",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="arena file (walls and obstacles, docs/arena.md): every body senses it on its "
+        "sonars and cannot pass through it, and the robots start in its free area",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.set_defaults(handler=cmd_swarm)
@@ -189,6 +197,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int, frequency: float) -
         backend=args.comms,
         radio=_radio_settings(args),
         body_settings=_body_settings(args),
+        arena_file=getattr(args, "arena", None),
     )
     spec.check()
     return spec
@@ -280,6 +289,9 @@ def _swarm_once(
     else:
         swarm, run, resp = run_swarm(spec, progress=_progress_printer())  # type: ignore[arg-type]
     png = plot_headings(run, resp, out / "headings.png")
+    from marabunta.lab.analysis.trajectories import motion_report
+
+    motion = motion_report(run, out)
     verdict = swarm.verdict
     result = {
         "run_id": swarm.run_id,
@@ -294,6 +306,7 @@ def _swarm_once(
         **verdict.to_json(),
         "logs": str(swarm.log_dir),
         "plot": str(png),
+        **motion,
     }
     if attempts is not None:
         result["speedup_auto"] = {
@@ -338,6 +351,10 @@ def cmd_swarm(args: argparse.Namespace) -> int:
             f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
             f"{rx['overruns']} overruns over {result['robots']} robots"
         )
+        from marabunta.lab.analysis.metrics import summary_lines
+
+        for line in summary_lines(result["metrics"]):
+            print(line)
         if "speedup_auto" in result:
             print(f"speedup auto: x{result['speedup']:g} ({_attempts_line(result)})")
         if result["valid"]:
@@ -346,6 +363,7 @@ def cmd_swarm(args: argparse.Namespace) -> int:
             print(f"NOT VALID: {'; '.join(result['problems'])}")
             print(f"fix: {result['fix']}")
         print(f"plot: {result['plot']}")
+        print(f"paths: {result['trajectories']}   animation: {result['animation']}")
         return code
     results = [_swarm_once(args, out / f"k{k}-f{f:g}", k, f, held) for k, f in grid]
     bad = [r for r in results if not r["valid"]]

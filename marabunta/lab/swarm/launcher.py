@@ -45,6 +45,7 @@ Layout of ``out``::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -133,6 +134,9 @@ class SwarmSpec:
     log_settings: dict[str, Any] = field(default_factory=dict)
     body: Literal["sim", "ebot"] = "sim"
     arena: float = 4.5  # initial positions uniform in [0, arena]² (m)
+    #: an arena file (marabunta.arena): every body senses it and collides with it, and the
+    #: robots start in its free area; None: unbounded free ground
+    arena_file: Path | None = None
     #: headings at the start: "random" (seeded, uniform on the circle) or "aligned" (every
     #: robot at the leader's initial heading, 0: the phase-locking theory's own start)
     start: Literal["random", "aligned"] = "random"
@@ -173,6 +177,14 @@ class SwarmSpec:
             raise UsageError(
                 f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
             )
+        if self.arena_file is not None:
+            self.starts()  # the file read and the robots placed, or one line naming it
+
+    def starts(self) -> list[tuple[float, float]] | None:
+        """Every robot's seeded start position in the arena's free area (None: no arena)."""
+        if self.arena_file is None:
+            return None
+        return _starts(str(self.arena_file), self.robots, self.seed)
 
     @property
     def group_mode(self) -> str:
@@ -212,6 +224,14 @@ class SwarmSpec:
         return self.settle + self.periods / self.frequency
 
 
+@functools.lru_cache(maxsize=8)
+def _starts(path: str, robots: int, seed: int) -> list[tuple[float, float]]:
+    """Seeded start positions of ``robots`` robots in the arena file ``path``."""
+    from marabunta.arena import load_arena
+
+    return load_arena(path).place(robots, seed)
+
+
 def _split(items: list[int], parts: int) -> list[list[int]]:
     """``items`` in ``parts`` contiguous blocks whose sizes differ by at most one."""
     parts = max(1, parts)
@@ -242,6 +262,9 @@ def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
     x = margin + rng.uniform(0.0, spec.arena)
     y = margin + rng.uniform(0.0, spec.arena)
     heading = rng.uniform(-180.0, 180.0)
+    starts = spec.starts()
+    if starts is not None:  # in the arena's free area instead
+        x, y = starts[rid]
     return x, y, ALIGNED_HEADING if spec.start == "aligned" else heading
 
 
@@ -275,6 +298,10 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         sim: dict[str, Any] = {"seed": seed}
         if spec.start == "aligned":
             sim["heading"] = ALIGNED_HEADING
+        if spec.arena_file is not None:
+            x, y, heading = initial_pose(spec, rid)
+            sim.update(arena=str(Path(spec.arena_file).resolve()), x=x, y=y)
+            sim.setdefault("heading", heading)
         body = {"backend": "sim", "settings": {**sim, **spec.body_settings}}
     return {
         "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
@@ -310,6 +337,8 @@ class Swarm:
         self.start_at = math.nan
         self.config_paths: dict[int, Path] = {}
         self.firmware: Any = None  # the FirmwareHost serving the emulated eBots (body ebot)
+        #: per robot, the emulated eBot's true collisions and least clearance (with an arena)
+        self.body_truth: dict[int, dict[str, Any]] = {}
         self.radios: Any = None  # the XBee emulator of an xbee run
         self.verdict: Any = None  # the run's validity.Verdict, once run_swarm has judged it
 
@@ -470,6 +499,7 @@ class Swarm:
                 robot_id=rid,
                 arena_width=2 * spec.arena,
                 arena_height=2 * spec.arena,
+                arena="" if spec.arena_file is None else str(Path(spec.arena_file).resolve()),
                 wheel_base=settings.get("wheel_base", FirmwareOptions.wheel_base),
                 top_speed=settings.get("top_speed", FirmwareOptions.top_speed),
             )
@@ -478,6 +508,9 @@ class Swarm:
 
     def _stop_firmware(self) -> None:
         if self.firmware is not None:
+            for bot in self.firmware.robots:  # the true collisions and clearance, kept
+                if stats := bot.arena_stats():
+                    self.body_truth[bot.o.robot_id] = stats
             self.firmware.stop()
             self.firmware = None
 
@@ -602,6 +635,10 @@ class Swarm:
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
         }
+        if spec.arena_file is not None:
+            manifest["arena"] = str(Path(spec.arena_file).resolve())
+        if self.body_truth:
+            manifest["body_truth"] = {str(k): v for k, v in sorted(self.body_truth.items())}
         path = self.log_dir / "run.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
         if self.radios is not None:
