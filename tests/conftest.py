@@ -53,7 +53,8 @@ LONGEST_FIRST = [
 #: eleven-robot radio tests failed); the other worker runs everything else meanwhile.
 #: The group is handed out first: it is the longest (about 9 minutes idle).
 REALTIME = {
-    "test_clock_drift", "test_comms_xbee", "test_ebot_body", "test_ebot_driver",
+    "test_arena_ebot", "test_arena_swarm", "test_clock_drift", "test_comms_xbee",
+    "test_ebot_body", "test_ebot_driver",
     "test_ebot_firmware", "test_fleet_recipe", "test_flood", "test_lan",
     "test_localiser_emulator", "test_main_job", "test_notify", "test_scale", "test_service",
     "test_swarm", "test_swarm_ebot", "test_swarm_xbee", "test_tune_cli", "test_xbee_emulator",
