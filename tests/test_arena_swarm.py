@@ -12,6 +12,7 @@ from conftest import run_cli
 
 from marabunta.arena import EBOT_RADIUS, from_mapping
 from marabunta.lab.analysis.experiment import load_run
+from marabunta.lab.fleet import collect
 
 #: a 3 x 3 m room crowded with posts and a block: the heading-consensus robots (which do not
 #: avoid anything) run into them within seconds
@@ -58,3 +59,16 @@ def test_a_mock_swarm_in_an_arena_never_ends_up_inside_an_obstacle(tmp_path: Pat
     assert Path(result["trajectories"]).stat().st_size > 0
     assert Path(result["animation"]).read_bytes()[:6] == b"GIF89a"
     assert Path(result["animation"]).parent == Path(result["plot"]).parent
+    # the collected report of the same logs (fleet collect's path) shows the same metrics
+    logs = Path(result["logs"])
+    an = collect.analyse(logs.parent, logs.name, collect.local_outcomes(logs.parent, logs.name))
+    report = collect.write_report(an, tmp_path / "collected").read_text()
+    assert "## Motion" in report and f"collisions: {hits} with obstacles" in report
+    assert "![the run](run.gif)" in report
+    saved = json.loads((tmp_path / "collected" / logs.name / "response.json").read_text())
+    assert saved["metrics"]["collisions"] == m["collisions"]
+    # and marabunta analyse's
+    proc = run_cli("analyse", str(logs), "--omega0", "6.7", "--json", "--include-invalid")
+    assert proc.returncode == 0, proc.stderr
+    row = json.loads(proc.stdout)["runs"][0]
+    assert row["metrics"]["min_clearance"] == m["min_clearance"]

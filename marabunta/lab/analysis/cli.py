@@ -118,6 +118,7 @@ def cmd_analyse(args: argparse.Namespace) -> int:
                 if r.clock_offsets is None
                 else {str(i): o for i, o in sorted(r.clock_offsets.items())},
                 **(r.verdict.to_json() if r.verdict else {"valid": True, "problems": []}),
+                "metrics": r.motion,
                 "fitted": True,
             }
         )
@@ -129,6 +130,7 @@ def cmd_analyse(args: argparse.Namespace) -> int:
             "frequency_hz": r.frequency,
             **r.response.to_json(),
             **(r.verdict.to_json() if r.verdict else {}),
+            "metrics": r.motion,
             "fitted": False,
         }
         for r in measured
@@ -155,6 +157,11 @@ def cmd_analyse(args: argparse.Namespace) -> int:
             f"{row['run_id'][:28]:<28} {row['k']:>3} {row['frequency_hz']:>8g} {'':>7} "
             f"{row['H2']:>7.3f} {row['H2_over_N']:>7.3f}  NOT VALID, left out of the fit"
         )
+    from marabunta.lab.analysis.metrics import summary_lines
+
+    for r in measured:
+        if r.motion:
+            print(f"{r.run_id[:28]:<28} " + "; ".join(summary_lines(r.motion)))
     if args.omega0 is None:
         print(
             f"fitted omega0 = {fit.omega0:.4g} ± {fit.sigma:.2g} rad/s "

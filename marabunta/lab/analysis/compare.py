@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from marabunta.errors import AnalysisError, LogFormatError
+from marabunta.lab.analysis import metrics
 from marabunta.lab.analysis.experiment import Response, load_run, response, run_start
 from marabunta.lab.analysis.validity import Verdict, judge_run_dir
 from marabunta.logs.segments import find_logs
@@ -62,6 +63,7 @@ class RunResult:
     origin: float = math.nan  # clock s at which the run started (run_start)
     start_lags: dict[int, float] = field(default_factory=dict)  # θ_L − θ_i there (rad)
     verdict: Verdict | None = None  # did the run hold its clock (validity.judge)
+    motion: dict[str, Any] = field(default_factory=dict)  # metrics.compute of the run
 
     @property
     def valid(self) -> bool:
@@ -150,6 +152,7 @@ def analyse_runs(
                 origin,
                 lags,
                 judge_run_dir(run, resp.t_start, resp.t_end, d),
+                metrics.compute(run, metrics.run_arena(run)),
             )
         )
     if not out:

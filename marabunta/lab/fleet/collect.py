@@ -286,10 +286,15 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
             lines += [f"- {p}" for p in v.problems] + [""]
         lines += [f"Note: {n}" for n in v.notes] + ([""] if v.notes else [])
     if plot and an.response is not None and an.run is not None:
+        from marabunta.lab.analysis.metrics import summary_lines
         from marabunta.lab.analysis.plots import plot_headings
+        from marabunta.lab.analysis.trajectories import motion_report
 
         plot_headings(an.run, an.response, folder / "headings.png")
-        lines += ["![headings](headings.png)", ""]
+        motion = motion_report(an.run, folder)
+        lines += ["![headings](headings.png)", "", "## Motion", ""]
+        lines += [f"- {line}" for line in summary_lines(motion["metrics"])] + [""]
+        lines += ["![paths](trajectories.png)", "", "![the run](run.gif)", ""]
         (folder / "response.json").write_text(
             json.dumps(
                 {
@@ -300,6 +305,7 @@ def write_report(an: Analysis, out: Path, plot: bool = True) -> Path:
                     if an.offsets
                     else {},
                     "robots": {str(k): v.status for k, v in sorted(an.outcomes.items())},
+                    "metrics": motion["metrics"],
                 },
                 indent=2,
             )
