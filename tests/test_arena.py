@@ -355,3 +355,19 @@ def test_robot_contacts_count_each_new_contact_once() -> None:
     x = np.array([[0, 0, 0, 0, 0, 0], [1, 0.1, 0.1, 1, 0.1, 1], [5, 5, 5, 5, 5, 5]], float)
     y = np.zeros_like(x)
     assert metrics.robot_contacts(x, y, EBOT_RADIUS) == 2
+
+
+@pytest.mark.parametrize("name", ["march.yaml", "room.yaml"])
+def test_shipped_example_arenas_hold_eleven_robots(name: str) -> None:
+    path = Path(config.__file__).parent / "examples" / "arenas" / name
+    arena = load_arena(path)
+    spots = arena.place(11, seed=0)
+    assert arena.start is not None and all(
+        arena.start[0] <= x <= arena.start[2] and arena.start[1] <= y <= arena.start[3]
+        for x, y in spots
+    )
+    assert (
+        0
+        < arena.free_area()
+        < (arena.bounds[2] - arena.bounds[0]) * (arena.bounds[3] - arena.bounds[1])
+    )

@@ -102,13 +102,14 @@ def coverage(
 
 
 def behaviour_name(run: RunData) -> str:
-    """The followers' behaviour (``behaviour.name`` of their configs; heading consensus
-    when a config names none)."""
+    """The followers' behaviour (their headers' ``behaviour.name``, else their configs';
+    heading consensus when neither names one)."""
     for rid in run.followers:
-        cfg = run.tracks[rid].header.get("config") or {}
-        name = (cfg.get("behaviour") or {}).get("name")
-        if name:
-            return str(name)
+        header = run.tracks[rid].header
+        for where in (header, header.get("config") or {}):
+            name = (where.get("behaviour") or {}).get("name")
+            if name:
+                return str(name)
     return "heading_consensus"
 
 
