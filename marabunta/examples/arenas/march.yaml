@@ -1,14 +1,16 @@
-# An arena for marching (docs/arena.md): a 7 x 4 m room, the swarm starting at its west
-# end facing east (swarm --start aligned), posts and a block in its way, and the goal
-# at the east end.  Try:
+# An arena for marching (docs/arena.md): a 9 x 5 m room, the swarm starting at its west
+# end facing east (swarm --start aligned), three posts in its way and the goal at the
+# east end.  Try:
 #   marabunta swarm --behaviour marching --robots 11 --duration 120 --start aligned \
+#       --behaviour-setting speed=0.1 --behaviour-setting avoidance.near=0.3 \
 #       --arena marabunta/examples/arenas/march.yaml
-bounds: [0, 0, 7, 4]          # walls: xmin, ymin, xmax, ymax (m)
-start: [0.2, 0.6, 1.8, 3.4]   # where the mock swarm places the robots
-goal: [5.5, 0, 7, 4]          # the far side: the result's reached_goal
+bounds: [0, 0, 9, 5]          # walls: xmin, ymin, xmax, ymax (m)
+start: [0.3, 1.5, 1.8, 3.5]   # where the mock swarm places the robots
+goal: [7, 0, 9, 5]            # the far side: the result's reached_goal
 obstacles:
-  - point: [3.2, 1.2]         # posts: a disc of radius m
-    radius: 0.2
-  - point: [3.4, 2.9]
-    radius: 0.2
-  - polygon: [[4.4, 1.8], [4.8, 1.8], [4.8, 2.3], [4.4, 2.3]]   # a block
+  - point: [4.0, 2.5]         # posts: a disc of radius m
+    radius: 0.15
+  - point: [5.5, 1.2]
+    radius: 0.15
+  - point: [5.5, 3.8]
+    radius: 0.15
