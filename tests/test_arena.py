@@ -91,9 +91,13 @@ def test_free_area_is_the_floor_less_the_solids(room) -> None:
 
 
 def test_start_positions_are_clear_of_the_arena_and_of_each_other(room) -> None:
-    spots = room.place(40, seed=1)
+    # 40 robots in a 3.5 x 1.5 m start region: drawn at random, about 20 pairs would be
+    # closer than 2r + gap
+    corner = from_mapping({**ROOM, "start": [6.0, 0.3, 9.5, 1.8]}, "room.yaml")
+    spots = corner.place(40, seed=1)
     assert len(spots) == 40
     for i, (x, y) in enumerate(spots):
+        assert 6.0 <= x <= 9.5 and 0.3 <= y <= 1.8
         assert room.clearance(x, y) >= EBOT_RADIUS + 0.05
         for a, b in spots[:i]:
             assert math.hypot(x - a, y - b) >= 2 * EBOT_RADIUS + 0.05
@@ -240,12 +244,13 @@ def test_a_robot_never_passes_through_a_thin_wall_or_a_post(tmp_path) -> None:
         "bounds": [0, 0, 6, 6],
         "obstacles": [{"segment": [[3, 1], [3, 5]]}, {"point": [1.5, 5.0], "radius": 0.3}],
     }
-    wall, now = sim(tmp_path, arena, x=1.0, y=3.0, heading=0.0, wheel_noise=0.02, seed=4)
-    wall.command(0.0, 0.3)
-    for _ in range(200):
-        now[0] += 0.1
-        assert wall.pose().x <= 3.0 - EBOT_RADIUS + 1e-9
-    assert wall.stats["collisions"] >= 1
+    for tick in (0.1, 0.37, 1.3):  # however far one tick integrates (10 to 130 sub-steps)
+        wall, now = sim(tmp_path, arena, x=1.0, y=3.0, heading=0.0, wheel_noise=0.02, seed=4)
+        wall.command(0.0, 0.3)
+        for _ in range(round(20 / tick)):
+            now[0] += tick
+            assert wall.pose().x <= 3.0 - EBOT_RADIUS + 1e-9, tick
+        assert wall.stats["collisions"] >= 1
     post, now = sim(tmp_path, arena, x=1.5, y=3.0, heading=90.0)
     post.command(math.pi / 2, 0.3)
     for _ in range(200):

@@ -2,7 +2,7 @@
 
 Both draw the logged positions (:func:`marabunta.lab.analysis.metrics.sampled`) and,
 with an arena, its walls, obstacles and start and goal regions.  The animation is a GIF
-(matplotlib's PillowWriter) of at most :data:`MAX_FRAMES` frames, the run subsampled
+(Pillow, from matplotlib's frames) of at most :data:`MAX_FRAMES` frames, the run subsampled
 evenly, so that it takes seconds to write whatever the run's length.
 """
 
@@ -105,12 +105,16 @@ def plot_trajectories(
 
 def animate_run(run: RunData, path: str | Path, arena: Arena | None = None) -> Path:
     """A GIF of the robots moving (at most :data:`MAX_FRAMES` frames; each robot a disc of
-    its size with a heading tick, the last seconds of its path behind it)."""
+    its size with a heading tick, the last tenth of its path behind it).
+
+    The arena and the axes are drawn once; each frame redraws only the robots on a copy
+    of that background (blitting) and hands the pixels to Pillow, which writes the GIF:
+    a frame costs milliseconds, where a full redraw per frame cost tens."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.animation import PillowWriter
+    from PIL import Image
 
     s = sampled(run)
     x, y, h, t = s["x"], s["y"], s["heading"], s["t"]
@@ -121,29 +125,42 @@ def animate_run(run: RunData, path: str | Path, arena: Arena | None = None) -> P
     _limits(ax, arena, x, y)
     n = len(s["ids"])
     dots = [
-        plt.Circle((x[j, 0], y[j, 0]), EBOT_RADIUS, color="tab:red", alpha=0.7) for j in range(n)
+        ax.add_patch(
+            plt.Circle((x[j, 0], y[j, 0]), EBOT_RADIUS, color="tab:red", alpha=0.7, animated=True)
+        )
+        for j in range(n)
     ]
-    for d in dots:
-        ax.add_patch(d)
-    ticks = [ax.plot([], [], color="k", lw=1.0)[0] for _ in range(n)]
-    trails = [ax.plot([], [], color="tab:red", lw=0.6, alpha=0.4)[0] for _ in range(n)]
-    label = ax.set_title("")
+    ticks = [ax.plot([], [], color="k", lw=1.0, animated=True)[0] for _ in range(n)]
+    trails = [
+        ax.plot([], [], color="tab:red", lw=0.6, alpha=0.4, animated=True)[0] for _ in range(n)
+    ]
+    label = ax.set_title(f"run {run.run_id}", animated=True)
+    canvas = fig.canvas
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    tail = max(1, len(t) // 10)
+    images = []
+    for k in frames:
+        canvas.restore_region(background)
+        for j in range(n):
+            dots[j].center = (x[j, k], y[j, k])
+            tip = 2.5 * EBOT_RADIUS
+            ticks[j].set_data(
+                [x[j, k], x[j, k] + tip * np.cos(h[j, k])],
+                [y[j, k], y[j, k] + tip * np.sin(h[j, k])],
+            )
+            trails[j].set_data(x[j, max(0, k - tail) : k + 1], y[j, max(0, k - tail) : k + 1])
+            for artist in (trails[j], dots[j], ticks[j]):
+                ax.draw_artist(artist)
+        label.set_text(f"run {run.run_id}: t = {t[k] - t[0]:.0f} s")
+        fig.draw_artist(label)
+        rgba = np.asarray(canvas.buffer_rgba())
+        frame = Image.fromarray(rgba[..., :3])
+        images.append(frame.convert("P", palette=Image.Palette.WEB, dither=Image.Dither.NONE))
+    plt.close(fig)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer = PillowWriter(fps=FPS)
-    tail = max(1, len(t) // 10)
-    with writer.saving(fig, str(out), dpi=70):
-        for k in frames:
-            for j in range(n):
-                dots[j].center = (x[j, k], y[j, k])
-                ticks[j].set_data(
-                    [x[j, k], x[j, k] + 2.5 * EBOT_RADIUS * np.cos(h[j, k])],
-                    [y[j, k], y[j, k] + 2.5 * EBOT_RADIUS * np.sin(h[j, k])],
-                )
-                trails[j].set_data(x[j, max(0, k - tail) : k + 1], y[j, max(0, k - tail) : k + 1])
-            label.set_text(f"run {run.run_id}: t = {t[k] - t[0]:.0f} s")
-            writer.grab_frame()
-    plt.close(fig)
+    images[0].save(out, save_all=True, append_images=images[1:], duration=round(1000 / FPS), loop=0)
     return out
 
 
