@@ -42,15 +42,20 @@ def test_a_mock_swarm_in_an_arena_never_ends_up_inside_an_obstacle(tmp_path: Pat
     arena = from_mapping(CROWDED)
     run = load_run(result["logs"])
     hits = 0
+    starts = []
     for tr in run.tracks.values():
         # it started in the start region, clear of every obstacle, where the launcher put it
         settings = tr.header["config"]["body"]["settings"]
         assert settings["arena"] == str(path.resolve())
         assert arena.clearance(settings["x"], settings["y"]) >= EBOT_RADIUS + 0.05
+        starts.append((settings["x"], settings["y"]))
         # no logged position (the sim body's true pose) overlaps a wall or an obstacle
         assert tr.x is not None and tr.y is not None
         assert np.min(arena.distance(tr.x, tr.y)) >= EBOT_RADIUS - 1e-6, tr.robot_id
         hits += tr.footer["body"]["collisions"]
+    # and clear of one another
+    for i, (x, y) in enumerate(starts):
+        assert all(np.hypot(x - a, y - b) >= 2 * EBOT_RADIUS + 0.05 for a, b in starts[:i])
     m = result["metrics"]
     assert m["collisions"]["obstacle"] == hits
     assert hits >= 1  # 32 s at 0.05 m/s among these posts: someone runs into one
