@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -161,8 +162,8 @@ def test_a_config_names_its_arena_relative_to_its_own_folder(tmp_path: Path, wri
     (tmp_path / "maps").mkdir()
     (tmp_path / "maps" / "room.yaml").write_text(yaml.safe_dump(ROOM))
     cfg = base_config(body={"backend": "sim", "settings": {"arena": "maps/room.yaml"}})
-    loaded = config.load(write_config(cfg))
-    assert loaded.body_options.arena == str(tmp_path / "maps" / "room.yaml")
+    opts = config.load(write_config(cfg)).body_options
+    assert isinstance(opts, SimOptions) and opts.arena == str(tmp_path / "maps" / "room.yaml")
     inside = base_config(
         body={"backend": "sim", "settings": {"arena": "maps/room.yaml", "x": 5.0, "y": 3.0}}
     )
@@ -274,7 +275,7 @@ def write_log(
     footer: dict | None = None,
     behaviour: str | None = None,
 ) -> None:
-    cfg = {"leader": {"frequency": 0.05}, "control": {"period": 0.1}}
+    cfg: dict[str, Any] = {"leader": {"frequency": 0.05}, "control": {"period": 0.1}}
     if body is not None:
         cfg["body"] = body
     if behaviour is not None:

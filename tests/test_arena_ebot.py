@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -46,7 +47,7 @@ def ebot(host, tmp_path: Path, room: Path, **pose):
 def test_the_emulated_sonars_through_the_driver_read_what_the_sim_body_casts(
     host, tmp_path: Path, room: Path
 ) -> None:
-    pose = {"x": 1.0, "y": 0.6, "heading": 0.0}
+    pose: dict[str, Any] = {"x": 1.0, "y": 0.6, "heading": 0.0}
     body, _bot = ebot(host, tmp_path, room, **pose)
     try:
         wait_for(lambda: body.sonar_mm() is not None, 20, "a stream sample")

@@ -52,6 +52,7 @@ def test_a_mock_swarm_in_an_arena_never_ends_up_inside_an_obstacle(tmp_path: Pat
         # no logged position (the sim body's true pose) overlaps a wall or an obstacle
         assert tr.x is not None and tr.y is not None
         assert np.min(arena.distance(tr.x, tr.y)) >= EBOT_RADIUS - 1e-6, tr.robot_id
+        assert tr.footer is not None
         hits += tr.footer["body"]["collisions"]
     # and clear of one another
     for i, (x, y) in enumerate(starts):

@@ -124,7 +124,7 @@ def animate_run(run: RunData, path: str | Path, arena: Arena | None = None) -> P
     _draw_arena(ax, arena)
     _limits(ax, arena, x, y)
     n = len(s["ids"])
-    dots = [
+    dots: list[Any] = [
         ax.add_patch(
             plt.Circle((x[j, 0], y[j, 0]), EBOT_RADIUS, color="tab:red", alpha=0.7, animated=True)
         )
@@ -135,7 +135,7 @@ def animate_run(run: RunData, path: str | Path, arena: Arena | None = None) -> P
         ax.plot([], [], color="tab:red", lw=0.6, alpha=0.4, animated=True)[0] for _ in range(n)
     ]
     label = ax.set_title(f"run {run.run_id}", animated=True)
-    canvas = fig.canvas
+    canvas: Any = fig.canvas  # Agg's: copy_from_bbox, restore_region, buffer_rgba
     canvas.draw()
     background = canvas.copy_from_bbox(fig.bbox)
     tail = max(1, len(t) // 10)
