@@ -97,6 +97,11 @@ def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplo
         zorder=3,
     )
     ax.axvspan(0, resp.t_end - t_ref, color="0.93", zorder=-1, label="analysis window")
+    if run.schedule is not None and run.leader_origin is not None:  # the changes of pace
+        o = run.leader_origin
+        for j, ts in enumerate(run.schedule.switch_times(lead.t[-1] - o)):
+            ax.axvline(ts + o - t_ref, color="0.45", lw=0.8, ls="--", zorder=-1,
+                       label="leader changes pace" if j == 0 else None)  # fmt: skip
     xlabel = time_label(run.speedup)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("heading (degrees)")
@@ -106,7 +111,8 @@ def headings_figure(run: RunData, resp: Response, title: str = ""):  # -> matplo
     some = (
         f" ({len(followers)} of {len(everyone)} followers shown)" if followers != everyone else ""
     )
-    ax.set_title(title or f"run {run.run_id}: leader at {run.frequency:g} Hz{k}{some}")
+    pace = f"at {run.frequency:g} Hz" if run.schedule is None else "on a schedule"
+    ax.set_title(title or f"run {run.run_id}: leader {pace}{k}{some}")
     # outside the axes, so the start-up transient stays visible
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ids = list(resp.H_i)

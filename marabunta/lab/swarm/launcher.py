@@ -89,6 +89,13 @@ LATE_REAL = LIMITS.late_real
 """Every robot must have ticked by the measured window's start plus LATE_TICKS control
 periods or LATE_REAL s of real time, whichever is longer (a busy machine's hiccup)."""
 
+BEHAVIOUR_DURATION = 120.0
+"""Clock seconds a ``--behaviour`` run lasts unless ``--duration`` says otherwise."""
+
+START_SPACING = 0.4
+"""A behaviour run on the unbounded ground (sim body): the robots start seeded uniform in
+a square centred on the origin with this many metres of side per √robot (1.3 m for 11)."""
+
 PER_SENDER_MAX_K = 64
 """Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
@@ -148,6 +155,26 @@ class SwarmSpec:
     #: headings at the start: "random" (seeded, uniform on the circle) or "aligned" (every
     #: robot at the leader's initial heading, 0: the phase-locking theory's own start)
     start: Literal["random", "aligned"] = "random"
+    #: the lab's operator commands during the run (:mod:`marabunta.lab.swarm.orders`)
+    orders: tuple[Any, ...] = ()
+    #: the behaviour every robot runs (None: the paper's run, robot 0 leading the rest in
+    #: heading consensus; see :attr:`consensus`) and its ``behaviour.settings``
+    behaviour: str | None = None
+    behaviour_settings: dict[str, Any] = field(default_factory=dict)
+    #: clock seconds a behaviour run lasts (None: the consensus run's settle + periods)
+    run_duration: float | None = None
+
+    @property
+    def consensus(self) -> bool:
+        """The paper's run: robot 0 rotates as the leader, the others follow by heading
+        consensus, measured as H_i and H².  Any other behaviour runs on every robot,
+        with no leader (and no collective response to measure)."""
+        return self.behaviour in (None, "heading_consensus", "leader_rotation")
+
+    #: the leader's schedule, (frequency Hz, duration s) steps; None: ``frequency`` for ever.
+    #: With one, ``periods`` counts whole passes of it and the settle runs at its first
+    #: step's frequency (docs/schedule.md)
+    schedule: tuple[tuple[float, float], ...] | None = None
 
     def check(self) -> None:
         n = self.robots
@@ -155,7 +182,9 @@ class SwarmSpec:
             raise UsageError(f"--robots must be from 2 to 1000, got {n}")
         if self.k % 2 or not 2 <= self.k <= n - 1:
             raise UsageError(f"--k must be an even integer from 2 to {n - 1}, got {self.k}")
-        if not 0 < self.frequency <= 10:
+        if self.schedule is not None:
+            self._check_schedule()
+        elif not 0 < self.frequency <= 10:
             raise UsageError(f"--frequency must be in (0, 10] Hz, got {self.frequency}")
         if not self.periods > 0:
             raise UsageError(f"--periods must be positive, got {self.periods}")
@@ -186,12 +215,78 @@ class SwarmSpec:
         baud = self.radio.get("baud", XBEE_BAUD)
         if not 1200 <= baud <= 1_000_000:
             raise UsageError(f"--xbee-baud must be from 1200 to 1000000, got {baud}")
+        if self.run_duration is not None and not 0 < self.run_duration <= 1e6:
+            raise UsageError(f"--duration must be in (0, 1e6] s, got {self.run_duration}")
+        if self.run_duration is not None and self.consensus:
+            raise UsageError(
+                "--duration is for a --behaviour run; a consensus run lasts "
+                "--settle plus --periods leader periods"
+            )
+        if self.behaviour is not None:
+            from marabunta.behaviour.registry import BEHAVIOURS
+
+            if not BEHAVIOURS.has(self.behaviour):
+                raise UsageError(
+                    f"--behaviour must be one of {', '.join(BEHAVIOURS.names())}, "
+                    f"got {self.behaviour!r}"
+                )
         if not 0.001 <= self.period < self.ttl:
             raise UsageError(
                 f"--period must be from 0.001 s to below the TTL ({self.ttl} s), got {self.period}"
             )
         if self.arena_file is not None:
             self.starts()  # the file read and the robots placed, or one line naming it
+        from marabunta.lab.swarm.orders import check_orders
+
+        check_orders(self)
+
+    def _check_schedule(self) -> None:
+        assert self.schedule is not None
+        if not self.schedule:
+            raise UsageError("--schedule needs at least one HZ:S step")
+        for i, (f, d) in enumerate(self.schedule):
+            if not 0 < f <= 10:
+                raise UsageError(
+                    f"--schedule step {i + 1}: frequency must be in (0, 10] Hz, got {f}"
+                )
+            if not 0 < d <= 1e7:
+                raise UsageError(
+                    f"--schedule step {i + 1}: duration must be in (0, 1e7] s, got {d}"
+                )
+        if self.periods != int(self.periods):
+            raise UsageError(
+                f"--periods counts whole passes of the schedule with --schedule, got {self.periods}"
+            )
+
+    @property
+    def measured(self) -> float:
+        """Clock seconds of the measured window: the periods, or the schedule's passes."""
+        if self.schedule is not None:
+            return self.periods * sum(d for _, d in self.schedule)
+        return self.periods / self.frequency
+
+    def leader_section(self) -> dict[str, Any]:
+        """The leader's config section: its frequency, or the settle at the schedule's first
+        frequency followed by ``periods`` passes of the schedule (held at its end)."""
+        if self.schedule is None:
+            return {"frequency": self.frequency, "initial_heading": ALIGNED_HEADING}
+        steps = [{"frequency": f, "duration": d} for f, d in self.schedule] * int(self.periods)
+        if self.settle > 0:
+            steps.insert(0, {"frequency": self.schedule[0][0], "duration": self.settle})
+        return {"schedule": steps, "schedule_end": "hold", "initial_heading": ALIGNED_HEADING}
+
+    def step_windows(self) -> list[tuple[float, float, float]]:
+        """(clock s from the origin where it starts, where it ends, frequency) of every
+        step of the measured window (one per step and pass; the whole window without a
+        schedule)."""
+        if self.schedule is None:
+            return [(self.settle, self.settle + self.measured, self.frequency)]
+        out, t = [], self.settle
+        for _ in range(int(self.periods)):
+            for f, d in self.schedule:
+                out.append((t, t + d, f))
+                t += d
+        return out
 
     def starts(self) -> list[tuple[float, float]] | None:
         """Every robot's seeded start position in the arena's free area (None: no arena)."""
@@ -247,8 +342,11 @@ class SwarmSpec:
 
     @property
     def duration(self) -> float:
-        """Clock seconds each robot runs: settle plus the measured periods."""
-        return self.settle + self.periods / self.frequency
+        """Clock seconds each robot runs: settle plus the measured window (a behaviour
+        run: ``run_duration``, 120 s by default)."""
+        if not self.consensus:
+            return BEHAVIOUR_DURATION if self.run_duration is None else self.run_duration
+        return self.settle + self.measured
 
 
 @functools.lru_cache(maxsize=8)
@@ -288,6 +386,14 @@ def initial_pose(spec: SwarmSpec, rid: int) -> tuple[float, float, float]:
     return x, y, ALIGNED_HEADING if spec.start == "aligned" else heading
 
 
+def start_near_origin(spec: SwarmSpec, rid: int) -> tuple[float, float]:
+    """Robot ``rid``'s seeded start (x, y in m) of a behaviour run on the sim body: close
+    together around the origin (:data:`START_SPACING`)."""
+    rng = random.Random(spec.seed * 1000 + rid + 7_000_000)
+    half = 0.5 * START_SPACING * math.sqrt(spec.robots)
+    return rng.uniform(-half, half), rng.uniform(-half, half)
+
+
 def pty_link(out: Path, rid: int) -> Path:
     """Where the launcher links robot ``rid``'s emulated eBot."""
     return Path(out).resolve() / "ptys" / f"ebot-{rid}"
@@ -318,15 +424,20 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         sim: dict[str, Any] = {"seed": seed}
         if spec.start == "aligned":
             sim["heading"] = ALIGNED_HEADING
-        if spec.arena_file is not None:
+        if spec.arena_file is not None:  # in the arena's free area
             x, y, heading = initial_pose(spec, rid)
             sim.update(arena=str(Path(spec.arena_file).resolve()), x=x, y=y)
             sim.setdefault("heading", heading)
+        elif not spec.consensus:
+            sim["x"], sim["y"] = start_near_origin(spec, rid)
         body = {"backend": "sim", "settings": {**sim, **spec.body_settings}}
+    extra: dict[str, Any] = {}
+    if not spec.consensus:
+        extra["behaviour"] = {"name": spec.behaviour, "settings": spec.behaviour_settings}
     return {
-        "robot": {"id": rid, "role": "leader" if rid == 0 else "follower"},
+        "robot": {"id": rid, "role": "leader" if rid == 0 and spec.consensus else "follower"},
         "swarm": {"size": spec.robots, "key_file": "../swarm.key"},
-        "leader": {"frequency": spec.frequency, "initial_heading": ALIGNED_HEADING},
+        "leader": spec.leader_section(),
         "control": {"period": spec.period, "cruise_speed": spec.cruise_speed},
         "network": {"kind": "ring", "k": spec.k, "ttl": spec.ttl},
         "comms": comms,
@@ -338,6 +449,7 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
         # workers' writes (bench/bench_capacity.py shows the lateness it costs).  A
         # robot's service keeps them.
         "log": {"dir": "../logs", "rx": "neighbours", "fsync_interval": 0, **spec.log_settings},
+        **extra,
     }
 
 
@@ -365,6 +477,7 @@ class Swarm:
         self.body_truth: dict[int, dict[str, Any]] = {}
         self.radios: Any = None  # the XBee emulator of an xbee run
         self.verdict: Any = None  # the run's validity.Verdict, once run_swarm has judged it
+        self.orders_sent: list[dict[str, Any]] = []  # the lab's operator commands, as sent
 
     @property
     def log_dir(self) -> Path:
@@ -659,16 +772,21 @@ class Swarm:
             "k": spec.k,
             "frequency_hz": spec.frequency,
             "periods": spec.periods,
+            **({} if spec.schedule is None else {"schedule": [list(s) for s in spec.schedule]}),
             "settle": spec.settle,
             "speedup": spec.speedup,
             "period": spec.period,
             "seed": spec.seed,
             "body": spec.body,
             "start": spec.start,
+            "behaviour": spec.behaviour,
+            "behaviour_settings": spec.behaviour_settings,
+            "duration": spec.duration,
             "processes": {str(k): v for k, v in self.members.items()},
             "comms": spec.backend,
             "clock_origin_wall": self.start_at,
             "window": {"t_start": t0, "t_end": t1},
+            **({"orders": self.orders_sent} if spec.orders else {}),
         }
         if spec.arena_file is not None:
             manifest["arena"] = str(Path(spec.arena_file).resolve())
@@ -707,9 +825,12 @@ class Swarm:
             )
 
     def window(self) -> tuple[float, float]:
-        """The measured window on the logs' (accelerated) wall clock."""
+        """The measured window on the logs' (accelerated) wall clock (a behaviour run: all
+        of it)."""
+        if not self.spec.consensus:
+            return self.start_at, self.start_at + self.spec.duration
         t0 = self.start_at + self.spec.settle
-        return t0, t0 + self.spec.periods / self.spec.frequency
+        return t0, t0 + self.spec.measured
 
 
 def make_swarm(spec: SwarmSpec) -> Swarm:
@@ -733,16 +854,18 @@ def run_swarm(
     """
     from marabunta.lab.analysis.experiment import load_run, response
     from marabunta.lab.analysis.validity import judge_run_dir
+    from marabunta.lab.swarm.orders import send_orders
 
     swarm = make_swarm(spec)
     try:
         swarm.prepare()
         swarm.start()
-        try:
-            swarm.wait(progress)
-        except BaseException:
-            swarm.terminate()
-            raise
+        with send_orders(swarm):  # the lab's operator commands, at their times
+            try:
+                swarm.wait(progress)
+            except BaseException:
+                swarm.terminate()
+                raise
         swarm.collect()
         t0, t1 = swarm.window()
         swarm.write_manifest()
@@ -750,7 +873,8 @@ def run_swarm(
         swarm.close()
     run = load_run(swarm.log_dir)
     swarm.verdict = judge_run_dir(run, t0, t1, swarm.log_dir)
-    return swarm, run, response(run, t0, t1)
+    # H_i and H² are the consensus run's response to its leader; other behaviours have none
+    return swarm, run, response(run, t0, t1) if spec.consensus else None
 
 
 AUTO_LADDER = (100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0)
@@ -788,14 +912,19 @@ def probe_spec(spec: SwarmSpec, speedup: float, out: Path) -> SwarmSpec:
     ``out``: :data:`PROBE_REAL` s of real time, a fifth of it settling."""
     duration = PROBE_REAL * speedup
     settle = min(spec.settle, 0.2 * duration)
+    frequency = spec.frequency if spec.schedule is None else max(f for f, _ in spec.schedule)
     return dataclasses.replace(
         spec,
+        schedule=None,
+        frequency=frequency,
         out=out,
         speedup=speedup,
         settle=settle,
-        periods=(duration - settle) * spec.frequency,
+        periods=(duration - settle) * frequency,
+        run_duration=None if spec.consensus else duration,
         run_id="",
         comms_settings=dict(spec.comms_settings),
+        orders=(),  # a probe measures the pace only
     )
 
 
