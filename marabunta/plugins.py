@@ -152,6 +152,12 @@ class Registry(Generic[T]):
             why = f"No module named {err.name!r}" if err.name else str(err).splitlines()[0]
             hint = f"; install it with: pip install {pip}" if pip else ""
             raise DependencyError(f"{self.kind} {name!r} cannot be loaded ({why}){hint}") from err
+        except Exception as err:  # a plug-in's own bug at import: its name, not a traceback
+            first = str(err).splitlines()[0] if str(err) else ""
+            raise UsageError(
+                f"{self.kind} {name!r} cannot be loaded: importing {module_name} raised "
+                f"{type(err).__name__}{': ' + first if first else ''}"
+            ) from err
         obj: Any = module
         for part in attr.split("."):
             obj = getattr(obj, part, None)

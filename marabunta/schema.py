@@ -242,7 +242,8 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
     unknown = [k for k in data if k not in fields]
     if unknown:
         known = ", ".join(sorted(fields))
-        raise Invalid(join_user(path, unknown[0]), f"unknown key (known keys: {known})")
+        what = f"known keys: {known}" if known else "it takes no keys"
+        raise Invalid(join_user(path, unknown[0]), f"unknown key ({what})")
     kwargs: dict[str, Any] = {}
     for name, field in fields.items():
         if name in data:

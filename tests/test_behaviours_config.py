@@ -233,3 +233,24 @@ def test_swarm_behaviour_arguments_are_checked_before_running(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expected in err[0], err
     assert not (tmp_path / "out").exists()  # refused before anything was started
+
+
+def test_a_plugin_that_fails_at_import_is_one_line_naming_it_and_exit_2(tmp_path: Path) -> None:
+    """A user's plug-in with a bug at import (not a missing library) is named in one line
+    by ``check``, exit 2, with no traceback; settings for a behaviour that takes none say so."""
+    (tmp_path / "buggyplug.py").write_text("raise RuntimeError('half-written plug-in')\n")
+    info = tmp_path / "buggyplug-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: buggyplug\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[marabunta.behaviours]\nbuggy = buggyplug:Buggy\n")
+    env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    _config(tmp_path, {"name": "buggy"})
+    proc = _run("-m", "marabunta", "check", "--config", "robot.yaml", cwd=tmp_path, env=env)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "behaviour 'buggy'" in lines[0] and "RuntimeError: half-written plug-in" in lines[0]
+    _config(tmp_path, {"name": "heading_consensus", "settings": {"gain": 1}})
+    proc = _run("-m", "marabunta", "check", "--config", "robot.yaml", cwd=tmp_path, env=env)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "behaviour.settings.gain: unknown key (it takes no keys)" in lines[0]
