@@ -150,7 +150,12 @@ class SimBody(Body):
         target, speed = self.target_heading, self.target_speed
         theta, x, y = self.theta, self.x, self.y
         cos, sin, pi, two_pi = math.cos, math.sin, math.pi, 2.0 * math.pi
+        low = -v_max
+        noise = self._noise
+        n_r = n_l = 0.0
         saturated = 0
+        # conditionals in place of min()/max() and the noise popped inline: the same
+        # arithmetic, operand for operand, for a third of the calls
         for _ in range(due - self.steps):
             r = ((target - theta + pi) % two_pi - pi) / tau
             if r > r_max or r < -r_max:
@@ -158,9 +163,18 @@ class SimBody(Body):
                 saturated += 1
             v_lim = v_max - abs(r) * half_l
             v = v_lim if speed > v_lim else (-v_lim if speed < -v_lim else speed)
-            n_r, n_l = self._noise_pair() if noisy else (0.0, 0.0)
-            v_r = min(max(v + r * half_l + n_r, -v_max), v_max)
-            v_l = min(max(v - r * half_l + n_l, -v_max), v_max)
+            if noisy:
+                if not noise:
+                    self._refill()
+                    noise = self._noise
+                n_r = noise.pop()
+                n_l = noise.pop()
+            v_r = v + r * half_l + n_r  # clipped to [-v_max, v_max] as max() then min() would
+            v_r = low if low > v_r else v_r
+            v_r = v_max if v_max < v_r else v_r
+            v_l = v - r * half_l + n_l
+            v_l = low if low > v_l else v_l
+            v_l = v_max if v_max < v_l else v_l
             theta = (theta + (v_r - v_l) / base * dt + pi) % two_pi - pi
             v_fwd = 0.5 * (v_r + v_l) * dt
             x += v_fwd * cos(theta)

@@ -552,8 +552,31 @@ class StateSender:
         )
 
     def next(self, heading: float, x: float, y: float, t_wall_ns: int | None = None) -> bytes:
-        """Frame the next state; raise :class:`CodecError` on a bad value (seq still advances)."""
-        body = _body(self.message(heading, x, y, t_wall_ns))
+        """Frame the next state; raise :class:`CodecError` on a bad value (seq still advances).
+
+        A robot's every tick: plain floats and an int in range are packed at once, with
+        the checks of :func:`_body` in a few comparisons; anything else goes through
+        :meth:`message` and :func:`_body`, which name the field at fault."""
+        t_ns = self._wall_ns() if t_wall_ns is None else t_wall_ns
+        if (
+            type(heading) is float
+            and type(x) is float
+            and type(y) is float
+            and type(t_ns) is int
+            and -POSITION_LIMIT <= x <= POSITION_LIMIT  # (False for NaN)
+            and -POSITION_LIMIT <= y <= POSITION_LIMIT
+            and math.isfinite(heading)
+            and 0 <= t_ns <= I64_MAX
+            and self._seq < U32_MAX
+        ):
+            self._seq = seq = self._seq + 1
+            # (a wrapped heading is within ±pi, as _body checks)
+            body = _BODY.pack(
+                VERSION, _STATE, self.sender, self._epoch, seq, t_ns,
+                math.remainder(heading, math.tau), x, y,
+            )  # fmt: skip
+        else:
+            body = _body(self.message(heading, x, y, t_ns))
         mac = self._proto.copy()
         mac.update(body)
         return body + mac.digest()

@@ -56,6 +56,7 @@ import errno
 import fcntl
 import ipaddress
 import logging
+import select
 import selectors
 import socket
 import threading
@@ -220,6 +221,10 @@ class UdpBus(Bus):
         self._command_sock: socket.socket | None = None
         #: frames read from several ready sockets at once, with the socket each came from
         self._ready: collections.deque[tuple[bytes, int]] = collections.deque()
+        #: the receiving sockets by descriptor, for the drain's own epoll (Linux): one
+        #: ``epoll_wait`` per batch without the selector's per-event bookkeeping
+        self._rx_by_fd: dict[int, socket.socket] = {}
+        self._epoll = select.epoll() if hasattr(select, "epoll") else None
         self._timestamps = self._meminfo = False
         try:
             self._setup(opts)
@@ -257,9 +262,23 @@ class UdpBus(Bus):
             self._selector.register(sock, selectors.EVENT_READ)
         elif opts.mode == "multicast":  # per-sender groups: hear commands from the start
             self._command_sock = self._open_group_socket(opts.group)
-            self._rx.append(self._command_sock)
-            self._selector.register(self._command_sock, selectors.EVENT_READ)
+            self._add_rx(self._command_sock)
         self._selector.register(self._wake_r, selectors.EVENT_READ)
+
+    def _add_rx(self, sock: socket.socket) -> None:
+        """One more receiving socket of several (per-sender groups)."""
+        self._rx.append(sock)
+        self._selector.register(sock, selectors.EVENT_READ)
+        self._rx_by_fd[sock.fileno()] = sock
+        if self._epoll is not None:
+            self._epoll.register(sock.fileno(), select.EPOLLIN)
+
+    def _remove_rx(self, sock: socket.socket) -> None:  # (before it is closed)
+        self._selector.unregister(sock)
+        self._rx.remove(sock)
+        del self._rx_by_fd[sock.fileno()]
+        if self._epoll is not None:
+            self._epoll.unregister(sock.fileno())
 
     def _open_sender_socket(self, sender: int) -> socket.socket:
         """A socket bound to ``sender``'s group that receives only that group."""
@@ -277,8 +296,7 @@ class UdpBus(Bus):
             wanted = set(senders) - {self.robot_id}
             for sender in sorted(set(self._by_sender) - wanted):
                 sock = self._by_sender.pop(sender)
-                self._selector.unregister(sock)
-                self._rx.remove(sock)
+                self._remove_rx(sock)
                 sock.close()
             for sender in sorted(wanted - set(self._by_sender)):
                 try:
@@ -289,8 +307,7 @@ class UdpBus(Bus):
                         f"{sender} ({self.options.sender_group(sender)}): {err}"
                     ) from err
                 self._by_sender[sender] = sock
-                self._rx.append(sock)
-                self._selector.register(sock, selectors.EVENT_READ)
+                self._add_rx(sock)
             self._ready.clear()
         return True
 
@@ -346,6 +363,14 @@ class UdpBus(Bus):
 
     def _read_one(self) -> bytes:
         """One queued datagram; ``BlockingIOError`` if none.  Remembers its socket."""
+        data = self._take()
+        if data is None:
+            raise BlockingIOError
+        return data
+
+    def _take(self) -> bytes | None:
+        """One queued datagram, or None if none (several sockets); a single socket's
+        ``recv_into`` raises ``BlockingIOError`` instead.  Remembers its socket."""
         rx = self._rx
         if len(rx) == 1:
             sock = rx[0]
@@ -357,15 +382,13 @@ class UdpBus(Bus):
         # once per batch keeps its SIOCGSTAMPNS the arrival of the datagram taken from it.
         ready = self._ready
         if not ready:
-            for key, _events in self._selector.select(0):
-                one: socket.socket = key.fileobj  # type: ignore[assignment]  # sockets only
-                if one is self._wake_r:
-                    continue
-                with contextlib.suppress(BlockingIOError, InterruptedError):
-                    n = one.recv_into(self._buf)
-                    ready.append((bytes(self._buf[:n]), one.fileno()))
+            if self._epoll is not None:
+                ready_fds = [fd for fd, _events in self._epoll.poll(0)]
+            else:
+                ready_fds = [key.fd for key, _ in self._selector.select(0)]
+            _read_each(ready_fds, self._rx_by_fd, self._buf, ready)
             if not ready:
-                raise BlockingIOError
+                return None
         data, self._fd = ready.popleft()
         return data
 
@@ -385,7 +408,7 @@ class UdpBus(Bus):
         if self._closed:
             self._require_open()
         try:
-            data = self._read_one()
+            data = self._take()
         except (BlockingIOError, InterruptedError):
             return None
         except OSError as err:
@@ -394,7 +417,8 @@ class UdpBus(Bus):
                 raise CommsError(f"udp bus of robot {self.robot_id}: recv: {err}") from err
             self.stats["recv_errors"] += 1
             return None
-        self.stats["received"] += 1
+        if data is not None:
+            self.stats["received"] += 1
         return data
 
     def arrival(self) -> float | None:
@@ -450,6 +474,8 @@ class UdpBus(Bus):
                 return
             self._released = True
         closers = [self._selector.close, self._sock.close, self._wake_r.close]
+        if self._epoll is not None:
+            closers.append(self._epoll.close)
         closers += [sock.close for sock in self._by_sender.values()]
         if self._command_sock is not None:
             closers.append(self._command_sock.close)
@@ -467,6 +493,25 @@ class UdpBus(Bus):
             busy = self._readers > 0
         if not busy:
             self._release()
+
+
+def _read_each(
+    fds: list[int],
+    by_fd: dict[int, socket.socket],
+    buf: bytearray,
+    out: collections.deque[tuple[bytes, int]],
+) -> None:
+    """One datagram from each receiving socket of ``fds`` (others, the wake-up pipe, are
+    skipped) into ``out``, with the descriptor it came from."""
+    for fd in fds:
+        sock = by_fd.get(fd)
+        if sock is None:
+            continue
+        try:
+            n = sock.recv_into(buf)
+        except (BlockingIOError, InterruptedError):
+            continue
+        out.append((bytes(buf[:n]), fd))
 
 
 def command_options(settings: dict[str, object]) -> dict[str, object]:

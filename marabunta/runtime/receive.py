@@ -170,8 +170,13 @@ class Receiver:
     def drain(self, until: float, cpu: float) -> int:
         """Handle queued frames until the queue is empty, the clock passes ``until`` or
         ``cpu`` seconds of this thread's CPU time are spent; return how many."""
-        mono, cpu_time = self.clock.monotonic, time.thread_time
-        start, cpu_end = mono(), cpu_time() + cpu
+        mono = self.clock.monotonic
+        start = mono()
+        # The thread's CPU clock is a system call (the vDSO serves only the wall and
+        # monotonic clocks): it is first read at the first check, after a full batch, so a
+        # calm read never pays it; the batch before it is charged its elapsed real time,
+        # which bounds the CPU time it took (one thread: never more CPU than real time).
+        cpu_end: float | None = None
         # The queue's fill costs system calls (one per socket): measured before the read
         # only while the reads are adapting to a flood; otherwise at the first check of the
         # clock (CHECK_EVERY frames: a flood's first read) and never in a calm read, which
@@ -187,7 +192,10 @@ class Receiver:
             n += got
             if queue is None:
                 queue = self.bus.rx_queue()
-            if mono() >= until or cpu_time() >= cpu_end:
+            now, cpu_now = mono(), time.thread_time()
+            if cpu_end is None:
+                cpu_end = cpu_now + cpu - (now - start) / self.clock.speedup
+            if now >= until or cpu_now >= cpu_end:
                 self.stats["cut_short"] += 1
                 self._backlog = True
                 break
