@@ -14,17 +14,27 @@ For each size it prints, from the robots' own logs:
 * the 1-minute load average, sampled every second during the run (mean and max), and the
   machine's busy share of CPU time over the run (/proc/stat): the load average lags, so a
   run after a heavy one shows some of its load;
+* the speed index (``machine.py``) measured just before the size ran, so that each row
+  can be compared with others at equal machine speed;
 
 A size is sustained when its p99 lateness is under 10 ms and under 0.1 % of its
 deadlines overran.  The capacity is the largest size such that it and every smaller
 one tried are sustained (never larger than one that failed).  Today's rule (p99 only,
 overruns ignored, the largest passing size even after a failure) is printed beside it.
 
+``--virtual N`` first measures the robots' CPU per robot-tick without real time: the
+robots one worker would host in an N-robot ring (N / 2, on their real UDP sockets and
+logs, in this process), driven by the scheduler on a virtual clock, every tick back to back.
+The figure leaves out the wake-ups and the cache a real-time run loses between them, and
+depends little on what else the machine runs, so code can be compared with code on a
+busy machine (run each alternately).
+
 ``--baseline`` first runs the same ring the way the mock swarm did before: one
 ``marabunta run`` process per robot, one shared multicast group (every robot receives
 every frame) — the named alternative for the CPU-per-robot-tick ratio.
 
     python3 bench/bench_capacity.py [--sizes 100 250 500 1000] [--seconds 20] [--baseline 100]
+                                    [--workers W] [--virtual 1000]
 """
 
 from __future__ import annotations
@@ -41,7 +51,9 @@ from pathlib import Path
 import machine
 import numpy as np
 
+from marabunta import config
 from marabunta.lab.swarm.launcher import Swarm, SwarmSpec
+from marabunta.lab.swarm.worker import raise_fd_limit
 from marabunta.logs.jsonl import read_records
 from marabunta.logs.segments import find_logs
 
@@ -101,6 +113,7 @@ def run_size(
     )
     swarm = Swarm(spec)
     swarm.prepare()
+    speed = machine.speed_ms()
     load0 = os.getloadavg()[0]
     sampler = LoadSampler()
     busy0 = busy1 = (0, 0)
@@ -151,12 +164,53 @@ def run_size(
         # the 1-minute load average lags (a previous run's load shows in the next one):
         # the machine's busy share during this run is the direct figure
         "cpu_busy": (busy1[0] - busy0[0]) / max(1, busy1[1] - busy0[1]),
+        "speed_ms": speed,
+    }
+
+
+def virtual_cpu(tmp: Path, robots: int, seconds: float) -> dict[str, float]:
+    """CPU per robot-tick of one worker's share of a ``robots`` ring on a virtual clock."""
+    from marabunta.runtime.clock import ManualClock
+    from marabunta.runtime.scheduler import Scheduler
+    from marabunta.runtime.startup import open_runtime
+
+    spec = SwarmSpec(
+        out=tmp / f"virtual-{robots}", robots=robots, k=2, frequency=1.0 / seconds,
+        periods=1.0, settle=0.0, groups="per_sender",
+    )  # fmt: skip
+    swarm = Swarm(spec)
+    swarm.prepare()
+    raise_fd_limit()
+    clock = ManualClock(start=100.0, wall_start=time.time())
+    scheduler = Scheduler(clock)
+    share = [config.load(swarm.config_paths[r]) for r in range(robots // 2)]
+    runtimes = [open_runtime(cfg, clock=clock, run_id=swarm.run_id) for cfg in share]
+    for rt in runtimes:
+        scheduler.add(rt, spec.duration, start=clock.monotonic() + 0.5)
+    t0 = os.times()
+    scheduler.run()
+    t1 = os.times()
+    ticks = sum(rt.summary.ticks for rt in runtimes)
+    accepted = sum(rt.decoder.stats["accepted"] for rt in runtimes)
+    return {
+        "robots": len(runtimes),
+        "ticks": ticks,
+        "frames_per_tick": accepted / max(1, ticks),
+        # the scheduler's own figure, the loop's CPU time (headers left out), as the first
+        # robot to finish took it (later ones include the footers written before theirs)
+        "cpu_us_per_tick": min(rt.summary.cpu_s for rt in runtimes)
+        * len(runtimes)
+        / max(1, ticks)
+        * 1e6,
+        "user_us": (t1.user - t0.user) / max(1, ticks) * 1e6,
+        "sys_us": (t1.system - t0.system) / max(1, ticks) * 1e6,
     }
 
 
 HEAD = (
     "robots procs   ticks  p50 ms  p99 ms  max ms  overruns (frac)   CPU µs/tick  "
-    "MB/robot (VmHWM; per process)  [ru_maxrss MB]  log B/robot-s  load mean/max  CPU busy"
+    "MB/robot (VmHWM; per process)  [ru_maxrss MB]  log B/robot-s  load mean/max  CPU busy  "
+    "speed ms"
 )
 
 
@@ -167,7 +221,8 @@ def row(r: dict[str, float], verdict: str) -> str:
         f" {r['cpu_us_per_tick']:>11.1f}  {r['mem_mb_per_robot']:>12.2f}"
         f" ({r['mem_mb_per_process']:>6.1f} MB)   "
         f"[{r['maxrss_mb']:>12.1f}]  {r['log_bytes_per_robot_s']:>13.0f}  "
-        f"{r['load_mean']:.2f}/{r['load_max']:.2f}  {r['cpu_busy']:>6.0%}  {verdict}"
+        f"{r['load_mean']:.2f}/{r['load_max']:.2f}  {r['cpu_busy']:>6.0%}  "
+        f"{r['speed_ms']:>8.2f}  {verdict}"
     )
 
 
@@ -179,7 +234,7 @@ def main() -> None:
     # a SIGTERM unwinds like ^C, so the robots' processes are stopped too
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 250, 500, 1000])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[100, 250, 500, 1000])
     ap.add_argument("--seconds", type=float, default=20.0, help="real seconds per run")
     ap.add_argument("--workers", type=int, default=None, help="default: one per core")
     ap.add_argument(
@@ -190,10 +245,28 @@ def main() -> None:
         metavar="N",
         help="also run N robots one process per robot on a shared group (today's design)",
     )
+    ap.add_argument(
+        "--virtual",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="N",
+        help="also measure CPU per robot-tick of N/2 robots of an N ring on a virtual clock",
+    )
     args = ap.parse_args()
     print(f"{machine.describe()}; ring k = 2, 10 Hz, real time, {args.seconds:g} s per run")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        for n in args.virtual:
+            v = virtual_cpu(tmp, n, args.seconds)
+            print(
+                f"virtual clock, {v['robots']} robots of a {n}-robot ring in one process, "
+                f"{v['ticks']} ticks back to back, {v['frames_per_tick']:.2f} frames "
+                f"received per tick: CPU per robot-tick {v['cpu_us_per_tick']:.1f} µs "
+                f"(user {v['user_us']:.1f}, system {v['sys_us']:.1f}, with the footers); "
+                f"speed index {machine.speed_ms():.2f} ms",
+                flush=True,
+            )
         if args.baseline:
             print(
                 "\nbaseline (today's design): one `marabunta run` process per robot, one shared "
@@ -206,14 +279,18 @@ def main() -> None:
                 base[n] = r
                 print(row(r, "ok" if sustained(r) else "not sustained"), flush=True)
         w = args.workers or os.cpu_count()
-        print(f"\nmulti-robot workers ({w} per machine), per-sender groups, log format 2")
-        print(HEAD)
         results = []
+        if args.sizes:
+            print(f"\nmulti-robot workers ({w} per machine), per-sender groups, log format 2")
+            print(HEAD)
         for n in args.sizes:
             r = run_size(tmp, n, args.seconds, args.workers, "per_sender")
             results.append(r)
             print(row(r, "ok" if sustained(r) else "not sustained"), flush=True)
             time.sleep(2.0)
+    if not results:
+        print(f"speed index at the end: {machine.speed_ms():.2f} ms (see the machine line)")
+        return
     capacity = 0
     for r in results:
         if not sustained(r):
