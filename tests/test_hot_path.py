@@ -234,3 +234,42 @@ def test_per_sender_sockets_read_every_senders_frames(poller: str) -> None:
     finally:
         for bus in [rx, *senders]:
             bus.close()
+
+
+# -- the receive path's routing and the log writer --------------------------------------------
+
+
+def test_frames_of_robots_not_listened_to_are_dropped_by_their_claimed_id() -> None:
+    clock = ManualClock()
+    decoded: list[bytes] = []
+    frames = [bytes([2, 1, 5, 0]) + bytes(36), bytes([2, 1, 5, 1]) + bytes(36), b"\x02\x01\x05"]
+    frames += [bytes([2, 1, 4, 1]) + bytes(36)]  # sender 4 + 256 = 260
+    queue = list(frames)
+    bus = Frames(0, clock)
+    bus.recv_nowait = lambda: queue.pop(0) if queue else None  # type: ignore[method-assign]
+    rx = Receiver(bus, clock, 0.1, lambda msg: None, accept_ids={5, 260})  # type: ignore[arg-type]
+    rx.decode = lambda data: decoded.append(data)  # type: ignore[assignment,func-returns-value]
+    assert rx.dispatch(bus.recv_nowait, 10) == 4
+    # the sender id of bytes 2..3, little-endian (codec.sender_of): 5 and 260 heard; 261 and
+    # a frame too short to name one dropped before any MAC
+    assert [codec.sender_of(d) for d in decoded] == [5, 260]
+    assert rx.stats["not_a_neighbour"] == 2
+
+
+def test_a_short_write_still_puts_every_line_in_the_log_in_order(tmp_path, monkeypatch) -> None:
+    import os
+
+    from marabunta.logs import jsonl
+
+    real_write = os.write
+    monkeypatch.setattr(jsonl.os, "write", lambda fd, data: real_write(fd, bytes(data[:7])))
+    writer = jsonl.JsonlWriter(tmp_path / "log.jsonl", fsync_interval=0)
+    lines = [f'{{"type":"tick","n":{i}}}' for i in range(5)]
+    for line in lines[:3]:
+        writer.write_line(line)
+    writer.flush()
+    for line in lines[3:]:
+        writer.write_line(line)
+    writer.flush()
+    writer.close()
+    assert (tmp_path / "log.jsonl").read_text() == "".join(f"{line}\n" for line in lines)

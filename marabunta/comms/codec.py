@@ -794,9 +794,12 @@ def encode_command(cmd: Command, key: bytes, signer: Signer) -> bytes:
     return _seal(body, signer.sign(COMMAND_CONTEXT + body), _mac(key))
 
 
+_COMMAND = int(MsgType.COMMAND)  # (an int: comparing with the enum member costs more)
+
+
 def is_command_frame(data: bytes) -> bool:
     """Cheap routing test: does ``data`` claim to be a COMMAND frame (not yet verified)?"""
-    return len(data) >= 2 and data[1] == MsgType.COMMAND
+    return len(data) >= 2 and data[1] == _COMMAND
 
 
 def _verifier(lab_key: bytes | Verifier) -> Verifier:

@@ -147,13 +147,16 @@ class JsonlWriter:
     def flush(self) -> None:
         if self._fd is None or not self._pending:
             return
-        data = ("\n".join(self._pending) + "\n").encode()
-        n_lines = len(self._pending)
-        self._pending.clear()
-        view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
+        pending = self._pending
+        n_lines = len(pending)
+        pending.append("")  # (the last line's newline)
+        data = "\n".join(pending).encode()
+        pending.clear()
+        n = os.write(self._fd, data)
+        if n < len(data):  # a short write (a full disk, a signal): the rest, in order
+            view = memoryview(data)[n:]
+            while view:
+                view = view[os.write(self._fd, view) :]
         self.lines += n_lines
         self._size += len(data)
         self.bytes_written += len(data)

@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Collection
 
 from marabunta.comms.base import Bus
-from marabunta.comms.codec import StateMessage, is_command_frame, sender_of
+from marabunta.comms.codec import StateMessage, is_command_frame
 from marabunta.runtime.clock import Clock
 
 DRAIN_SHARE = 0.5
@@ -91,7 +91,8 @@ class Receiver:
 
         The per-frame path, the one place it is written: a COMMAND frame to
         ``on_command``; a frame of a robot not listened to counted and dropped by its
-        sender id, before any MAC; the rest decoded and, if accepted, to ``accept``.  It
+        sender id (:func:`~marabunta.comms.codec.sender_of`, inline), before any MAC; the
+        rest decoded and, if accepted, to ``accept``.  It
         takes a batch (the drain's :data:`CHECK_EVERY` frames between two looks at the
         clock) rather than one frame so that a flood's junk costs no call per frame.
         """
@@ -102,7 +103,7 @@ class Receiver:
             n += 1
             if on_command is not None and is_command_frame(data):
                 on_command(data, None)  # a STOP from the lab during the run
-            elif ids is not None and sender_of(data) not in ids:
+            elif ids is not None and (len(data) < 4 or (data[2] | data[3] << 8) not in ids):
                 stats["not_a_neighbour"] += 1  # before any MAC: not our network
             else:
                 self._times = None  # its arrival is asked for only if needed
