@@ -119,13 +119,14 @@ class Scheduler:
                     # in steps, so that a stop asked for before a distant origin is seen
                     clock.sleep(min(wait, MAX_SLEEP))
                     continue
-                heapq.heappop(heap)
+                # (the robot stays on top while it runs: one sift when it is put back)
                 if when < rt.deadline - 1e-9:  # a read between ticks
                     rt.read()
                 elif rt.due() is None:
+                    heapq.heappop(heap)
                     ended.append(i)
                     continue
-                heapq.heappush(heap, (rt.wake(), i))
+                heapq.heapreplace(heap, (rt.wake(), i))
             # Robots sharing a process end at their own phases; writing one's footer,
             # manifest and last segment while others still tick would make them late.
             for i in ended:
