@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import random
+import select
 import time
 import uuid
 
@@ -205,15 +206,16 @@ def test_a_long_read_is_cut_short_with_its_first_batch_charged(monkeypatch) -> N
 
 
 @pytest.mark.parametrize("poller", ["epoll", "selector"])
-def test_per_sender_sockets_read_every_senders_frames(poller: str) -> None:
+def test_per_sender_sockets_read_every_senders_frames(poller: str, monkeypatch) -> None:
     port = random.Random(uuid.uuid4().int).randrange(20000, 60000)
     opts = UdpOptions(group="239.77.31.0", port=port, groups="per_sender")
+    if poller == "selector":  # as where the platform has no epoll
+        monkeypatch.delattr(select, "epoll")
     rx = UdpBus(0, opts)
+    monkeypatch.undo()
     senders = [UdpBus(i, opts) for i in (1, 2, 3)]
     try:
-        if poller == "selector":  # as where the platform has no epoll
-            rx._epoll.close()
-            rx._epoll = None
+        assert (rx._poller._epoll is None) == (poller == "selector")
         assert rx.subscribe({1, 2, 3, 4})
         assert rx.subscribe({1, 2})  # 3 and 4 left: their sockets out of the poll
         for round_ in range(3):
@@ -231,6 +233,9 @@ def test_per_sender_sockets_read_every_senders_frames(poller: str) -> None:
         assert sorted(got) == sorted(bytes([i, r]) * 20 for i in (1, 2) for r in range(3))
         assert rx.recv_nowait() is None  # empty: None, no exception
         assert rx.stats["received"] == 6
+        assert rx.recv(0.05) is None  # a blocking wait on the same poller, timed out
+        senders[1].send(b"late" * 10)
+        assert rx.recv(5.0) == b"late" * 10  # and woken by a frame
     finally:
         for bus in [rx, *senders]:
             bus.close()

@@ -56,8 +56,6 @@ import errno
 import fcntl
 import ipaddress
 import logging
-import select
-import selectors
 import socket
 import threading
 import time
@@ -213,7 +211,7 @@ class UdpBus(Bus):
         self._released = False
         self._wake_r, self._wake_w = socket.socketpair()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-        self._selector = selectors.DefaultSelector()
+        self._poller = udp_sockets.Poller()
         #: receiving sockets: [self._sock], or one per subscribed sender (per-sender groups)
         self._rx: list[socket.socket] = []
         self._by_sender: dict[int, socket.socket] = {}
@@ -221,10 +219,8 @@ class UdpBus(Bus):
         self._command_sock: socket.socket | None = None
         #: frames read from several ready sockets at once, with the socket each came from
         self._ready: collections.deque[tuple[bytes, int]] = collections.deque()
-        #: the receiving sockets by descriptor, for the drain's own epoll (Linux): one
-        #: ``epoll_wait`` per batch without the selector's per-event bookkeeping
+        #: the receiving sockets by descriptor (the poller's answer)
         self._rx_by_fd: dict[int, socket.socket] = {}
-        self._epoll = select.epoll() if hasattr(select, "epoll") else None
         self._timestamps = self._meminfo = False
         try:
             self._setup(opts)
@@ -258,27 +254,21 @@ class UdpBus(Bus):
         if self._meminfo:
             self.stats["kernel_drops"] = 0
         if opts.groups == "shared":
-            self._rx.append(sock)
-            self._selector.register(sock, selectors.EVENT_READ)
+            self._add_rx(sock)
         elif opts.mode == "multicast":  # per-sender groups: hear commands from the start
             self._command_sock = self._open_group_socket(opts.group)
             self._add_rx(self._command_sock)
-        self._selector.register(self._wake_r, selectors.EVENT_READ)
+        self._poller.register(self._wake_r)
 
     def _add_rx(self, sock: socket.socket) -> None:
-        """One more receiving socket of several (per-sender groups)."""
         self._rx.append(sock)
-        self._selector.register(sock, selectors.EVENT_READ)
         self._rx_by_fd[sock.fileno()] = sock
-        if self._epoll is not None:
-            self._epoll.register(sock.fileno(), select.EPOLLIN)
+        self._poller.register(sock)
 
     def _remove_rx(self, sock: socket.socket) -> None:  # (before it is closed)
-        self._selector.unregister(sock)
+        self._poller.unregister(sock)
         self._rx.remove(sock)
         del self._rx_by_fd[sock.fileno()]
-        if self._epoll is not None:
-            self._epoll.unregister(sock.fileno())
 
     def _open_sender_socket(self, sender: int) -> socket.socket:
         """A socket bound to ``sender``'s group that receives only that group."""
@@ -382,11 +372,7 @@ class UdpBus(Bus):
         # once per batch keeps its SIOCGSTAMPNS the arrival of the datagram taken from it.
         ready = self._ready
         if not ready:
-            if self._epoll is not None:
-                ready_fds = [fd for fd, _events in self._epoll.poll(0)]
-            else:
-                ready_fds = [key.fd for key, _ in self._selector.select(0)]
-            _read_each(ready_fds, self._rx_by_fd, self._buf, ready)
+            _read_each(self._poller.ready(0), self._rx_by_fd, self._buf, ready)
             if not ready:
                 return None
         data, self._fd = ready.popleft()
@@ -462,7 +448,7 @@ class UdpBus(Bus):
             if wait is not None and wait <= 0:
                 return None
             try:
-                self._selector.select(wait)
+                self._poller.ready(wait)
             except (OSError, ValueError) as err:
                 self._require_open()
                 raise CommsError(f"udp bus of robot {self.robot_id}: select: {err}") from err
@@ -473,9 +459,7 @@ class UdpBus(Bus):
             if self._released:
                 return
             self._released = True
-        closers = [self._selector.close, self._sock.close, self._wake_r.close]
-        if self._epoll is not None:
-            closers.append(self._epoll.close)
+        closers = [self._poller.close, self._sock.close, self._wake_r.close]
         closers += [sock.close for sock in self._by_sender.values()]
         if self._command_sock is not None:
             closers.append(self._command_sock.close)

@@ -13,6 +13,8 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import select
+import selectors
 import socket
 import struct
 import sys
@@ -103,11 +105,50 @@ def open_group_socket(opts: UdpOptions, group: str, *, timestamps: bool) -> sock
     return sock
 
 
+class Poller:
+    """The bus's receiving sockets and wake-up pipe, polled by descriptor.
+
+    One ``epoll`` where the platform has one: a batch of the drain costs one system call
+    and no per-event bookkeeping, and a blocking wait uses the same descriptor set.
+    Elsewhere the :mod:`selectors` module's choice.
+    """
+
+    def __init__(self) -> None:
+        self._epoll = select.epoll() if hasattr(select, "epoll") else None
+        self._selector = selectors.DefaultSelector() if self._epoll is None else None
+
+    def register(self, sock: socket.socket) -> None:
+        if self._epoll is not None:
+            self._epoll.register(sock.fileno(), select.EPOLLIN)
+        else:
+            assert self._selector is not None
+            self._selector.register(sock, selectors.EVENT_READ)
+
+    def unregister(self, sock: socket.socket) -> None:
+        """(Before ``sock`` is closed.)"""
+        if self._epoll is not None:
+            self._epoll.unregister(sock.fileno())
+        else:
+            assert self._selector is not None
+            self._selector.unregister(sock)
+
+    def ready(self, timeout: float | None) -> list[int]:
+        """The descriptors ready to read within ``timeout`` s (None: wait for one)."""
+        if self._epoll is not None:
+            return [fd for fd, _events in self._epoll.poll(timeout)]
+        assert self._selector is not None
+        return [key.fd for key, _events in self._selector.select(timeout)]
+
+    def close(self) -> None:
+        (self._epoll or self._selector).close()  # type: ignore[union-attr]
+
+
 __all__ = [
     "MEMINFO",
     "SIOCGSTAMPNS",
     "SO_MEMINFO",
     "TIMESPEC",
+    "Poller",
     "configure",
     "enable_timestamps",
     "has_meminfo",
