@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Collection
 
 from marabunta.comms.base import Bus
-from marabunta.comms.codec import StateMessage, is_command_frame, sender_of
+from marabunta.comms.codec import StateMessage, is_command_frame
 from marabunta.runtime.clock import Clock
 
 DRAIN_SHARE = 0.5
@@ -91,7 +91,8 @@ class Receiver:
 
         The per-frame path, the one place it is written: a COMMAND frame to
         ``on_command``; a frame of a robot not listened to counted and dropped by its
-        sender id, before any MAC; the rest decoded and, if accepted, to ``accept``.  It
+        sender id (:func:`~marabunta.comms.codec.sender_of`, inline), before any MAC; the
+        rest decoded and, if accepted, to ``accept``.  It
         takes a batch (the drain's :data:`CHECK_EVERY` frames between two looks at the
         clock) rather than one frame so that a flood's junk costs no call per frame.
         """
@@ -102,7 +103,7 @@ class Receiver:
             n += 1
             if on_command is not None and is_command_frame(data):
                 on_command(data, None)  # a STOP from the lab during the run
-            elif ids is not None and sender_of(data) not in ids:
+            elif ids is not None and (len(data) < 4 or (data[2] | data[3] << 8) not in ids):
                 stats["not_a_neighbour"] += 1  # before any MAC: not our network
             else:
                 self._times = None  # its arrival is asked for only if needed
@@ -170,8 +171,13 @@ class Receiver:
     def drain(self, until: float, cpu: float) -> int:
         """Handle queued frames until the queue is empty, the clock passes ``until`` or
         ``cpu`` seconds of this thread's CPU time are spent; return how many."""
-        mono, cpu_time = self.clock.monotonic, time.thread_time
-        start, cpu_end = mono(), cpu_time() + cpu
+        mono = self.clock.monotonic
+        start = mono()
+        # The thread's CPU clock is a system call (the vDSO serves only the wall and
+        # monotonic clocks): it is first read at the first check, after a full batch, so a
+        # calm read never pays it; the batch before it is charged its elapsed real time,
+        # which bounds the CPU time it took (one thread: never more CPU than real time).
+        cpu_end: float | None = None
         # The queue's fill costs system calls (one per socket): measured before the read
         # only while the reads are adapting to a flood; otherwise at the first check of the
         # clock (CHECK_EVERY frames: a flood's first read) and never in a calm read, which
@@ -187,7 +193,10 @@ class Receiver:
             n += got
             if queue is None:
                 queue = self.bus.rx_queue()
-            if mono() >= until or cpu_time() >= cpu_end:
+            now, cpu_now = mono(), time.thread_time()
+            if cpu_end is None:
+                cpu_end = cpu_now + cpu - (now - start) / self.clock.speedup
+            if now >= until or cpu_now >= cpu_end:
                 self.stats["cut_short"] += 1
                 self._backlog = True
                 break

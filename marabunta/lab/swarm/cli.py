@@ -194,6 +194,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="run the robots on the machines of this hosts file, over ssh (docs/hosts.md)",
     )
+    s.add_argument(
+        "--arena",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="arena file (walls and obstacles, docs/arena.md): every body senses it on its "
+        "sonars and cannot pass through it, and the robots start in its free area",
+    )
     s.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     s.add_argument("--json", action="store_true", help="print the result as one JSON object")
     s.add_argument(
@@ -308,6 +316,7 @@ def _swarm_spec(args: argparse.Namespace, out: Path, k: int | str, frequency: fl
         behaviour=args.behaviour,
         behaviour_settings=_behaviour_settings(args),
         run_duration=args.duration,
+        arena_file=getattr(args, "arena", None),
     )
     if args.hosts is not None:
         from marabunta.lab.swarm.hosts import load_hosts
@@ -458,9 +467,12 @@ def _swarm_once(
     if host_lines is not None and not args.json:
         for line in host_lines():
             print(f"swarm: {line}", file=sys.stderr)
+    from marabunta.lab.analysis.trajectories import motion_report
+
+    motion = motion_report(run, out)
     verdict = swarm.verdict
     if resp is None:  # a behaviour with no leader: no collective response to report
-        result = _behaviour_result(spec, swarm, run)
+        result = {**_behaviour_result(spec, swarm, run), **motion}
         if not verdict.valid:
             result["fix"] = swarm_fix(verdict.kinds, spec.speedup, spec.backend)
         (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -479,6 +491,7 @@ def _swarm_once(
         **verdict.to_json(),
         "logs": str(swarm.log_dir),
         "plot": str(png),
+        **motion,
     }
     if spec.schedule is not None:
         result.update(_schedule_result(args, spec, swarm, run))
@@ -529,11 +542,16 @@ def _print_behaviour(result: dict) -> None:
         f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
         f"{rx['overruns']} overruns over {result['robots']} robots"
     )
+    from marabunta.lab.analysis.metrics import summary_lines
+
+    for line in summary_lines(result["metrics"]):
+        print(line)
     if result["valid"]:
         print("valid: the robots held their clock")
     else:
         print(f"NOT VALID: {'; '.join(result['problems'])}")
         print(f"fix: {result['fix']}")
+    print(f"paths: {result['trajectories']}   animation: {result['animation']}")
 
 
 def _adaptive_delay() -> float:
@@ -686,6 +704,10 @@ def _cmd_swarm(args: argparse.Namespace) -> int:
             f"receive: {rx['rejected']} frames rejected, {rx['kernel_drops']} kernel drops, "
             f"{rx['overruns']} overruns over {result['robots']} robots"
         )
+        from marabunta.lab.analysis.metrics import summary_lines
+
+        for line in summary_lines(result["metrics"]):
+            print(line)
         if "speedup_auto" in result:
             print(f"speedup auto: x{result['speedup']:g} ({_attempts_line(result)})")
         if result["valid"]:
@@ -694,6 +716,7 @@ def _cmd_swarm(args: argparse.Namespace) -> int:
             print(f"NOT VALID: {'; '.join(result['problems'])}")
             print(f"fix: {result['fix']}")
         print(f"plot: {result['plot']}")
+        print(f"paths: {result['trajectories']}   animation: {result['animation']}")
         return code
     results = [_swarm_once(args, out / _cell_dir(args, k, f), k, f, held) for k, f in grid]
     bad = [r for r in results if not r["valid"]]
