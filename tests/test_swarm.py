@@ -4,12 +4,13 @@ worker processes (the default), or one ``marabunta run`` process per robot."""
 from __future__ import annotations
 
 import json
+import math
 import signal
 import time
 from pathlib import Path
 
 import pytest
-from conftest import run_cli
+from conftest import run_cli, wait_for
 
 from marabunta.errors import SwarmError, UsageError
 from marabunta.lab.analysis.experiment import load_run, run_start
@@ -200,8 +201,20 @@ def test_killed_robot_leaves_its_neighbours_tables_within_the_ttl(tmp_path: Path
         ttl=1.5,
         workers=0,
     )
-    swarm = signal_during_run(spec, 8.0, 5, signal.SIGKILL)
+    # killed once it has ticked 60 times (an event, not a clock time: on a busy machine
+    # eleven interpreters start late, and robot 5 may have begun long after the origin)
+    swarm = Swarm(spec)
+    swarm.prepare()
+    swarm.start()
     try:
+        victim_log = swarm.log_dir / "robot-5.jsonl"
+        wait_for(
+            lambda: victim_log.exists() and victim_log.read_bytes().count(b'"type":"tick"') >= 60,
+            60, "robot 5's 60th tick",
+        )  # fmt: skip
+        assert swarm.elapsed() < spec.duration - 5 * spec.ttl, "no run left after the kill"
+        swarm.procs[5].send_signal(signal.SIGKILL)
+        swarm.procs[5].wait(30)
         swarm.wait(expect_dead={5})
     except BaseException:
         swarm.terminate()
@@ -308,8 +321,14 @@ def test_aligned_start_puts_every_robot_at_the_leaders_initial_heading(tmp_path:
     run = load_run(log_dir)
     _origin, lags = run_start(run)
     assert sorted(lags) == list(range(1, 7))
-    # the leader turns 2π·0.05 Hz·(its first tick's delay) before anyone's first tick
-    assert all(abs(lag) < 0.05 for lag in lags.values()), lags
+    # a follower's lag is what the leader's command turned before the leader's own first
+    # tick (its body stands still until then): 2π·0.05 Hz·t of that tick, from the raw log
+    # (on time, a tick or less: under 0.05 rad; a busy machine may start the leader late)
+    lead_t = next(r for r in read_records(log_dir / "robot-0.jsonl") if r["type"] == "tick")["t"]
+    expected = math.remainder(-2.0 * math.pi * 0.05 * lead_t, 2.0 * math.pi)
+    assert all(abs(lag - expected) < 0.01 for lag in lags.values()), (lags, lead_t)
+    if lead_t <= 0.1:
+        assert all(abs(lag) < 0.05 for lag in lags.values()), lags
 
 
 def test_start_other_than_random_or_aligned_is_a_usage_error(tmp_path: Path) -> None:
