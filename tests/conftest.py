@@ -70,16 +70,21 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     def module(item: pytest.Item) -> str:
         return item.module.__name__ if getattr(item, "module", None) else item.nodeid
 
+    def realtime(item: pytest.Item) -> bool:
+        # an ``offclock`` test of a real-time module (a usage error, a parse: nothing timed)
+        # runs in its module's own group, on whichever worker is free, beside anything
+        return module(item) in REALTIME and item.get_closest_marker("offclock") is None
+
     grouped = config.pluginmanager.hasplugin("xdist")  # its marker exists only with it
     for item in items:
         name = module(item)
-        if name in REALTIME:
+        if realtime(item):
             item.add_marker(pytest.mark.realtime)
         if grouped:
-            group = "realtime" if name in REALTIME else SHARED_GROUPS.get(name, name)
+            group = "realtime" if realtime(item) else SHARED_GROUPS.get(name, name)
             item.add_marker(pytest.mark.xdist_group(group))
     # stable: file order kept within a rank
-    items.sort(key=lambda item: (module(item) not in REALTIME, rank.get(module(item), len(rank))))
+    items.sort(key=lambda item: (not realtime(item), rank.get(module(item), len(rank))))
 
 
 def base_config(rid: int = 3, **over: Any) -> dict[str, Any]:

@@ -101,6 +101,7 @@ def test_registered_and_loads_without_opening_anything() -> None:
     assert registry.options_class("xbee") is XBeeOptions
 
 
+@pytest.mark.offclock
 def test_missing_library_is_a_dependency_error_not_an_import_error() -> None:
     code = textwrap.dedent(
         """
@@ -292,6 +293,7 @@ def test_marabunta_check_opens_the_radio_and_runs_the_load_check(lab: Lab, write
     assert emu.stats(0)["at_commands"] >= 10 and emu.stats(1)["at_commands"] >= 10
 
 
+@pytest.mark.offclock
 def test_missing_port_exits_75_with_one_line(write_config, tmp_path: Path) -> None:
     port = str(tmp_path / "no-such-radio")
     path = write_config(base_config(comms={"backend": "xbee", "settings": {"port": port}}))

@@ -228,6 +228,7 @@ def _ebot_config(write_config, **settings) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command", ["check", "run"])
+@pytest.mark.offclock
 def test_a_missing_port_is_one_line_exit_75(write_config, tmp_path, command: str) -> None:
     path = _ebot_config(write_config, port=str(tmp_path / "rfcomm0"))
     extra = ["--duration", "1"] if command == "run" else []

@@ -351,6 +351,7 @@ def test_hosts_file_gives_ssh_settings_as_fleet_does(tmp_path: Path) -> None:
         ("hosts: {h1: 192.0.2.1\n", "hosts.yaml: invalid YAML"),
     ],
 )
+@pytest.mark.offclock
 def test_a_bad_hosts_file_is_exit_2_and_one_line(tmp_path: Path, hosts: str, message: str) -> None:
     (tmp_path / "hosts.yaml").write_text(hosts)
     res = run_cli("swarm", "--hosts", "hosts.yaml", "--out", "run", cwd=tmp_path)
@@ -359,6 +360,7 @@ def test_a_bad_hosts_file_is_exit_2_and_one_line(tmp_path: Path, hosts: str, mes
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.offclock
 def test_hosts_taking_more_robots_than_the_swarm_is_exit_2(tmp_path: Path) -> None:
     (tmp_path / "hosts.yaml").write_text(
         "hosts: {a: {host: 192.0.2.1, robots: 8}, b: {host: 192.0.2.2, robots: 8}}\n"

@@ -125,6 +125,7 @@ def test_fleet_orders_reach_the_running_behaviours_and_the_table_says_what_came_
         stop_all(procs)
 
 
+@pytest.mark.offclock
 def test_fleet_order_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
     inv = tmp_path / "fleet.yaml"
     inv.write_text(yaml.safe_dump({"robots": {1: "192.0.2.7"}}))

@@ -251,6 +251,7 @@ def test_ring_robots_follow_the_consensus_rule(ring_in_two_workers) -> None:
     assert math.cos(lead[-1]["target"]) == pytest.approx(math.cos(2 * math.pi * 0.05 * t), abs=1e-5)
 
 
+@pytest.mark.offclock
 def test_worker_config_error_is_one_line_naming_file_and_key(write_config) -> None:
     bad = write_config(base_config(1, network={"kind": "ring", "k": 3}), "robot1.yaml")
     proc = subprocess.run(

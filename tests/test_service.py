@@ -392,6 +392,7 @@ def _status(log_dir: Path) -> dict:
     return json.loads((log_dir / "status.json").read_text())
 
 
+@pytest.mark.offclock
 def test_serve_without_a_lab_key_is_one_line_and_exit_2(write_config) -> None:
     cfg = write_config(base_config(3))  # no swarm.lab_public_key
     proc = _serve(cfg)

@@ -331,6 +331,7 @@ def test_aligned_start_puts_every_robot_at_the_leaders_initial_heading(tmp_path:
         assert all(abs(lag) < 0.05 for lag in lags.values()), lags
 
 
+@pytest.mark.offclock
 def test_start_other_than_random_or_aligned_is_a_usage_error(tmp_path: Path) -> None:
     proc = run_cli("swarm", "--robots", "3", "--start", "sideways", "--out", str(tmp_path))
     assert proc.returncode == 2

@@ -85,6 +85,7 @@ def test_ebot_fast_leader_drops_the_response_markedly(slow_all_to_all, tmp_path:
     assert "localiser" not in slow_header["config"]["body"]["settings"]  # the default
 
 
+@pytest.mark.offclock
 def test_ebot_localiser_without_the_ebot_body_is_a_usage_error(tmp_path: Path) -> None:
     proc = run_cli("swarm", "--ebot-localiser", "filterpy", "--out", str(tmp_path))
     assert proc.returncode == 2

@@ -155,6 +155,7 @@ def test_twenty_percent_loss_shows_as_sequence_gaps_per_sender(tmp_path: Path) -
     print(f"lost {lost}, gaps {gaps}, outside {outside}, edge bound {edge:.0f}")
 
 
+@pytest.mark.offclock
 def test_xbee_options_without_xbee_comms_are_a_usage_error(tmp_path: Path) -> None:
     proc = run_cli("swarm", "--xbee-loss", "0.2", "--out", str(tmp_path))
     assert proc.returncode == 2

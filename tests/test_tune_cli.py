@@ -81,6 +81,7 @@ def test_tune_the_example_twice_json_gains_file_backup(tmp_path: Path) -> None:
     assert cfg_path.read_bytes() == original
 
 
+@pytest.mark.offclock
 def test_tune_needs_an_ebot_body_and_a_gains_file(write_config) -> None:
     sim = write_config(base_config(), "sim.yaml")
     proc = run_cli("tune", "--config", str(sim))
@@ -95,6 +96,7 @@ def test_tune_needs_an_ebot_body_and_a_gains_file(write_config) -> None:
     assert "bare.yaml: body.settings.gains_file: must name the file tune writes" in proc.stderr
 
 
+@pytest.mark.offclock
 def test_a_body_registered_as_ebot_without_a_heading_loop_is_one_line(tmp_path: Path) -> None:
     """A plugin may register another class under ``ebot``; tune needs the heading loop
     (``pid``, ``turn``, ...) and says so instead of failing inside the experiment."""
@@ -132,6 +134,7 @@ def test_a_body_registered_as_ebot_without_a_heading_loop_is_one_line(tmp_path: 
         (["--max-time", "nan"], "--max-time must be positive"),
     ],
 )
+@pytest.mark.offclock
 def test_bad_arguments_are_one_line(args: list[str], match: str) -> None:
     proc = run_cli("tune", "--config", str(EXAMPLE), *args)
     assert proc.returncode == 2

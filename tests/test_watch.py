@@ -244,17 +244,20 @@ def _one_line_exit_2(res: subprocess.CompletedProcess[str], *words: str) -> None
         assert word in lines[0]
 
 
+@pytest.mark.offclock
 def test_a_missing_key_file_is_one_line_and_exit_2(tmp_path: Path) -> None:
     missing = tmp_path / "nokey.key"
     _one_line_exit_2(_cli("watch", "--key", str(missing)), str(missing), "not found")
 
 
+@pytest.mark.offclock
 def test_a_bad_inventory_is_one_line_naming_it_and_exit_2(tmp_path: Path) -> None:
     inv = tmp_path / "fleet.yaml"
     inv.write_text("robots:\n  1: {host: 'bad host!'}\n")
     _one_line_exit_2(_cli("watch", "--inventory", str(inv)), str(inv), "robots.1.host")
 
 
+@pytest.mark.offclock
 def test_a_port_in_use_is_one_line_and_exit_2(tmp_path: Path) -> None:
     key = tmp_path / "swarm.key"
     keys.generate_key(key)
