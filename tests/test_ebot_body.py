@@ -288,6 +288,7 @@ def test_the_shipped_example_checks(tmp_path: Path) -> None:
     assert opts.emulate and opts.gains() == (3.0, 11.0, 0.01)  # not tuned yet
 
 
+@pytest.mark.offclock
 def test_filterpy_loads_only_with_the_ebot_bodys_filterpy_localiser() -> None:
     # the body's modules load no filterpy: its localiser imports the engine it is given
     # (tests/test_kalman_structured.py: the structured engine never loads it)
