@@ -476,6 +476,10 @@ def test_hostile_config_file_itself(tmp_path: Path, make: Callable[[Path], Any],
     path = tmp_path / "robot.yaml"
     proc, _ = marabunta("check", "--config", str(path), cwd=tmp_path)
     assert_one_line(proc, f"marabunta: error: {path}: cannot use the config file: it ", fragment)
+
+
+def test_a_character_device_as_the_config_is_refused(tmp_path: Path) -> None:
+    """/dev/zero, which never ends: refused before it is read (once, not in each case above)."""
     proc, _ = marabunta("check", "--config", "/dev/zero", cwd=tmp_path)
     assert_one_line(proc, "marabunta: error: /dev/zero: ", "is a character device")
 
