@@ -21,7 +21,10 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -111,6 +114,66 @@ def stop_all(procs: dict[int, subprocess.Popen]) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+@dataclass
+class ServedFleet:
+    """Robots staged as the installer leaves them, behind real sshd, running ``serve``."""
+
+    inv: Path  # the inventory that names them
+    roots: dict[int, Path]
+    logs: dict[int, Path]  # each robot's log folder ($LOGS_DIRECTORY)
+    errs: dict[int, Path]  # each service's stderr (its journal)
+    procs: dict[int, subprocess.Popen] = field(default_factory=dict)
+
+    def serve(self, rid: int) -> subprocess.Popen:
+        """Start (or restart, as Restart=on-failure would) robot ``rid``'s service."""
+        exe = [str(self.roots[rid] / "opt/marabunta/venv/bin/marabunta")]
+        conf = self.roots[rid] / f"etc/marabunta/{rid}.yaml"
+        self.procs[rid] = serve(exe, conf, self.logs[rid], self.errs[rid])
+        return self.procs[rid]
+
+
+def serve_fleet(
+    tmp_path: Path,
+    lab: Any,
+    stage_root: Any,
+    paths: dict[int, Path],
+    key: Path,
+    settings: dict,
+    edit: Callable[[int, dict], None] | None = None,
+) -> ServedFleet:
+    """Stage each robot (its config after ``edit(rid, data)``), write the inventory, start
+    every robot's service and wait until all are idle."""
+    roots, robots = {}, {}
+    for rid in paths:
+        r = lab.start_robot(rid, stage_root())
+        roots[rid] = r.root
+        if edit is not None:
+            data = yaml.safe_load(paths[rid].read_text())
+            edit(rid, data)
+            paths[rid].write_text(yaml.safe_dump(data))
+        stage(r.root, rid, paths[rid], key)
+        robots[rid] = {"host": "127.0.0.1", "port": r.port, "root": str(r.root)}
+    robots[0]["role"] = "leader"
+    inv = tmp_path / "fleet.yaml"
+    inv.write_text(yaml.safe_dump({
+        "swarm": {"key": str(key), "comms": {"backend": "udp", "settings": settings}},
+        "defaults": lab.defaults(),
+        "robots": robots,
+    }))  # fmt: skip
+    logs = {rid: roots[rid] / f"var/log/marabunta/{rid}" for rid in paths}
+    errs = {rid: tmp_path / f"service-{rid}.log" for rid in paths}
+    served = ServedFleet(inv, roots, logs, errs)
+    try:
+        for rid in paths:
+            served.serve(rid)
+        for rid in paths:
+            wait(lambda r=rid: state(logs[r]) == "idle", what=f"robot {rid} idle")
+    except BaseException:
+        stop_all(served.procs)
+        raise
+    return served
 
 
 # -- the lab's commands reach idle robots with per-sender groups ------------------------------
@@ -339,27 +402,9 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
     keys.generate_key(key)
     settings = yaml.safe_load(paths[0].read_text())["comms"]["settings"]
     assert settings["groups"] == "per_sender"  # what make_configs writes, used as written
-    roots, robots = {}, {}
-    for rid in ids:
-        r = lab.start_robot(rid, stage_root())
-        roots[rid] = r.root
-        stage(r.root, rid, paths[rid], key)
-        robots[rid] = {"host": "127.0.0.1", "port": r.port, "root": str(r.root)}
-    robots[0]["role"] = "leader"
-    inv = tmp_path / "fleet.yaml"
-    inv.write_text(yaml.safe_dump({
-        "swarm": {"key": str(key), "comms": {"backend": "udp", "settings": settings}},
-        "defaults": lab.defaults(),
-        "robots": robots,
-    }))  # fmt: skip
-    logs = {rid: roots[rid] / f"var/log/marabunta/{rid}" for rid in ids}
-    exe = {rid: [str(roots[rid] / "opt/marabunta/venv/bin/marabunta")] for rid in ids}
-    conf = {rid: roots[rid] / f"etc/marabunta/{rid}.yaml" for rid in ids}
-    errs = {rid: tmp_path / f"service-{rid}.log" for rid in ids}
-    procs = {rid: serve(exe[rid], conf[rid], logs[rid], errs[rid]) for rid in ids}
+    served = serve_fleet(tmp_path, lab, stage_root, paths, key, settings)
+    inv, logs, procs, errs = served.inv, served.logs, served.procs, served.errs
     try:
-        for rid in ids:
-            wait(lambda r=rid: state(logs[r]) == "idle", what=f"robot {rid} idle")
         # -- start, stop, collect ------------------------------------------------------------
         proc = fleet("start", "--inventory", str(inv), "--run", "rec1", "--in", "2")
         assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -401,7 +446,7 @@ def test_the_robot_recipe_with_make_configs_output_unmodified(
         procs[2].wait(10)
         t_kill = time.time()
         assert t_kill < t_at + duration - 10, "the kill came too late in rec2 to see a rejoin"
-        procs[2] = serve(exe[2], conf[2], logs[2], errs[2])  # as Restart=on-failure would
+        served.serve(2)  # as Restart=on-failure would
         for rid in ids:
             wait(lambda r=rid: (logs[r] / "rec2" / f"robot-{r}.manifest.json").exists(),
                  timeout=60, what=f"robot {rid} ending rec2")  # fmt: skip

@@ -19,7 +19,7 @@ import yaml
 from conftest import table_row as row
 from conftest import wait_for as wait
 from robot_install import REPO
-from test_fleet_recipe import LAB, _udp_configs, fleet, serve, stage, state, stop_all, ticks
+from test_fleet_recipe import LAB, _udp_configs, fleet, serve_fleet, stop_all, ticks
 
 from marabunta.comms import keys
 from marabunta.comms.codec import Command, CommandOp
@@ -44,32 +44,16 @@ def test_fleet_orders_reach_the_running_behaviours_and_the_table_says_what_came_
     key = tmp_path / "configs" / "swarm.key"
     (tmp_path / "lab.key").write_bytes(LAB.pem())
     (tmp_path / "lab.key").chmod(0o600)
-    roots, robots = {}, {}
-    for rid in ids:
-        r = lab.start_robot(rid, stage_root())
-        roots[rid] = r.root
-        data = yaml.safe_load(paths[rid].read_text())
+
+    def perimeter_on_two(rid: int, data: dict) -> None:
         data["log"].pop("dir")  # as make_configs wrote it: the unit's $LOGS_DIRECTORY
         if rid in (0, 1):  # robot 2 keeps heading consensus, which takes no orders
             data["behaviour"] = {"name": "perimeter_defence"}
-        paths[rid].write_text(yaml.safe_dump(data))
-        stage(r.root, rid, paths[rid], key)
-        robots[rid] = {"host": "127.0.0.1", "port": r.port, "root": str(r.root)}
-    robots[0]["role"] = "leader"
-    inv = tmp_path / "fleet.yaml"
-    inv.write_text(yaml.safe_dump({
-        "swarm": {"key": str(key), "comms": {"backend": "udp", "settings": settings}},
-        "defaults": lab.defaults(),
-        "robots": robots,
-    }))  # fmt: skip
-    logs = {rid: roots[rid] / f"var/log/marabunta/{rid}" for rid in ids}
-    exe = {rid: [str(roots[rid] / "opt/marabunta/venv/bin/marabunta")] for rid in ids}
-    conf = {rid: roots[rid] / f"etc/marabunta/{rid}.yaml" for rid in ids}
-    errs = {rid: tmp_path / f"service-{rid}.log" for rid in ids}
-    procs = {rid: serve(exe[rid], conf[rid], logs[rid], errs[rid]) for rid in ids}
+
+    served = serve_fleet(tmp_path, lab, stage_root, paths, key, settings,
+                                   perimeter_on_two)  # fmt: skip
+    inv, logs, procs, errs = served.inv, served.logs, served.procs, served.errs
     try:
-        for rid in ids:
-            wait(lambda r=rid: state(logs[r]) == "idle", what=f"robot {rid} idle")
         # -- during a run (started as `fleet start` does, without its ssh confirmation) -----
         t_at = time.time() + 1.0
         broadcast([Command(CommandOp.START, "op1", int(t_at * 1e9))], key=keys.load_key(key),
