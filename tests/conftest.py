@@ -51,14 +51,21 @@ LONGEST_FIRST = [
 #: one after another on one worker, never beside each other (measured with every module
 #: spread over both workers and two CPU hogs: the relay tuning, the 60 s drive and both
 #: eleven-robot radio tests failed); the other worker runs everything else meanwhile.
-#: The group is handed out first: it is the longest (about 9 minutes idle).
+#: The group is handed out first: it is the longest.
 REALTIME = {
-    "test_arena_ebot", "test_arena_swarm", "test_clock_drift", "test_comms_xbee",
-    "test_ebot_body", "test_ebot_driver", "test_ebot_firmware", "test_fleet_recipe",
-    "test_flood", "test_hosts", "test_lan", "test_localiser_emulator", "test_main_job",
-    "test_notify", "test_opcmds_live", "test_scale", "test_schedule_swarm", "test_service",
-    "test_swarm", "test_swarm_ebot", "test_swarm_xbee", "test_tune_cli", "test_watch",
-    "test_watch_browser", "test_xbee_emulator", "test_adaptive_swarm",
+    "test_adaptive_swarm", "test_arena_ebot", "test_arena_swarm", "test_clock_drift",
+    "test_comms_xbee", "test_ebot_body", "test_ebot_driver", "test_ebot_firmware",
+    "test_flood", "test_localiser_emulator", "test_main_job", "test_notify", "test_scale",
+    "test_schedule_swarm", "test_swarm", "test_swarm_ebot", "test_swarm_xbee",
+    "test_tune_cli", "test_watch_browser", "test_xbee_emulator",
+}  # fmt: skip
+#: Real-time modules of the lab's side: robots reached over real sshd, hosts in network
+#: namespaces, a page's snapshot rate.  Their timing is seconds of ssh and network slack,
+#: not a robot's control period, so they form a second group that runs on the other
+#: worker beside the first (one real-time group held the suite's critical path).
+REALTIME_LAB = {
+    "test_fleet_recipe", "test_hosts", "test_lan", "test_opcmds_live", "test_service",
+    "test_watch",
 }  # fmt: skip
 
 
@@ -70,18 +77,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     def module(item: pytest.Item) -> str:
         return item.module.__name__ if getattr(item, "module", None) else item.nodeid
 
-    def realtime(item: pytest.Item) -> bool:
+    def realtime(item: pytest.Item) -> str | None:
         # an ``offclock`` test of a real-time module (a usage error, a parse: nothing timed)
         # runs in its module's own group, on whichever worker is free, beside anything
-        return module(item) in REALTIME and item.get_closest_marker("offclock") is None
+        if item.get_closest_marker("offclock") is not None:
+            return None
+        name = module(item)
+        return "realtime" if name in REALTIME else "realtime-lab" if name in REALTIME_LAB else None
 
     grouped = config.pluginmanager.hasplugin("xdist")  # its marker exists only with it
     for item in items:
         name = module(item)
-        if realtime(item):
+        timed = realtime(item)
+        if timed:
             item.add_marker(pytest.mark.realtime)
         if grouped:
-            group = "realtime" if realtime(item) else SHARED_GROUPS.get(name, name)
+            group = timed or SHARED_GROUPS.get(name, name)
             item.add_marker(pytest.mark.xdist_group(group))
     # stable: file order kept within a rank
     items.sort(key=lambda item: (not realtime(item), rank.get(module(item), len(rank))))
