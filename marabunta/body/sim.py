@@ -27,8 +27,9 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
+from itertools import repeat
 from pathlib import Path
 
 import numpy as np
@@ -200,6 +201,25 @@ class SimBody(Body):
         noise = self._noise
         return noise.pop(), noise.pop()
 
+    def _take_noise(self, count: int) -> list[float]:
+        """The next ``count`` wheel-noise values in the order :meth:`_noise_pair` pops them
+        (blocks drawn as they run out, as popping one by one would draw them)."""
+        noise = self._noise
+        if len(noise) >= count:
+            out = noise[-count:]
+            del noise[-count:]
+            out.reverse()
+            return out
+        out = noise[::-1]
+        noise.clear()
+        while len(out) < count:
+            self._refill()
+            noise = self._noise
+            take = min(count - len(out), len(noise))
+            out += noise[::-1][:take]
+            del noise[len(noise) - take :]
+        return out
+
     def _advance(self, now: float) -> None:
         o = self.options
         due = math.floor((now - self.t0) / o.substep + 1e-9)
@@ -217,8 +237,13 @@ class SimBody(Body):
         theta, x, y = self.theta, self.x, self.y
         cos, sin, pi, two_pi = math.cos, math.sin, math.pi, 2.0 * math.pi
         low = -v_max
-        noise = self._noise
-        n_r = n_l = 0.0
+        n = due - self.steps
+        # the sub-steps' noise pairs (n_R, n_L) in the order pop() gives them, taken at once
+        if noisy:
+            values = self._take_noise(2 * n)
+            pairs: Iterable[tuple[float, float]] = zip(values[::2], values[1::2], strict=True)
+        else:
+            pairs = repeat((0.0, 0.0), n)
         saturated = 0
         arena, radius = self.arena, o.radius
         guard = arena is not None and (
@@ -226,19 +251,13 @@ class SimBody(Body):
         )
         # conditionals in place of min()/max() and the noise popped inline: the same
         # arithmetic, operand for operand, for a third of the calls
-        for _ in range(due - self.steps):
+        for n_r, n_l in pairs:
             r = ((target - theta + pi) % two_pi - pi) / tau
             if r > r_max or r < -r_max:
                 r = r_max if r > 0 else -r_max
                 saturated += 1
-            v_lim = v_max - abs(r) * half_l
+            v_lim = v_max - (r if r >= 0.0 else -r) * half_l  # abs(r), without the call
             v = v_lim if speed > v_lim else (-v_lim if speed < -v_lim else speed)
-            if noisy:
-                if not noise:
-                    self._refill()
-                    noise = self._noise
-                n_r = noise.pop()
-                n_l = noise.pop()
             v_r = v + r * half_l + n_r  # clipped to [-v_max, v_max] as max() then min() would
             v_r = low if low > v_r else v_r
             v_r = v_max if v_max < v_r else v_r
@@ -252,7 +271,7 @@ class SimBody(Body):
             else:
                 x += v_fwd * cos(theta)
                 y += v_fwd * sin(theta)
-        self.stats["substeps"] += due - self.steps
+        self.stats["substeps"] += n
         self.stats["saturated"] += saturated
         self.steps = due
         self.theta, self.x, self.y = theta, x, y
