@@ -56,7 +56,10 @@ class Behaviour(ABC):
 
     def used(self, fresh: Mapping[int, Pose]) -> list[int]:
         """The neighbour ids that count this tick: configured and fresh, sorted."""
-        return sorted(i for i in fresh if i in self.neighbours)
+        nbrs = self.neighbours
+        if isinstance(nbrs, (frozenset, set)):  # (one C call, not a generator)
+            return sorted(nbrs.intersection(fresh))
+        return sorted(i for i in fresh if i in nbrs)
 
     @abstractmethod
     def step(

@@ -142,6 +142,24 @@ def _mac(key: bytes) -> Any:
     return hashlib.blake2s(key=bytes(key), digest_size=TAG_SIZE)
 
 
+_SHARED: dict[Any, Any] = {}
+"""Keyed MAC states and id sets that every decoder and sender of a process with the same
+key or swarm shares (``_shared``)."""
+
+
+def _shared(kind: str, value: Any, make: Callable[[Any], Any]) -> Any:
+    """One ``make(value)`` per ``(kind, value)`` in this process, never changed once made:
+    the hundreds of robots of one process (a mock-swarm worker) each keep a reference
+    instead of a copy, so the one they all read stays in the CPU's cache.  Bounded: a
+    process that makes many (tests) starts over."""
+    got = _SHARED.get((kind, value))
+    if got is None:
+        if len(_SHARED) >= 64:
+            _SHARED.clear()
+        got = _SHARED[(kind, value)] = make(value)
+    return got
+
+
 def _check_int(name: str, value: object, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise CodecError(f"{name} must be an integer, got {value!r}")
@@ -308,11 +326,10 @@ class Decoder:
         warn_interval: float = WARN_INTERVAL,
     ) -> None:
         _check_key(key)
-        self._proto = _mac(key)
+        self._proto = _shared("mac", bytes(key), _mac)  # (only ever copied)
         self.own_id = own_id
-        self.known_ids: frozenset[int] = frozenset(known_ids) | (
-            frozenset() if own_id is None else frozenset({own_id})
-        )
+        ids = frozenset(known_ids) | (frozenset() if own_id is None else frozenset({own_id}))
+        self.known_ids: frozenset[int] = _shared("ids", ids, frozenset)
         self.freshness = Freshness(window)
         self.wall_ns = wall_ns
         self._report_to = report
@@ -513,7 +530,7 @@ class StateSender:
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         _check_key(key)
-        self._proto = _mac(key)
+        self._proto = _shared("mac", bytes(key), _mac)  # (only ever copied)
         self.sender = _check_int("sender", sender, 0, U16_MAX)
         self._wall_ns = wall_ns
         if epoch is None:

@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 from marabunta import defaults
 from marabunta.comms.codec import StateMessage
+from marabunta.geometry import Pose
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -59,6 +60,19 @@ class NeighbourTable:
             self._entries[msg.sender] = Entry(msg, t_rx)
             return True
 
+    def receive(self, msg: StateMessage, t_rx: float) -> bool:
+        """:meth:`update` with ``msg`` received at ``t_rx``; True if its sender was not in
+        the table before (it joined), under one lock for the receive path."""
+        with self._lock:
+            entries = self._entries
+            old = entries.get(msg.sender)
+            if old is None:
+                entries[msg.sender] = Entry(msg, t_rx)
+                return True
+            if msg.freshness > old.state.freshness:
+                entries[msg.sender] = Entry(msg, t_rx)
+            return False
+
     def fresh(self, now: float | None = None) -> dict[int, Entry]:
         """Entries whose age is at most ``ttl`` at ``now`` (default: the clock)."""
         if now is None:
@@ -66,14 +80,28 @@ class NeighbourTable:
         with self._lock:
             return {k: e for k, e in self._entries.items() if now - e.t_rx <= self.ttl}
 
+    def fresh_poses(self, now: float) -> dict[int, Pose]:
+        """The fresh entries' states as poses, by sender (what a behaviour steers by)."""
+        ttl = self.ttl
+        with self._lock:
+            return {
+                k: Pose(e.state.x, e.state.y, e.state.heading)
+                for k, e in self._entries.items()
+                if now - e.t_rx <= ttl
+            }
+
     def expire(self, now: float | None = None) -> list[int]:
         """Remove entries older than ``ttl`` and return their sender ids, sorted."""
         if now is None:
             now = self._clock()
+        ttl = self.ttl
         with self._lock:
-            stale = sorted(k for k, e in self._entries.items() if now - e.t_rx > self.ttl)
-            for k in stale:
-                del self._entries[k]
+            entries = self._entries
+            stale = [k for k, e in entries.items() if now - e.t_rx > ttl]
+            if stale:
+                stale.sort()
+                for k in stale:
+                    del entries[k]
         return stale
 
     def get(self, sender: int) -> Entry | None:

@@ -149,8 +149,11 @@ class JsonlWriter:
             return
         pending = self._pending
         n_lines = len(pending)
-        pending.append("")  # (the last line's newline)
-        data = "\n".join(pending).encode()
+        if n_lines == 1:  # a tick's one line
+            data = (pending[0] + "\n").encode()
+        else:
+            pending.append("")  # (the last line's newline)
+            data = "\n".join(pending).encode()
         pending.clear()
         n = os.write(self._fd, data)
         if n < len(data):  # a short write (a full disk, a signal): the rest, in order

@@ -204,7 +204,8 @@ class Receiver:
             n += got  # the queue is empty
         self.stats["reads"] += 1
         end = mono()
-        if self._drained_at is not None:
+        # (a calm read after calm reads: _adapt would change nothing)
+        if self._drained_at is not None and (queue is not None or self.gap < self.period):
             # a calm read (queue not probed): as if the queue had been found empty
             fill, drops = (0.0, self._drops) if queue is None else (queue.fill, queue.drops)
             self._adapt(fill, drops, start - self._drained_at if measured else 0.0)

@@ -44,7 +44,6 @@ from marabunta.errors import (
     LogWriteError,
     MarabuntaError,
 )
-from marabunta.geometry import Pose
 from marabunta.logs.jsonl import JsonlWriter, wait_for_compression
 from marabunta.logs.records import (
     RxLog,
@@ -244,17 +243,15 @@ class RobotRuntime:
     def _accept(self, msg: StateMessage) -> None:
         """An accepted frame: into the neighbour table (if a neighbour) and the log."""
         t_mono, t_wall = self.receiver.frame_times()
-        if msg.sender in self.behaviour.neighbours:
-            joined = msg.sender not in self.table
-            self.table.update(msg, t_rx=t_mono)
-            if joined:
-                self._event("neighbour_joined", t_mono, robot=msg.sender)
-        in_graph = msg.sender in self.graph
+        sender = msg.sender
+        if sender in self.behaviour.neighbours and self.table.receive(msg, t_mono):
+            self._event("neighbour_joined", t_mono, robot=sender)
+        in_graph = sender in self.graph
         if not in_graph:
             self.rx_stats["not_a_neighbour"] += 1
         if in_graph or self.log_all_rx:
             self.rxlog.frame(
-                msg.sender, msg.seq, msg.epoch, msg.t_wall_ns * 1e-9, t_wall, t_mono, msg.heading
+                sender, msg.seq, msg.epoch, msg.t_wall_ns * 1e-9, t_wall, t_mono, msg.heading
             )
 
     def _event(self, name: str, t_mono: float, **fields: Any) -> None:
@@ -287,10 +284,7 @@ class RobotRuntime:
         self.bus.send(frame)
         for lost in self.table.expire(now):
             self._event("neighbour_lost", now, robot=lost)
-        fresh: dict[int, Pose] = {
-            rid: Pose(e.state.x, e.state.y, e.state.heading)
-            for rid, e in self.table.fresh(now).items()
-        }
+        fresh = self.table.fresh_poses(now)
         used = self.behaviour.used(fresh)
         cmd = self.behaviour.step(t, pose, fresh, self.body.ranges())
         self.body.command(cmd.heading, cmd.speed)
@@ -302,9 +296,11 @@ class RobotRuntime:
             )
         )  # fmt: skip
         self.writer.flush()
-        self.summary.ticks += 1
-        self.summary.lateness.append(lateness)
-        self._heartbeat(len(fresh))
+        summary = self.summary
+        summary.ticks += 1
+        summary.lateness.append(lateness)
+        if self.notifier is not None:
+            self._heartbeat(len(fresh))
 
     def _heartbeat(self, fresh: int) -> None:
         """Watchdog ping and status line, from the loop itself (a hung loop stops both)."""
