@@ -32,6 +32,7 @@ from marabunta.runtime.clock import ManualClock
 from marabunta.runtime.receive import CHECK_EVERY, Receiver
 
 KEY = bytes(range(16))
+NOW_NS = 1_700_000_000 * 10**9
 
 
 # -- the sim body ------------------------------------------------------------------------
@@ -278,3 +279,82 @@ def test_a_short_write_still_puts_every_line_in_the_log_in_order(tmp_path, monke
     writer.flush()
     writer.close()
     assert (tmp_path / "log.jsonl").read_text() == "".join(f"{line}\n" for line in lines)
+
+
+# -- the neighbour table, the behaviour's used ids, the shared MAC state ------------------
+
+
+def test_the_tables_one_call_receive_is_update_after_a_membership_test() -> None:
+    """``receive`` (one lock a frame) against ``update`` and ``in`` of a second table:
+    the same joined flags and the same entries, frames out of order included."""
+    from marabunta.comms.neighbours import NeighbourTable
+
+    rng = random.Random(7)
+    table, reference = NeighbourTable(ttl=1.0), NeighbourTable(ttl=1.0)
+    for n in range(400):
+        sender = rng.randrange(5)
+        msg = StateMessage(sender, 1, n, rng.randrange(50), 0.1 * n, 0.0, 1.0)
+        expected = sender not in reference
+        reference.update(msg, t_rx=n * 0.01)
+        assert table.receive(msg, n * 0.01) is expected
+    for sender in range(5):
+        assert table.get(sender) == reference.get(sender)
+
+
+def test_the_fresh_poses_are_the_fresh_entries_states() -> None:
+    """``fresh_poses`` against ``fresh``: the same senders (an entry exactly ``ttl`` old
+    still fresh) with their states' positions and headings."""
+    from marabunta.comms.neighbours import NeighbourTable
+    from marabunta.geometry import Pose
+
+    table = NeighbourTable(ttl=0.5)
+    for sender, t_rx in enumerate([0.0, 0.25, 0.5, 0.75, 1.0]):
+        table.update(StateMessage(sender, 1, 1, 10, 0.5 - sender, sender, -sender), t_rx=t_rx)
+    for now in (0.5, 1.0, 1.25, 2.0):
+        expected = {
+            k: Pose(e.state.x, e.state.y, e.state.heading) for k, e in table.fresh(now).items()
+        }
+        assert table.fresh_poses(now) == expected
+    assert sorted(table.fresh_poses(1.0)) == [2, 3, 4]  # (2 is 0.5 s old: still fresh)
+
+
+def test_the_used_ids_are_the_configured_fresh_ones_whatever_holds_them() -> None:
+    """``Behaviour.used``: the configured ids among the fresh ones, sorted, whether the
+    behaviour keeps its neighbours in a frozenset (by intersection) or a list."""
+    from marabunta.behaviour.base import Behaviour, Command
+    from marabunta.geometry import Pose
+
+    class Still(Behaviour):
+        def __init__(self, neighbours) -> None:
+            self.neighbours = neighbours
+
+        def step(self, t, own, neighbours, obstacles=()) -> Command:
+            return Command(own.heading, 0.0)
+
+    fresh = {i: Pose(0.0, 0.0, 0.0) for i in (9, 3, 12, 5, 1)}
+    expected = [3, 5, 9]
+    for held in (frozenset({5, 3, 9, 7}), {5, 3, 9, 7}, [7, 9, 3, 5], (9, 7, 5, 3)):
+        assert Still(held).used(fresh) == expected
+
+
+def test_decoders_of_one_process_share_the_mac_state_of_their_own_key_only() -> None:
+    """Decoders and senders of one key share one keyed MAC state and one id set; another
+    key's decoder has its own: it refuses the first key's frames and takes its own."""
+    other = bytes(range(100, 116))
+    a1 = codec.Decoder(KEY, known_ids=range(10), own_id=1, wall_ns=lambda: NOW_NS)
+    a2 = codec.Decoder(KEY, known_ids=range(10), own_id=2, wall_ns=lambda: NOW_NS)
+    b = codec.Decoder(other, known_ids=range(10), own_id=3, wall_ns=lambda: NOW_NS)
+    assert a1._proto is a2._proto and a1.known_ids is a2.known_ids
+    assert b._proto is not a1._proto
+    framed = StateSender(KEY, 4, wall_ns=lambda: NOW_NS).next(0.5, 1.0, 2.0)
+    other_framed = StateSender(other, 6, wall_ns=lambda: NOW_NS).next(0.5, 1.0, 2.0)
+    assert a1.decode(framed) is not None and a2.decode(framed) is not None
+    assert b.decode(framed) is None and b.stats["tag"] == 1
+    assert b.decode(other_framed) is not None
+    assert a1.decode(other_framed) is None and a1.stats["tag"] == 1
+    # many keys in one process (the cache starts over): each decoder still its own key's
+    for n in range(70):
+        key = bytes([n]) * 16
+        dec = codec.Decoder(key, known_ids=range(10), own_id=1, wall_ns=lambda: NOW_NS)
+        assert dec.decode(StateSender(key, 4, wall_ns=lambda: NOW_NS).next(0.1, 0.0, 0.0))
+    assert a1.decode(StateSender(KEY, 5, wall_ns=lambda: NOW_NS).next(0.2, 0.0, 0.0))
