@@ -8,7 +8,10 @@ exactly what the plain code did: each fast path against an independent reference
 * the receive drain: a calm read never asks for the thread's CPU clock (a system call),
   and a long read is still cut short by its CPU budget, the first batch charged;
 * the UDP bus's per-sender sockets read through its own epoll and, where there is none,
-  through the selector, with the same frames.
+  through the selector, with the same frames;
+* the neighbour table's one-call receive and fresh poses against its update and fresh,
+  the behaviour's used ids by set intersection against any collection of ids, and the
+  keyed MAC state shared by one key's decoders and senders (never another key's).
 """
 
 from __future__ import annotations
