@@ -11,6 +11,11 @@ of range (or none) gets no correction.  Two thresholds:
   at the obstacle);
 - *in front* (``in_front`` m within ``front_cone``° of straight ahead): the robot must
   not move forward (:func:`~marabunta.behaviour.motions.move_forward`) and only turns.
+
+:func:`deflect` is the gentler bend marching uses: only a wanted direction inside the
+cone of half-angle asin(``clearance``/d) around the nearest obstacle is turned, and only
+to the cone's edge, on a side kept while the obstacle stays near; a flock that passes a
+post then turns back to its course instead of along the post's tangent.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ class AvoidanceOptions:
     near: float = 0.5  # an obstacle this near bends the heading (m)
     in_front: float = 0.25  # one this near, inside front_cone, stops forward motion (m)
     front_cone: float = 50.0  # half-angle of "in front" (degrees): the 0° and ±45° sonars
+    clearance: float = 0.3  # deflect: an echo this near is passed along its tangent (m)
 
     def check(self) -> None:
         if not 0 <= self.min_range < self.max_range <= 100:
@@ -44,7 +50,7 @@ class AvoidanceOptions:
                 f"must be above min_range ({self.min_range}) and at most 100 m, got "
                 f"{self.max_range}",
             )
-        for name in ("near", "in_front"):
+        for name in ("near", "in_front", "clearance"):
             value = getattr(self, name)
             if not 0 <= value <= self.max_range:
                 raise Invalid(name, f"must be from 0 to max_range ({self.max_range}), got {value}")
@@ -94,6 +100,37 @@ def correct_heading(
     return wrap(beta + side * math.pi / 2)
 
 
+def deflect(
+    wanted: float,
+    own_heading: float,
+    readings: Sequence[RangeReading],
+    opts: AvoidanceOptions,
+    side: int = 0,
+) -> tuple[float, int]:
+    """``wanted`` (world heading, rad) turned out of the nearest near obstacle's cone, and
+    the side (+1 left, −1 right, 0 none) to keep passing it on at the next tick.
+
+    With the nearest kept echo at distance d ≤ ``near`` and world bearing
+    β = own_heading + bearing, the cone's half-angle is α = asin(min(1, clearance/d)) (90°,
+    the tangent, once d ≤ clearance).  A wanted direction within α of β becomes β + side·α;
+    ``side`` is the one given when non-zero (the robot keeps passing on the side it chose),
+    else the side of the wanted direction, sin(wanted − β) ≥ 0 meaning left.  Outside the
+    cone ``wanted`` is kept.  With no near echo: (``wanted``, 0), the side forgotten.
+    """
+    obs = nearest(readings, opts)
+    if obs is None or obs.distance > opts.near:
+        return wanted, 0
+    beta = own_heading + obs.bearing
+    rel = wrap(wanted - beta)
+    if side == 0:
+        side = 1 if math.sin(rel) >= 0 else -1
+    ratio = opts.clearance / obs.distance if obs.distance > 0 else 1.0
+    alpha = math.asin(min(1.0, ratio))
+    if abs(rel) >= alpha:
+        return wanted, side
+    return wrap(beta + side * alpha), side
+
+
 def repulsion(
     own_heading: float, readings: Sequence[RangeReading], opts: AvoidanceOptions
 ) -> tuple[float, float]:
@@ -112,6 +149,7 @@ __all__ = [
     "EBOT_BEARINGS",
     "AvoidanceOptions",
     "correct_heading",
+    "deflect",
     "kept",
     "nearest",
     "obstacle_in_front",

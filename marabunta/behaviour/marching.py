@@ -1,21 +1,31 @@
-"""Marching: the swarm moves as one, spread out, aligned and together.
+"""Marching: the swarm moves as one, spread out, aligned and together, on a course it keeps.
 
-The robot's wanted direction is v = w_spread·s + w_heading·h + w_group·g over its fresh
-neighbours j (positions r_j and headings θ_j from their broadcast poses, d_j = |r_j − r_i|):
+Each robot keeps a *course* c (a world heading), its idea of where the flock goes: it
+starts at the robot's own heading and relaxes towards its fresh neighbours' mean unit
+heading H = (1/n) Σ_j (cos θ_j, sin θ_j) (θ_j from their broadcast poses) as
+
+    c ← direction of (cos c, sin c) + a·H,   a = min(1, Δt/course_time),
+
+Δt the time since the last step (c is kept when that vector is 0, or with no
+neighbour).  The robot's wanted direction is then v = w_heading·u(c) + w_spread·s +
+w_group·g over its fresh neighbours j (positions r_j, d_j = |r_j − r_i|):
 
 - spread s = Σ_{j: d_j < radius} (r_i − r_j)/d_j · (1 − d_j/radius): away from every
   neighbour nearer than ``radius``, 1 at contact falling to 0 at the radius; a neighbour
   at distance 0 (no direction to flee) pushes along the robot's own heading, with weight 1;
-- heading h = (1/n) Σ_j (cos θ_j, sin θ_j): the neighbours' mean unit heading;
-- group g = (c − r_i) / max(σ, radius), c the neighbours' centre of mass and σ the spread
-  of their positions, sqrt((1/n) Σ |r_j − c|²): "far from the group" is relative to the
-  group's size, and σ = 0 (one neighbour, or all at one point) divides by ``radius``.
+- group g = (c_m − r_i) / max(σ, radius), c_m the neighbours' centre of mass and σ the
+  spread of their positions, sqrt((1/n) Σ |r_j − c_m|²): "far from the group" is relative
+  to the group's size, and σ = 0 (one neighbour, or all at one point) divides by ``radius``.
 
-The robot steers along v at the cruise speed (obstacles bend it and stop it,
-:mod:`marabunta.behaviour.avoidance`); with |v| under ``threshold`` it stands still.
-With no fresh neighbour it keeps its heading and cruises on.  The original (2017)
-divided by d² and by σ with no guard: a neighbour at distance 0, or neighbours at one
-point, crashed it.
+With φ = wrap(angle(v) − c) the robot steers to c + clamp(φ, ±max_turn) at
+speed·max(0, cos φ): a robot that its neighbours push backwards slows down instead of
+turning round (turning round would show its neighbours a reversed heading to align
+with).  The obstacles then bend that heading out of the nearest one's cone and stop
+forward motion with one in front (:func:`~marabunta.behaviour.avoidance.deflect`).  The
+course is not bent: the robot returns to it once past.  With |v| under ``threshold`` it
+stands still.  The original (2017) divided by d² and by σ with no guard, and aligned with
+the neighbours' headings directly, so one robot's turn round a post spread through the
+flock until it turned back.
 """
 
 from __future__ import annotations
@@ -24,11 +34,11 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from marabunta.behaviour.avoidance import AvoidanceOptions
+from marabunta.behaviour.avoidance import AvoidanceOptions, deflect
 from marabunta.behaviour.base import Behaviour, Command
 from marabunta.behaviour.context import BehaviourContext
-from marabunta.behaviour.motions import steer
-from marabunta.geometry import Pose, RangeReading
+from marabunta.behaviour.motions import move_forward, stop
+from marabunta.geometry import Pose, RangeReading, wrap
 from marabunta.schema import Invalid
 
 
@@ -41,6 +51,8 @@ class MarchingOptions:
     w_heading: float = 1.0
     w_group: float = 0.2
     threshold: float = 0.05  # |v| below this: stand still
+    course_time: float = 8.0  # s: how fast the course follows the neighbours' headings
+    max_turn: float = 60.0  # degrees: the most the heading leaves the course by
     speed: float | None = None  # m/s; None: control.cruise_speed
     avoidance: AvoidanceOptions = field(default_factory=AvoidanceOptions)
 
@@ -50,18 +62,40 @@ class MarchingOptions:
         for name in ("w_spread", "w_heading", "w_group", "threshold"):
             if not 0 <= getattr(self, name) <= 1e6:
                 raise Invalid(name, f"must be from 0 to 1e6, got {getattr(self, name)}")
+        if not 0 < self.course_time <= 1e6:
+            raise Invalid("course_time", f"must be from 0 to 1e6 s, got {self.course_time}")
+        if not 0 <= self.max_turn <= 90:
+            raise Invalid("max_turn", f"must be degrees from 0 to 90, got {self.max_turn}")
         if self.speed is not None and not 0 <= self.speed <= 5:
             raise Invalid("speed", f"must be a speed from 0 to 5 m/s, got {self.speed}")
 
 
+def unit(angle: float) -> tuple[float, float]:
+    """(cos angle, sin angle)."""
+    return math.cos(angle), math.sin(angle)
+
+
+def update_course(course: float, headings: Sequence[float], rate: float) -> float:
+    """The course moved towards the mean unit heading H of ``headings``: the direction of
+    u(course) + rate·H; ``course`` itself with no heading or when that vector is 0."""
+    if not headings:
+        return course
+    hx = sum(math.cos(h) for h in headings) / len(headings)
+    hy = sum(math.sin(h) for h in headings) / len(headings)
+    x, y = math.cos(course) + rate * hx, math.sin(course) + rate * hy
+    return course if x == 0.0 and y == 0.0 else math.atan2(y, x)
+
+
 def march_vector(
-    own: Pose, neighbours: Sequence[Pose], opts: MarchingOptions
-) -> tuple[float, float] | None:
-    """v = w_spread·s + w_heading·h + w_group·g (module docstring); None without neighbours."""
+    own: Pose, course: float, neighbours: Sequence[Pose], opts: MarchingOptions
+) -> tuple[float, float]:
+    """v = w_heading·u(course) + w_spread·s + w_group·g (module docstring); without
+    neighbours, w_heading·u(course)."""
+    cx0, cy0 = unit(course)
     n = len(neighbours)
     if n == 0:
-        return None
-    sx = sy = hx = hy = cx = cy = 0.0
+        return opts.w_heading * cx0, opts.w_heading * cy0
+    sx = sy = cx = cy = 0.0
     for nb in neighbours:
         dx, dy = nb.x - own.x, nb.y - own.y
         d = math.hypot(dx, dy)
@@ -72,8 +106,6 @@ def march_vector(
             weight = (1.0 - d / opts.radius) / d
             sx -= dx * weight
             sy -= dy * weight
-        hx += math.cos(nb.heading)
-        hy += math.sin(nb.heading)
         cx += nb.x
         cy += nb.y
     cx, cy = cx / n, cy / n
@@ -81,9 +113,21 @@ def march_vector(
     scale = max(math.sqrt(var), opts.radius)
     gx, gy = (cx - own.x) / scale, (cy - own.y) / scale
     return (
-        opts.w_spread * sx + opts.w_heading * hx / n + opts.w_group * gx,
-        opts.w_spread * sy + opts.w_heading * hy / n + opts.w_group * gy,
+        opts.w_heading * cx0 + opts.w_spread * sx + opts.w_group * gx,
+        opts.w_heading * cy0 + opts.w_spread * sy + opts.w_group * gy,
     )
+
+
+def pace(vector: tuple[float, float], course: float, max_turn: float) -> tuple[float, float]:
+    """(heading, speed factor) along ``vector`` for a robot on ``course``: with φ the
+    angle from the course to the vector, heading course + clamp(φ, ±max_turn) (rad) and
+    factor max(0, cos φ); a zero vector gives (course, 0)."""
+    x, y = vector
+    if x == 0.0 and y == 0.0:
+        return course, 0.0
+    phi = wrap(math.atan2(y, x) - course)
+    turn = max(-max_turn, min(max_turn, phi))
+    return wrap(course + turn), max(0.0, math.cos(phi))
 
 
 class Marching(Behaviour):
@@ -95,6 +139,9 @@ class Marching(Behaviour):
         self.neighbours = ctx.neighbours
         self.options = options
         self.speed = ctx.cruise_speed if options.speed is None else options.speed
+        self.course: float | None = None  # set from the own heading at the first step
+        self.side = 0  # the side the robot passes its nearest obstacle on
+        self.last_t: float | None = None
 
     def step(
         self,
@@ -104,11 +151,20 @@ class Marching(Behaviour):
         obstacles: Sequence[RangeReading] = (),
     ) -> Command:
         o = self.options
-        v = march_vector(own, [neighbours[i] for i in self.used(neighbours)], o)
-        if v is None:  # alone: keep going the way it goes (around obstacles)
-            v = (math.cos(own.heading), math.sin(own.heading))
-            return steer(own, v, self.speed, 0.0, obstacles, o.avoidance)
-        return steer(own, v, self.speed, o.threshold, obstacles, o.avoidance)
+        used = [neighbours[i] for i in self.used(neighbours)]
+        dt = 0.0 if self.last_t is None else max(0.0, t - self.last_t)
+        self.last_t = t
+        if self.course is None:
+            self.course = own.heading
+        rate = min(1.0, dt / o.course_time)
+        self.course = update_course(self.course, [nb.heading for nb in used], rate)
+        v = march_vector(own, self.course, used, o)
+        if math.hypot(*v) < o.threshold:
+            self.side = 0
+            return stop(own)
+        heading, factor = pace(v, self.course, math.radians(o.max_turn))
+        heading, self.side = deflect(heading, own.heading, obstacles, o.avoidance, self.side)
+        return move_forward(heading, self.speed * factor, obstacles, o.avoidance)
 
 
-__all__ = ["Marching", "MarchingOptions", "march_vector"]
+__all__ = ["Marching", "MarchingOptions", "march_vector", "pace", "update_course"]
