@@ -12,6 +12,7 @@ import pytest
 from marabunta.behaviour.avoidance import (
     AvoidanceOptions,
     correct_heading,
+    deflect,
     kept,
     nearest,
     obstacle_in_front,
@@ -21,7 +22,7 @@ from marabunta.behaviour.base import Command
 from marabunta.behaviour.context import BehaviourContext
 from marabunta.behaviour.coverage import AreaCoverage, CoverageOptions
 from marabunta.behaviour.goto import GoTo, GoToOptions
-from marabunta.behaviour.marching import Marching, MarchingOptions
+from marabunta.behaviour.marching import Marching, MarchingOptions, pace, update_course
 from marabunta.behaviour.motions import align, follow_path, move_forward, rotate
 from marabunta.behaviour.perimeter import PerimeterDefence, PerimeterOptions
 from marabunta.geometry import Pose, RangeReading
@@ -90,6 +91,50 @@ def test_no_correction_away_from_or_far_from_an_obstacle() -> None:
     assert correct_heading(0.0, 0.0, [RangeReading(0.0, 0.6)], AV) == 0.0  # beyond near
 
 
+# -- deflect: marching's bend out of the nearest obstacle's cone --------------------------
+
+
+def test_deflect_dead_ahead_at_the_clearance_is_the_tangent_on_the_left() -> None:
+    # echo at bearing 0, 0.3 m (= clearance): α = asin(1) = 90°; rel = 0 -> left (+1)
+    heading, side = deflect(0.0, 0.0, [RangeReading(0.0, 0.3)], AV)
+    assert same_angle(heading, PI / 2) and side == 1
+
+
+def test_deflect_turns_only_to_the_cone_edge() -> None:
+    # echo at bearing 0.5 rad, 0.6 m, near 1: α = asin(0.3/0.6) = π/6; wanted 0: rel = -0.5,
+    # inside the cone, on the right (sin < 0) -> β - α = 0.5 - π/6
+    opts = AvoidanceOptions(near=1.0)
+    heading, side = deflect(0.0, 0.0, [RangeReading(0.5, 0.6)], opts)
+    assert same_angle(heading, 0.5 - PI / 6) and side == -1
+    # the same echo at bearing 1.0: rel = -1 is outside the cone: wanted kept, side noted
+    assert deflect(0.0, 0.0, [RangeReading(1.0, 0.6)], opts) == (0.0, -1)
+
+
+def test_deflect_keeps_the_side_it_was_given() -> None:
+    # echo slightly left (bearing +0.1) at 0.4 m: rel = -0.1 would pick the right, but the
+    # robot passes on the left it chose: β + α = 0.1 + asin(0.75)
+    heading, side = deflect(0.0, 0.0, [RangeReading(0.1, 0.4)], AV, side=1)
+    assert same_angle(heading, 0.1 + math.asin(0.75)) and side == 1
+    heading, side = deflect(0.0, 0.0, [RangeReading(0.1, 0.4)], AV)
+    assert same_angle(heading, 0.1 - math.asin(0.75)) and side == -1
+
+
+def test_deflect_degenerate_cases() -> None:
+    out = [RangeReading(0.0, 0.1), RangeReading(0.5, 1.5)]  # every reading out of range
+    assert deflect(1.0, 0.0, out, AV, side=1) == (1.0, 0)  # no echo: side forgotten
+    assert deflect(1.0, 0.0, [RangeReading(0.0, 0.6)], AV) == (1.0, 0)  # beyond near
+    assert deflect(1.0, 0.0, (), AV) == (1.0, 0)
+    # a contact (distance 0, min_range 0): α = 90°, no ZeroDivisionError
+    contact = AvoidanceOptions(min_range=0.0)
+    heading, side = deflect(0.0, 0.0, [RangeReading(0.0, 0.0)], contact)
+    assert same_angle(heading, PI / 2) and side == 1
+    # clearance 0: α = 0, nothing is ever deflected
+    assert deflect(0.0, 0.0, [RangeReading(0.0, 0.3)], AvoidanceOptions(clearance=0.0)) == (
+        0.0,
+        1,
+    )
+
+
 @pytest.mark.parametrize(
     ("bearing_deg", "distance", "blocked"),
     [
@@ -146,18 +191,22 @@ def marching(**kw: object) -> Marching:
 
 
 def test_marching_one_close_neighbour() -> None:
-    # own (0, 0); neighbour 1 at (0.1, 0) heading 90°.  d = 0.1 < R = 0.35:
-    # s = -(0.1, 0)·(1 - 0.1/0.35)/0.1 = (-5/7, 0); h = (0, 1); c = (0.1, 0), σ = 0 ->
-    # g = (0.1, 0)/0.35 = (2/7, 0).  v = 2·s + h + 0.2·g = ((-10 + 0.4)/7, 1)
-    cmd = marching().step(0.0, Pose(0, 0, 0), {1: Pose(0.1, 0.0, PI / 2)})
-    assert_command(cmd, math.atan2(1.0, -9.6 / 7), 0.05)
+    # own (0, 0) heading 0 (course 0 at the first step); neighbour 1 at (0, 0.1) heading
+    # 90°.  d = 0.1 < R = 0.35: s = -(0, 0.1)·(1 - 0.1/0.35)/0.1 = (0, -5/7); c_m = (0, 0.1),
+    # σ = 0 -> g = (0, 0.1)/0.35 = (0, 2/7).  v = u(0) + 2·s + 0.2·g = (1, -9.6/7):
+    # φ = atan2(-9.6/7, 1) (-53.9°, inside ±60°), speed 0.05·cos φ
+    cmd = marching().step(0.0, Pose(0, 0, 0), {1: Pose(0, 0.1, PI / 2)})
+    phi = math.atan2(-9.6 / 7, 1.0)
+    assert_command(cmd, phi, 0.05 / math.hypot(1.0, 9.6 / 7))
 
 
 def test_marching_group_term_normalised_by_the_spread() -> None:
-    # neighbours (2, 2) and (2, 0), both heading 0, far (no spread): h = (1, 0);
-    # c = (2, 1), σ = sqrt((1 + 1)/2) = 1 -> g = (2, 1).  v = (1 + 0.4, 0.2)
+    # own heading 1.0 = course; neighbours (2, 2) and (2, 0), far (no spread): c_m = (2, 1),
+    # σ = sqrt((1 + 1)/2) = 1 -> g = (2, 1).  v = (cos 1 + 0.4, sin 1 + 0.2)
     cmd = marching().step(0.0, Pose(0, 0, 1.0), {1: Pose(2, 2, 0), 2: Pose(2, 0, 0)})
-    assert_command(cmd, math.atan2(0.2, 1.4), 0.05)
+    vx, vy = math.cos(1.0) + 0.4, math.sin(1.0) + 0.2
+    phi = math.atan2(vy, vx) - 1.0
+    assert_command(cmd, math.atan2(vy, vx), 0.05 * math.cos(phi))
 
 
 def test_marching_no_neighbours_keeps_going() -> None:
@@ -167,30 +216,69 @@ def test_marching_no_neighbours_keeps_going() -> None:
 
 
 def test_marching_neighbour_at_distance_zero() -> None:
-    # coincident neighbour heading 0, own heading 0.5: s = (cos .5, sin .5) (own heading),
-    # h = (1, 0), g = 0 (c = own position) -> v = (2 cos .5 + 1, 2 sin .5); no ZeroDivisionError
+    # coincident neighbour, own heading 0.5 = course: s = (cos .5, sin .5) (own heading),
+    # g = 0 (c_m = own position) -> v = 3·(cos .5, sin .5): along the course, full speed;
+    # no ZeroDivisionError
     cmd = marching().step(0.0, Pose(1, 1, 0.5), {1: Pose(1, 1, 0.0)})
-    assert_command(cmd, math.atan2(2 * math.sin(0.5), 2 * math.cos(0.5) + 1), 0.05)
+    assert_command(cmd, 0.5, 0.05)
 
 
 def test_marching_all_neighbours_at_one_point() -> None:
-    # two neighbours both at (1, 0) heading 0 (σ = 0: the original divided by it):
-    # d = 1 > R, h = (1, 0), g = ((1, 0) - 0)/max(0, 0.35) = (1/0.35, 0) -> v along +x
-    cmd = marching().step(0.0, Pose(0, 0, 2.0), {1: Pose(1, 0, 0), 2: Pose(1, 0, 0)})
+    # two neighbours both at (1, 0) (σ = 0: the original divided by it), own heading 0:
+    # d = 1 > R, g = ((1, 0) - 0)/max(0, 0.35) = (1/0.35, 0) -> v along +x
+    cmd = marching().step(0.0, Pose(0, 0, 0.0), {1: Pose(1, 0, 0), 2: Pose(1, 0, 0)})
     assert_command(cmd, 0.0, 0.05)
 
 
-def test_marching_two_opposite_headings_stand_still() -> None:
-    # neighbours (1, 0) heading 0 and (-1, 0) heading π: h = 0, c = own position -> g = 0,
-    # no spread: |v| = 0 < threshold -> stand still, heading kept
-    cmd = marching().step(0.0, Pose(0, 0, 0.3), {1: Pose(1, 0, 0), 2: Pose(-1, 0, PI)})
-    assert_command(cmd, 0.3, 0.0)
+def test_marching_two_opposite_headings_keep_the_course() -> None:
+    # neighbours (1, 0) heading 0 and (-1, 0) heading π: H = 0, the course stays at the own
+    # heading 0.3 after 5 s; c_m = own position -> g = 0: v = u(0.3)
+    b = marching()
+    nbs = {1: Pose(1, 0, 0), 2: Pose(-1, 0, PI)}
+    b.step(0.0, Pose(0, 0, 0.3), nbs)
+    assert_command(b.step(5.0, Pose(0, 0, 0.3), nbs), 0.3, 0.05)
+    # with no alignment weight v = 0 (< threshold): stand still, heading kept
+    assert_command(marching(w_heading=0.0).step(0.0, Pose(0, 0, 0.3), nbs), 0.3, 0.0)
+
+
+def test_marching_course_relaxes_towards_the_neighbours_headings() -> None:
+    # w_group 0, a far neighbour heading 90°: course 0 at t = 0; at t = 2 the rate is
+    # 2/8 = 0.25: c1 = atan2(0.25, 1); at t = 4: c2 = atan2(sin c1 + 0.25, cos c1)
+    b = marching(w_group=0.0)
+    nbs = {1: Pose(0, 3, PI / 2)}
+    assert_command(b.step(0.0, Pose(0, 0, 0), nbs), 0.0, 0.05)
+    c1 = math.atan2(0.25, 1.0)
+    assert_command(b.step(2.0, Pose(0, 0, 0), nbs), c1, 0.05)
+    c2 = math.atan2(math.sin(c1) + 0.25, math.cos(c1))
+    assert_command(b.step(4.0, Pose(0, 0, c1), nbs), c2, 0.05)
+    assert update_course(0.0, [PI / 2, PI / 2], 0.25) == pytest.approx(math.atan2(0.25, 1.0))
+    assert update_course(0.4, [], 1.0) == 0.4  # nobody heard: kept
+    assert update_course(0.0, [PI], 1.0) == 0.0  # u(0) + u(π) = 0: kept
+
+
+def test_marching_returns_to_its_course_after_an_obstacle() -> None:
+    # alone, heading 0: an echo dead ahead at 0.4 m bends it to α = asin(0.3/0.4) on the
+    # left at full speed (0.4 > in_front); the robot turned, and with the echo gone it
+    # steers back to its course 0 (its own turn never moved the course)
+    b = marching()
+    alpha = math.asin(0.75)
+    assert_command(b.step(0.0, Pose(0, 0, 0), {}, [RangeReading(0.0, 0.4)]), alpha, 0.05)
+    assert_command(b.step(0.1, Pose(0, 0.01, alpha), {}, ()), 0.0, 0.05)
+
+
+def test_marching_pushed_backwards_slows_down_instead_of_turning_round() -> None:
+    # course 0, v = (-1, 0.1): φ = atan2(0.1, -1) (174°) -> heading +60°, speed 0
+    heading, factor = pace((-1.0, 0.1), 0.0, PI / 3)
+    assert same_angle(heading, PI / 3) and factor == 0.0
+    heading, factor = pace((1.0, 1.0), 0.0, PI / 3)  # φ = 45°: inside, cos 45°
+    assert same_angle(heading, PI / 4) and factor == pytest.approx(math.sqrt(0.5))
+    assert pace((0.0, 0.0), 0.7, PI / 3) == (0.7, 0.0)  # no vector: course, standing
 
 
 def test_marching_stops_in_front_of_an_obstacle() -> None:
-    # aligned neighbour far away: v along 0; an echo dead ahead at 0.2 m: heading bent to
-    # +90° and no forward motion
-    cmd = marching().step(0.0, Pose(0, 0, 0), {1: Pose(0, 3, 0)}, [RangeReading(0.0, 0.2)])
+    # alone, heading 0: an echo dead ahead at 0.2 m (< clearance 0.3): bent to +90° (the
+    # tangent, on the left) and no forward motion (< in_front)
+    cmd = marching().step(0.0, Pose(0, 0, 0), {}, [RangeReading(0.0, 0.2)])
     assert cmd.speed == 0.0
     assert same_angle(cmd.heading, PI / 2)
 

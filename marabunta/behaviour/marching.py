@@ -77,13 +77,14 @@ def unit(angle: float) -> tuple[float, float]:
 
 def update_course(course: float, headings: Sequence[float], rate: float) -> float:
     """The course moved towards the mean unit heading H of ``headings``: the direction of
-    u(course) + rate·H; ``course`` itself with no heading or when that vector is 0."""
+    u(course) + rate·H; ``course`` itself with no heading or when that vector is 0 (to
+    1e-9: opposite headings cancel only to rounding)."""
     if not headings:
         return course
     hx = sum(math.cos(h) for h in headings) / len(headings)
     hy = sum(math.sin(h) for h in headings) / len(headings)
     x, y = math.cos(course) + rate * hx, math.sin(course) + rate * hy
-    return course if x == 0.0 and y == 0.0 else math.atan2(y, x)
+    return course if math.hypot(x, y) < 1e-9 else math.atan2(y, x)
 
 
 def march_vector(
