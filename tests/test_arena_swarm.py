@@ -3,6 +3,7 @@ arena's obstacles, the motion metrics and pictures in the result."""
 
 from __future__ import annotations
 
+import gzip
 import json
 from pathlib import Path
 
@@ -78,3 +79,98 @@ def test_a_mock_swarm_in_an_arena_never_ends_up_inside_an_obstacle(tmp_path: Pat
     assert proc.returncode == 0, proc.stderr
     row = json.loads(proc.stdout)["runs"][0]
     assert row["metrics"]["min_clearance"] == m["min_clearance"]
+
+
+# -- the example arenas' own commands, as their comments give them ----------------------
+
+ARENAS = Path(__file__).resolve().parent.parent / "marabunta" / "examples" / "arenas"
+ROBOT_RADIUS = 0.075
+"""m: docs/arena.md's robot disc (half the eBot's 15 cm housing)."""
+
+
+def documented_command(arena: Path) -> list[str]:
+    """The ``marabunta swarm ...`` command in the arena file's comment, as arguments
+    (from ``swarm`` on)."""
+    lines = [line.lstrip("#").strip() for line in arena.read_text().splitlines()]
+    first = next(i for i, line in enumerate(lines) if line.startswith("marabunta swarm"))
+    words: list[str] = []
+    for line in lines[first:]:
+        words += line.rstrip("\\").split()
+        if not line.endswith("\\"):
+            break
+    assert words[:2] == ["marabunta", "swarm"]
+    return words[1:]
+
+
+def robot_ticks(log_dir: Path) -> tuple[dict[int, np.ndarray], dict[int, dict]]:
+    """Every robot's ticks as rows (t, x, y, heading) and its footer, read from its logs."""
+    tracks: dict[int, list[tuple[float, float, float, float]]] = {}
+    footers: dict[int, dict] = {}
+    for path in sorted(log_dir.glob("robot-*.jsonl*")):
+        rid = int(path.name.split("-")[1].split(".")[0])
+        opener = gzip.open if path.suffix == ".gz" else open
+        with opener(path, "rt") as f:
+            for line in f:
+                if not line.strip():
+                    continue
+                r = json.loads(line)
+                if r["type"] == "tick":
+                    tracks.setdefault(rid, []).append((r["t"], r["x"], r["y"], r["heading"]))
+                elif r["type"] == "footer":
+                    footers[rid] = r
+    return {rid: np.array(rows) for rid, rows in tracks.items()}, footers
+
+
+def sample(track: np.ndarray, t: float) -> np.ndarray:
+    """The robot's last tick at or before ``t``."""
+    return track[max(0, int(np.searchsorted(track[:, 0], t, side="right")) - 1)]
+
+
+def documented_run(tmp: Path, arena: Path, *extra: str) -> tuple[dict, dict, dict]:
+    """The arena's documented command, run faster (``extra``: --speedup, --workers, which
+    change the wall-clock pace only); the run must be valid, so an overrun shows as one."""
+    out = tmp / "run"
+    args = [*documented_command(arena), "--out", str(out), "--json", *extra]
+    proc = run_cli(*args, cwd=arena.parent.parent.parent.parent, timeout=600)
+    assert proc.returncode in (0, 3), proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["valid"], f"the run was not valid (no figure holds): {result['problems']}"
+    tracks, footers = robot_ticks(Path(result["logs"]))
+    return result, tracks, footers
+
+
+def assert_marched_across(arena_file: Path, tracks: dict[int, np.ndarray]) -> None:
+    """Every robot ends in the goal, never touched a post or a wall (from its logged
+    poses, against the file's geometry), and the flock was polarised (above 0.9) throughout the last third."""
+    arena = yaml.safe_load(arena_file.read_text())
+    x0, y0, x1, y1 = arena["bounds"]
+    gx0, gy0, gx1, gy1 = arena["goal"]
+    posts = np.array([[*o["point"], o["radius"]] for o in arena["obstacles"]])
+    assert len(tracks) == 11 and len(posts) == 3
+    for rid, tr in tracks.items():
+        x, y = tr[:, 1], tr[:, 2]
+        assert x[0] < posts[:, 0].min() - 0.3, rid  # it started before every post
+        to_posts = np.hypot(x[:, None] - posts[:, 0], y[:, None] - posts[:, 1]) - posts[:, 2]
+        assert to_posts.min() > ROBOT_RADIUS, (rid, to_posts.min())
+        to_walls = np.minimum.reduce([x - x0, x1 - x, y - y0, y1 - y])
+        assert to_walls.min() > ROBOT_RADIUS, (rid, to_walls.min())
+        assert gx0 <= x[-1] <= gx1 and gy0 <= y[-1] <= gy1, (rid, x[-1], y[-1])
+    end = min(tr[-1, 0] for tr in tracks.values())
+    assert end > 100.0
+    polar = [
+        abs(np.mean([np.exp(1j * sample(tr, t)[3]) for tr in tracks.values()]))
+        for t in np.arange(2 * end / 3, end, 1.0)
+    ]
+    assert min(polar) > 0.9, polar
+
+
+def test_marching_crosses_the_example_arena_of_posts(tmp_path: Path) -> None:
+    arena = ARENAS / "march.yaml"
+    args = documented_command(arena)
+    assert "--behaviour-setting" not in args  # the behaviour's defaults, as a user gets them
+    result, tracks, footers = documented_run(tmp_path, arena, "--speedup", "10", "--workers", "1")
+    assert result["behaviour"] == "marching" and result["robots"] == 11
+    assert_marched_across(arena, tracks)
+    # the sim bodies' own count of contacts: none
+    assert sorted(footers) == sorted(tracks)
+    assert all(f["body"]["collisions"] == 0 for f in footers.values())
