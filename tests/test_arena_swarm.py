@@ -141,7 +141,8 @@ def documented_run(tmp: Path, arena: Path, *extra: str) -> tuple[dict, dict, dic
 
 def assert_marched_across(arena_file: Path, tracks: dict[int, np.ndarray]) -> None:
     """Every robot ends in the goal, never touched a post or a wall (from its logged
-    poses, against the file's geometry), and the flock was polarised (above 0.9) throughout the last third."""
+    poses, against the file's geometry), and the flock was polarised (above 0.9)
+    throughout the last third."""
     arena = yaml.safe_load(arena_file.read_text())
     x0, y0, x1, y1 = arena["bounds"]
     gx0, gy0, gx1, gy1 = arena["goal"]
@@ -174,3 +175,45 @@ def test_marching_crosses_the_example_arena_of_posts(tmp_path: Path) -> None:
     # the sim bodies' own count of contacts: none
     assert sorted(footers) == sorted(tracks)
     assert all(f["body"]["collisions"] == 0 for f in footers.values())
+
+
+#: one post between a start and a goal, small enough for eBots emulated at x3 in a test:
+#: the march.yaml crossing in miniature (5 robots, 60 s)
+ONE_POST = {
+    "bounds": [0, 0, 4, 3],
+    "start": [0.3, 1.0, 0.9, 2.0],
+    "goal": [2.3, 0, 4, 3],
+    "obstacles": [{"point": [1.5, 1.5], "radius": 0.15}],
+}
+
+
+def test_marching_on_ebots_passes_a_post_through_the_real_driver(tmp_path: Path) -> None:
+    path = tmp_path / "one-post.yaml"
+    path.write_text(yaml.safe_dump(ONE_POST))
+    out = tmp_path / "run"
+    proc = run_cli(
+        "swarm", "--behaviour", "marching", "--robots", "5", "--duration", "60",
+        "--start", "aligned", "--body", "ebot", "--speedup", "3", "--arena", str(path),
+        "--out", str(out), "--json", timeout=300,
+    )  # fmt: skip
+    assert proc.returncode in (0, 3), proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["valid"], f"the run was not valid (no figure holds): {result['problems']}"
+    tracks, _ = robot_ticks(Path(result["logs"]))
+    assert len(tracks) == 5
+    gx0, gy0, gx1, gy1 = ONE_POST["goal"]
+    px = ONE_POST["obstacles"][0]["point"][0]
+    for rid, tr in tracks.items():  # the localisers' estimates: in the goal at the end
+        assert tr[0, 1] < px - 0.3 and gx0 <= tr[-1, 1] <= gx1 and gy0 <= tr[-1, 2] <= gy1, rid
+    # the emulated firmware's true state: no contact, never nearer than the robot's radius
+    manifest = json.loads((Path(result["logs"]) / "run.json").read_text())
+    truth = manifest["body_truth"]
+    assert sorted(truth) == [str(i) for i in range(5)]
+    assert all(t["collisions"] == 0 for t in truth.values()), truth
+    # the flock went past the post, not round it: polarised over the last third
+    end = min(tr[-1, 0] for tr in tracks.values())
+    polar = [
+        abs(np.mean([np.exp(1j * sample(tr, t)[3]) for tr in tracks.values()]))
+        for t in np.arange(2 * end / 3, end, 1.0)
+    ]
+    assert min(polar) > 0.9, polar
