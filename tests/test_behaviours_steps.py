@@ -194,19 +194,19 @@ def test_marching_one_close_neighbour() -> None:
     # own (0, 0) heading 0 (course 0 at the first step); neighbour 1 at (0, 0.1) heading
     # 90°.  d = 0.1 < R = 0.35: s = -(0, 0.1)·(1 - 0.1/0.35)/0.1 = (0, -5/7); c_m = (0, 0.1),
     # σ = 0 -> g = (0, 0.1)/0.35 = (0, 2/7).  v = u(0) + 2·s + 0.2·g = (1, -9.6/7):
-    # φ = atan2(-9.6/7, 1) (-53.9°, inside ±60°), speed 0.05·cos φ
+    # φ = atan2(-9.6/7, 1) (-53.9°, inside ±60°); v·u(0)/w_heading = 1: speed 0.05
     cmd = marching().step(0.0, Pose(0, 0, 0), {1: Pose(0, 0.1, PI / 2)})
-    phi = math.atan2(-9.6 / 7, 1.0)
-    assert_command(cmd, phi, 0.05 / math.hypot(1.0, 9.6 / 7))
+    assert_command(cmd, math.atan2(-9.6 / 7, 1.0), 0.05)
 
 
 def test_marching_group_term_normalised_by_the_spread() -> None:
     # own heading 1.0 = course; neighbours (2, 2) and (2, 0), far (no spread): c_m = (2, 1),
-    # σ = sqrt((1 + 1)/2) = 1 -> g = (2, 1).  v = (cos 1 + 0.4, sin 1 + 0.2)
+    # σ = sqrt((1 + 1)/2) = 1 -> g = (2, 1).  v = (cos 1 + 0.4, sin 1 + 0.2); along the
+    # course v·u(1) = 1 + 0.4 cos 1 + 0.2 sin 1 (< catch_up 1.5): a straggler speeds up
     cmd = marching().step(0.0, Pose(0, 0, 1.0), {1: Pose(2, 2, 0), 2: Pose(2, 0, 0)})
     vx, vy = math.cos(1.0) + 0.4, math.sin(1.0) + 0.2
-    phi = math.atan2(vy, vx) - 1.0
-    assert_command(cmd, math.atan2(vy, vx), 0.05 * math.cos(phi))
+    along = 1 + 0.4 * math.cos(1.0) + 0.2 * math.sin(1.0)
+    assert_command(cmd, math.atan2(vy, vx), 0.05 * along)
 
 
 def test_marching_no_neighbours_keeps_going() -> None:
@@ -217,17 +217,20 @@ def test_marching_no_neighbours_keeps_going() -> None:
 
 def test_marching_neighbour_at_distance_zero() -> None:
     # coincident neighbour, own heading 0.5 = course: s = (cos .5, sin .5) (own heading),
-    # g = 0 (c_m = own position) -> v = 3·(cos .5, sin .5): along the course, full speed;
-    # no ZeroDivisionError
+    # g = 0 (c_m = own position) -> v = 3·(cos .5, sin .5): along the course, 3 capped at
+    # catch_up 1.5; no ZeroDivisionError
     cmd = marching().step(0.0, Pose(1, 1, 0.5), {1: Pose(1, 1, 0.0)})
-    assert_command(cmd, 0.5, 0.05)
+    assert_command(cmd, 0.5, 0.05 * 1.5)
 
 
 def test_marching_all_neighbours_at_one_point() -> None:
     # two neighbours both at (1, 0) (σ = 0: the original divided by it), own heading 0:
-    # d = 1 > R, g = ((1, 0) - 0)/max(0, 0.35) = (1/0.35, 0) -> v along +x
+    # d = 1 > R, g = ((1, 0) - 0)/max(0, 0.35) = (1/0.35, 0) -> v = (1 + 0.2/0.35, 0):
+    # along +x, 1.571 capped at catch_up 1.5
     cmd = marching().step(0.0, Pose(0, 0, 0.0), {1: Pose(1, 0, 0), 2: Pose(1, 0, 0)})
-    assert_command(cmd, 0.0, 0.05)
+    assert_command(cmd, 0.0, 0.05 * 1.5)
+    cmd = marching(catch_up=1.0).step(0.0, Pose(0, 0, 0.0), {1: Pose(1, 0, 0)})
+    assert_command(cmd, 0.0, 0.05)  # no catching up: never above speed
 
 
 def test_marching_two_opposite_headings_keep_the_course() -> None:
@@ -242,9 +245,9 @@ def test_marching_two_opposite_headings_keep_the_course() -> None:
 
 
 def test_marching_course_relaxes_towards_the_neighbours_headings() -> None:
-    # w_group 0, a far neighbour heading 90°: course 0 at t = 0; at t = 2 the rate is
-    # 2/8 = 0.25: c1 = atan2(0.25, 1); at t = 4: c2 = atan2(sin c1 + 0.25, cos c1)
-    b = marching(w_group=0.0)
+    # w_group 0, a far neighbour heading 90° (|H| = 1): course 0 at t = 0; at t = 2 the
+    # rate is 2/8 = 0.25: c1 = atan2(0.25, 1); at t = 4: c2 = atan2(sin c1 + 0.25, cos c1)
+    b = marching(w_group=0.0, course_time=8.0)  # rates 2/8 = 0.25
     nbs = {1: Pose(0, 3, PI / 2)}
     assert_command(b.step(0.0, Pose(0, 0, 0), nbs), 0.0, 0.05)
     c1 = math.atan2(0.25, 1.0)
@@ -252,6 +255,14 @@ def test_marching_course_relaxes_towards_the_neighbours_headings() -> None:
     c2 = math.atan2(math.sin(c1) + 0.25, math.cos(c1))
     assert_command(b.step(4.0, Pose(0, 0, c1), nbs), c2, 0.05)
     assert update_course(0.0, [PI / 2, PI / 2], 0.25) == pytest.approx(math.atan2(0.25, 1.0))
+    # headings 0 and 90°: H = (1/2, 1/2), |H|² = 1/2 -> a = 0.25/0.5 = 0.5: u(0) + H/2
+    assert update_course(0.0, [0.0, PI / 2], 0.25) == pytest.approx(math.atan2(0.25, 1.25))
+    # headings 0 and 180° + 0.2 barely agree: a = min(1, 0.25/|H|²) = 1
+    h2 = PI + 0.2
+    hx, hy = (1 + math.cos(h2)) / 2, math.sin(h2) / 2
+    assert update_course(1.0, [0.0, h2], 0.25) == pytest.approx(
+        math.atan2(math.sin(1.0) + hy, math.cos(1.0) + hx)
+    )
     assert update_course(0.4, [], 1.0) == 0.4  # nobody heard: kept
     assert update_course(0.0, [PI], 1.0) == 0.0  # u(0) + u(π) = 0: kept
 
@@ -267,12 +278,18 @@ def test_marching_returns_to_its_course_after_an_obstacle() -> None:
 
 
 def test_marching_pushed_backwards_slows_down_instead_of_turning_round() -> None:
-    # course 0, v = (-1, 0.1): φ = atan2(0.1, -1) (174°) -> heading +60°, speed 0
-    heading, factor = pace((-1.0, 0.1), 0.0, PI / 3)
+    opts = MarchingOptions()  # max_turn 60°, w_heading 1, catch_up 1.5
+    # course 0, v = (-1, 0.1): φ = atan2(0.1, -1) (174°) -> heading +60°, v·u(0) < 0: 0
+    heading, factor = pace((-1.0, 0.1), 0.0, opts)
     assert same_angle(heading, PI / 3) and factor == 0.0
-    heading, factor = pace((1.0, 1.0), 0.0, PI / 3)  # φ = 45°: inside, cos 45°
-    assert same_angle(heading, PI / 4) and factor == pytest.approx(math.sqrt(0.5))
-    assert pace((0.0, 0.0), 0.7, PI / 3) == (0.7, 0.0)  # no vector: course, standing
+    heading, factor = pace((0.5, 0.5), 0.0, opts)  # φ = 45°: inside; v·u(0) = 0.5
+    assert same_angle(heading, PI / 4) and factor == pytest.approx(0.5)
+    heading, factor = pace((0.3, 3.0), 0.0, opts)  # φ = 84°: clamped to 60°; 0.3
+    assert same_angle(heading, PI / 3) and factor == pytest.approx(0.3)
+    assert pace((0.0, 0.0), 0.7, opts) == (0.7, 0.0)  # no vector: course, standing
+    # w_heading 0: the factor is max(0, cos φ), (3, 4)/5 along a course of 0 -> 0.6
+    heading, factor = pace((3.0, 4.0), 0.0, MarchingOptions(w_heading=0.0))
+    assert same_angle(heading, math.atan2(4.0, 3.0)) and factor == pytest.approx(0.6)
 
 
 def test_marching_stops_in_front_of_an_obstacle() -> None:

@@ -4,10 +4,13 @@ Each robot keeps a *course* c (a world heading), its idea of where the flock goe
 starts at the robot's own heading and relaxes towards its fresh neighbours' mean unit
 heading H = (1/n) Σ_j (cos θ_j, sin θ_j) (θ_j from their broadcast poses) as
 
-    c ← direction of (cos c, sin c) + a·H,   a = min(1, Δt/course_time),
+    c ← direction of (cos c, sin c) + a·H,   a = min(1, Δt/(course_time·|H|²)),
 
 Δt the time since the last step (c is kept when that vector is 0, or with no
-neighbour).  The robot's wanted direction is then v = w_heading·u(c) + w_spread·s +
+neighbour).  The more the neighbours agree, the slower the course follows them: a
+disordered swarm (|H| small) aligns at once, as plain heading alignment would, while in
+an aligned flock (|H| near 1) a few robots turning round a post barely move anyone's
+course.  The robot's wanted direction is then v = w_heading·u(c) + w_spread·s +
 w_group·g over its fresh neighbours j (positions r_j, d_j = |r_j − r_i|):
 
 - spread s = Σ_{j: d_j < radius} (r_i − r_j)/d_j · (1 − d_j/radius): away from every
@@ -18,9 +21,12 @@ w_group·g over its fresh neighbours j (positions r_j, d_j = |r_j − r_i|):
   to the group's size, and σ = 0 (one neighbour, or all at one point) divides by ``radius``.
 
 With φ = wrap(angle(v) − c) the robot steers to c + clamp(φ, ±max_turn) at
-speed·max(0, cos φ): a robot that its neighbours push backwards slows down instead of
+speed·clamp(v·u(c)/w_heading, 0, catch_up): v's component along the course, relative to
+the alignment term alone.  A robot its neighbours push backwards slows down instead of
 turning round (turning round would show its neighbours a reversed heading to align
-with).  The obstacles then bend that heading out of the nearest one's cone and stop
+with); one the group term pulls forward, a straggler, goes up to ``catch_up`` times
+faster and closes up; one ahead of the group waits.  With w_heading 0 the factor is
+max(0, cos φ).  The obstacles then bend that heading out of the nearest one's cone and stop
 forward motion with one in front (:func:`~marabunta.behaviour.avoidance.deflect`).  The
 course is not bent: the robot returns to it once past.  With |v| under ``threshold`` it
 stands still.  The original (2017) divided by d² and by σ with no guard, and aligned with
@@ -51,8 +57,9 @@ class MarchingOptions:
     w_heading: float = 1.0
     w_group: float = 0.2
     threshold: float = 0.05  # |v| below this: stand still
-    course_time: float = 8.0  # s: how fast the course follows the neighbours' headings
+    course_time: float = 15.0  # s: how slowly the course follows agreeing neighbours
     max_turn: float = 60.0  # degrees: the most the heading leaves the course by
+    catch_up: float = 1.5  # the most a straggler speeds up by (times speed)
     speed: float | None = None  # m/s; None: control.cruise_speed
     avoidance: AvoidanceOptions = field(default_factory=AvoidanceOptions)
 
@@ -66,6 +73,8 @@ class MarchingOptions:
             raise Invalid("course_time", f"must be from 0 to 1e6 s, got {self.course_time}")
         if not 0 <= self.max_turn <= 90:
             raise Invalid("max_turn", f"must be degrees from 0 to 90, got {self.max_turn}")
+        if not 1 <= self.catch_up <= 10:
+            raise Invalid("catch_up", f"must be from 1 to 10, got {self.catch_up}")
         if self.speed is not None and not 0 <= self.speed <= 5:
             raise Invalid("speed", f"must be a speed from 0 to 5 m/s, got {self.speed}")
 
@@ -77,13 +86,16 @@ def unit(angle: float) -> tuple[float, float]:
 
 def update_course(course: float, headings: Sequence[float], rate: float) -> float:
     """The course moved towards the mean unit heading H of ``headings``: the direction of
-    u(course) + rate·H; ``course`` itself with no heading or when that vector is 0 (to
-    1e-9: opposite headings cancel only to rounding)."""
+    u(course) + a·H with a = min(1, rate/|H|²) (``rate`` = Δt/course_time); ``course``
+    itself with no heading or when that vector is 0 (to 1e-9: opposite headings cancel
+    only to rounding)."""
     if not headings:
         return course
     hx = sum(math.cos(h) for h in headings) / len(headings)
     hy = sum(math.sin(h) for h in headings) / len(headings)
-    x, y = math.cos(course) + rate * hx, math.sin(course) + rate * hy
+    agree = hx * hx + hy * hy
+    a = 1.0 if rate >= agree else rate / agree
+    x, y = math.cos(course) + a * hx, math.sin(course) + a * hy
     return course if math.hypot(x, y) < 1e-9 else math.atan2(y, x)
 
 
@@ -119,16 +131,20 @@ def march_vector(
     )
 
 
-def pace(vector: tuple[float, float], course: float, max_turn: float) -> tuple[float, float]:
-    """(heading, speed factor) along ``vector`` for a robot on ``course``: with φ the
-    angle from the course to the vector, heading course + clamp(φ, ±max_turn) (rad) and
-    factor max(0, cos φ); a zero vector gives (course, 0)."""
+def pace(vector: tuple[float, float], course: float, opts: MarchingOptions) -> tuple[float, float]:
+    """(heading, speed factor) along ``vector`` for a robot on ``course`` (module
+    docstring): heading course + clamp(φ, ±max_turn), φ the angle from the course to the
+    vector, and factor clamp(v·u(course)/w_heading, 0, catch_up); a zero vector gives
+    (course, 0)."""
     x, y = vector
     if x == 0.0 and y == 0.0:
         return course, 0.0
     phi = wrap(math.atan2(y, x) - course)
-    turn = max(-max_turn, min(max_turn, phi))
-    return wrap(course + turn), max(0.0, math.cos(phi))
+    limit = math.radians(opts.max_turn)
+    turn = max(-limit, min(limit, phi))
+    along = x * math.cos(course) + y * math.sin(course)
+    ref = opts.w_heading if opts.w_heading > 0 else math.hypot(x, y)
+    return wrap(course + turn), max(0.0, min(opts.catch_up, along / ref))
 
 
 class Marching(Behaviour):
@@ -157,13 +173,12 @@ class Marching(Behaviour):
         self.last_t = t
         if self.course is None:
             self.course = own.heading
-        rate = min(1.0, dt / o.course_time)
-        self.course = update_course(self.course, [nb.heading for nb in used], rate)
+        self.course = update_course(self.course, [nb.heading for nb in used], dt / o.course_time)
         v = march_vector(own, self.course, used, o)
         if math.hypot(*v) < o.threshold:
             self.side = 0
             return stop(own)
-        heading, factor = pace(v, self.course, math.radians(o.max_turn))
+        heading, factor = pace(v, self.course, o)
         heading, self.side = deflect(heading, own.heading, obstacles, o.avoidance, self.side)
         return move_forward(heading, self.speed * factor, obstacles, o.avoidance)
 
