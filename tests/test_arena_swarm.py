@@ -169,7 +169,7 @@ def test_marching_crosses_the_example_arena_of_posts(tmp_path: Path) -> None:
     arena = ARENAS / "march.yaml"
     args = documented_command(arena)
     assert "--behaviour-setting" not in args  # the behaviour's defaults, as a user gets them
-    result, tracks, footers = documented_run(tmp_path, arena, "--speedup", "10", "--workers", "1")
+    result, tracks, footers = documented_run(tmp_path, arena, "--speedup", "6", "--workers", "1")
     assert result["behaviour"] == "marching" and result["robots"] == 11
     assert_marched_across(arena, tracks)
     # the sim bodies' own count of contacts: none

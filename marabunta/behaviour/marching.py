@@ -57,7 +57,7 @@ class MarchingOptions:
     w_heading: float = 1.0
     w_group: float = 0.2
     threshold: float = 0.05  # |v| below this: stand still
-    course_time: float = 15.0  # s: how slowly the course follows agreeing neighbours
+    course_time: float = 8.0  # s: how slowly the course follows agreeing neighbours
     max_turn: float = 60.0  # degrees: the most the heading leaves the course by
     catch_up: float = 1.5  # the most a straggler speeds up by (times speed)
     speed: float | None = None  # m/s; None: control.cruise_speed
