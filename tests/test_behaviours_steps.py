@@ -217,10 +217,10 @@ def test_marching_no_neighbours_keeps_going() -> None:
 
 def test_marching_neighbour_at_distance_zero() -> None:
     # coincident neighbour, own heading 0.5 = course: s = (cos .5, sin .5) (own heading),
-    # g = 0 (c_m = own position) -> v = 3·(cos .5, sin .5): along the course, 3 capped at
-    # catch_up 1.5; no ZeroDivisionError
+    # g = 0 (c_m = own position) -> v = 3·(cos .5, sin .5): along the course, 3, but a
+    # neighbour within the radius allows no catching up: speed 0.05; no ZeroDivisionError
     cmd = marching().step(0.0, Pose(1, 1, 0.5), {1: Pose(1, 1, 0.0)})
-    assert_command(cmd, 0.5, 0.05 * 1.5)
+    assert_command(cmd, 0.5, 0.05)
 
 
 def test_marching_all_neighbours_at_one_point() -> None:

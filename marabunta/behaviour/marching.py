@@ -25,7 +25,8 @@ speed·clamp(v·u(c)/w_heading, 0, catch_up): v's component along the course, re
 the alignment term alone.  A robot its neighbours push backwards slows down instead of
 turning round (turning round would show its neighbours a reversed heading to align
 with); one the group term pulls forward, a straggler, goes up to ``catch_up`` times
-faster and closes up; one ahead of the group waits.  With w_heading 0 the factor is
+faster and closes up, unless a neighbour is within ``radius`` (it would rush into it);
+one ahead of the group waits.  With w_heading 0 the factor is
 max(0, cos φ).  The obstacles then bend that heading out of the nearest one's cone and stop
 forward motion with one in front (:func:`~marabunta.behaviour.avoidance.deflect`).  The
 course is not bent: the robot returns to it once past.  With |v| under ``threshold`` it
@@ -179,6 +180,8 @@ class Marching(Behaviour):
             self.side = 0
             return stop(own)
         heading, factor = pace(v, self.course, o)
+        if factor > 1.0 and any(math.hypot(nb.x - own.x, nb.y - own.y) < o.radius for nb in used):
+            factor = 1.0  # a neighbour within the spread radius: no rushing into it
         heading, self.side = deflect(heading, own.heading, obstacles, o.avoidance, self.side)
         return move_forward(heading, self.speed * factor, obstacles, o.avoidance)
 
