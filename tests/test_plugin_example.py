@@ -98,6 +98,8 @@ def test_plugin_runs_in_the_mock_swarm_by_name(venv: Path, tmp_path: Path) -> No
     assert proc.returncode in (0, 3), proc.stderr  # 3: ran, not valid (printed)
     result = json.loads(proc.stdout)
     assert result["behaviour"] == "orbit" and "H2" not in result
+    # marabunta alone (no lab extra): the run is measured, its pictures are not drawn
+    assert "metrics" in result and "trajectories" not in result
     logs = Path(result["logs"])
     for rid in range(3):
         (seg,) = logs.glob(f"robot-{rid}.*jsonl*")

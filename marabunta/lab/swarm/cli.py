@@ -469,7 +469,8 @@ def _swarm_once(
             print(f"swarm: {line}", file=sys.stderr)
     from marabunta.lab.analysis.trajectories import motion_report
 
-    motion = motion_report(run, out)
+    pictures = _can_draw()
+    motion = motion_report(run, out, pictures=pictures)
     verdict = swarm.verdict
     if resp is None:  # a behaviour with no leader: no collective response to report
         result = {**_behaviour_result(spec, swarm, run), **motion}
@@ -477,7 +478,7 @@ def _swarm_once(
             result["fix"] = swarm_fix(verdict.kinds, spec.speedup, spec.backend)
         (out / "response.json").write_text(json.dumps(result, indent=2) + "\n")
         return result
-    png = plot_headings(run, resp, out / "headings.png")
+    png = plot_headings(run, resp, out / "headings.png") if pictures else None
     result = {
         "run_id": swarm.run_id,
         "robots": spec.robots,
@@ -490,7 +491,7 @@ def _swarm_once(
         "receive": _receive_summary(run),
         **verdict.to_json(),
         "logs": str(swarm.log_dir),
-        "plot": str(png),
+        "plot": None if png is None else str(png),
         **motion,
     }
     if spec.schedule is not None:
@@ -551,7 +552,22 @@ def _print_behaviour(result: dict) -> None:
     else:
         print(f"NOT VALID: {'; '.join(result['problems'])}")
         print(f"fix: {result['fix']}")
-    print(f"paths: {result['trajectories']}   animation: {result['animation']}")
+    print(_pictures_line(result))
+
+
+def _can_draw() -> bool:
+    """Whether matplotlib (the ``lab`` extra) is here to draw the run's pictures: a swarm
+    runs and measures without it, and says what it did not draw."""
+    import importlib.util
+
+    return importlib.util.find_spec("matplotlib") is not None
+
+
+def _pictures_line(result: dict) -> str:
+    if result.get("trajectories") is None:
+        return "pictures: not drawn (matplotlib is not installed: pip install 'marabunta[lab]')"
+    heading = f"plot: {result['plot']}\n" if result.get("plot") else ""
+    return f"{heading}paths: {result['trajectories']}   animation: {result['animation']}"
 
 
 def _adaptive_delay() -> float:
@@ -715,8 +731,7 @@ def _cmd_swarm(args: argparse.Namespace) -> int:
         else:
             print(f"NOT VALID: {'; '.join(result['problems'])}")
             print(f"fix: {result['fix']}")
-        print(f"plot: {result['plot']}")
-        print(f"paths: {result['trajectories']}   animation: {result['animation']}")
+        print(_pictures_line(result))
         return code
     results = [_swarm_once(args, out / _cell_dir(args, k, f), k, f, held) for k, f in grid]
     bad = [r for r in results if not r["valid"]]
