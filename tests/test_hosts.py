@@ -35,8 +35,8 @@ NET = "192.0.2"
 LAB_ADDR = f"{NET}.254"
 SILENT_ADDR = f"{NET}.9"  # on the LAN, and nobody answers
 #: the swarm of test_lan's multi-host test: 12 robots on a ring of 4, 14 s of clock at x5
-SWARM = ["--robots", "12", "--k", "4", "--frequency", "0.1", "--periods", "1"]
-SWARM += ["--settle", "4", "--speedup", "5", "--seed", "3"]
+SWARM = ["--robots", "12", "--k", "4", "--frequency", "0.05", "--periods", "1"]
+SWARM += ["--settle", "4", "--speedup", "5", "--seed", "3", "--start", "aligned"]
 
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="needs root: netns, veth, sshd")
 
@@ -216,10 +216,12 @@ def test_one_command_runs_a_swarm_across_three_hosts_and_brings_its_logs_back(
     assert printed == pytest.approx(local_run["H2_over_N"], abs=H2N_TOLERANCE)
 
 
-#: |H²/N(hosts) - H²/N(one machine)| allowed, about three times the run-to-run spread of
-#: this swarm and seed on one machine (H²/N 0.144-0.148 over four runs): the seeds fix the
-#: bodies, the frames' arrival times vary from run to run (docs/hosts.md)
-H2N_TOLERANCE = 0.015
+#: |H²/N(hosts) - H²/N(one machine)| allowed.  The swarm starts aligned, so only the
+#: frames' arrival times differ from run to run: on one machine H²/N was 0.1990-0.2002 over
+#: five runs, idle and beside two CPU hogs (a random start at 0.1 Hz, tried first, spread
+#: 0.10-0.15 on a busy machine: its transient fills the window).  Three hosts add the
+#: veth bridge's delays to those arrivals; 0.01 is ten times the one-machine spread
+H2N_TOLERANCE = 0.01
 
 
 @needs_root
