@@ -100,11 +100,15 @@ class Lab:
         # scheduler autogroup, and CFS weighs every autogroup like the whole test run: three
         # parallel `pip install`s over ssh left the test run, real-time swarms and all,
         # a quarter of the machine.  These sshds stand in for the robots' own computers, so
-        # their sessions run at the lowest autogroup weight and take only idle CPU.
+        # their installs and copies run at the lowest autogroup weight and take only idle
+        # CPU; a short session (a status, a stop) keeps the normal weight: at the lowest,
+        # on a busy machine, `fleet goto`'s status calls took over 30 s of starved CPU.
         session = d / "session.sh"
         session.write_text(
             "#!/bin/sh\n"
-            "echo 19 > /proc/self/autogroup 2>/dev/null\n"
+            'case "$SSH_ORIGINAL_COMMAND" in\n'
+            "  *install-robot*|*rsync*|*pip*) echo 19 > /proc/self/autogroup 2>/dev/null ;;\n"
+            "esac\n"
             'if [ -n "$SSH_ORIGINAL_COMMAND" ]; then exec "$SHELL" -c "$SSH_ORIGINAL_COMMAND"; fi\n'
             'exec "$SHELL"\n'
         )
