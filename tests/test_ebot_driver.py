@@ -323,3 +323,65 @@ def test_deadman_stops_the_wheels_when_the_driver_process_dies(host, tmp_path: P
     s = bot.truth()
     assert s.u_l == s.u_r == 0.0
     assert abs(s.v_r) < 0.15 * math.exp(-0.25 / 0.05)  # decayed with τ_w = 50 ms
+
+
+class _SlowEnable:
+    """A hand-written eBot on a real pty: it answers the query, and ``<<1E`` only from its
+    ``answer_from``-th request on (a reply lost on the link, or a firmware slow to answer)."""
+
+    def __init__(self, answer_from: int) -> None:
+        self.master, slave = os.openpty()
+        self.port = os.ttyname(slave)
+        self._slave = slave
+        self.answer_from = answer_from
+        self.enables = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        buf = b""
+        os.set_blocking(self.master, False)
+        while not self._stop.is_set():
+            try:
+                buf += os.read(self.master, 256)
+            except BlockingIOError:
+                time.sleep(0.005)
+                continue
+            except OSError:
+                return
+            while len(buf) >= 4:
+                cmd, buf = buf[:4], buf[4:]
+                if cmd == protocol.QUERY:
+                    os.write(self.master, b"eBot-hand-1\n")
+                elif cmd == protocol.ENABLE:
+                    self.enables += 1
+                    if self.enables >= self.answer_from:
+                        os.write(self.master, b">>1B\n")
+                elif not cmd.startswith(b"<<"):
+                    buf = cmd[1:] + buf  # resynchronise on the next command
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        os.close(self.master)
+        os.close(self._slave)
+
+
+@pytest.mark.parametrize(("answer_from", "ok"), [(2, True), (3, True), (4, False)])
+def test_a_late_enable_reply_is_asked_again(drivers, answer_from: int, ok: bool) -> None:
+    """<<1E is asked again, up to three times, before the start-up gives up (the eBot
+    enables its sensors once however often it is asked)."""
+    bot = _SlowEnable(answer_from)
+    d = drivers(bot.port, enable_wait=0.3, open_wait=0.0, flush_wait=0.0)
+    try:
+        if ok:
+            assert d.connect() == "eBot-hand-1"
+            assert bot.enables == answer_from
+        else:
+            with pytest.raises(HandshakeError, match=r"did not confirm <<1E within 0.3 s \(3 "):
+                d.connect()
+            assert bot.enables == 3
+    finally:
+        d.close()  # before its pty goes
+        bot.close()

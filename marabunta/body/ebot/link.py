@@ -27,6 +27,9 @@ from marabunta.errors import BodyError, DeviceUnavailable
 if TYPE_CHECKING:
     from marabunta.body.ebot.driver import DriverConfig
 
+ENABLE_ATTEMPTS = 3
+"""Requests of ``<<1E`` before the start-up gives up, each waiting ``enable_wait``."""
+
 
 class HandshakeError(DeviceUnavailable):
     """The device did not answer the eBot handshake."""
@@ -143,10 +146,21 @@ class LinkOpener:
                 f"{c.handshake_limit:g} s ({c.handshake_attempts} queries)",
                 key="port",
             )
-        link.write(protocol.ENABLE)
-        if self.read_until(link, self.clock() + c.enable_wait, protocol.is_enable_reply) is None:
+        # <<1E is asked again if its reply is late, as the query is: the robot enables its
+        # sensors once however often it is asked, and a reply lost on the link (or a firmware
+        # slow to answer on a busy computer) would otherwise fail the start-up
+        for _ in range(ENABLE_ATTEMPTS):
+            link.write(protocol.ENABLE)
+            deadline = self.clock() + c.enable_wait
+            if self.read_until(link, deadline, protocol.is_enable_reply) is not None:
+                break
+            if self._closing.is_set():
+                break
+        else:
             raise HandshakeError(
-                f"eBot on {c.port} did not confirm <<1E within {c.enable_wait} s", key="port"
+                f"eBot on {c.port} did not confirm <<1E within {c.enable_wait} s "
+                f"({ENABLE_ATTEMPTS} requests)",
+                key="port",
             )
         link.write(protocol.OPEN)
         self.sleep(c.open_wait)
