@@ -363,7 +363,7 @@ def test_robot_contacts_count_each_new_contact_once() -> None:
     assert metrics.robot_contacts(x, y, EBOT_RADIUS) == 2
 
 
-@pytest.mark.parametrize("name", ["march.yaml", "room.yaml"])
+@pytest.mark.parametrize("name", ["march.yaml", "room.yaml", "hall.yaml"])
 def test_shipped_example_arenas_hold_eleven_robots(name: str) -> None:
     path = Path(config.__file__).parent / "examples" / "arenas" / name
     arena = load_arena(path)

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from conftest import run_cli
 
@@ -217,3 +218,27 @@ def test_marching_on_ebots_passes_a_post_through_the_real_driver(tmp_path: Path)
         for t in np.arange(2 * end / 3, end, 1.0)
     ]
     assert min(polar) > 0.9, polar
+
+
+def test_area_coverage_covers_most_of_the_example_hall(tmp_path: Path) -> None:
+    """The hall's documented command, the behaviour's defaults: eleven robots from one
+    corner cover most of the hall's free area (within 1 m, the sonars' kept range, of some
+    robot at the end), computed here on a grid from the logs and the file's geometry."""
+    arena = ARENAS / "hall.yaml"
+    args = documented_command(arena)
+    assert "--behaviour-setting" not in args and args[args.index("--robots") + 1] == "11"
+    result, tracks, footers = documented_run(tmp_path, arena, "--speedup", "4")
+    assert result["behaviour"] == "area_coverage" and len(tracks) == 11
+    geometry = yaml.safe_load(arena.read_text())
+    x0, y0, x1, y1 = geometry["bounds"]
+    gx, gy = np.meshgrid(np.arange(x0, x1, 0.02) + 0.01, np.arange(y0, y1, 0.02) + 0.01)
+    free = np.ones_like(gx, dtype=bool)
+    for o in geometry["obstacles"]:  # the hall's obstacles are pillars (discs)
+        (px, py), r = o["point"], o["radius"]
+        free &= np.hypot(gx - px, gy - py) > r
+    ends = np.array([tr[-1, 1:3] for tr in tracks.values()])
+    near = np.min(np.hypot(gx[..., None] - ends[:, 0], gy[..., None] - ends[:, 1]), axis=-1)
+    coverage = float(np.sum(free & (near <= 1.0)) / np.sum(free))
+    assert coverage > 0.75, coverage  # docs/arena.md: most of it (84-90 % measured)
+    assert result["metrics"]["coverage"] == pytest.approx(coverage, abs=0.02)
+    assert all(f["body"]["collisions"] == 0 for f in footers.values())
