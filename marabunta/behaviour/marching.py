@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from marabunta.behaviour.avoidance import AvoidanceOptions, deflect
 from marabunta.behaviour.base import Behaviour, Command
 from marabunta.behaviour.context import BehaviourContext
-from marabunta.behaviour.motions import move_forward, stop
+from marabunta.behaviour.motions import move_forward, spread, stop
 from marabunta.geometry import Pose, RangeReading, wrap
 from marabunta.schema import Invalid
 
@@ -109,20 +109,9 @@ def march_vector(
     n = len(neighbours)
     if n == 0:
         return opts.w_heading * cx0, opts.w_heading * cy0
-    sx = sy = cx = cy = 0.0
-    for nb in neighbours:
-        dx, dy = nb.x - own.x, nb.y - own.y
-        d = math.hypot(dx, dy)
-        if d == 0.0:
-            sx += math.cos(own.heading)
-            sy += math.sin(own.heading)
-        elif d < opts.radius:
-            weight = (1.0 - d / opts.radius) / d
-            sx -= dx * weight
-            sy -= dy * weight
-        cx += nb.x
-        cy += nb.y
-    cx, cy = cx / n, cy / n
+    sx, sy = spread(own, neighbours, opts.radius)
+    cx = sum(nb.x for nb in neighbours) / n
+    cy = sum(nb.y for nb in neighbours) / n
     var = sum((nb.x - cx) ** 2 + (nb.y - cy) ** 2 for nb in neighbours) / n
     scale = max(math.sqrt(var), opts.radius)
     gx, gy = (cx - own.x) / scale, (cy - own.y) / scale

@@ -76,3 +76,21 @@ def follow_path(
 
 
 __all__ = ["align", "follow_path", "heading_of", "move_forward", "rotate", "steer", "stop"]
+
+
+def spread(own: Pose, neighbours: Sequence[Pose], radius: float) -> tuple[float, float]:
+    """Away from the neighbours nearer than ``radius``:
+    s = Σ_{d_j < radius} (r_i − r_j)/d_j · (1 − d_j/radius); a neighbour at distance 0
+    (no direction to leave it by) pushes along the robot's own heading with weight 1."""
+    sx = sy = 0.0
+    for nb in neighbours:
+        ex, ey = own.x - nb.x, own.y - nb.y
+        d = math.hypot(ex, ey)
+        if d == 0.0:
+            sx += math.cos(own.heading)
+            sy += math.sin(own.heading)
+        elif d < radius:
+            w = (1.0 - d / radius) / d
+            sx += ex * w
+            sy += ey * w
+    return sx, sy

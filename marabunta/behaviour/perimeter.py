@@ -33,7 +33,7 @@ from marabunta.behaviour.base import Behaviour, Command
 from marabunta.behaviour.context import BehaviourContext
 from marabunta.behaviour.coverage import neighbour_repulsion
 from marabunta.behaviour.goto import check_points, point_arg
-from marabunta.behaviour.motions import follow_path, steer, stop
+from marabunta.behaviour.motions import follow_path, spread, steer, stop
 from marabunta.geometry import POSITION_LIMIT, Pose, RangeReading
 from marabunta.schema import Invalid
 
@@ -103,17 +103,8 @@ def gather_vector(
     dx, dy = point[0] - own.x, point[1] - own.y
     dist = math.hypot(dx, dy)
     vx, vy = (dx / dist, dy / dist) if dist > opts.gather_radius else (0.0, 0.0)
-    for nb in neighbours:
-        ex, ey = own.x - nb.x, own.y - nb.y
-        d = math.hypot(ex, ey)
-        if d == 0.0:
-            vx += math.cos(own.heading)
-            vy += math.sin(own.heading)
-        elif d < opts.spacing:
-            w = (1.0 - d / opts.spacing) / d
-            vx += ex * w
-            vy += ey * w
-    return vx, vy
+    sx, sy = spread(own, neighbours, opts.spacing)
+    return vx + sx, vy + sy
 
 
 class PerimeterDefence(Behaviour):
