@@ -205,6 +205,9 @@ class AdaptiveSection:
     dwell: float = 20.0  # s after a switch before the next one (the rewired ring settles)
     k0: int | None = None  # the degree before the first estimate (default: the densest)
     metric: Literal["lti", "phase"] = "phase"  # what k* maximises (as network.auto_metric)
+    # rad/s the robots turn at most: a faster change of a heading heard is a jump of its
+    # estimate, left out of the fit (None: the body's own limit, runtime/rewire.py)
+    max_rate: float | None = None
 
     def check(self) -> None:
         if not 0.5 <= self.window <= 3600:
@@ -217,6 +220,8 @@ class AdaptiveSection:
             raise Invalid("hold", f"must be a number of seconds from 0 to 3600, got {self.hold}")
         if not 0 <= self.dwell <= 3600:
             raise Invalid("dwell", f"must be a number of seconds from 0 to 3600, got {self.dwell}")
+        if self.max_rate is not None and not 0 < self.max_rate <= 1000:
+            raise Invalid("max_rate", f"must be a rate in (0, 1000] rad/s, got {self.max_rate}")
 
 
 @dataclass(frozen=True)
@@ -588,6 +593,7 @@ def adaptive_plan(cfg: ConfigFile) -> dict[str, Any]:
         "hold": ad.hold,
         "dwell": ad.dwell,
         "metric": ad.metric,
+        "max_rate": ad.max_rate,
         "omega0": net.omega0,
         "bands": None,
     }

@@ -327,13 +327,12 @@ def free_port() -> int:
         return int(probe.getsockname()[1])
 
 
-def test_a_switch_rejoins_exactly_the_new_neighbours_groups(tmp_path: Path) -> None:
+def follower_on_loopback(tmp_path: Path, adaptive: dict[str, Any]) -> tuple[Any, ...]:
     """Follower 3 of 11 on real loopback multicast with per-sender groups, as
-    tools/make_configs.py writes for UDP: its neighbours turn at 1 Hz, far above the band
-    edge; after its switch to k = 2 the kernel delivers robots 2 and 4 only."""
+    tools/make_configs.py writes for UDP, and the ten other robots' buses and senders."""
     group = f"239.255.{random.randrange(1, 200)}.0"
     settings = {"groups": "per_sender", "group": group, "port": free_port()}
-    data = adaptive_config(adaptive={"window": 0.5, "hold": 0.0, "dwell": 0.0})
+    data = adaptive_config(adaptive=adaptive)
     data.update(
         control={"period": 0.01, "cruise_speed": 0.05},
         comms={"backend": "udp", "settings": settings},
@@ -348,8 +347,18 @@ def test_a_switch_rejoins_exactly_the_new_neighbours_groups(tmp_path: Path) -> N
     rt = RobotRuntime(cfg, clock=clock, bus=bus, body=body, key=key, run_id="t", log_path=path)
     others = {j: UdpBus(j, cfg.comms_options) for j in range(11) if j != 3}
     senders = {j: StateSender(key, j) for j in others}
+    return rt, bus, clock, path, others, senders
+
+
+def test_a_switch_rewires_the_consensus_and_still_hears_every_robot(tmp_path: Path) -> None:
+    """Its neighbours turn at 0.5 Hz, far above the band edge: after its switch to k = 2 the
+    consensus takes robots 2 and 4 only, while the kernel still delivers every robot's
+    frames (the broadcast the estimator observes), the others' counted, not followed."""
+    rt, bus, clock, path, others, senders = follower_on_loopback(
+        tmp_path, {"window": 0.5, "hold": 0.0, "dwell": 0.0}
+    )
     try:
-        assert sorted(bus._by_sender) == sorted(others)  # k0 = 10: every group
+        assert sorted(bus._by_sender) == sorted(others)  # every group, whatever the ring
         rt.begin()
         t0 = clock.monotonic()
         deadline = t0 + 20.0
@@ -358,14 +367,14 @@ def test_a_switch_rejoins_exactly_the_new_neighbours_groups(tmp_path: Path) -> N
             now = clock.monotonic()
             for j, tx in others.items():
                 frame = senders[j].next(
-                    2 * math.pi * 1.0 * (now - t0) + j, 0.0, 0.0, time.time_ns()
+                    2 * math.pi * 0.5 * (now - t0) + j, 0.0, 0.0, time.time_ns()
                 )
                 tx.send(frame)
             time.sleep(0.01)
             rt.poll()
             rt.tick(clock.monotonic(), 0.0)
         assert rt.behaviour.neighbours == frozenset({2, 4})
-        assert sorted(bus._by_sender) == [2, 4]
+        assert sorted(bus._by_sender) == sorted(others)  # what is heard does not change
         rt.poll()  # frames sent before the switch
         before = rt.rx_stats["not_a_neighbour"]
         accepted = rt.decoder.stats["accepted"]
@@ -373,9 +382,9 @@ def test_a_switch_rejoins_exactly_the_new_neighbours_groups(tmp_path: Path) -> N
             tx.send(senders[j].next(0.0, 0.0, 0.0, time.time_ns()))
         time.sleep(0.2)
         rt.poll()
-        # robots 2 and 4 heard; the eight others' frames never reached this robot's sockets
-        assert rt.decoder.stats["accepted"] - accepted == 2
-        assert rt.rx_stats["not_a_neighbour"] == before
+        # every robot heard; the eight outside the ring counted as not neighbours
+        assert rt.decoder.stats["accepted"] - accepted == 10
+        assert rt.rx_stats["not_a_neighbour"] - before == 8
     finally:
         rt.finish({"robots": 1, "cpu_s": 0.0})
         for tx in others.values():
@@ -384,6 +393,103 @@ def test_a_switch_rejoins_exactly_the_new_neighbours_groups(tmp_path: Path) -> N
     assert len(events) == 1
     ev = events[0]
     assert (ev["k_old"], ev["k_new"], ev["neighbours"]) == (10, 2, [2, 4])
-    assert ev["f_hat"] == pytest.approx(1.0, rel=0.1)
+    assert ev["f_hat"] == pytest.approx(0.5, rel=0.1)
     header = next(read_records(path))
     assert header["k"] is None and header["k_adaptive"]["k0"] == 10
+
+
+def test_frames_from_outside_the_ring_feed_the_estimator_never_the_consensus(
+    tmp_path: Path,
+) -> None:
+    """Follower 3 in a k = 2 ring (2 and 4) on real loopback multicast: its ring
+    neighbours hold heading 0.5 rad, robot 7 (outside the ring: the leader it does not
+    follow) turns at 0.2 Hz, and the seven others hold −2 rad.  The estimate is robot 7's
+    pace (so the sparse ring is kept: no switch), while every tick's consensus target is
+    the circular mean of 2 and 4 alone (0.5 rad), no tick used another robot, and only 2
+    and 4 have rx records."""
+    rt, bus, clock, path, others, senders = follower_on_loopback(
+        tmp_path, {"window": 0.5, "hold": 0.0, "dwell": 0.0, "k0": 2}
+    )
+    fast, ring = 0.2, {2, 4}
+    try:
+        assert rt.behaviour.neighbours == frozenset(ring)
+        assert sorted(bus._by_sender) == sorted(others)  # a sparse ring, every group joined
+        rt.begin()
+        t0 = clock.monotonic()
+        while clock.monotonic() - t0 < 1.5:
+            now = clock.monotonic()
+            for j, tx in others.items():
+                heading = 0.5 if j in ring else 2 * math.pi * fast * (now - t0) if j == 7 else -2.0
+                tx.send(senders[j].next(heading, 0.0, 0.0, time.time_ns()))
+            time.sleep(0.01)
+            rt.poll()
+            rt.tick(clock.monotonic(), 0.0)
+        assert rt.rewiring is not None
+        rates = rt.rewiring.estimator.rates(clock.monotonic())
+        assert set(rates) == set(others)  # every robot heard is observed
+        assert rates[7] == pytest.approx(fast, rel=0.05)
+        assert rt.rewiring.f_hat == pytest.approx(fast, rel=0.05)
+        assert rt.rewiring.switches == 0  # the ring keeps the fast leader's degree
+        assert set(rt.table.fresh(clock.monotonic())) == ring  # the consensus' table
+    finally:
+        rt.finish({"robots": 1, "cpu_s": 0.0})
+        for tx in others.values():
+            tx.close()
+    records = list(read_records(path))
+    ticks = [r for r in records if r["type"] == "tick"][5:]  # once both are heard
+    assert len(ticks) > 30
+    for r in ticks:
+        assert set(r["nbrs"]) == ring, r
+        assert math.remainder(r["target"] - 0.5, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)
+    assert {int(r["from"]) for r in records if r["type"] in ("rx", "rxs")} == ring
+    assert not [r for r in records if r.get("event") == "ring_switched"]
+    footer = records[-1]
+    assert footer["rx"]["not_a_neighbour"] > 8 * 30  # the others' frames: heard, not followed
+    assert footer["adaptive"]["switches"] == 0
+
+
+# -- robust to jumps of a heard heading ----------------------------------------------------
+
+
+def test_a_jump_of_a_heading_is_not_read_as_a_fast_turn() -> None:
+    """An eBot leader at 0.04 Hz whose heading estimate jumps by +2.5 or −2 rad every 6 s
+    (a localiser's correction; no eBot turns 20 rad/s): with the body's max turn rate, f̂
+    is the leader's within 10 % (each hidden jump leaves the track a step of two samples'
+    noise, √2 · 0.02 rad, which tilts an 8 s fit by about 2 % of this ω), each jump
+    counted; without it the same signal reads past the k = 10 band's widened edge, a
+    false switch to the sparse ring."""
+    f = 0.04
+    rng = np.random.default_rng(5)
+    robust = RateEstimator(8.0, PERIOD, [0], max_rate=4.0)  # the eBot's PID limit
+    plain = RateEstimator(8.0, PERIOD, [0])
+    offset, worst, fastest = 0.0, 0.0, 0.0
+    for n in range(1200):
+        t = n * PERIOD
+        if n % 60 == 59:
+            offset += 2.5 if (n // 60) % 2 else -2.0
+        theta = _wrap_pi(2 * math.pi * f * t + offset + rng.normal(0, 0.02))
+        robust.observe(t, {0: theta})
+        plain.observe(t, {0: theta})
+        if t > 9.0:
+            worst = max(worst, abs(robust.rate(t) / f - 1))  # type: ignore[operator]
+            fastest = max(fastest, plain.rate(t))  # type: ignore[type-var]
+    assert worst < 0.10
+    assert robust.jumps == 1200 // 60
+    rule = DegreeSwitch(ring_k_bands(N, W0_EBOT, TAU, "phase"), 10, margin=0.1, hold=2.0)
+    assert not rule.inside(fastest)  # the test can fail: the jumps alone move the plain fit
+
+
+def _wrap_pi(a: float) -> float:
+    return math.remainder(a, 2 * math.pi)
+
+
+def test_the_body_max_rate_is_the_ebot_pid_limit_and_the_sim_wheels() -> None:
+    from marabunta.runtime.rewire import body_max_rate
+
+    sim = config.from_mapping(adaptive_config(), source="robot3.yaml")
+    assert body_max_rate(sim) == pytest.approx(2 * 0.3 / 0.1)  # 2 v_max / L, sim defaults
+    data = adaptive_config(adaptive={"max_rate": 3})
+    assert config.from_mapping(data, source="r.yaml").k_adaptive["max_rate"] == 3  # type: ignore[index]
+    bad = adaptive_config(adaptive={"max_rate": 0})
+    with pytest.raises(ConfigError, match=r"^r.yaml: network.adaptive.max_rate: "):
+        config.from_mapping(bad, source="r.yaml")

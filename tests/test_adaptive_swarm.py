@@ -46,6 +46,11 @@ def test_a_fast_leader_rewires_every_follower_once_to_k2(tmp_path: Path) -> None
         # within the window, the hold and the start-up transient of random headings
         assert ev["t_mono"] - t0 < 8.0 + 2.0 + 5.0
         assert ev["neighbours"] == sorted({(rid - 1) % 11, (rid + 1) % 11})
-        # per-sender groups rejoined: the eight former neighbours' frames stopped at the
-        # kernel, not in the robot's receive path (without re-subscription: ~10 a second each)
-        assert tr.footer is not None and tr.footer["rx"]["not_a_neighbour"] < 50, tr.footer["rx"]
+        # after the switch the consensus takes the two ring neighbours only, while the robot
+        # still hears the eight others (the broadcast its estimator observes): each of
+        # their frames after the switch, ten a second, is counted and goes no further
+        after = [r for r in records if r["type"] == "tick" and r["t_mono"] > ev["t_mono"] + 1]
+        assert after and all(set(r["nbrs"]) <= set(ev["neighbours"]) for r in after), rid
+        unheard = 8 * 10 * (after[-1]["t_mono"] - ev["t_mono"] - 1)  # clock s, ΔT = 0.1 s
+        assert tr.footer is not None and tr.footer["rx"]["not_a_neighbour"] > 0.9 * unheard
+        assert tr.footer["adaptive"]["switches"] == 1

@@ -94,10 +94,11 @@ def test_each_steps_h2n_is_the_paper_metric_over_that_step(scheduled_run) -> Non
 
 
 def test_the_prediction_is_printed_beside_the_measurement_and_agrees(scheduled_run) -> None:
-    """The sim body's ω0 = 1/τ_body; the phase-locking model with its switch transients
-    (docs/schedule.md: the mock swarm within 0.05 of it)."""
+    """The sim body's ω0 as the 11-robot grid fitted it (docs/benchmarks.md: 6.49 rad/s,
+    the one table the adaptive band table also uses); the phase-locking model with its
+    switch transients (docs/schedule.md: the mock swarm within 0.05 of it)."""
     result, _ = scheduled_run
     pred = result["predicted"]
-    assert pred["omega0"] == pytest.approx(1 / 0.15)
+    assert pred["omega0"] == pytest.approx(6.49)
     assert result["H2_over_N"] == pytest.approx(pred["H2_over_N"], abs=0.05)
     assert result["H2_over_N_steps"] == pytest.approx(pred["H2_over_N_steps"], abs=0.05)

@@ -2,9 +2,10 @@
 
 Three pieces, robot side, numpy only (the theory is :mod:`marabunta.model.predict`):
 
-* :class:`RateEstimator`: the frequency f̂ (Hz) of what a follower follows, from its
-  fresh neighbours' headings only (the leader's among them when it is a neighbour; no
-  follower is told the leader's frequency or schedule);
+* :class:`RateEstimator`: the frequency f̂ (Hz) of what a follower follows, from the
+  headings of every robot it hears (the radio is a broadcast medium: the leader's among
+  them whenever it is in range, ring neighbour or not; no follower is told the leader's
+  frequency or schedule);
 * :func:`ring_k_bands`: the theory's k*(f) for this swarm as bands of frequency, computed
   once at start-up (the per-tick decision is then a table look-up);
 * :class:`DegreeSwitch`: the hysteresis that turns f̂ into a new degree only when f̂ has
@@ -45,6 +46,13 @@ MODEL_RANGE = (0.01, 0.25)
 """The model frequencies x = 2πf(1/ω0 + τ) the band table spans: below it every ring
 follows (k* is the densest), above it none does (k* stays the sparsest), and the
 prediction's cost grows with x."""
+JUMP_SLACK = 1.5
+"""A heading change larger than this many times the fastest turn the body can make over
+the time since the track's heading last changed is a jump of the estimate (a localiser's
+correction), not a turn (room for the jitter between a sender's sampling and our ticks)."""
+TURN_SMOOTH = 1.0
+"""s over which a track's rate of turn is smoothed: what stands in for the turn a jump
+hides (one increment's rate carries twice the heading noise over a tick)."""
 TIE = 0.005
 """H²/N by which another degree must beat the band's degree to start a new band: the
 theory's near-ties (k = 8 against 10 at a slow leader) are not worth a rewiring."""
@@ -57,39 +65,55 @@ def _wrap(a: float) -> float:
 class RateEstimator:
     """f̂: the fastest rotation among the headings a follower observes, fitted over a window.
 
-    Each fresh neighbour j's heading is unwrapped tick by tick into its phase::
+    The heading of each fresh robot j heard is unwrapped tick by tick into its phase::
 
         φ_j(t_n) = φ_j(t_{n−1}) + wrap(θ_j(t_n) − θ_j(t_{n−1}))
 
-    (a neighbour that was not fresh at the last tick starts a new track).  Over its
+    (a robot that was not fresh at the last tick starts a new track).  Over its
     samples of the last W seconds, least squares φ_j ≈ a_j + ω_j t gives::
 
         ω̂_j = Σ_n (t_n − t̄)(φ_j,n − φ̄_j) / Σ_n (t_n − t̄)²,     f̂ = max_j |ω̂_j| / 2π
 
-    over the neighbours whose track spans :data:`FULL` of the window.  A phase-locked
+    over the robots whose track spans :data:`FULL` of the window.  A phase-locked
     ring turns at the leader's ω, so every ω̂_j is the leader's; a follower that slips
-    behind a fast leader turns slower, but the leader itself, when it is a neighbour,
-    still shows its own ω: hence the maximum, not the mean.  The sign (the turning
+    behind a fast leader turns slower, but the leader itself, heard by every robot in
+    its range, still shows its own ω: hence the maximum, not the mean.  The sign (the turning
     direction) is not a time-scale and is dropped.  No estimate (None) until some
     track spans the window.
+
+    ``max_rate`` (rad/s, None: no check): the fastest the robots can turn.  A change of
+    heading larger than :data:`JUMP_SLACK` · max_rate · (time since the track's heading
+    last changed) cannot be a turn: it is a jump of the sender's estimate, left out of
+    its phase (the track goes on from the new heading, as if turning meanwhile at its
+    recent rate; :attr:`jumps` counts them), so a localiser's correction never reads as a
+    fast leader.
     """
 
-    def __init__(self, window: float, period: float, ids: Sequence[int]) -> None:
+    def __init__(
+        self, window: float, period: float, ids: Sequence[int], max_rate: float | None = None
+    ) -> None:
         if not window > 0 or not period > 0:
             raise ValueError(f"window and period must be > 0, got {window}, {period}")
+        if max_rate is not None and not max_rate > 0:
+            raise ValueError(f"max_rate must be > 0 rad/s, got {max_rate}")
         self.window = window
+        self._jump = None if max_rate is None else JUMP_SLACK * max_rate
+        self.jumps = 0
+        self._changed: dict[int, float] = {}  # when each track's heading last changed
+        self._turn: dict[int, float] = {}  # and its smoothed rate of turn (rad/s)
         self._col = {rid: c for c, rid in enumerate(sorted(ids))}
         size = math.ceil(window / period) + 8  # one row a tick, with room
         self._t = np.full(size, -math.inf)
         self._phi = np.full((size, len(self._col)), math.nan)
         self._i = 0
-        self._last: dict[int, float] = {}  # heading at the last tick, per fresh neighbour
-        self._phase: dict[int, float] = {}  # unwrapped phase, per fresh neighbour
-        self._start: dict[int, float] = {}  # when each fresh neighbour's track began
+        self._last: dict[int, float] = {}  # heading at the last tick, per fresh robot
+        self._phase: dict[int, float] = {}  # unwrapped phase, per fresh robot
+        self._start: dict[int, float] = {}  # when each fresh robot's track began
 
     def observe(self, t: float, headings: Mapping[int, float]) -> None:
-        """The headings (rad) of the fresh neighbours at time ``t`` (s)."""
+        """The headings (rad) of the fresh robots heard at time ``t`` (s)."""
         last, phase, col, start = self._last, self._phase, self._col, self._start
+        changed, turn, jump = self._changed, self._turn, self._jump
         i = self._i
         row = self._phi[i]
         row[:] = math.nan
@@ -98,22 +122,32 @@ class RateEstimator:
             if c is None:
                 continue
             if j in last:
-                phase[j] += _wrap(theta - last[j])
+                d = _wrap(theta - last[j])
+                if d != 0.0:
+                    dt = t - changed[j]
+                    if jump is not None and abs(d) > jump * dt:
+                        self.jumps += 1  # no body turns that fast: the estimate jumped
+                        d = turn[j] * dt  # the turn it made meanwhile: as before the jump
+                    elif dt > 0:  # its rate of turn, smoothed over TURN_SMOOTH s
+                        turn[j] += (d / dt - turn[j]) * dt / (dt + TURN_SMOOTH)
+                    changed[j] = t
+                phase[j] += d
             else:  # a new track: its earlier samples belong to another one
                 phase[j] = theta
-                start[j] = t
+                start[j] = changed[j] = t
+                turn[j] = 0.0
                 self._phi[:, c] = math.nan
             row[c] = phase[j]
         self._last = {j: headings[j] for j in headings if j in col}
         for j in [j for j in phase if j not in self._last]:
-            del phase[j], start[j]
+            del phase[j], start[j], changed[j], turn[j]
         self._t[i] = t
         self._i = (i + 1) % len(self._t)
 
     def rates(self, t: float) -> dict[int, float]:
-        """|ω̂_j|/2π (Hz) of every neighbour whose track spans the window ending at ``t``.
+        """|ω̂_j|/2π (Hz) of every robot whose track spans the window ending at ``t``.
 
-        A track is unbroken from its start (a neighbour missing one tick starts a new
+        A track is unbroken from its start (a robot missing one tick starts a new
         one), so the tracks that started at least :data:`FULL` of a window ago all have
         a sample in every row since the latest of their starts: one plain least-squares
         fit over those rows, no masks.

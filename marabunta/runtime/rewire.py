@@ -1,18 +1,22 @@
-"""The robot loop's ``k: adaptive`` step: estimate, decide, rewire the ring, log the switch.
+"""The robot loop's ``k: adaptive`` step: observe, estimate, decide, rewire the ring, log it.
 
-Each tick the loop hands :meth:`Rewiring.step` the fresh neighbour states it gave the
-behaviour.  Their headings feed the follower's frequency estimate
-(:class:`~marabunta.behaviour.adaptive.RateEstimator`); the hysteresis
-(:class:`~marabunta.behaviour.adaptive.DegreeSwitch`) says when the degree changes.  A
-switch takes effect from the next tick, everywhere the configured network is used:
+The radio is a broadcast medium (an XBee mesh, one UDP multicast group): every robot in
+range receives every frame, and the ring is a virtual topology chosen among them.  So an
+adaptive follower hears every robot (:meth:`Rewiring.attach`: the receive filter by id
+and, with per-sender multicast groups, the bus's groups cover the whole swarm), and:
 
-* the consensus listens to ``ring_neighbours(ids, robot, k_new)``;
-* the receive path drops other senders' frames by id (``log.rx: neighbours``), and the
-  rx records follow the new network;
-* with per-sender multicast groups the bus leaves the old neighbours' groups and joins
-  the new ones' (:meth:`~marabunta.comms.base.Bus.subscribe`), so the kernel delivers
-  exactly the new neighbours' frames;
-* one ``ring_switched`` event records the time, the estimate and the old and new k.
+* every accepted frame, ring neighbour's or not, feeds its own table of the robots heard,
+  whose headings feed the frequency estimate each tick
+  (:class:`~marabunta.behaviour.adaptive.RateEstimator`): the leader's track is in it
+  whenever the leader is in range, whatever the ring;
+* the consensus, the rx records and the run's validity still see only the ring: only a
+  ring neighbour's frame enters the robot's neighbour table (``RobotRuntime._accept``),
+  and the frames of the others are counted (``rx.not_a_neighbour``) and go no further.
+
+The hysteresis (:class:`~marabunta.behaviour.adaptive.DegreeSwitch`) says when the degree
+changes; the switch takes effect from the next tick: the consensus and the rx records
+follow ``ring_neighbours(ids, robot, k_new)``, and one ``ring_switched`` event records the
+time, the estimate and the old and new k.  What is heard does not change.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 from marabunta.behaviour.adaptive import Band, DegreeSwitch, RateEstimator
 from marabunta.behaviour.network import ring_neighbours
+from marabunta.comms.codec import StateMessage
+from marabunta.comms.neighbours import NeighbourTable
 from marabunta.geometry import Pose
 from marabunta.logs.records import event_record
 
@@ -36,6 +42,20 @@ SWITCH_EVENT = "ring_switched"
 """The event record of a switch: ``f_hat`` (Hz), ``k_old``, ``k_new``, ``neighbours``."""
 
 
+def body_max_rate(cfg: RobotConfig) -> float | None:
+    """The fastest turn (rad/s) of this robot's body, taken as the swarm's: the eBot's
+    heading PID limit ``max_turn_rate``, the sim body's wheels 2·v_max/L; None for a
+    body that states neither."""
+    opts = cfg.body_options
+    rate = getattr(opts, "max_turn_rate", None)
+    if rate is not None:
+        return float(rate)
+    v_max, base = getattr(opts, "max_wheel_speed", None), getattr(opts, "wheel_base", None)
+    if v_max is not None and base:
+        return 2.0 * float(v_max) / float(base)
+    return None
+
+
 class Rewiring:
     """One ``k: adaptive`` follower's estimator, hysteresis and ring switches."""
 
@@ -46,7 +66,11 @@ class Rewiring:
             Band(float(lo), float("inf") if hi is None else float(hi), int(k))
             for lo, hi, k in plan["bands"]
         )
-        self.estimator = RateEstimator(float(plan["window"]), cfg.control.period, cfg.ids)
+        rate = plan.get("max_rate")
+        self.max_rate = float(rate) if rate is not None else body_max_rate(cfg)
+        self.estimator = RateEstimator(
+            float(plan["window"]), cfg.control.period, cfg.ids, self.max_rate
+        )
         self.switch = DegreeSwitch(
             bands,
             int(plan["k0"]),
@@ -54,7 +78,10 @@ class Rewiring:
             float(plan["hold"]),
             float(plan["dwell"]),
         )
-        self.switches = 0
+        #: every robot heard (not only the ring): what the estimator observes
+        self.heard = NeighbourTable(ttl=cfg.network.ttl)
+        self.others = frozenset(cfg.ids) - {cfg.robot.id}
+        self.stats: dict[str, Any] = {"switches": 0, "jumps": 0, "max_rate": self.max_rate}
         self.f_hat: float | None = None
 
     @classmethod
@@ -69,10 +96,35 @@ class Rewiring:
     def k(self) -> int:
         return self.switch.k
 
+    @property
+    def switches(self) -> int:
+        return int(self.stats["switches"])
+
+    def attach(self, rt: RobotRuntime) -> None:
+        """Hear every robot: the receive filter and the bus's groups cover the swarm, and
+        each accepted frame enters :attr:`heard` before the runtime's own handling (which
+        lets only ring neighbours into the consensus)."""
+        receiver = rt.receiver
+        if receiver.accept_ids is not None:
+            receiver.accept_ids = self.others
+        rt.bus_filters = rt.bus.subscribe(self.others)
+        inner, times, heard = receiver.accept, receiver.frame_times, self.heard
+
+        def accept(msg: StateMessage) -> None:
+            heard.update(msg, t_rx=times()[0])
+            inner(msg)
+
+        receiver.accept = accept
+        rt.extra_stats["adaptive"] = self.stats
+
     def step(self, rt: RobotRuntime, now: float, fresh: Mapping[int, Pose]) -> None:
-        """Observe this tick's fresh neighbours; switch the ring if the hysteresis says so."""
-        nbrs = rt.behaviour.neighbours
-        self.estimator.observe(now, {j: p.heading for j, p in fresh.items() if j in nbrs})
+        """Observe every robot heard this tick; switch the ring if the hysteresis says so.
+
+        ``fresh``: the ring neighbours the consensus used (their frames are in
+        :attr:`heard` too; the estimator reads that)."""
+        observed = {j: e.state.heading for j, e in self.heard.fresh(now).items()}
+        self.estimator.observe(now, observed)
+        self.stats["jumps"] = self.estimator.jumps
         self.f_hat = f_hat = self.estimator.rate(now)
         k_old = self.switch.k
         k_new = self.switch.update(now, f_hat)
@@ -81,14 +133,7 @@ class Rewiring:
         new = ring_neighbours(self.ids, self.robot, k_new)
         rt.behaviour.neighbours = new
         rt.graph = new
-        receiver = rt.receiver
-        if receiver.accept_ids is not None:
-            receiver.accept_ids = new
-            heard: frozenset[int] = new
-        else:
-            heard = frozenset(self.ids) - {self.robot}
-        rt.bus_filters = rt.bus.subscribe(heard)
-        self.switches += 1
+        self.stats["switches"] += 1
         fields = {"f_hat": f_hat, "k_old": k_old, "k_new": k_new, "neighbours": sorted(new)}
         rt.writer.write(event_record(SWITCH_EVENT, now, rt.clock.wall(), fields))
         log.info(
@@ -96,4 +141,4 @@ class Rewiring:
         )
 
 
-__all__ = ["SWITCH_EVENT", "Rewiring"]
+__all__ = ["SWITCH_EVENT", "Rewiring", "body_max_rate"]

@@ -208,6 +208,8 @@ class RobotRuntime:
         accept_ids = self.receiver.accept_ids
         heard = self.graph if accept_ids is not None else set(cfg.ids) - {cfg.robot.id}
         self.bus_filters = self.bus.subscribe(heard)
+        if self.rewiring is not None:  # it hears every robot; only the ring's enter the table
+            self.rewiring.attach(self)
         self._process: dict[str, Any] = {}
         # the deadline grid t0 + offset + n·ΔT (see begin) and this period's read budget
         self._n = 0

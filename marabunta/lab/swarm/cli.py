@@ -231,11 +231,6 @@ def _k_arg(text: str) -> int | str:
         raise argparse.ArgumentTypeError(f"expected an integer or adaptive, got {text!r}") from None
 
 
-OMEGA0 = {"sim": 1.0 / 0.15, "ebot": 22.4}
-"""The ω0 (rad/s) a scheduled run's prediction uses unless ``--omega0`` says: the sim body's
-1/time_constant, and the eBot's as ``marabunta analyse`` fitted it (docs/benchmarks.md)."""
-
-
 def schedule_arg(text: str) -> tuple[tuple[float, float], ...]:
     """``--schedule HZ:S,HZ:S,...``: (frequency, duration) steps, each positive."""
     steps = []
@@ -582,6 +577,8 @@ def _schedule_result(args: argparse.Namespace, spec: SwarmSpec, swarm: object, r
         steps.append({"frequency_hz": f, "duration": b - a, "H2_over_N": r.H2_over_N})
     total = sum(s["duration"] for s in steps)
     measured_steps = sum(s["duration"] / total * s["H2_over_N"] for s in steps)
+    from marabunta.lab.swarm.launcher import OMEGA0  # the one table, also the band table's
+
     omega0 = args.omega0 if args.omega0 is not None else OMEGA0[spec.body]
     predicted = {}
     for name, transient in (("predicted", True), ("predicted_settled", False)):

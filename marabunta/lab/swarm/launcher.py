@@ -97,13 +97,16 @@ START_SPACING = 0.4
 a square centred on the origin with this many metres of side per √robot (1.3 m for 11)."""
 
 PER_SENDER_MAX_K = 64
+"""Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
 
 ADAPTIVE = "adaptive"
 """``--k adaptive``: every follower rewires its ring online (``network.k: adaptive``)."""
 OMEGA0 = {"sim": 6.49, "ebot": 22.4}
-"""rad/s: each body's response rate as ``marabunta analyse`` fitted it on the 11-robot
-grid (docs/benchmarks.md); the ``k: adaptive`` band table is computed from it."""
-"""Most neighbours for which the mock swarm gives every sender its own group (a socket each)."""
+"""rad/s: each body's response rate as ``marabunta analyse`` fitted it on the 11-robot grid
+(docs/benchmarks.md: 6.49 ± 0.10 for ``sim``, whose own 1/time_constant is 6.67; 22.4 ± 0.76
+for ``ebot``, which has no such constant).  The one table: the ``k: adaptive`` band table
+the followers compute and the prediction ``marabunta swarm --schedule`` prints both use it,
+so the robots decide on the ω0 the run is compared against."""
 
 
 @dataclass(frozen=True)
