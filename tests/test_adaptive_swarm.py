@@ -30,9 +30,13 @@ def test_a_fast_leader_rewires_every_follower_once_to_k2(tmp_path: Path) -> None
     assert Path(result["plot"]).stat().st_size > 10_000
     run = load_run(Path(result["logs"]))
     assert run.k is None  # the analysis takes no fixed k from an adaptive run
+    logs = {rid: list(read_records(tr.path)) for rid, tr in run.tracks.items() if tr.path}
+    sent = {  # each tick sends one frame: when each robot sent its frames
+        rid: [r["t_wall"] for r in recs if r["type"] == "tick"] for rid, recs in logs.items()
+    }
     for rid, tr in run.tracks.items():
         assert tr.path is not None
-        records = list(read_records(tr.path))
+        records = logs[rid]
         switches = [r for r in records if r.get("event") == "ring_switched"]
         if rid == run.leader_id:
             assert switches == []  # the leader listens to nobody and never rewires
@@ -47,10 +51,13 @@ def test_a_fast_leader_rewires_every_follower_once_to_k2(tmp_path: Path) -> None
         assert ev["t_mono"] - t0 < 8.0 + 2.0 + 5.0
         assert ev["neighbours"] == sorted({(rid - 1) % 11, (rid + 1) % 11})
         # after the switch the consensus takes the two ring neighbours only, while the robot
-        # still hears the eight others (the broadcast its estimator observes): each of
-        # their frames after the switch, ten a second, is counted and goes no further
+        # still hears the eight others (the broadcast its estimator observes): each frame
+        # they sent after the switch, while it ran, is counted and goes no further
         after = [r for r in records if r["type"] == "tick" and r["t_mono"] > ev["t_mono"] + 1]
         assert after and all(set(r["nbrs"]) <= set(ev["neighbours"]) for r in after), rid
-        unheard = 8 * 10 * (after[-1]["t_mono"] - ev["t_mono"] - 1)  # clock s, ΔT = 0.1 s
-        assert tr.footer is not None and tr.footer["rx"]["not_a_neighbour"] > 0.9 * unheard
+        a, b = ev["t_wall"] + 0.05, after[-1]["t_wall"] - 0.2  # clock s, two periods' room
+        others = set(sent) - {rid, *ev["neighbours"]}
+        unheard = sum(1 for j in others for t in sent[j] if a < t < b)
+        assert unheard > 8 * 5 * 5  # five seconds of the run at least
+        assert tr.footer is not None and tr.footer["rx"]["not_a_neighbour"] >= unheard
         assert tr.footer["adaptive"]["switches"] == 1
