@@ -5,7 +5,8 @@ Per tick, in the same run and with the same fresh neighbours (k = 10, then k = 2
 11-robot swarm turning at 0.07 Hz):
 
 - the adaptive step (:class:`~marabunta.behaviour.adaptive.RateEstimator` observe and
-  rate, then :class:`~marabunta.behaviour.adaptive.DegreeSwitch` update), against
+  rate over every robot heard, the ten others whatever k, with the body's jump check,
+  then :class:`~marabunta.behaviour.adaptive.DegreeSwitch` update), against
 - the heading-consensus step itself (:class:`~marabunta.behaviour.HeadingConsensus`),
   the alternative named in the ratio.
 
@@ -53,16 +54,17 @@ def fresh_states(k: int) -> list[dict[int, Pose]]:
 def per_tick(k: int, ticks: int) -> tuple[float, float]:
     """(adaptive step, consensus step) in µs per tick, best of 5 each, interleaved."""
     states = fresh_states(k)
+    heard = fresh_states(10)  # the estimator observes every robot heard, not the ring
     bands = ring_k_bands(10, 6.49, TAU, "phase")
     consensus = HeadingConsensus(states[0].keys(), 0.05)
     own = Pose(0.0, 0.0, 0.0)
-    est = RateEstimator(8.0, PERIOD, range(11))
+    est = RateEstimator(8.0, PERIOD, range(11), max_rate=6.0)  # the sim body's wheels
     rule = DegreeSwitch(bands, k, 0.1, 2.0, 20.0)
     m = len(states)
 
     def adaptive(i: int) -> None:
         t = i * PERIOD
-        fresh = states[i % m]
+        fresh = heard[i % len(heard)]
         est.observe(t, {j: p.heading for j, p in fresh.items()})
         rule.update(t, est.rate(t))
 

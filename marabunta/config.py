@@ -208,6 +208,8 @@ class AdaptiveSection:
     # rad/s the robots turn at most: a faster change of a heading heard is a jump of its
     # estimate, left out of the fit (None: the body's own limit, runtime/rewire.py)
     max_rate: float | None = None
+    # the leader's id: its own track, when heard, is the estimate (None: the fastest track)
+    leader: int | None = None
 
     def check(self) -> None:
         if not 0.5 <= self.window <= 3600:
@@ -586,6 +588,10 @@ def adaptive_plan(cfg: ConfigFile) -> dict[str, Any]:
             f"adaptive (adaptive.metric {ad.metric}) computes its band table at start-up only "
             f"for swarms of at most {limit} robots; set k to an even integer, got {n} robots",
         )
+    if ad.leader is not None and ad.leader not in cfg.ids:
+        raise Invalid(
+            "network.adaptive.leader", f"must be a robot id of the swarm, got {ad.leader}"
+        )
     plan: dict[str, Any] = {
         "k0": k0,
         "window": ad.window,
@@ -594,6 +600,7 @@ def adaptive_plan(cfg: ConfigFile) -> dict[str, Any]:
         "dwell": ad.dwell,
         "metric": ad.metric,
         "max_rate": ad.max_rate,
+        "leader": ad.leader,
         "omega0": net.omega0,
         "bands": None,
     }

@@ -269,6 +269,8 @@ def test_a_follower_config_computes_the_band_table_and_starts_dense() -> None:
         ({"adaptive": {"k0": 3}}, "network.adaptive.k0"),
         ({"adaptive": {"k0": 12}}, "network.adaptive.k0"),
         ({"adaptive": {"metric": "best"}}, "network.adaptive.metric"),
+        ({"adaptive": {"leader": 11}}, "network.adaptive.leader"),
+        ({"adaptive": {"max_rate": -1}}, "network.adaptive.max_rate"),
         ({"adaptive": {"windw": 5}}, "network.adaptive.windw"),
         ({"k": "adaptiv"}, "network.k"),
     ],
@@ -477,6 +479,28 @@ def test_a_jump_of_a_heading_is_not_read_as_a_fast_turn() -> None:
     assert robust.jumps == 1200 // 60
     rule = DegreeSwitch(ring_k_bands(N, W0_EBOT, TAU, "phase"), 10, margin=0.1, hold=2.0)
     assert not rule.inside(fastest)  # the test can fail: the jumps alone move the plain fit
+
+
+def test_the_leaders_track_when_known_is_the_estimate() -> None:
+    """After the leader slows from 0.12 to 0.04 Hz, a follower that lagged behind it still
+    turns at 0.12 Hz for a while, catching up: with the leader's id the estimate is the
+    leader's new pace one window after its change; without it, the follower's."""
+    ids = [0, 5]
+    known = RateEstimator(8.0, PERIOD, ids, max_rate=4.0, leader=0)
+    unknown = RateEstimator(8.0, PERIOD, ids, max_rate=4.0)
+    for n in range(400):
+        t = n * PERIOD
+        lead = 2 * math.pi * (0.12 * min(t, 20.0) + 0.04 * max(t - 20.0, 0.0))
+        heads = {0: _wrap_pi(lead), 5: _wrap_pi(2 * math.pi * 0.12 * t - 1.0)}
+        known.observe(t, heads)
+        unknown.observe(t, heads)
+    t = 399 * PERIOD
+    assert known.rate(t) == pytest.approx(0.04, rel=0.02)
+    assert unknown.rate(t) == pytest.approx(0.12, rel=0.02)
+    lone = RateEstimator(8.0, PERIOD, ids, leader=0)  # the leader not heard: the fastest
+    for n in range(100):
+        lone.observe(n * PERIOD, {5: _wrap_pi(2 * math.pi * 0.07 * n * PERIOD)})
+    assert lone.rate(99 * PERIOD) == pytest.approx(0.07, rel=0.02)
 
 
 def _wrap_pi(a: float) -> float:

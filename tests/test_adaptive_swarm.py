@@ -30,6 +30,7 @@ def test_a_fast_leader_rewires_every_follower_once_to_k2(tmp_path: Path) -> None
     assert Path(result["plot"]).stat().st_size > 10_000
     run = load_run(Path(result["logs"]))
     assert run.k is None  # the analysis takes no fixed k from an adaptive run
+    assert run.tracks[1].header["k_adaptive"]["leader"] == 0  # the launcher names it
     logs = {rid: list(read_records(tr.path)) for rid, tr in run.tracks.items() if tr.path}
     sent = {  # each tick sends one frame: when each robot sent its frames
         rid: [r["t_wall"] for r in recs if r["type"] == "tick"] for rid, recs in logs.items()

@@ -87,16 +87,26 @@ class RateEstimator:
     its phase (the track goes on from the new heading, as if turning meanwhile at its
     recent rate; :attr:`jumps` counts them), so a localiser's correction never reads as a
     fast leader.
+
+    ``leader`` (None: not known): the leader's id.  While its track spans the window, f̂
+    is its rate alone: after the leader slows down, the followers that lag behind it
+    still turn faster for a while, catching up, and the maximum would be theirs.
     """
 
     def __init__(
-        self, window: float, period: float, ids: Sequence[int], max_rate: float | None = None
+        self,
+        window: float,
+        period: float,
+        ids: Sequence[int],
+        max_rate: float | None = None,
+        leader: int | None = None,
     ) -> None:
         if not window > 0 or not period > 0:
             raise ValueError(f"window and period must be > 0, got {window}, {period}")
         if max_rate is not None and not max_rate > 0:
             raise ValueError(f"max_rate must be > 0 rad/s, got {max_rate}")
         self.window = window
+        self.leader = leader
         self._jump = None if max_rate is None else JUMP_SLACK * max_rate
         self.jumps = 0
         self._changed: dict[int, float] = {}  # when each track's heading last changed
@@ -170,8 +180,11 @@ class RateEstimator:
         return {j: abs(float(w)) / TWO_PI for j, w in zip(ids, omega, strict=True)}
 
     def rate(self, t: float) -> float | None:
-        """f̂ (Hz) over the window ending at ``t``, or None while no track spans it."""
+        """f̂ (Hz) over the window ending at ``t``, or None while no track spans it: the
+        leader's track when it is known and spans the window, else the fastest."""
         rates = self.rates(t)
+        if self.leader in rates:
+            return rates[self.leader]
         return max(rates.values()) if rates else None
 
 

@@ -68,8 +68,13 @@ class Rewiring:
         )
         rate = plan.get("max_rate")
         self.max_rate = float(rate) if rate is not None else body_max_rate(cfg)
+        leader = plan.get("leader")
         self.estimator = RateEstimator(
-            float(plan["window"]), cfg.control.period, cfg.ids, self.max_rate
+            float(plan["window"]),
+            cfg.control.period,
+            cfg.ids,
+            self.max_rate,
+            None if leader is None else int(leader),
         )
         self.switch = DegreeSwitch(
             bands,

@@ -470,8 +470,9 @@ def robot_config(spec: SwarmSpec, rid: int) -> dict[str, Any]:
 def _network(spec: SwarmSpec) -> dict[str, Any]:
     """The ``network`` section of every robot (``k: adaptive`` with the body's ω0)."""
     net: dict[str, Any] = {"kind": "ring", "k": spec.k, "ttl": spec.ttl}
-    if spec.k == ADAPTIVE:
+    if spec.k == ADAPTIVE:  # robot 0 leads: its track, heard by all, is their estimate
         net["omega0"] = OMEGA0[spec.body]
+        net["adaptive"] = {"leader": 0}
     return net
 
 
