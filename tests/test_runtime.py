@@ -153,6 +153,8 @@ def test_log_records_carry_both_clocks(tmp_path: Path, rx_records: str) -> None:
             "dwell": 20.0,
             "k0": None,
             "metric": "phase",
+            "max_rate": None,
+            "leader": None,
         },
     }
     assert head["version"] and "t_mono" in head and "t_wall" in head
