@@ -227,3 +227,26 @@ def test_logs_without_a_manifest_are_measured_over_whole_passes(end, window) -> 
     run = RunData(tracks, 0, sched.mean_frequency, "r", schedule=sched, leader_origin=origin)
     t0, t1 = default_window(run)
     assert (t0 - origin, t1 - origin) == pytest.approx(window)
+
+
+@pytest.mark.parametrize(
+    ("end", "t", "turns"),
+    [
+        # 0.02 Hz × 100 s then 0.08 Hz × 50 s: 2 + 4 = 6 turns a 150 s pass
+        ("repeat", 60.0, 1.2),  # 0.02 × 60
+        ("repeat", 130.0, 2.0 + 0.08 * 30),
+        ("repeat", 400.0, 2 * 6 + 0.02 * 100),  # two whole passes, then 100 s of the first step
+        ("repeat", 575.0, 3 * 6 + 2.0 + 0.08 * 25),
+        ("hold", 400.0, 6 + 0.08 * 250),  # the last step's 0.08 Hz from 150 s on
+    ],
+)  # fmt: skip
+def test_the_leaders_turns_are_the_integral_of_its_schedule_over_passes(
+    end: str, t: float, turns: float
+) -> None:
+    """∫_0^t f(s) ds by hand, across whole passes of a repeating schedule (what the
+    analysis turns the leader's first heading back by)."""
+    from marabunta.behaviour.leader import LeaderSchedule
+
+    sched = LeaderSchedule(((0.02, 100.0), (0.08, 50.0)), end)  # type: ignore[arg-type]
+    assert sched.turns_at(t) == pytest.approx(turns, abs=1e-9)
+    assert sched.phase_at(t) == pytest.approx(2 * math.pi * (turns % 1.0), abs=1e-9)
